@@ -1,0 +1,1 @@
+"""The cell service: config, jobs, journal, zenoh API, CLI, benchmarks and reports."""

@@ -1,0 +1,217 @@
+"""The cell's one typed configuration, loaded from TOML.
+
+No file means the fully simulated cell (every driver `sim`, loopback-only zenoh). Every
+key is documented in `deploy/cell.example.toml`. A bad file raises `ConfigError` naming
+the key, the value and what was expected.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from perception.camera_presets import CAMERA_PRESETS
+from perception.frames import CameraIntrinsics
+from rebar_common.errors import ConfigError
+
+Matrix4 = list[list[float]]
+
+
+def _identity() -> Matrix4:
+    return np.eye(4).tolist()
+
+
+def _check_rigid(name: str, value: Matrix4) -> Matrix4:
+    m = np.asarray(value, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"{name} must be a 4x4 matrix, got shape {m.shape}")
+    if not np.isfinite(m).all():
+        raise ValueError(f"{name} holds NaN or infinite values")
+    r = m[:3, :3]
+    if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0, atol=1e-6):
+        raise ValueError(f"{name} rotation part is not a proper rotation (R R^T = I, det R = 1)")
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0]):
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
+    return value
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class IntrinsicsConfig(_Strict):
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float = Field(ge=0)
+    cy: float = Field(ge=0)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+
+
+class CameraConfig(_Strict):
+    """The perception camera: which intrinsics, where it is mounted, and its extrinsic."""
+
+    preset: str = "d435"
+    intrinsics: IntrinsicsConfig | None = None
+    mount: Literal["base", "tool"] = "tool"
+    # Pose of the camera in its mount frame: the flange for `tool`, the base for `base`.
+    mount_T_cam: Matrix4 = Field(default_factory=lambda: [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, -0.08],
+        [0.0, 0.0, 1.0, 0.05],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+
+    @field_validator("preset")
+    @classmethod
+    def _known_preset(cls, v: str) -> str:
+        if v not in CAMERA_PRESETS:
+            raise ValueError(f"unknown camera preset {v!r}, expected one of {sorted(CAMERA_PRESETS)}")
+        return v
+
+    @field_validator("mount_T_cam")
+    @classmethod
+    def _rigid(cls, v: Matrix4) -> Matrix4:
+        return _check_rigid("mount_T_cam", v)
+
+    def camera_intrinsics(self) -> CameraIntrinsics:
+        if self.intrinsics is not None:
+            return CameraIntrinsics(**self.intrinsics.model_dump())
+        return CAMERA_PRESETS[self.preset]
+
+
+class RobotConfig(_Strict):
+    """The arm model: a built-in UR model name or a URDF path, and the tool centre point."""
+
+    model: Literal["ur10e", "ur5e", "ur12e", "ur7e"] = "ur10e"
+    urdf: Path | None = None
+    tcp_offset_m: float = Field(default=0.25, gt=0, le=1.0, description="TCP along flange z")
+    base_T_arm: Matrix4 = Field(default_factory=_identity)
+
+    @field_validator("base_T_arm")
+    @classmethod
+    def _rigid(cls, v: Matrix4) -> Matrix4:
+        return _check_rigid("base_T_arm", v)
+
+
+class DriverSpec(_Strict):
+    """Which driver runs a device role (`sim` or a real one) and its parameters."""
+
+    type: str = "sim"
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class DriversConfig(_Strict):
+    arm: DriverSpec = Field(default_factory=DriverSpec)
+    base: DriverSpec = Field(default_factory=DriverSpec)
+    tool: DriverSpec = Field(default_factory=DriverSpec)
+    camera: DriverSpec = Field(default_factory=DriverSpec)
+
+
+class ZenohConfig(_Strict):
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    connect: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = False
+    config_file: Path | None = None
+    max_payload_bytes: int = Field(default=1_000_000, gt=0)
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for ep in v:
+            proto, sep, addr = ep.partition("/")
+            if not sep or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"} or not addr:
+                raise ValueError(f"zenoh endpoint {ep!r} is not like 'tcp/127.0.0.1:7447'")
+        return v
+
+
+class PerceptionConfig(_Strict):
+    layer_method: Literal["histogram", "semantic"] = "semantic"
+    detector: Literal["grid", "onnx"] = "grid"
+    model_path: Path | None = None
+    order_method: Literal["plane", "pixel"] = "plane"
+    row_threshold_px: float = Field(default=50.0, gt=0)
+    mask_block_px: int = Field(default=21, gt=1)
+    mask_c: float = 5.0
+
+    @field_validator("mask_block_px")
+    @classmethod
+    def _odd(cls, v: int) -> int:
+        if v % 2 == 0:
+            raise ValueError(f"mask_block_px must be odd (OpenCV adaptive threshold), got {v}")
+        return v
+
+
+class SimConfig(_Strict):
+    """The simulated world used by `sim` drivers."""
+
+    seed: int = 0
+    preset: str = "viewpoint"
+    time_scale: float = Field(default=0.0, ge=0, description="0 = as fast as possible, 1 = real time")
+
+
+class CellConfig(_Strict):
+    cell_id: str = Field(default="sim", pattern=r"^[A-Za-z0-9_\-]+$")
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    drivers: DriversConfig = Field(default_factory=DriversConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    sim: SimConfig = Field(default_factory=SimConfig)
+    journal_path: Path = Path("runs/journal.sqlite")
+
+    @model_validator(mode="after")
+    def _intrinsics_consistent(self) -> CellConfig:
+        if self.camera.intrinsics is not None:
+            i = self.camera.intrinsics
+            if i.cx > i.width or i.cy > i.height:
+                raise ValueError("camera.intrinsics principal point lies outside the image")
+        return self
+
+    @property
+    def is_fully_simulated(self) -> bool:
+        d = self.drivers
+        return all(spec.type == "sim" for spec in (d.arm, d.base, d.tool, d.camera))
+
+
+def _format_validation_error(source: str, err: ValidationError) -> str:
+    lines = [f"invalid config {source}:"]
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "<root>"
+        value = e.get("input")
+        shown = repr(value)
+        if len(shown) > 80:
+            shown = shown[:77] + "..."
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (see deploy/cell.example.toml for the valid keys)"
+        lines.append(f"  {key} = {shown}: {msg}")
+    return "\n".join(lines)
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> CellConfig:
+    try:
+        return CellConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(source, err)) from None
+
+
+def load_config(path: str | Path | None = None) -> CellConfig:
+    """Load the cell config from a TOML file; None gives the fully simulated cell."""
+    if path is None:
+        return CellConfig()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text: {err}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {err}") from None
+    return config_from_dict(data, source=repr(str(p)))

@@ -1,0 +1,1 @@
+"""Simulated twins and the synthetic rebar-cage RGB-D simulator."""

@@ -1,0 +1,200 @@
+"""The rebar cage model: two layers of crossing bars with construction imperfections.
+
+Cage frame C: x along the horizontal bars, y along the vertical bars, z the front normal
+(toward the side the robot works from); origin at the cage centre on the front layer's
+mid-plane (the plane of its crossing points). The back layer's mid-plane is at
+z = -layer_gap_m. Within a layer the `front_bars` set lies on top of the other (toward +z).
+
+Imperfections follow site tolerances: spacing jitter (uniform, up to `jitter_m`), bow (a
+half-sine sag of up to `bow_m` along each bar, in a random direction across the bar) and a
+small per-bar tilt in the layer plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.sim.geometry import Mat4, make_T, normalize
+from perception.models import intersection_half_length_m
+
+Orientation = Literal["horizontal", "vertical"]
+
+
+@dataclass(frozen=True)
+class LayerSpec:
+    """One bar layer: bar diameters, spacings and which bar set lies on top."""
+
+    d_horizontal_m: float = 0.010
+    d_vertical_m: float = 0.008
+    # Centre-to-centre spacing of the horizontal bars (along y) and vertical bars (along x).
+    # A list is repeated cyclically, which builds mixed grids such as [0.1, 0.2].
+    spacing_horizontal_m: tuple[float, ...] = (0.15,)
+    spacing_vertical_m: tuple[float, ...] = (0.15,)
+    front_bars: Orientation = "horizontal"
+
+
+@dataclass(frozen=True)
+class CageSpec:
+    width_m: float = 2.0
+    height_m: float = 1.6
+    layer_gap_m: float = 0.2
+    front: LayerSpec = field(default_factory=LayerSpec)
+    back: LayerSpec = field(default_factory=LayerSpec)
+    jitter_m: float = 0.005
+    bow_m: float = 0.005
+    tilt_rad: float = np.deg2rad(0.3)
+    overhang_m: float = 0.05
+
+
+@dataclass(frozen=True)
+class Bar:
+    """A bar as a polyline of axis points in the cage frame, with its diameter."""
+
+    bar_id: int
+    layer: Literal["front", "back"]
+    orientation: Orientation
+    diameter_m: float
+    axis_points_c: npt.NDArray[np.float64]  # (n, 3)
+
+    def point_at(self, s: float) -> npt.NDArray[np.float64]:
+        """Axis point at the coordinate `s` along the bar (x for horizontal, y for vertical)."""
+        k = 0 if self.orientation == "horizontal" else 1
+        pts = self.axis_points_c
+        return np.array([np.interp(s, pts[:, k], pts[:, j]) for j in range(3)])
+
+    def tangent_at(self, s: float) -> npt.NDArray[np.float64]:
+        ds = 1e-3
+        return normalize(self.point_at(s + ds) - self.point_at(s - ds))
+
+
+@dataclass(frozen=True)
+class Intersection:
+    """A front-layer crossing: its pose in the cage frame and the two bars."""
+
+    index: int
+    row: int  # index of the horizontal bar (rows counted from the top of the cage)
+    col: int  # index of the vertical bar (columns counted from the left, cage -x)
+    cage_T_obj: Mat4
+    d_x_m: float  # diameter of the bar along object x (the horizontal bar)
+    d_y_m: float
+    x_front: bool
+    bar_ids: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class Cage:
+    spec: CageSpec
+    bars: tuple[Bar, ...]
+    intersections: tuple[Intersection, ...]
+
+    def bars_in(self, layer: str) -> list[Bar]:
+        return [b for b in self.bars if b.layer == layer]
+
+    @property
+    def front_plane_c(self) -> tuple[npt.NDArray[np.float64], float]:
+        """Front-layer mid-plane in the cage frame as (n, d) with n.p + d = 0."""
+        return np.array([0.0, 0.0, 1.0]), 0.0
+
+    @property
+    def back_plane_c(self) -> tuple[npt.NDArray[np.float64], float]:
+        return np.array([0.0, 0.0, 1.0]), float(self.spec.layer_gap_m)
+
+
+def _positions(extent_m: float, spacings: tuple[float, ...], rng: np.random.Generator, jitter_m: float) -> npt.NDArray[np.float64]:
+    """Bar positions across [-extent/2, extent/2], centred, with cyclic spacings and jitter."""
+    pos = [0.0]
+    i = 0
+    while pos[-1] < extent_m:
+        pos.append(pos[-1] + spacings[i % len(spacings)])
+        i += 1
+    p = np.asarray(pos[:-1]) if pos[-2] <= extent_m else np.asarray(pos[:-2])
+    p = p - (p[0] + p[-1]) / 2.0
+    return p + rng.uniform(-jitter_m, jitter_m, size=p.shape)
+
+
+def _bar_axis(
+    orientation: Orientation, offset_m: float, z_m: float, length_m: float, spec: CageSpec,
+    rng: np.random.Generator, n: int = 41,
+) -> npt.NDArray[np.float64]:
+    s = np.linspace(-length_m / 2.0, length_m / 2.0, n)
+    tilt = rng.uniform(-spec.tilt_rad, spec.tilt_rad)
+    bow = rng.uniform(0.0, spec.bow_m)
+    bow_dir = rng.uniform(0.0, 2 * np.pi)
+    sag = bow * np.sin(np.pi * (s - s[0]) / (s[-1] - s[0]))
+    across = offset_m + s * np.tan(tilt) + sag * np.cos(bow_dir)
+    out_of_plane = z_m + sag * np.sin(bow_dir)
+    if orientation == "horizontal":
+        return np.stack([s, across, out_of_plane], axis=1)
+    return np.stack([across, s, out_of_plane], axis=1)
+
+
+def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
+    """Sample one cage (bar positions and imperfections) from `spec`."""
+    bars: list[Bar] = []
+    per_layer: dict[str, tuple[list[Bar], list[Bar]]] = {}
+    for layer, lspec, z_mid in (("front", spec.front, 0.0), ("back", spec.back, -spec.layer_gap_m)):
+        h_front = lspec.front_bars == "horizontal"
+        sep = (lspec.d_horizontal_m + lspec.d_vertical_m) / 2.0  # axis separation within the layer
+        z_h = z_mid + (sep / 2.0 if h_front else -sep / 2.0)
+        z_v = z_mid + (-sep / 2.0 if h_front else sep / 2.0)
+        ys = _positions(spec.height_m, lspec.spacing_horizontal_m, rng, spec.jitter_m)[::-1]
+        xs = _positions(spec.width_m, lspec.spacing_vertical_m, rng, spec.jitter_m)
+        hs = [
+            Bar(len(bars) + i, layer, "horizontal", lspec.d_horizontal_m,  # type: ignore[arg-type]
+                _bar_axis("horizontal", y, z_h, spec.width_m + 2 * spec.overhang_m, spec, rng))
+            for i, y in enumerate(ys)
+        ]
+        bars += hs
+        vs = [
+            Bar(len(bars) + i, layer, "vertical", lspec.d_vertical_m,  # type: ignore[arg-type]
+                _bar_axis("vertical", x, z_v, spec.height_m + 2 * spec.overhang_m, spec, rng))
+            for i, x in enumerate(xs)
+        ]
+        bars += vs
+        per_layer[layer] = (hs, vs)
+
+    intersections: list[Intersection] = []
+    hs, vs = per_layer["front"]
+    x_front = spec.front.front_bars == "horizontal"
+    for r, hb in enumerate(hs):
+        for c, vb in enumerate(vs):
+            intersections.append(_crossing(len(intersections), r, c, hb, vb, x_front))
+    return Cage(spec=spec, bars=tuple(bars), intersections=tuple(intersections))
+
+
+def _crossing(index: int, row: int, col: int, hb: Bar, vb: Bar, x_front: bool) -> Intersection:
+    # Fixed-point iteration for where the bars cross in the layer plane, then the common
+    # perpendicular of the two local tangent lines gives the origin and the z axis.
+    x = float(vb.axis_points_c[len(vb.axis_points_c) // 2, 0])
+    y = float(hb.axis_points_c[len(hb.axis_points_c) // 2, 1])
+    for _ in range(4):
+        y = float(hb.point_at(x)[1])
+        x = float(vb.point_at(y)[0])
+    ph, th = hb.point_at(x), hb.tangent_at(x)
+    pv, tv = vb.point_at(y), vb.tangent_at(y)
+    n = np.cross(th, tv)
+    n = normalize(n if n[2] > 0 else -n)
+    # Closest points of the two tangent lines.
+    w0 = ph - pv
+    a, b, c = th @ th, th @ tv, tv @ tv
+    d, e = th @ w0, tv @ w0
+    den = a * c - b * b
+    sh = (b * e - c * d) / den
+    sv = (a * e - b * d) / den
+    origin = 0.5 * ((ph + sh * th) + (pv + sv * tv))
+    x_axis = normalize(th - (th @ n) * n)
+    y_axis = np.cross(n, x_axis)
+    T = make_T(np.stack([x_axis, y_axis, n], axis=1), origin)
+    return Intersection(
+        index=index, row=row, col=col, cage_T_obj=T, d_x_m=hb.diameter_m, d_y_m=vb.diameter_m,
+        x_front=x_front, bar_ids=(hb.bar_id, vb.bar_id),
+    )
+
+
+def crossing_radius_m(ix: Intersection) -> float:
+    """Radius around the crossing that the cropped intersection model covers."""
+    return intersection_half_length_m(ix.d_x_m, ix.d_y_m)
