@@ -30,8 +30,8 @@ err_console = Console(stderr=True)
 
 # Modules that add commands; each exposes `register(app)` for its group.
 SIM_MODULES = ["cell.sim_cli"]
-BENCH_MODULES: list[str] = []
-TOP_MODULES = ["cell.demo"]
+BENCH_MODULES: list[str] = ["cell.bench.sim", "cell.bench.plan"]
+TOP_MODULES = ["cell.demo", "cell.camera_cli"]
 
 
 def _register() -> None:

@@ -32,7 +32,9 @@ def _check_rigid(name: str, value: Matrix4) -> Matrix4:
     if not np.isfinite(m).all():
         raise ValueError(f"{name} holds NaN or infinite values")
     r = m[:3, :3]
-    if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(np.linalg.det(r), 1.0, atol=1e-6):
+    if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or not np.isclose(
+        np.linalg.det(r), 1.0, atol=1e-6
+    ):
         raise ValueError(f"{name} rotation part is not a proper rotation (R R^T = I, det R = 1)")
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0]):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
@@ -59,18 +61,22 @@ class CameraConfig(_Strict):
     intrinsics: IntrinsicsConfig | None = None
     mount: Literal["base", "tool"] = "tool"
     # Pose of the camera in its mount frame: the flange for `tool`, the base for `base`.
-    mount_T_cam: Matrix4 = Field(default_factory=lambda: [
-        [1.0, 0.0, 0.0, 0.0],
-        [0.0, 1.0, 0.0, -0.08],
-        [0.0, 0.0, 1.0, 0.05],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+    mount_T_cam: Matrix4 = Field(
+        default_factory=lambda: [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, -0.08],
+            [0.0, 0.0, 1.0, 0.05],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
     @field_validator("preset")
     @classmethod
     def _known_preset(cls, v: str) -> str:
         if v not in CAMERA_PRESETS:
-            raise ValueError(f"unknown camera preset {v!r}, expected one of {sorted(CAMERA_PRESETS)}")
+            raise ValueError(
+                f"unknown camera preset {v!r}, expected one of {sorted(CAMERA_PRESETS)}"
+            )
         return v
 
     @field_validator("mount_T_cam")
@@ -125,7 +131,11 @@ class ZenohConfig(_Strict):
     def _endpoints(cls, v: list[str]) -> list[str]:
         for ep in v:
             proto, sep, addr = ep.partition("/")
-            if not sep or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"} or not addr:
+            if (
+                not sep
+                or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"}
+                or not addr
+            ):
                 raise ValueError(f"zenoh endpoint {ep!r} is not like 'tcp/127.0.0.1:7447'")
         return v
 
@@ -152,7 +162,9 @@ class SimConfig(_Strict):
 
     seed: int = 0
     preset: str = "viewpoint"
-    time_scale: float = Field(default=0.0, ge=0, description="0 = as fast as possible, 1 = real time")
+    time_scale: float = Field(
+        default=0.0, ge=0, description="0 = as fast as possible, 1 = real time"
+    )
 
 
 class CellConfig(_Strict):

@@ -21,4 +21,6 @@ def camera_preset(name: str) -> CameraIntrinsics:
     try:
         return CAMERA_PRESETS[name]
     except KeyError:
-        raise KeyError(f"unknown camera preset {name!r}: expected one of {sorted(CAMERA_PRESETS)}") from None
+        raise KeyError(
+            f"unknown camera preset {name!r}: expected one of {sorted(CAMERA_PRESETS)}"
+        ) from None

@@ -44,7 +44,9 @@ class CameraIntrinsics:
             if not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise FrameError(f"intrinsics {name}={value!r}: expected a finite number")
         if self.fx <= 0 or self.fy <= 0:
-            raise FrameError(f"intrinsics fx={self.fx}, fy={self.fy}: expected positive focal lengths")
+            raise FrameError(
+                f"intrinsics fx={self.fx}, fy={self.fy}: expected positive focal lengths"
+            )
         for name in ("width", "height"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value <= 0:
@@ -60,20 +62,22 @@ class CameraIntrinsics:
         return ImageShape(height=int(self.height), width=int(self.width))
 
     @property
-    def K(self) -> npt.NDArray[np.float64]:  # noqa: N802 - K is the standard name
+    def K(self) -> npt.NDArray[np.float64]:
         return np.array(
             [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
         )
 
     @classmethod
-    def from_K(cls, K: npt.ArrayLike, shape: ImageShape) -> CameraIntrinsics:  # noqa: N802,N803
+    def from_K(cls, K: npt.ArrayLike, shape: ImageShape) -> CameraIntrinsics:
         """Build from a 3x3 camera matrix (or its 9 row-major values, as BOP's `cam_K`)."""
         k = np.asarray(K, dtype=np.float64)
         if k.size != 9:
             raise FrameError(f"camera matrix K has {k.size} values: expected 9 (3x3)")
         k = k.reshape(3, 3)
         if not np.allclose(k[2], [0.0, 0.0, 1.0]) or k[0, 1] != 0.0 or k[1, 0] != 0.0:
-            raise FrameError(f"camera matrix K={k.tolist()}: expected [[fx,0,cx],[0,fy,cy],[0,0,1]]")
+            raise FrameError(
+                f"camera matrix K={k.tolist()}: expected [[fx,0,cx],[0,fy,cy],[0,0,1]]"
+            )
         return cls(
             fx=float(k[0, 0]),
             fy=float(k[1, 1]),
@@ -121,7 +125,7 @@ class CameraIntrinsics:
 def valid_depth_mask(depth_m: npt.NDArray[np.floating]) -> npt.NDArray[np.bool_]:
     """Pixels with a usable depth: finite and positive."""
     with np.errstate(invalid="ignore"):
-        return np.isfinite(depth_m) & (depth_m > 0.0)
+        return np.asarray(np.isfinite(depth_m) & (depth_m > 0.0), dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -178,7 +182,10 @@ class RGBDFrame:
             )
         valid = valid_depth_mask(depth)
         if valid.any():
-            median = float(np.median(depth[valid]))
+            # A strided sample is enough to tell metres from millimetres, at a fraction of
+            # the cost of a full median on a megapixel frame.
+            sample = depth[valid][::16]
+            median = float(np.median(sample if sample.size else depth[valid]))
             if median > MAX_PLAUSIBLE_MEDIAN_DEPTH_M:
                 raise FrameError(
                     f"depth_m median is {median:.1f}: this looks like millimetres, expected metres "
@@ -209,7 +216,9 @@ def depth_from_mm(depth_raw: npt.ArrayLike, depth_scale_mm: float = 1.0) -> npt.
     return (raw.astype(np.float32) * np.float32(depth_scale_mm / 1000.0)).astype(np.float32)
 
 
-def depth_to_mm_uint16(depth_m: npt.NDArray[np.floating], depth_scale_mm: float = 1.0) -> npt.NDArray[np.uint16]:
+def depth_to_mm_uint16(
+    depth_m: npt.NDArray[np.floating], depth_scale_mm: float = 1.0
+) -> npt.NDArray[np.uint16]:
     """Float metres to uint16 raw units (0 = invalid; values past the range become invalid)."""
     valid = valid_depth_mask(depth_m)
     raw = np.zeros(depth_m.shape, dtype=np.float64)
@@ -230,7 +239,9 @@ def backproject(
     """
     shape = ImageShape(*depth_m.shape)
     if intrinsics.shape != shape:
-        raise FrameError(f"intrinsics are for {intrinsics.shape} but depth is {shape} (height, width)")
+        raise FrameError(
+            f"intrinsics are for {intrinsics.shape} but depth is {shape} (height, width)"
+        )
     valid = valid_depth_mask(depth_m)
     if mask is not None:
         if mask.shape != depth_m.shape:

@@ -15,6 +15,7 @@ estimation and symmetric metrics consume.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,10 +35,10 @@ def _rot_about(axis: npt.ArrayLike, a: float) -> npt.NDArray[np.float64]:
     k = np.asarray(axis, dtype=np.float64)
     k = k / np.linalg.norm(k)
     K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K)
+    return np.asarray(np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K), dtype=np.float64)
 
 
-def _T(R: npt.NDArray[np.float64], t: npt.ArrayLike = (0.0, 0.0, 0.0)) -> npt.NDArray[np.float64]:  # noqa: N802,N803
+def _T(R: npt.NDArray[np.float64], t: npt.ArrayLike = (0.0, 0.0, 0.0)) -> npt.NDArray[np.float64]:
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = np.asarray(t, dtype=np.float64)
@@ -64,7 +65,9 @@ class ObjectModel:
         v = np.asarray(self.vertices, dtype=np.float64)
         t = np.asarray(self.triangles, dtype=np.int32)
         if v.ndim != 2 or v.shape[1] != 3 or len(v) < 3:
-            raise InputError(f"model {self.name!r}: vertices have shape {v.shape}, expected (n>=3, 3)")
+            raise InputError(
+                f"model {self.name!r}: vertices have shape {v.shape}, expected (n>=3, 3)"
+            )
         if t.ndim != 2 or t.shape[1] != 3 or len(t) == 0 or t.min() < 0 or t.max() >= len(v):
             raise InputError(f"model {self.name!r}: triangles are malformed (shape {t.shape})")
         s = np.asarray(self.symmetries, dtype=np.float64).reshape(-1, 4, 4)
@@ -83,7 +86,8 @@ class ObjectModel:
         r1 = np.sqrt(rng.random(n))
         r2 = rng.random(n)
         a, b, c = tri[pick, 0], tri[pick, 1], tri[pick, 2]
-        return (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+        pts = (1 - r1)[:, None] * a + (r1 * (1 - r2))[:, None] * b + (r1 * r2)[:, None] * c
+        return np.asarray(pts, dtype=np.float64)
 
     @property
     def extent_m(self) -> npt.NDArray[np.float64]:
@@ -125,7 +129,9 @@ def cylinder_mesh(
     return verts, np.asarray(tris, dtype=np.int32)
 
 
-def _merge(parts: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]:
+def _merge(
+    parts: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]:
     verts, tris, off = [], [], 0
     for v, t in parts:
         verts.append(v)
@@ -149,7 +155,9 @@ def intersection_half_length_m(d_x_m: float, d_y_m: float) -> float:
     return max(3.0 * max(d_x_m, d_y_m), 0.025)
 
 
-def intersection_model(d_x_m: float, d_y_m: float, x_front: bool = True, segments: int = 24) -> ObjectModel:
+def intersection_model(
+    d_x_m: float, d_y_m: float, x_front: bool = True, segments: int = 24
+) -> ObjectModel:
     """Two crossing bars: diameter `d_x_m` along object x, `d_y_m` along object y.
 
     `x_front`: the x bar lies in front (toward +z, the camera side).
@@ -199,7 +207,9 @@ def cube_model(edge_m: float = 0.05) -> ObjectModel:
             if np.linalg.det(R) > 0:
                 syms.append(_T(R, centre - R @ centre))
     syms.sort(key=lambda s: (not np.allclose(s, np.eye(4)),))
-    return ObjectModel("cube", v, np.asarray(tris, dtype=np.int32), np.stack(syms), params={"edge_m": edge_m})
+    return ObjectModel(
+        "cube", v, np.asarray(tris, dtype=np.int32), np.stack(syms), params={"edge_m": edge_m}
+    )
 
 
 def pyramid_model(base_m: float = 0.06, height_m: float = 0.05) -> ObjectModel:
@@ -208,17 +218,28 @@ def pyramid_model(base_m: float = 0.06, height_m: float = 0.05) -> ObjectModel:
     v = np.array([[-b, -b, 0.0], [b, -b, 0.0], [b, b, 0.0], [-b, b, 0.0], [0.0, 0.0, height_m]])
     tris = [[0, 2, 1], [0, 3, 2], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
     syms = np.stack([_T(_rz(k * np.pi / 2)) for k in range(4)])
-    return ObjectModel("pyramid", v, np.asarray(tris, dtype=np.int32), syms, params={"base_m": base_m, "height_m": height_m})
+    return ObjectModel(
+        "pyramid",
+        v,
+        np.asarray(tris, dtype=np.int32),
+        syms,
+        params={"base_m": base_m, "height_m": height_m},
+    )
 
 
-def cylinder_model(radius_m: float = 0.025, height_m: float = 0.06, segments: int = 48) -> ObjectModel:
+def cylinder_model(
+    radius_m: float = 0.025, height_m: float = 0.06, segments: int = 48
+) -> ObjectModel:
     """Upright cylinder: continuous about z, plus the end-for-end flip about its centre."""
     v, t = cylinder_mesh(radius_m, [0.0, 0.0, 0.0], [0.0, 0.0, height_m], segments)
     centre = np.array([0.0, 0.0, height_m / 2.0])
     syms = _continuous_z(CONTINUOUS_STEP_DEG, with_flip=True)
     syms[:, :3, 3] = centre - np.einsum("kij,j->ki", syms[:, :3, :3], centre)
     return ObjectModel(
-        "cylinder", v, t, syms,
+        "cylinder",
+        v,
+        t,
+        syms,
         symmetries_continuous=({"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]},),
         params={"radius_m": radius_m, "height_m": height_m},
     )
@@ -235,10 +256,18 @@ def cone_model(radius_m: float = 0.03, height_m: float = 0.06, segments: int = 4
         j = (i + 1) % n
         tris += [[n, j, i], [i, j, n + 1]]
     return ObjectModel(
-        "cone", v, np.asarray(tris, dtype=np.int32), _continuous_z(CONTINUOUS_STEP_DEG, with_flip=False),
+        "cone",
+        v,
+        np.asarray(tris, dtype=np.int32),
+        _continuous_z(CONTINUOUS_STEP_DEG, with_flip=False),
         symmetries_continuous=({"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]},),
         params={"radius_m": radius_m, "height_m": height_m},
     )
 
 
-SHAPE_BUILDERS = {"cube": cube_model, "pyramid": pyramid_model, "cylinder": cylinder_model, "cone": cone_model}
+SHAPE_BUILDERS: dict[str, Callable[[], ObjectModel]] = {
+    "cube": cube_model,
+    "pyramid": pyramid_model,
+    "cylinder": cylinder_model,
+    "cone": cone_model,
+}

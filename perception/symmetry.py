@@ -14,14 +14,14 @@ import numpy.typing as npt
 Mat4 = npt.NDArray[np.float64]
 
 
-def orientation_score(R: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:  # noqa: N803
+def orientation_score(R: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Eq. 7 for one (3, 3) or a stack (n, 3, 3) of camera-frame rotations."""
     R = np.asarray(R, dtype=np.float64)
     # <R[:,1], -y_cam> = -R[1,1]; <R[:,0], x_cam> = R[0,0].
     return -R[..., 1, 1] + R[..., 0, 0]
 
 
-def canonical_pose(cam_T_obj: Mat4, symmetries: npt.NDArray[np.float64]) -> tuple[Mat4, int]:  # noqa: N803
+def canonical_pose(cam_T_obj: Mat4, symmetries: npt.NDArray[np.float64]) -> tuple[Mat4, int]:
     """The canonical equivalent of `cam_T_obj` and the index of the symmetry used.
 
     `symmetries` is (n, 4, 4) object-frame transforms including the identity; the pose

@@ -104,7 +104,9 @@ class Cage:
         return np.array([0.0, 0.0, 1.0]), float(self.spec.layer_gap_m)
 
 
-def _positions(extent_m: float, spacings: tuple[float, ...], rng: np.random.Generator, jitter_m: float) -> npt.NDArray[np.float64]:
+def _positions(
+    extent_m: float, spacings: tuple[float, ...], rng: np.random.Generator, jitter_m: float
+) -> npt.NDArray[np.float64]:
     """Bar positions across [-extent/2, extent/2], centred, with cyclic spacings and jitter."""
     pos = [0.0]
     i = 0
@@ -113,12 +115,17 @@ def _positions(extent_m: float, spacings: tuple[float, ...], rng: np.random.Gene
         i += 1
     p = np.asarray(pos[:-1]) if pos[-2] <= extent_m else np.asarray(pos[:-2])
     p = p - (p[0] + p[-1]) / 2.0
-    return p + rng.uniform(-jitter_m, jitter_m, size=p.shape)
+    return np.asarray(p + rng.uniform(-jitter_m, jitter_m, size=p.shape), dtype=np.float64)
 
 
 def _bar_axis(
-    orientation: Orientation, offset_m: float, z_m: float, length_m: float, spec: CageSpec,
-    rng: np.random.Generator, n: int = 41,
+    orientation: Orientation,
+    offset_m: float,
+    z_m: float,
+    length_m: float,
+    spec: CageSpec,
+    rng: np.random.Generator,
+    n: int = 41,
 ) -> npt.NDArray[np.float64]:
     s = np.linspace(-length_m / 2.0, length_m / 2.0, n)
     tilt = rng.uniform(-spec.tilt_rad, spec.tilt_rad)
@@ -136,7 +143,11 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
     """Sample one cage (bar positions and imperfections) from `spec`."""
     bars: list[Bar] = []
     per_layer: dict[str, tuple[list[Bar], list[Bar]]] = {}
-    for layer, lspec, z_mid in (("front", spec.front, 0.0), ("back", spec.back, -spec.layer_gap_m)):
+    layers: tuple[tuple[Literal["front", "back"], LayerSpec, float], ...] = (
+        ("front", spec.front, 0.0),
+        ("back", spec.back, -spec.layer_gap_m),
+    )
+    for layer, lspec, z_mid in layers:
         h_front = lspec.front_bars == "horizontal"
         sep = (lspec.d_horizontal_m + lspec.d_vertical_m) / 2.0  # axis separation within the layer
         z_h = z_mid + (sep / 2.0 if h_front else -sep / 2.0)
@@ -144,14 +155,24 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
         ys = _positions(spec.height_m, lspec.spacing_horizontal_m, rng, spec.jitter_m)[::-1]
         xs = _positions(spec.width_m, lspec.spacing_vertical_m, rng, spec.jitter_m)
         hs = [
-            Bar(len(bars) + i, layer, "horizontal", lspec.d_horizontal_m,  # type: ignore[arg-type]
-                _bar_axis("horizontal", y, z_h, spec.width_m + 2 * spec.overhang_m, spec, rng))
+            Bar(
+                len(bars) + i,
+                layer,
+                "horizontal",
+                lspec.d_horizontal_m,
+                _bar_axis("horizontal", y, z_h, spec.width_m + 2 * spec.overhang_m, spec, rng),
+            )
             for i, y in enumerate(ys)
         ]
         bars += hs
         vs = [
-            Bar(len(bars) + i, layer, "vertical", lspec.d_vertical_m,  # type: ignore[arg-type]
-                _bar_axis("vertical", x, z_v, spec.height_m + 2 * spec.overhang_m, spec, rng))
+            Bar(
+                len(bars) + i,
+                layer,
+                "vertical",
+                lspec.d_vertical_m,
+                _bar_axis("vertical", x, z_v, spec.height_m + 2 * spec.overhang_m, spec, rng),
+            )
             for i, x in enumerate(xs)
         ]
         bars += vs
@@ -190,8 +211,14 @@ def _crossing(index: int, row: int, col: int, hb: Bar, vb: Bar, x_front: bool) -
     y_axis = np.cross(n, x_axis)
     T = make_T(np.stack([x_axis, y_axis, n], axis=1), origin)
     return Intersection(
-        index=index, row=row, col=col, cage_T_obj=T, d_x_m=hb.diameter_m, d_y_m=vb.diameter_m,
-        x_front=x_front, bar_ids=(hb.bar_id, vb.bar_id),
+        index=index,
+        row=row,
+        col=col,
+        cage_T_obj=T,
+        d_x_m=hb.diameter_m,
+        d_y_m=vb.diameter_m,
+        x_front=x_front,
+        bar_ids=(hb.bar_id, vb.bar_id),
     )
 
 

@@ -29,17 +29,19 @@ def axis_angle(axis: npt.ArrayLike, angle_rad: float) -> npt.NDArray[np.float64]
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
     k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k)
+    return np.asarray(
+        np.eye(3) + np.sin(angle_rad) * k + (1.0 - np.cos(angle_rad)) * (k @ k), dtype=np.float64
+    )
 
 
-def make_T(R: npt.ArrayLike, t: npt.ArrayLike) -> Mat4:  # noqa: N802,N803
+def make_T(R: npt.ArrayLike, t: npt.ArrayLike) -> Mat4:
     T = np.eye(4)
     T[:3, :3] = np.asarray(R, dtype=np.float64)
     T[:3, 3] = np.asarray(t, dtype=np.float64)
     return T
 
 
-def inv_T(T: Mat4) -> Mat4:  # noqa: N802,N803
+def inv_T(T: Mat4) -> Mat4:
     """Inverse of a rigid transform."""
     R = T[:3, :3]
     out = np.eye(4)
@@ -48,7 +50,7 @@ def inv_T(T: Mat4) -> Mat4:  # noqa: N802,N803
     return out
 
 
-def transform_points(T: Mat4, points: npt.ArrayLike) -> npt.NDArray[np.float64]:  # noqa: N803
+def transform_points(T: Mat4, points: npt.ArrayLike) -> npt.NDArray[np.float64]:
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     return p @ T[:3, :3].T + T[:3, 3]
 

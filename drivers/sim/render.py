@@ -1,0 +1,442 @@
+"""Render a simulated scene into an RGB-D frame with ground truth.
+
+Depth, normals and per-pixel instance ids come from Open3D's CPU `RaycastingScene`;
+colour is Blinn-Phong shading of procedural materials under a random key light plus a
+camera-side fill; depth noise follows `drivers.sim.noise`. Ground truth is exact: every
+target's canonical `cam_T_obj` (paper 000 eq. 7 among the model's symmetries), its visible
+mask and fraction, and the front/back layer planes in the camera frame (DESIGN §3:
+n.p + d = 0 with n toward the camera).
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import open3d as o3d
+
+from drivers.sim.geometry import Mat4, inv_T, normalize
+from drivers.sim.materials import MATERIALS, surface_texture
+from drivers.sim.noise import DepthNoise, apply_depth_noise
+from drivers.sim.scene import SimScene, Target, o3d_tensor
+from perception.frames import CameraIntrinsics, ImageShape, RGBDFrame
+from perception.symmetry import canonical_pose
+
+
+@dataclass(frozen=True)
+class Lighting:
+    key_dir_w: tuple[float, float, float] = (-0.4, 0.3, 0.85)  # toward the light, in W
+    key_intensity: float = 0.8
+    fill_intensity: float = 0.35  # light at the camera (a headlamp / site floodlight)
+    ambient: float = 0.25
+    rgb_noise_sigma: float = 2.0  # sensor noise in 8-bit levels
+
+    @staticmethod
+    def random(rng: np.random.Generator) -> Lighting:
+        az = rng.uniform(0, 2 * np.pi)
+        el = rng.uniform(np.deg2rad(20), np.deg2rad(80))
+        d = (float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(np.sin(el)))
+        return Lighting(
+            d,
+            float(rng.uniform(0.4, 1.0)),
+            float(rng.uniform(0.15, 0.5)),
+            float(rng.uniform(0.15, 0.35)),
+            float(rng.uniform(1.0, 4.0)),
+        )
+
+
+@dataclass(frozen=True)
+class TargetGT:
+    """Ground truth of one target in one frame."""
+
+    target_index: int
+    key: str
+    cam_T_obj: Mat4  # canonical among the model's symmetries
+    center_px: tuple[float, float]  # projection of the object origin
+    visib_pixels: npt.NDArray[np.intp]  # flat indices of the visible target pixels
+    shape: ImageShape
+    px_count_all: int  # target pixels if nothing occluded it
+    px_count_visib: int
+    px_count_valid: int  # visible pixels with valid (noisy) depth
+    bbox_visib_xywh: tuple[int, int, int, int]
+    bbox_obj_xywh: tuple[int, int, int, int]
+    row: int
+    col: int
+
+    @property
+    def mask_visib(self) -> npt.NDArray[np.bool_]:
+        """(height, width) mask of the visible target pixels."""
+        m = np.zeros(self.shape.height * self.shape.width, dtype=bool)
+        m[self.visib_pixels] = True
+        return m.reshape(self.shape)
+
+    @property
+    def visib_fract(self) -> float:
+        return self.px_count_visib / self.px_count_all if self.px_count_all else 0.0
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    rgbd: RGBDFrame
+    depth_true_m: npt.NDArray[np.float32]  # ideal depth, 0 where nothing was hit
+    instance_ids: npt.NDArray[np.int32]  # (height, width) mesh index, -1 where nothing was hit
+    world_T_cam: Mat4
+    targets: list[TargetGT]
+    planes_cam: dict[str, tuple[npt.NDArray[np.float64], float]]  # layer -> (n, d)
+
+
+def plane_in_camera(
+    cam_T_world: Mat4, n_w: npt.NDArray[np.float64], p_w: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], float]:
+    n = cam_T_world[:3, :3] @ n_w
+    p = cam_T_world[:3, :3] @ p_w + cam_T_world[:3, 3]
+    d = -float(n @ p)
+    if d < 0:  # orient toward the camera: the camera origin is on the positive side
+        n, d = -n, -d
+    return n, d
+
+
+class _BarTable:
+    """All cage bar axes as one array, so tube normals are computed for every bar pixel at
+    once. Axis samples are uniform in the along-bar coordinate, so lookup is arithmetic."""
+
+    def __init__(self, scene: SimScene) -> None:
+        n = len(scene.meshes)
+        bars = [m.bar for m in scene.meshes]
+        first = next((b for b in bars if b is not None), None)
+        self.is_bar = np.array([b is not None for b in bars], dtype=bool)
+        if first is None:
+            return
+        n_pts = len(first.axis_points_c)
+        self.axes = np.zeros((n, n_pts, 3), dtype=np.float32)
+        self.along = np.zeros(n, dtype=np.int64)
+        self.s0 = np.zeros(n, dtype=np.float32)
+        self.ds = np.ones(n, dtype=np.float32)
+        for i, b in enumerate(bars):
+            if b is None:
+                continue
+            k = 0 if b.orientation == "horizontal" else 1
+            self.axes[i] = b.axis_points_c
+            self.along[i] = k
+            self.s0[i] = b.axis_points_c[0, k]
+            self.ds[i] = (b.axis_points_c[-1, k] - b.axis_points_c[0, k]) / (n_pts - 1)
+        self.n_pts = n_pts
+
+    def normals_c(
+        self, cage_T_cam: Mat4, mesh: npt.NDArray[np.int32], pts_cam: npt.NDArray[np.float32]
+    ) -> npt.NDArray[np.float32]:
+        """Analytic tube normals, in the camera frame, of bar pixels at camera points."""
+        R = cage_T_cam[:3, :3].astype(np.float32)
+        p_c = pts_cam @ R.T + cage_T_cam[:3, 3].astype(np.float32)
+        flat_axes = self.axes.reshape(-1, 3)
+        nrm = np.empty_like(p_c)
+        # Horizontal and vertical bars apart, so the along-bar coordinate is a plain column.
+        for k in (0, 1):
+            sel = np.flatnonzero(self.along[mesh] == k)
+            if len(sel) == 0:
+                continue
+            m = mesh[sel]
+            p = p_c[sel]
+            f = np.clip((p[:, k] - self.s0[m]) / self.ds[m], 0.0, self.n_pts - 1.001)
+            i0 = f.astype(np.int64)
+            w = (f - i0)[:, None]
+            row = m.astype(np.int64) * self.n_pts + i0
+            q = (
+                np.take(flat_axes, row, axis=0) * (1.0 - w)
+                + np.take(flat_axes, row + 1, axis=0) * w
+            )
+            d = p - q
+            d[:, k] = 0.0  # bars are nearly straight: drop the along-axis part
+            nrm[sel] = d
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), np.float32(1e-9))
+        return (nrm @ R).astype(np.float32)
+
+
+_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-render")
+
+_RAY_CACHE: dict[CameraIntrinsics, tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]] = {}
+
+
+def _camera_rays(intr: CameraIntrinsics) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Per-pixel camera-frame ray directions with z = 1 and their unit-length versions."""
+    if intr not in _RAY_CACHE:
+        d = intr.ray_directions().reshape(-1, 3)
+        _RAY_CACHE.clear()  # one camera at a time in practice; keep memory bounded
+        _RAY_CACHE[intr] = (d, (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32))
+    return _RAY_CACHE[intr]
+
+
+def _bbox(flat_idx: npt.NDArray[np.intp], width: int) -> tuple[int, int, int, int]:
+    if len(flat_idx) == 0:
+        return (-1, -1, -1, -1)
+    ys, xs = np.divmod(flat_idx, width)
+    return (
+        int(xs.min()),
+        int(ys.min()),
+        int(xs.max() - xs.min() + 1),
+        int(ys.max() - ys.min() + 1),
+    )
+
+
+class _HitsByMesh:
+    """Hits on target meshes grouped by mesh, so a target gathers its pixels quickly."""
+
+    def __init__(
+        self,
+        pixel_idx: npt.NDArray[np.intp],
+        mesh: npt.NDArray[np.int32],
+        pts_w: npt.NDArray[np.floating[Any]],
+        is_target_mesh: npt.NDArray[np.bool_],
+        width: int,
+    ) -> None:
+        keep = np.flatnonzero(is_target_mesh[mesh])
+        order = keep[np.argsort(mesh[keep], kind="stable")]
+        self.pixel_idx = pixel_idx[order]
+        self.v, self.u = np.divmod(self.pixel_idx, width)
+        self.pts_w = pts_w[order]
+        self.bounds = np.searchsorted(mesh[order], np.arange(len(is_target_mesh) + 1))
+
+    def target_pixels(self, target: Target, box: tuple[int, int, int, int]) -> npt.NDArray[np.intp]:
+        """Flat pixel indices of the hits on the target's meshes within the model crop;
+        `box` (x0, y0, x1, y1) bounds where they can project."""
+        parts = [np.arange(self.bounds[i], self.bounds[i + 1]) for i in target.mesh_indices]
+        sel = np.concatenate(parts)
+        x0, y0, x1, y1 = box
+        u, v = self.u[sel], self.v[sel]
+        sel = sel[(u >= x0) & (u < x1) & (v >= y0) & (v < y1)]
+        if target.crop_half_m is not None and len(sel):
+            obj_T_world = inv_T(target.world_T_obj).astype(np.float32)
+            p = self.pts_w[sel] @ obj_T_world[:3, :3].T + obj_T_world[:3, 3]
+            inside = (np.abs(p[:, 0]) <= target.crop_half_m) & (
+                np.abs(p[:, 1]) <= target.crop_half_m
+            )
+            sel = sel[inside]
+        return np.sort(self.pixel_idx[sel])
+
+
+def render(
+    scene: SimScene,
+    world_T_cam: Mat4,
+    intrinsics: CameraIntrinsics,
+    rng: np.random.Generator,
+    noise: DepthNoise | None = None,
+    lighting: Lighting | None = None,
+    stamp_s: float = 0.0,
+    with_gt: bool = True,
+) -> SimFrame:
+    """One RGB-D frame of `scene` from an OpenCV camera at `world_T_cam`."""
+    noise = noise if noise is not None else DepthNoise()
+    lighting = lighting if lighting is not None else Lighting()
+    shape = ImageShape(intrinsics.height, intrinsics.width)
+    n_px = shape.height * shape.width
+    n_mesh = len(scene.meshes)
+    R = world_T_cam[:3, :3].astype(np.float32)
+    origin = world_T_cam[:3, 3].astype(np.float32)
+    dirs_c, unit_c = _camera_rays(intrinsics)
+    rays = np.empty((n_px, 6), dtype=np.float32)
+    rays[:, :3] = origin
+    rays[:, 3:] = dirs_c @ R.T  # z = 1 in the camera frame, so t_hit is the z-depth
+    hits = scene.raycaster.cast_rays(o3d_tensor(rays), nthreads=0)
+    t = hits["t_hit"].numpy()
+    gid = hits["geometry_ids"].numpy()
+    hit = np.isfinite(t) & (gid < n_mesh)
+    # Whole-image arrays: most pixels hit something, so masking beats gathering. Pixels
+    # that hit nothing use the extra table row `n_mesh` ("sky").
+    mesh = np.where(hit, gid, n_mesh).astype(np.int32)
+    depth_true = np.where(hit, t, np.float32(0.0)).astype(np.float32)
+    # Camera-frame points: float32 is ample (2.4e-7 relative is < 1 um at site distances).
+    pts_c = dirs_c * depth_true[:, None]
+    normals_c = hits["primitive_normals"].numpy() @ R  # world -> camera: R^T n, row form n R
+    table = _BarTable(scene)
+    on_bar = np.flatnonzero(np.append(table.is_bar, False)[mesh])
+    cam_T_world = inv_T(world_T_cam)
+    if len(on_bar):
+        cage_T_cam = inv_T(scene.world_T_cage) @ world_T_cam
+        normals_c[on_bar] = table.normals_c(cage_T_cam, mesh[on_bar], pts_c[on_bar])
+    facing = np.einsum("ij,ij->i", normals_c, unit_c)
+    flip = facing > 0
+    normals_c[flip] *= -1.0  # toward the camera
+    cos_inc = np.abs(facing)
+
+    # The depth noise runs in a worker thread while this thread shades the colour image
+    # (numpy and OpenCV release the GIL on large arrays); it draws from its own generator,
+    # seeded from `rng`, so results stay deterministic.
+    noise_rng = np.random.default_rng(int(rng.integers(0, 2**63 - 1)))
+    metal_t = np.array([*[MATERIALS[m.material].metal for m in scene.meshes], False], dtype=bool)
+    bar_d = np.array(
+        [
+            *[
+                m.bar.diameter_m
+                if m.bar is not None
+                else (scene.spec.tabletop_bar_d_m if m.kind == "object" else 1.0)
+                for m in scene.meshes
+            ],
+            1.0,
+        ],
+        dtype=np.float32,
+    )
+    width_px = np.float32(intrinsics.fx) * bar_d[mesh] / np.maximum(depth_true, np.float32(1e-3))
+    depth_true = depth_true.reshape(shape)
+    depth_job = _POOL.submit(
+        apply_depth_noise,
+        depth_true,
+        metal_t[mesh].reshape(shape),
+        width_px.reshape(shape),
+        cos_inc.reshape(shape),
+        noise,
+        noise_rng,
+    )
+
+    # Shading with per-pixel material parameters looked up by mesh.
+    mats = [MATERIALS[m.material] for m in scene.meshes]
+
+    def table_of(values: list[float], sky: float) -> npt.NDArray[np.float32]:
+        return np.array([*values, sky], dtype=np.float32)
+
+    amp_t = table_of([m.texture_amplitude for m in mats], 0.0)
+    scale_t = table_of([m.texture_scale_m for m in mats], 1.0)
+    spec_t = table_of([m.specular for m in mats], 0.0)
+    shin_t = table_of([m.shininess for m in mats], 1.0)
+    albedo_t = np.array([*[m.albedo_rgb for m in mats], (0.08, 0.09, 0.11)], dtype=np.float32)
+    # The texture is fixed to world positions, so it follows the surface as the camera moves.
+    pts_w = pts_c @ R.T + origin
+    tex = 1.0 + amp_t[mesh] * surface_texture(pts_w, scale_t[mesh], scene.spec.texture_seed)
+    key_c = (R.T @ normalize(np.asarray(lighting.key_dir_w)).astype(np.float32)).astype(np.float32)
+    diff_key = np.clip(normals_c @ key_c, 0.0, None)
+    half = key_c[None] - unit_c
+    half /= np.linalg.norm(half, axis=1, keepdims=True)
+    shin = shin_t[mesh]
+    spec = np.clip(np.einsum("ij,ij->i", normals_c, half), 1e-6, None) ** shin
+    gloss = spec_t[mesh] * (
+        lighting.key_intensity * spec + lighting.fill_intensity * cos_inc ** (2.0 * shin)
+    )
+    shade = np.where(
+        hit,
+        lighting.ambient + lighting.key_intensity * diff_key + lighting.fill_intensity * cos_inc,
+        1.0,
+    )
+    lum = np.float32(255.0) * (tex * shade)
+    # Luma sensor noise: one draw per pixel shared by the three channels.
+    offset = np.float32(255.0) * gloss + np.float32(lighting.rgb_noise_sigma) * rng.standard_normal(
+        n_px, dtype=np.float32
+    )
+    color = albedo_t[mesh] * lum[:, None] + offset[:, None]
+    color_u8 = np.clip(color, 0, 255).astype(np.uint8).reshape(shape.height, shape.width, 3)
+    depth = depth_job.result()
+    mesh_idx = np.where(hit, mesh, -1).astype(np.int32)
+    hit_idx = np.flatnonzero(hit)
+    frame = RGBDFrame(color=color_u8, depth_m=depth, intrinsics=intrinsics, stamp_s=stamp_s)
+    planes = {
+        name: plane_in_camera(cam_T_world, n_w, p_w)
+        for name, (n_w, p_w) in scene.planes_world().items()
+    }
+    targets = (
+        _ground_truth(
+            scene,
+            cam_T_world,
+            intrinsics,
+            rays,
+            mesh_idx,
+            pts_w[hit_idx],
+            hit_idx,
+            depth_true,
+            depth,
+        )
+        if with_gt
+        else []
+    )
+    return SimFrame(frame, depth_true, mesh_idx.reshape(shape), world_T_cam, targets, planes)
+
+
+def _ground_truth(
+    scene: SimScene,
+    cam_T_world: Mat4,
+    intr: CameraIntrinsics,
+    rays: npt.NDArray[np.float32],
+    mesh_idx: npt.NDArray[np.int32],
+    pts_w: npt.NDArray[np.floating[Any]],
+    hit_idx: npt.NDArray[np.intp],
+    depth_true: npt.NDArray[np.float32],
+    depth: npt.NDArray[np.float32],
+) -> list[TargetGT]:
+    shape = ImageShape(intr.height, intr.width)
+    # Candidate targets: origin in front of the camera and projecting near the image.
+    cands = []
+    for i, tg in enumerate(scene.targets):
+        p = cam_T_world[:3, :3] @ tg.world_T_obj[:3, 3] + cam_T_world[:3, 3]
+        if p[2] <= 0.05:
+            continue
+        u, v = intr.project(p[None])[0]
+        # The crop is a square of half size crop_half: its corners reach sqrt(2) times that.
+        margin = intr.fx * 1.5 * (tg.crop_half_m or tg.model.diameter_m) / p[2]
+        if -margin <= u <= intr.width + margin and -margin <= v <= intr.height + margin:
+            cands.append((i, tg, (float(u), float(v)), margin))
+    if not cands:
+        return []
+    # Unoccluded target pixels. A ray whose first hit is a target mesh sees the same hit in
+    # a target-only scene; only rays that hit something else in front of the target layer
+    # (a board, a box) can hide target pixels, so just those are cast again against the
+    # target-only scene (same geometry ids).
+    roi = np.zeros(shape, dtype=bool)
+    boxes = []
+    for _, _, (u, v), m in cands:
+        x0, x1 = int(max(0, u - m - 2)), int(min(shape.width, u + m + 3))
+        y0, y1 = int(max(0, v - m - 2)), int(min(shape.height, v + m + 3))
+        roi[y0:y1, x0:x1] = True
+        boxes.append((x0, y0, x1, y1))
+    target_meshes = np.zeros(len(scene.meshes) + 1, dtype=bool)
+    target_meshes[[i for tg in scene.targets for i in tg.mesh_indices]] = True
+    flat_mesh = mesh_idx.reshape(-1)
+    n_w, p_w = scene.planes_world()["front"]
+    dirs = rays[:, 3:]
+    denom = dirs @ n_w.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_plane = ((p_w - rays[0, :3]).astype(np.float32) @ n_w.astype(np.float32)) / denom
+    reach = max(float(tg.crop_half_m or tg.model.diameter_m) for tg in scene.targets)
+    depth_flat = depth_true.reshape(-1)
+    occluder = (flat_mesh >= 0) & ~target_meshes[flat_mesh] & (depth_flat < t_plane + reach)
+    recast = np.flatnonzero(roi.reshape(-1) & occluder)
+    if len(recast):
+        fh = scene.front_raycaster.cast_rays(o3d_tensor(rays[recast]), nthreads=0)
+        ft = fh["t_hit"].numpy()
+        fg = fh["geometry_ids"].numpy()
+        fhit = np.isfinite(ft) & (fg < len(scene.meshes))
+        r_idx = recast[fhit]
+        r_mesh = fg[fhit].astype(np.int32)
+        r_pts = rays[r_idx, :3] + ft[fhit, None] * rays[r_idx, 3:]
+    else:
+        r_idx = np.zeros(0, dtype=np.intp)
+        r_mesh = np.zeros(0, dtype=np.int32)
+        r_pts = np.zeros((0, 3), dtype=np.float32)
+    visible = _HitsByMesh(hit_idx, mesh_idx[hit_idx], pts_w, target_meshes[:-1], shape.width)
+    hidden = _HitsByMesh(r_idx, r_mesh, r_pts, target_meshes[:-1], shape.width)
+    out = []
+    valid_flat = depth.reshape(-1) > 0
+    for (i, tg, (u, v), _), box in zip(cands, boxes, strict=True):
+        vis = visible.target_pixels(tg, box)
+        occluded = hidden.target_pixels(tg, box)  # disjoint from vis: recast rays hit no target
+        if len(vis) + len(occluded) == 0:
+            continue
+        full = np.concatenate([vis, occluded])
+        cam_T_obj, _ = canonical_pose(cam_T_world @ tg.world_T_obj, tg.model.symmetries)
+        out.append(
+            TargetGT(
+                target_index=i,
+                key=tg.key,
+                cam_T_obj=cam_T_obj,
+                center_px=(u, v),
+                visib_pixels=vis,
+                shape=shape,
+                px_count_all=len(full),
+                px_count_visib=len(vis),
+                px_count_valid=int(valid_flat[vis].sum()),
+                bbox_visib_xywh=_bbox(vis, shape.width),
+                bbox_obj_xywh=_bbox(full, shape.width),
+                row=tg.row,
+                col=tg.col,
+            )
+        )
+    return out
