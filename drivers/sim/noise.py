@@ -122,17 +122,17 @@ def apply_depth_noise(
         zf[hit_idx] = zh + sigma * rng.standard_normal(len(hit_idx), dtype=np.float32)
 
     dropped = np.zeros(n_px, dtype=bool)
-    if noise.thin_max_p > 0 or noise.graze_max_p > 0:
+    if noise.thin_max_p > 0 or noise.metal_dropout_p > 0 or noise.graze_max_p > 0:
         p_drop = np.zeros(len(hit_idx), dtype=np.float32)
-        if noise.thin_max_p > 0:
+        if noise.thin_max_p > 0 or noise.metal_dropout_p > 0:
             w = width_px.reshape(-1)[hit_idx]
             expo = np.minimum(
                 (w - np.float32(noise.thin_width_px)) / np.float32(noise.thin_softness_px),
                 np.float32(60.0),
             )
-            thin = np.float32(noise.thin_max_p) / (1.0 + np.exp(expo))
-            thin = 1.0 - (1.0 - thin) * np.float32(1.0 - noise.metal_dropout_p)
-            p_drop = np.where(metal_f[hit_idx], thin, p_drop)
+            steel = np.float32(noise.thin_max_p) / (1.0 + np.exp(expo))
+            steel = 1.0 - (1.0 - steel) * np.float32(1.0 - noise.metal_dropout_p)
+            p_drop = np.where(metal_f[hit_idx], steel, p_drop)
         if noise.graze_max_p > 0:
             c = cos_incidence.reshape(-1)[hit_idx]
             g = np.clip((np.float32(noise.graze_cos0) - c) / np.float32(noise.graze_cos0), 0.0, 1.0)
