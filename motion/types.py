@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,9 +30,13 @@ class JointTrajectory:
         q = np.asarray(self.q_rad, dtype=np.float64)
         qd = np.asarray(self.qd_rad_s, dtype=np.float64)
         if q.ndim != 2 or q.shape[0] == 0:
-            raise MotionError(f"trajectory q_rad has shape {q.shape}: expected (n_samples>0, n_joints)")
+            raise MotionError(
+                f"trajectory q_rad has shape {q.shape}: expected (n_samples>0, n_joints)"
+            )
         if qd.shape != q.shape:
-            raise MotionError(f"trajectory qd_rad_s has shape {qd.shape}: expected {q.shape} like q_rad")
+            raise MotionError(
+                f"trajectory qd_rad_s has shape {qd.shape}: expected {q.shape} like q_rad"
+            )
         if not (np.isfinite(q).all() and np.isfinite(qd).all()):
             raise MotionError("trajectory holds NaN or infinite samples")
         if not (self.period_s > 0.0 and np.isfinite(self.period_s)):
@@ -56,3 +62,49 @@ class JointTrajectory:
 
     def times_s(self) -> npt.NDArray[np.float64]:
         return np.arange(self.n_samples, dtype=np.float64) * self.period_s
+
+    @property
+    def q_start_rad(self) -> npt.NDArray[np.float64]:
+        return np.asarray(self.q_rad[0], dtype=np.float64)
+
+    @property
+    def q_end_rad(self) -> npt.NDArray[np.float64]:
+        return np.asarray(self.q_rad[-1], dtype=np.float64)
+
+    def qdd_rad_s2(self) -> npt.NDArray[np.float64]:
+        """Accelerations by finite differences of the sampled velocities (zero at the end)."""
+        out = np.zeros_like(self.qd_rad_s)
+        if self.n_samples > 1:
+            out[:-1] = np.diff(self.qd_rad_s, axis=0) / self.period_s
+        return out
+
+    def reversed(self, label: str | None = None) -> JointTrajectory:
+        """The same path run backwards in time (velocities change sign)."""
+        return JointTrajectory(
+            self.q_rad[::-1].copy(),
+            -self.qd_rad_s[::-1],
+            self.period_s,
+            self.joint_names,
+            self.label if label is None else label,
+        )
+
+    @staticmethod
+    def concatenate(parts: Sequence[JointTrajectory], label: str = "") -> JointTrajectory:
+        """Chain trajectories that meet end to start (the shared sample is kept once)."""
+        if not parts:
+            raise MotionError("concatenate: no trajectories given")
+        period = parts[0].period_s
+        names = parts[0].joint_names
+        qs = [parts[0].q_rad]
+        qds = [parts[0].qd_rad_s]
+        for prev, nxt in itertools.pairwise(parts):
+            if nxt.period_s != period or nxt.n_joints != prev.n_joints:
+                raise MotionError(f"concatenate: {nxt.label!r} has another period or joint count")
+            gap = float(np.abs(nxt.q_rad[0] - prev.q_rad[-1]).max())
+            if gap > 1e-6:
+                raise MotionError(
+                    f"concatenate: {nxt.label!r} starts {gap:.2e} rad from the end of {prev.label!r}"
+                )
+            qs.append(nxt.q_rad[1:])
+            qds.append(nxt.qd_rad_s[1:])
+        return JointTrajectory(np.concatenate(qs), np.concatenate(qds), period, names, label)

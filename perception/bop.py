@@ -30,6 +30,7 @@ import numpy.typing as npt
 
 from perception.frames import CameraIntrinsics, ImageShape, RGBDFrame, depth_from_mm
 from perception.models import ObjectModel
+from perception.planes import Plane
 from rebar_common.errors import DatasetError
 
 SPLIT = "test"
@@ -167,14 +168,6 @@ class GTInstance:
 
 
 @dataclass(frozen=True)
-class Plane:
-    """n . p + d = 0 in the camera frame, unit n toward the camera, d in metres."""
-
-    n: npt.NDArray[np.float64]
-    d: float
-
-
-@dataclass(frozen=True)
 class BopImage:
     scene_id: int
     im_id: int
@@ -264,7 +257,7 @@ class BopDataset:
             for i, rec in enumerate(gt.get(key, []))
         ]
         pl = {
-            name: Plane(np.asarray(p["n"], dtype=np.float64), float(p["d"]))
+            name: Plane.make(p["n"], float(p["d"]))
             for name, p in planes.get(key, {}).items()
         }
         return BopImage(scene_id, im_id, frame, insts, pl, scale)
