@@ -44,23 +44,26 @@ _register()
 
 
 def main() -> None:
-    """Entry point: CellErrors become one clear line on stderr and exit code 2."""
-    try:
-        app(standalone_mode=False)
-    except CellError as err:
-        err_console.print(f"[bold red]error[/] ({err.code}): {err}")
-        sys.exit(2)
-    except typer.Exit as e:
-        sys.exit(e.exit_code)
-    except Exception as e:  # click usage errors and aborts
-        import click
+    """Entry point: a CellError becomes one clear line on stderr and exit code 2."""
+    from rich.markup import escape
 
-        if isinstance(e, click.exceptions.ClickException):
+    try:
+        # standalone_mode=False hands exceptions to us; `typer.Exit(code)` comes back as
+        # the return value.
+        rc = app(standalone_mode=False)
+    except CellError as err:
+        err_console.print(f"[bold red]error[/] ({err.code}): {escape(str(err))}")
+        sys.exit(2)
+    except Exception as e:
+        # Usage errors and aborts of the click that typer ships (vendored in newer typer,
+        # so matched by what they do rather than by class).
+        if hasattr(e, "show") and hasattr(e, "exit_code"):
             e.show()
-            sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Abort):
+            sys.exit(int(e.exit_code))
+        if type(e).__name__ == "Abort":
             sys.exit(130)
         raise
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

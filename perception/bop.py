@@ -256,10 +256,7 @@ class BopDataset:
             )
             for i, rec in enumerate(gt.get(key, []))
         ]
-        pl = {
-            name: Plane.make(p["n"], float(p["d"]))
-            for name, p in planes.get(key, {}).items()
-        }
+        pl = {name: Plane.make(p["n"], float(p["d"])) for name, p in planes.get(key, {}).items()}
         return BopImage(scene_id, im_id, frame, insts, pl, scale)
 
     def mask_visib(self, scene_id: int, im_id: int, gt_index: int) -> npt.NDArray[np.bool_]:

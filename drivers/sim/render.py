@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import open3d as o3d
 
 from drivers.sim.geometry import Mat4, inv_T, normalize
 from drivers.sim.materials import MATERIALS, surface_texture

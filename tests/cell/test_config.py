@@ -24,7 +24,7 @@ def test_example_config_documents_every_key_and_loads():
     text = EXAMPLE.read_text()
 
     def keys(model, prefix=""):
-        for name, field in type(model).model_fields.items():
+        for name in type(model).model_fields:
             value = getattr(model, name)
             yield prefix + name
             if hasattr(type(value), "model_fields"):
@@ -37,7 +37,9 @@ def test_example_config_documents_every_key_and_loads():
 
 def test_toml_values_override_defaults(tmp_path):
     p = tmp_path / "cell.toml"
-    p.write_text('cell_id = "bay3"\n[camera]\nmount = "base"\n[drivers.arm]\ntype = "ur_rtde"\nparams = { host = "192.0.2.10" }\n')
+    p.write_text(
+        'cell_id = "bay3"\n[camera]\nmount = "base"\n[drivers.arm]\ntype = "ur_rtde"\nparams = { host = "192.0.2.10" }\n'
+    )
     cfg = load_config(p)
     assert cfg.cell_id == "bay3" and cfg.camera.mount == "base"
     assert cfg.drivers.arm.type == "ur_rtde" and cfg.drivers.arm.params["host"] == "192.0.2.10"
@@ -53,7 +55,10 @@ def test_toml_values_override_defaults(tmp_path):
         ({"robot": {"tcp_offset_m": -0.1}}, "robot.tcp_offset_m = -0.1"),
         ({"zenoh": {"listen": ["127.0.0.1:7447"]}}, "is not like 'tcp/127.0.0.1:7447'"),
         ({"perception": {"mask_block_px": 20}}, "must be odd"),
-        ({"camera": {"mount_T_cam": np.diag([1.0, 1.0, 2.0, 1.0]).tolist()}}, "not a proper rotation"),
+        (
+            {"camera": {"mount_T_cam": np.diag([1.0, 1.0, 2.0, 1.0]).tolist()}},
+            "not a proper rotation",
+        ),
         ({"camera": {"mount_T_cam": [[1, 0, 0]]}}, "4x4"),
         ({"robotz": {}}, "robotz = {}: unknown key"),
         ({"sim": {"time_scale": -1}}, "sim.time_scale = -1"),

@@ -17,9 +17,15 @@ from rebar_common.errors import CellError, FrameError
 INTR = CameraIntrinsics(fx=500.0, fy=510.0, cx=320.0, cy=240.0, width=640, height=480)
 
 
-def _frame(depth: np.ndarray, color: np.ndarray | None = None, intr: CameraIntrinsics = INTR) -> RGBDFrame:
+def _frame(
+    depth: np.ndarray, color: np.ndarray | None = None, intr: CameraIntrinsics = INTR
+) -> RGBDFrame:
     if color is None:
-        color = np.zeros((*depth.shape[:2], 3), dtype=np.uint8) if depth.ndim >= 2 else np.zeros((0, 0, 3), np.uint8)
+        color = (
+            np.zeros((*depth.shape[:2], 3), dtype=np.uint8)
+            if depth.ndim >= 2
+            else np.zeros((0, 0, 3), np.uint8)
+        )
     return RGBDFrame(color=color, depth_m=depth, intrinsics=intr)
 
 

@@ -60,8 +60,8 @@ def test_canonical_pose_maximises_eq7_and_is_stable(rng):
     for _ in range(50):
         T = np.eye(4)
         T[:3, :3] = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
-        T[:3, 3] = rng.uniform(-0.2, 0.2, 3) + [0, 0, 1]
-        canon, idx = canonical_pose(T, model.symmetries)
+        T[:3, 3] = np.array([0.0, 0.0, 1.0]) + rng.uniform(-0.2, 0.2, 3)
+        canon, _ = canonical_pose(T, model.symmetries)
         scores = orientation_score(np.einsum("ij,kjl->kil", T[:3, :3], model.symmetries[:, :3, :3]))
         assert orientation_score(canon[:3, :3]) == pytest.approx(scores.max())
         # Any equivalent input gives the same canonical output: no flips.

@@ -42,7 +42,9 @@ def test_reader_loads_what_was_written(turntable):
     assert set(im.planes) == {"front"}
     model = ds.model(g.obj_id)
     assert model.name == "intersection" and len(model.symmetries) == 4
-    assert model.diameter_m == pytest.approx(ds.models_info()[g.obj_id]["diameter"] / 1000.0, rel=1e-6)
+    assert model.diameter_m == pytest.approx(
+        ds.models_info()[g.obj_id]["diameter"] / 1000.0, rel=1e-6
+    )
 
 
 def test_depth_png_roundtrip_precision(tmp_path):
@@ -57,7 +59,9 @@ def test_depth_png_roundtrip_precision(tmp_path):
     intr = camera_preset("d435")
     group = preset_groups("turntable", 1, rng)[0]
     fs = group.frames[0]
-    frame = render(GroupScenes(group, intr).scene_for(fs), fs.world_T_cam, intr, rng, lighting=fs.lighting)
+    frame = render(
+        GroupScenes(group, intr).scene_for(fs), fs.world_T_cam, intr, rng, lighting=fs.lighting
+    )
     loaded = BopDataset(out).image(0, 0).frame
     valid = frame.rgbd.depth_m > 0
     np.testing.assert_array_equal(loaded.depth_m > 0, valid)
@@ -81,7 +85,21 @@ def test_same_seed_same_bytes(tmp_path):
 
 def test_cli_generate_viewpoint_and_view(tmp_path):
     out = tmp_path / "vp"
-    res = CliRunner().invoke(app, ["sim", "generate", "--preset", "viewpoint", "--frames", "5", "--seed", "1", "--out", str(out)])
+    res = CliRunner().invoke(
+        app,
+        [
+            "sim",
+            "generate",
+            "--preset",
+            "viewpoint",
+            "--frames",
+            "5",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     ds = BopDataset(out)
     images = list(ds)
@@ -91,7 +109,9 @@ def test_cli_generate_viewpoint_and_view(tmp_path):
     info = json.loads((out / "dataset_info.json").read_text())
     assert info["preset"] == "viewpoint" and info["seed"] == 1
     sheet = tmp_path / "sheet.png"
-    res = CliRunner().invoke(app, ["sim", "view", str(out), "--out", str(sheet), "--max-images", "2"])
+    res = CliRunner().invoke(
+        app, ["sim", "view", str(out), "--out", str(sheet), "--max-images", "2"]
+    )
     assert res.exit_code == 0, res.output
     assert sheet.stat().st_size > 10_000
 
@@ -108,7 +128,9 @@ def test_reader_errors_name_the_problem(tmp_path):
     ds = BopDataset(root)
     with pytest.raises(DatasetError, match="not valid JSON"):
         ds.image(0, 0)
-    (root / "test" / "000000" / "scene_camera.json").write_text('{"0": {"cam_K": [1,0,1,0,1,1,0,0,1], "depth_scale": 1}}')
+    (root / "test" / "000000" / "scene_camera.json").write_text(
+        '{"0": {"cam_K": [1,0,1,0,1,1,0,0,1], "depth_scale": 1}}'
+    )
     ds = BopDataset(root)
     with pytest.raises(DatasetError, match="missing image"):
         ds.image(0, 0)
@@ -117,11 +139,27 @@ def test_reader_errors_name_the_problem(tmp_path):
 
 
 def test_cli_rejects_unknown_preset(tmp_path):
-    from cell.cli import main
-    import subprocess, sys
+    import subprocess
+    import sys
 
-    res = subprocess.run([sys.executable, "-m", "cell.cli", "sim", "generate", "--preset", "nope", "--out", str(tmp_path / "x")],
-                         capture_output=True, text=True, timeout=120)
+    from cell.cli import main
+
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cell.cli",
+            "sim",
+            "generate",
+            "--preset",
+            "nope",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 2
     assert "--preset 'nope'" in res.stderr
     assert main is not None

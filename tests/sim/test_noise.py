@@ -80,9 +80,17 @@ def test_flying_pixels_and_multipath_at_edges(rng):
     depth[:, :200] = 1.0  # a near surface on the left, far wall on the right
     metal = np.zeros(SHAPE, bool)
     metal[:, :200] = True
-    noise = DepthNoise(sigma0_m=0.0, k_per_m=0.0, thin_max_p=0.0, metal_dropout_p=0.0,
-                       graze_max_p=0.0, speckle_p=0.0)
-    out = apply_depth_noise(depth, metal, np.full(SHAPE, 50.0, np.float32), np.ones(SHAPE, np.float32), noise, rng)
+    noise = DepthNoise(
+        sigma0_m=0.0,
+        k_per_m=0.0,
+        thin_max_p=0.0,
+        metal_dropout_p=0.0,
+        graze_max_p=0.0,
+        speckle_p=0.0,
+    )
+    out = apply_depth_noise(
+        depth, metal, np.full(SHAPE, 50.0, np.float32), np.ones(SHAPE, np.float32), noise, rng
+    )
     edge_col = out[:, 199]
     flying = (edge_col > 1.01) & (edge_col < 2.0)
     assert flying.mean() == pytest.approx(noise.fly_p, abs=0.1)
@@ -94,7 +102,24 @@ def test_flying_pixels_and_multipath_at_edges(rng):
 
 def test_range_limits_and_no_noise_identity(rng):
     depth = np.array([[0.1, 1.0, 9.0, 0.0]], np.float32)
-    out = apply_depth_noise(depth, np.zeros_like(depth, bool), np.ones_like(depth) * 99, np.ones_like(depth), DepthNoise(sigma0_m=0, k_per_m=0, speckle_p=0, fly_p=0), rng)
+    out = apply_depth_noise(
+        depth,
+        np.zeros_like(depth, bool),
+        np.ones_like(depth) * 99,
+        np.ones_like(depth),
+        DepthNoise(sigma0_m=0, k_per_m=0, speckle_p=0, fly_p=0),
+        rng,
+    )
     np.testing.assert_array_equal(out, [[0.0, 1.0, 0.0, 0.0]])
     d = rng.uniform(0.3, 3.0, SHAPE).astype(np.float32)
-    np.testing.assert_array_equal(apply_depth_noise(d, np.ones(SHAPE, bool), np.ones(SHAPE, np.float32), np.ones(SHAPE, np.float32) * 0.01, NO_NOISE, rng), d)
+    np.testing.assert_array_equal(
+        apply_depth_noise(
+            d,
+            np.ones(SHAPE, bool),
+            np.ones(SHAPE, np.float32),
+            np.ones(SHAPE, np.float32) * 0.01,
+            NO_NOISE,
+            rng,
+        ),
+        d,
+    )

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from drivers.sim.geometry import look_at
 from drivers.sim.noise import NO_NOISE
 from drivers.sim.presets import GroupScenes, preset_groups
 from drivers.sim.render import render
 from drivers.sim.scene import SceneSpec, build_scene
-from drivers.sim.geometry import look_at
 from perception.camera_presets import camera_preset
 from perception.frames import backproject
 
@@ -53,7 +53,9 @@ def test_gt_pose_is_canonical_and_faces_camera(viewpoint_frames):
 
 def test_front_plane_fits_rendered_front_layer(viewpoint_frames):
     for scene, frame in viewpoint_frames:
-        front_ids = [i for i, m in enumerate(scene.meshes) if m.kind == "bar" and m.layer == "front"]
+        front_ids = [
+            i for i, m in enumerate(scene.meshes) if m.kind == "bar" and m.layer == "front"
+        ]
         mask = np.isin(frame.instance_ids, front_ids)
         pts, _ = backproject(frame.depth_true_m, INTR, mask)
         n, d = frame.planes_cam["front"]
@@ -68,7 +70,7 @@ def test_front_plane_fits_rendered_front_layer(viewpoint_frames):
         angle = np.degrees(np.arccos(min(1.0, abs(float(normal @ n)))))
         assert angle < 1.0
         # The back plane is behind it by the layer gap.
-        nb, db = frame.planes_cam["back"]
+        _, db = frame.planes_cam["back"]
         assert db - d == pytest.approx(scene.spec.cage.layer_gap_m, abs=1e-9)
 
 

@@ -1,0 +1,432 @@
+"""One abstract interface per device role: arm, mobile base, tying tool, RGB-D camera.
+
+Rules every implementation follows (the contract suites in `tests/drivers/` check them):
+
+- `connect()` / `close()` and context-manager use; `close()` is idempotent and never raises
+  for a broken link; a command before `connect()` raises `NotConnected`.
+- Every blocking call is bounded by a timeout (a config default, overridable per call); a
+  device that does not answer raises `DeviceTimeout`, a broken link `ConnectionLost`.
+- Commands return what was actually sent or executed, not what was asked for.
+- Safety limits are config fields, enforced in the driver itself (not only in the planner),
+  and logged when they clamp. Non-finite commands are always refused with `LimitExceeded`.
+- `stop()` never raises: it is called from error handlers, so it makes a bounded attempt and
+  returns whether the device confirmed the stop.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import ClassVar, Self
+
+import numpy as np
+import numpy.typing as npt
+
+from drivers.errors import LimitExceeded
+from motion.types import JointTrajectory
+from perception.frames import CameraIntrinsics, RGBDFrame
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class Device(ABC):
+    """Lifecycle shared by every device driver."""
+
+    #: Device role in the registry and config: "arm", "base", "tool" or "camera".
+    role: ClassVar[str] = ""
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Open the link and check the device answers; bounded by the config timeout."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the link; idempotent and never raises."""
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool: ...
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Limits shared by the implementations
+# --------------------------------------------------------------------------------------------
+
+
+def require_finite(name: str, value: float) -> float:
+    """Refuse NaN/inf commands: clamping them would silently invent a command."""
+    if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+        raise LimitExceeded(f"{name}={value!r}: expected a finite number")
+    return float(value)
+
+
+def clamp_symmetric(
+    name: str, value: float, limit: float, strict: bool, logger: logging.Logger
+) -> tuple[float, bool]:
+    """Clamp `value` to [-limit, limit]; log when it clamps, or raise when `strict`."""
+    value = require_finite(name, value)
+    if abs(value) <= limit:
+        return value, False
+    if strict:
+        raise LimitExceeded(f"{name}={value:.4g} exceeds the limit ±{limit:.4g}")
+    clamped = math.copysign(limit, value)
+    logger.warning("%s=%.4g exceeds the limit ±%.4g: clamped to %.4g", name, value, limit, clamped)
+    return clamped, True
+
+
+# --------------------------------------------------------------------------------------------
+# Arm
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ArmLimits:
+    """Joint-space safety limits checked on every streamed trajectory before it moves."""
+
+    # Defaults: the UR10e datasheet (elbow +-pi, 120 deg/s base and shoulder, 180 deg/s rest).
+    q_min_rad: tuple[float, ...] = (
+        -2 * math.pi,
+        -2 * math.pi,
+        -math.pi,
+        -2 * math.pi,
+        -2 * math.pi,
+        -2 * math.pi,
+    )
+    q_max_rad: tuple[float, ...] = (
+        2 * math.pi,
+        2 * math.pi,
+        math.pi,
+        2 * math.pi,
+        2 * math.pi,
+        2 * math.pi,
+    )
+    qd_max_rad_s: tuple[float, ...] = (
+        2 * math.pi / 3,
+        2 * math.pi / 3,
+        math.pi,
+        math.pi,
+        math.pi,
+        math.pi,
+    )
+    #: The first sample must be this close to the measured joints, or the arm would jump.
+    start_tolerance_rad: float = 0.05
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Measured joint positions and velocities, `(n_joints,)` each, at `stamp_s`."""
+
+    q_rad: FloatArray
+    qd_rad_s: FloatArray
+    stamp_s: float
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    connected: bool
+    protective_stop: bool
+    executing: bool
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class ExecutionResult:
+    """What the driver actually streamed, and what the arm reported at each sample.
+
+    q_sent_rad and q_measured_rad are `(n_sent, n_joints)`; stamps_s is `(n_sent,)`.
+    """
+
+    label: str
+    period_s: float
+    n_planned: int
+    q_sent_rad: FloatArray
+    q_measured_rad: FloatArray
+    stamps_s: FloatArray
+    completed: bool
+    reason: str = ""
+
+    @property
+    def n_sent(self) -> int:
+        return int(self.q_sent_rad.shape[0])
+
+
+def check_trajectory(trajectory: JointTrajectory, limits: ArmLimits, q_now_rad: FloatArray) -> None:
+    """Refuse a trajectory that leaves the joint limits or starts away from the arm.
+
+    A trajectory is refused whole rather than clamped: clamping samples would change the
+    path in Cartesian space and could drive the tool into the cage.
+    """
+    n = trajectory.n_joints
+    if n != len(limits.q_min_rad) or n != q_now_rad.shape[0]:
+        raise LimitExceeded(
+            f"trajectory {trajectory.label!r} has {n} joints: the arm has {q_now_rad.shape[0]}"
+        )
+    q_min = np.asarray(limits.q_min_rad)
+    q_max = np.asarray(limits.q_max_rad)
+    qd_max = np.asarray(limits.qd_max_rad_s)
+    q, qd = trajectory.q_rad, trajectory.qd_rad_s
+    below = q < q_min
+    above = q > q_max
+    if below.any() or above.any():
+        k, j = np.argwhere(below | above)[0]
+        raise LimitExceeded(
+            f"trajectory {trajectory.label!r} sample {k} joint {j} q={q[k, j]:.4f} rad lies "
+            f"outside [{q_min[j]:.4f}, {q_max[j]:.4f}]"
+        )
+    fast = np.abs(qd) > qd_max
+    if fast.any():
+        k, j = np.argwhere(fast)[0]
+        raise LimitExceeded(
+            f"trajectory {trajectory.label!r} sample {k} joint {j} qd={qd[k, j]:.4f} rad/s "
+            f"exceeds ±{qd_max[j]:.4f}"
+        )
+    # Sampled velocities can be consistent while positions jump; check the finite difference.
+    if trajectory.n_samples > 1:
+        step = np.abs(np.diff(q, axis=0)) / trajectory.period_s
+        jump = step > qd_max * 1.5 + 1e-9
+        if jump.any():
+            k, j = np.argwhere(jump)[0]
+            raise LimitExceeded(
+                f"trajectory {trajectory.label!r} jumps at sample {k + 1} joint {j}: "
+                f"{step[k, j]:.4f} rad/s between samples exceeds ±{qd_max[j]:.4f}"
+            )
+    offset = np.abs(q[0] - q_now_rad)
+    if (offset > limits.start_tolerance_rad).any():
+        j = int(np.argmax(offset))
+        raise LimitExceeded(
+            f"trajectory {trajectory.label!r} starts {offset[j]:.4f} rad away from the arm on "
+            f"joint {j} (tolerance {limits.start_tolerance_rad} rad)"
+        )
+
+
+class ArmDriver(Device):
+    role: ClassVar[str] = "arm"
+
+    @property
+    @abstractmethod
+    def n_joints(self) -> int: ...
+
+    @abstractmethod
+    def joint_state(self, timeout_s: float | None = None) -> JointState:
+        """The newest measured joint state."""
+
+    @abstractmethod
+    def execute(
+        self, trajectory: JointTrajectory, timeout_s: float | None = None
+    ) -> ExecutionResult:
+        """Stream `trajectory` sample by sample at its period; block until done.
+
+        Raises `LimitExceeded` before moving for a trajectory outside the limits, and
+        `ProtectiveStop` / `ConnectionLost` / `DeviceTimeout` with `.executed` holding the
+        `ExecutionResult` of the part that ran.
+        """
+
+    @abstractmethod
+    def stop(self) -> bool:
+        """Decelerate to standstill; never raises; True when the arm confirmed."""
+
+    @abstractmethod
+    def status(self) -> ArmStatus: ...
+
+    @abstractmethod
+    def clear_fault(self) -> None:
+        """Clear a protective stop once its cause is gone."""
+
+
+# --------------------------------------------------------------------------------------------
+# Mobile base
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BaseLimits:
+    v_max_mps: float = 0.5
+    omega_max_radps: float = 1.0
+    accel_max_mps2: float = 0.5
+    alpha_max_radps2: float = 1.5
+    #: Raise `LimitExceeded` instead of clamping a command outside the limits.
+    strict: bool = False
+
+
+@dataclass(frozen=True)
+class VelocityCommand:
+    """The twist that was actually sent (after clamping), and what had been requested."""
+
+    v_mps: float
+    omega_radps: float
+    requested_v_mps: float
+    requested_omega_radps: float
+    clamped: bool
+    stamp_s: float
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Planar pose of the base in its odometry frame, and its measured twist."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    v_mps: float
+    omega_radps: float
+    stamp_s: float
+
+    @property
+    def odom_T_base(self) -> FloatArray:
+        return planar_T(self.x_m, self.y_m, self.yaw_rad)
+
+
+def planar_T(x_m: float, y_m: float, yaw_rad: float) -> FloatArray:
+    """4x4 pose of a planar (x, y, yaw) in REP-103 axes (z up)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    T = np.eye(4)
+    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
+    T[0, 3], T[1, 3] = x_m, y_m
+    return T
+
+
+@dataclass(frozen=True)
+class BaseStatus:
+    connected: bool
+    #: The base stopped by itself because velocity commands stopped arriving.
+    watchdog_tripped: bool
+    estop: bool
+    faults: tuple[str, ...] = ()
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+
+
+class BaseDriver(Device):
+    role: ClassVar[str] = "base"
+
+    @property
+    @abstractmethod
+    def limits(self) -> BaseLimits: ...
+
+    @property
+    @abstractmethod
+    def watchdog_timeout_s(self) -> float:
+        """The base stops by itself when no velocity command arrives for this long."""
+
+    @abstractmethod
+    def command_velocity(self, v_mps: float, omega_radps: float) -> VelocityCommand:
+        """Send one twist command; it holds only until the watchdog expires."""
+
+    @abstractmethod
+    def odometry(self, timeout_s: float | None = None) -> Odometry: ...
+
+    @abstractmethod
+    def stop(self) -> bool:
+        """Command zero velocity; never raises; True when the base confirmed."""
+
+    @abstractmethod
+    def status(self, timeout_s: float | None = None) -> BaseStatus: ...
+
+    @abstractmethod
+    def clear_faults(self) -> None: ...
+
+
+# --------------------------------------------------------------------------------------------
+# Tying tool
+# --------------------------------------------------------------------------------------------
+
+
+class TieStatus(enum.StrEnum):
+    OK = "ok"
+    JAM = "jam"
+    NO_WIRE = "no_wire"
+    #: The tool accepted the trigger but did not report completion within the timeout.
+    TIMEOUT = "timeout"
+    FAULT = "fault"
+
+
+@dataclass(frozen=True)
+class TieResult:
+    status: TieStatus
+    cycle_time_s: float
+    message: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status is TieStatus.OK
+
+
+@dataclass(frozen=True)
+class ToolStatus:
+    connected: bool
+    ready: bool
+    busy: bool
+    wire_ok: bool
+    #: Fault name ("jam", "no_wire", "overcurrent", ...) or None.
+    fault: str | None = None
+    ties_done: int = 0
+
+
+class TyingTool(Device):
+    role: ClassVar[str] = "tool"
+
+    @abstractmethod
+    def tie(self, timeout_s: float | None = None) -> TieResult:
+        """Trigger one tie and wait for its outcome.
+
+        Jams, missing wire and a cycle that does not finish in time are results (the tool
+        answered); a link that does not answer raises `DeviceTimeout` / `ConnectionLost`.
+        """
+
+    @abstractmethod
+    def status(self, timeout_s: float | None = None) -> ToolStatus: ...
+
+    @abstractmethod
+    def clear_fault(self) -> None: ...
+
+
+# --------------------------------------------------------------------------------------------
+# RGB-D camera
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CameraStats:
+    """Frame accounting; `late` counts frames older than the configured latency on arrival."""
+
+    received: int = 0
+    dropped: int = 0
+    late: int = 0
+    decode_errors: int = 0
+    stale_reads: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+class RGBDCamera(Device):
+    role: ClassVar[str] = "camera"
+
+    @property
+    @abstractmethod
+    def intrinsics(self) -> CameraIntrinsics: ...
+
+    @abstractmethod
+    def read(self, max_age_s: float, timeout_s: float | None = None) -> RGBDFrame:
+        """The newest frame, at most `max_age_s` old.
+
+        Waits up to `timeout_s` for a fresh enough frame; raises `StaleFrame` when only an
+        older one is there and `NoFrame` when none arrived at all.
+        """
+
+    @abstractmethod
+    def stats(self) -> CameraStats: ...
