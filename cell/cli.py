@@ -30,8 +30,12 @@ err_console = Console(stderr=True)
 
 # Modules that add commands; each exposes `register(app)` for its group.
 SIM_MODULES = ["cell.sim_cli"]
-BENCH_MODULES: list[str] = ["cell.bench.sim", "cell.bench.plan"]
-TOP_MODULES = ["cell.demo", "cell.camera_cli"]
+BENCH_MODULES: list[str] = [
+    "cell.bench.sim",
+    "cell.bench.plan",
+    "cell.bench.detect",
+]
+TOP_MODULES = ["cell.demo", "cell.camera_cli", "cell.perceive_cli"]
 
 
 def _register() -> None:

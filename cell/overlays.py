@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -112,3 +113,44 @@ def contact_sheet(
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), sheet[:, :, ::-1])
     return len(rows)
+
+
+def perception_overlay(frame: Any, result: Any) -> npt.NDArray[np.uint8]:
+    """Colour frame with the tying-layer inliers tinted, boxes, order numbers, the S-path
+    and, where estimated, each intersection's pose axes."""
+    img = frame.color.copy()
+    if result.layer is not None:
+        m = result.layer.inlier_mask
+        img[m] = (0.6 * img[m] + 0.4 * np.array([0, 200, 255])).astype(np.uint8)
+    pts = []
+    for item in result.intersections:
+        x, y, w, h = item.detection.box_xywh
+        cv2.rectangle(img, (int(x), int(y)), (int(x + w), int(y + h)), (255, 80, 0), 2)
+        u, v = item.detection.center_px
+        pts.append((int(round(u)), int(round(v))))
+        cv2.putText(
+            img,
+            str(item.order + 1),
+            (int(x), int(y) - 4),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.6,
+            (255, 255, 255),
+            2,
+            cv2.LINE_AA,
+        )
+        if item.cam_T_obj is not None:
+            draw_axes(img, frame.intrinsics, item.cam_T_obj, 0.03)
+    if len(pts) > 1:
+        cv2.polylines(img, [np.array(pts, dtype=np.int32)], False, (255, 255, 0), 2, cv2.LINE_AA)
+    for text_i, line in enumerate(result.diagnostics):
+        cv2.putText(
+            img,
+            line,
+            (12, 40 + 30 * text_i),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.9,
+            (255, 60, 60),
+            2,
+            cv2.LINE_AA,
+        )
+    return img

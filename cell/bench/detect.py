@@ -1,0 +1,239 @@
+"""`rebar-cell bench detect`: the perception front end on simulated frames, against GT.
+
+Frames are rendered on the fly from a preset with a seeded generator; every detector runs
+the whole front end (tying layer, detection, S-order, masks) on the same frames.
+
+Matching: a prediction matches a ground-truth intersection when its centre lies within
+max(5 px, half the projected bar diameter) of the GT centre, one to one (optimal
+assignment). Counted GT: visible fraction >= 0.5 and centre at least 12 px inside the image;
+the other GT intersections in view are don't-care (a prediction on one is neither a true
+nor a false positive). An S-order is correct when the frame has no false positive and no
+missed GT, and the predicted sequence equals the boustrophedon order of the GT grid
+indices (rows from the top, odd rows left to right) of the predictions.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console()
+SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "perception" / "models" / "intersections.onnx"
+
+
+def register(app: typer.Typer) -> None:
+    app.command("detect")(bench_detect)
+
+
+@dataclass
+class _Tally:
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    frames: int = 0
+    layer_ok: int = 0
+    order_ok: int = 0
+
+    def __post_init__(self) -> None:
+        self.errors: list[float] = []
+        self.ms: list[float] = []
+
+
+def _frames(preset: str, frames: int, seed: int, camera: str):  # type: ignore[no-untyped-def]
+    from drivers.sim.presets import GroupScenes, preset_groups
+    from drivers.sim.render import render
+    from perception.camera_presets import camera_preset
+
+    rng = np.random.default_rng(seed)
+    intr = camera_preset(camera)
+    for group in preset_groups(preset, frames, rng):
+        scenes = GroupScenes(group, intr)
+        for fs in group.frames:
+            scene = scenes.scene_for(fs)
+            yield group.group, scene, render(scene, fs.world_T_cam, intr, rng, lighting=fs.lighting)
+
+
+def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
+    """Scores of one perception result against the simulator's ground truth."""
+    from perception.detection_metrics import match_centres
+    from perception.order import boustrophedon_from_grid
+    from perception.planes import Plane
+
+    intr = sim_frame.rgbd.intrinsics
+    targets = sim_frame.targets
+
+    def counted(t: Any) -> bool:
+        u, v = t.center_px
+        return t.visib_fract >= 0.5 and 12 <= u < intr.width - 12 and 12 <= v < intr.height - 12
+
+    def radius(t: Any) -> float:
+        m = scene.targets[t.target_index].model.params
+        d = max(float(m.get("d_x_m", 0.0)), float(m.get("d_y_m", 0.0)))
+        return max(5.0, 0.5 * intr.fx * d / max(float(t.cam_T_obj[2, 3]), 1e-3))
+
+    gt = [t for t in targets if counted(t)]
+    dc = [t for t in targets if not counted(t)]
+    preds = [i.detection.center_px for i in result.intersections]
+    m = match_centres(
+        preds,
+        [t.center_px for t in gt],
+        [radius(t) for t in gt],
+        [t.center_px for t in dc],
+        [radius(t) for t in dc],
+    )
+    n, d = sim_frame.planes_cam["front"]
+    layer_ok = False
+    if result.plane is not None:
+        gt_plane = Plane.make(n, d)
+        layer_ok = (
+            np.degrees(result.plane.angle_to(gt_plane)) <= 2.0
+            and abs(result.plane.d - gt_plane.d) <= 0.015
+        )
+    order_ok = False
+    if not m.false_positives and not m.missed and preds:
+        # Each prediction's GT target (counted or don't-care), in predicted order.
+        owner: dict[int, Any] = {i: gt[j] for i, j in m.pairs}
+        for i in m.ignored:
+            c = np.asarray(preds[i])
+            owner[i] = min(dc, key=lambda t: float(np.linalg.norm(np.asarray(t.center_px) - c)))
+        seq = [owner[i] for i in range(len(preds))]
+        expected = boustrophedon_from_grid([t.row for t in seq], [t.col for t in seq])
+        order_ok = expected == list(range(len(seq)))
+    return {
+        "tp": m.tp,
+        "fp": len(m.false_positives),
+        "fn": len(m.missed),
+        "errors": m.errors_px.tolist(),
+        "layer_ok": bool(layer_ok),
+        "order_ok": bool(order_ok),
+    }
+
+
+def run_detect_bench(
+    preset: str,
+    frames: int,
+    seed: int,
+    detectors: dict[str, Any],
+    camera: str = "d435",
+    layer_method: str = "semantic",
+) -> dict[str, Any]:
+    from perception.pipeline import Perception, PerceptionParams
+
+    tallies = {name: _Tally() for name in detectors}
+    groups: dict[str, dict[str, _Tally]] = {}
+    pipes = {
+        name: Perception(PerceptionParams(layer_method=layer_method), det)
+        for name, det in detectors.items()
+    }  # type: ignore[arg-type]
+    for group, scene, frame in _frames(preset, frames, seed, camera):
+        for name, pipe in pipes.items():
+            t0 = time.perf_counter()
+            result = pipe.run(frame.rgbd)
+            ms = (time.perf_counter() - t0) * 1e3
+            ev = evaluate_frame(result, frame, scene)
+            for tally in (tallies[name], groups.setdefault(group, {}).setdefault(name, _Tally())):
+                tally.frames += 1
+                tally.tp += ev["tp"]
+                tally.fp += ev["fp"]
+                tally.fn += ev["fn"]
+                tally.errors += ev["errors"]
+                tally.layer_ok += ev["layer_ok"]
+                tally.order_ok += ev["order_ok"]
+                tally.ms.append(ms)
+
+    def summary(t: _Tally) -> dict[str, Any]:
+        err = np.asarray(t.errors)
+        return {
+            "precision": t.tp / (t.tp + t.fp) if t.tp + t.fp else 0.0,
+            "recall": t.tp / (t.tp + t.fn) if t.tp + t.fn else 0.0,
+            "center_err_px_mean": float(err.mean()) if len(err) else None,
+            "center_err_px_p95": float(np.percentile(err, 95)) if len(err) else None,
+            "front_layer_correct_rate": t.layer_ok / t.frames if t.frames else 0.0,
+            "s_order_correct_rate": t.order_ok / t.frames if t.frames else 0.0,
+            "ms_per_frame_median": float(np.median(t.ms)) if t.ms else None,
+            "frames": t.frames,
+            "tp": t.tp,
+            "fp": t.fp,
+            "fn": t.fn,
+        }
+
+    return {
+        "preset": preset,
+        "frames": frames,
+        "seed": seed,
+        "camera": camera,
+        "layer_method": layer_method,
+        "detectors": {name: summary(t) for name, t in tallies.items()},
+        "groups": {g: {name: summary(t) for name, t in per.items()} for g, per in groups.items()},
+    }
+
+
+def bench_detect(
+    preset: Annotated[
+        str, typer.Option(help="viewpoint | diameter | occlusion | random")
+    ] = "viewpoint",
+    frames: Annotated[int, typer.Option(min=1, help="frames per scene group")] = 10,
+    seed: Annotated[int, typer.Option()] = 0,
+    detector: Annotated[str, typer.Option(help="grid | onnx | all")] = "all",
+    model: Annotated[
+        Path | None, typer.Option(help="ONNX model (default: the shipped one)")
+    ] = None,
+    layer_method: Annotated[str, typer.Option(help="semantic | histogram")] = "semantic",
+    camera: Annotated[str, typer.Option()] = "d435",
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="write the JSON result here")
+    ] = None,
+) -> None:
+    """Precision, recall, centre error, layer and S-order correctness, and speed."""
+    from perception.detect import GridDetector, OnnxDetector
+    from rebar_common.errors import InputError
+
+    if detector not in ("grid", "onnx", "all"):
+        raise InputError(f"--detector {detector!r}: expected grid, onnx or all")
+    if layer_method not in ("semantic", "histogram"):
+        raise InputError(f"--layer-method {layer_method!r}: expected semantic or histogram")
+    dets: dict[str, Any] = {}
+    if detector in ("grid", "all"):
+        dets["grid"] = GridDetector()
+    model_path = model if model is not None else SHIPPED_MODEL
+    if detector == "onnx" or (detector == "all" and (model is not None or SHIPPED_MODEL.is_file())):
+        dets["onnx"] = OnnxDetector(model_path)
+    result = run_detect_bench(preset, frames, seed, dets, camera, layer_method)
+    table = Table(title=f"bench detect: {preset}, {frames} frames/group, seed {seed}")
+    for col in (
+        "detector",
+        "precision",
+        "recall",
+        "err px mean",
+        "err px p95",
+        "layer ok",
+        "S-order ok",
+        "ms/frame",
+    ):
+        table.add_column(col, justify="right")
+    for name, s in result["detectors"].items():
+        table.add_row(
+            name,
+            f"{s['precision']:.4f}",
+            f"{s['recall']:.4f}",
+            "-" if s["center_err_px_mean"] is None else f"{s['center_err_px_mean']:.2f}",
+            "-" if s["center_err_px_p95"] is None else f"{s['center_err_px_p95']:.2f}",
+            f"{s['front_layer_correct_rate']:.3f}",
+            f"{s['s_order_correct_rate']:.3f}",
+            "-" if s["ms_per_frame_median"] is None else f"{s['ms_per_frame_median']:.1f}",
+        )
+    console.print(table)
+    text = json.dumps(result, indent=1)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+    else:
+        print(text)

@@ -1,0 +1,118 @@
+"""`rebar-cell perceive`: run the perception front end on a dataset or on one frame."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+from rich.console import Console
+
+console = Console()
+
+
+def register(app: typer.Typer) -> None:
+    app.command("perceive")(perceive)
+
+
+def _camera_from_json(path: Path, shape: Any) -> tuple[Any, float]:
+    from perception.bop import read_json
+    from perception.frames import CameraIntrinsics
+    from rebar_common.errors import InputError
+
+    data = read_json(path)
+    if isinstance(data, dict) and "cam_K" not in data and data:
+        data = data[sorted(data, key=lambda k: int(k) if str(k).isdigit() else 0)[0]]
+    if not isinstance(data, dict) or "cam_K" not in data:
+        raise InputError(
+            f"camera file {str(path)!r}: expected a BOP scene_camera record with cam_K and depth_scale"
+        )
+    return CameraIntrinsics.from_K(data["cam_K"], shape), float(data.get("depth_scale", 1.0))
+
+
+def load_single_frame(rgb: Path, depth: Path, camera: Path) -> Any:
+    from perception.bop import read_png
+    from perception.frames import ImageShape, RGBDFrame, depth_from_mm
+    from rebar_common.errors import InputError
+
+    color = read_png(rgb, 1)  # cv2.IMREAD_COLOR
+    raw = read_png(depth)
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise InputError(
+            f"depth image {str(depth)!r} is {raw.dtype} with shape {raw.shape}: expected 16-bit single channel"
+        )
+    intr, scale = _camera_from_json(camera, ImageShape(*raw.shape))
+    return RGBDFrame(
+        color=color, depth_m=depth_from_mm(raw, scale), intrinsics=intr, frame_id=rgb.stem
+    )
+
+
+def make_detector(detector: str, model: Path | None) -> Any:
+    from perception.detect import GridDetector, OnnxDetector
+    from rebar_common.errors import InputError
+
+    if detector == "grid":
+        return GridDetector()
+    if detector == "onnx":
+        if model is None:
+            from cell.bench.detect import SHIPPED_MODEL
+
+            model = SHIPPED_MODEL
+        return OnnxDetector(model)
+    raise InputError(f"--detector {detector!r}: expected grid or onnx")
+
+
+def perceive(
+    out: Annotated[Path, typer.Option(help="results JSON to write")],
+    dataset: Annotated[Path | None, typer.Option(help="BOP dataset directory")] = None,
+    scene: Annotated[int | None, typer.Option(help="only this scene id")] = None,
+    rgb: Annotated[
+        Path | None, typer.Option(help="one colour image (with --depth, --camera)")
+    ] = None,
+    depth: Annotated[Path | None, typer.Option(help="one 16-bit depth PNG")] = None,
+    camera: Annotated[
+        Path | None, typer.Option(help="camera JSON: cam_K, depth_scale (BOP style)")
+    ] = None,
+    detector: Annotated[str, typer.Option(help="grid | onnx")] = "grid",
+    model: Annotated[Path | None, typer.Option(help="ONNX model for --detector onnx")] = None,
+    layer_method: Annotated[str, typer.Option(help="semantic | histogram")] = "semantic",
+    overlay: Annotated[Path | None, typer.Option(help="write overlay PNGs here")] = None,
+) -> None:
+    """Tying layer, intersections, S-order and masks per frame, as JSON (and overlays)."""
+    from cell.overlays import perception_overlay
+    from perception.bop import BopDataset, write_png
+    from perception.pipeline import Perception, PerceptionParams
+    from rebar_common.errors import InputError
+
+    if layer_method not in ("semantic", "histogram"):
+        raise InputError(f"--layer-method {layer_method!r}: expected semantic or histogram")
+    single = (rgb, depth, camera)
+    if dataset is None and any(x is None for x in single):
+        raise InputError("give --dataset DIR, or all of --rgb, --depth and --camera")
+    if dataset is not None and any(x is not None for x in single):
+        raise InputError("give either --dataset or --rgb/--depth/--camera, not both")
+    pipe = Perception(PerceptionParams(layer_method=layer_method), make_detector(detector, model))  # type: ignore[arg-type]
+    frames: list[tuple[int, int, Any]] = []
+    if dataset is not None:
+        ds = BopDataset(dataset)
+        ids = ds.scene_ids() if scene is None else [scene]
+        frames = [(sid, iid, None) for sid in ids for iid in ds.image_ids(sid)]
+    else:
+        frames = [(0, 0, load_single_frame(rgb, depth, camera))]  # type: ignore[arg-type]
+    records = []
+    for sid, iid, frame in frames:
+        if frame is None:
+            frame = ds.image(sid, iid).frame
+        result = pipe.run(frame)
+        records.append({"scene_id": sid, "im_id": iid, **result.to_json()})
+        if overlay is not None:
+            write_png(overlay / f"{sid:06d}_{iid:06d}.png", perception_overlay(frame, result))
+        console.print(
+            f"scene {sid} image {iid}: {len(result.intersections)} intersections"
+            + (f" ({'; '.join(result.diagnostics)})" if result.diagnostics else "")
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(records, indent=1) + "\n")
+    console.print(f"wrote {out}")

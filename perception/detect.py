@@ -1,0 +1,190 @@
+"""Intersection detectors: one protocol, a YOLO-format ONNX model and a geometric one.
+
+Every detector returns `Detection`s in original-image pixels. `GridDetector` lives in
+`perception.grid_detector`; `OnnxDetector` runs an ultralytics-exported YOLO model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple, Protocol
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from perception.detection_types import Detection
+from perception.frames import ImageShape
+from perception.grid_detector import GridDetector, GridParams
+from perception.layers import TopLayer
+from rebar_common.errors import InputError, PerceptionError
+
+__all__ = [
+    "Detection",
+    "Detector",
+    "GridDetector",
+    "GridParams",
+    "Letterbox",
+    "OnnxDetector",
+    "OnnxModelError",
+    "letterbox",
+]
+
+
+class Detector(Protocol):
+    name: str
+
+    def detect(self, top: TopLayer) -> list[Detection]: ...
+
+
+class OnnxModelError(InputError):
+    """The ONNX file is missing, unreadable, or its input/output layout is not YOLO's."""
+
+    code = "bad_model"
+
+
+class Letterbox(NamedTuple):
+    """How an image was fitted into the network input: scale, then padding (pixels)."""
+
+    scale: float
+    pad_left: int
+    pad_top: int
+    input_shape: ImageShape  # network input (height, width)
+    image_shape: ImageShape  # original image (height, width)
+
+
+def letterbox(
+    image: npt.NDArray[np.uint8], input_shape: ImageShape, pad_value: int = 114
+) -> tuple[npt.NDArray[np.uint8], Letterbox]:
+    """Resize keeping the aspect ratio, pad with grey to `input_shape` (as ultralytics does).
+
+    Shapes are (height, width) throughout: swapping them is the classic YOLO ONNX bug.
+    """
+    img_shape = ImageShape(height=image.shape[0], width=image.shape[1])
+    scale = min(input_shape.height / img_shape.height, input_shape.width / img_shape.width)
+    new_w = round(img_shape.width * scale)
+    new_h = round(img_shape.height * scale)
+    pad_w, pad_h = input_shape.width - new_w, input_shape.height - new_h
+    left, top = round(pad_w / 2 - 0.1), round(pad_h / 2 - 0.1)
+    resized = (
+        cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+        if (new_w, new_h) != (img_shape.width, img_shape.height)
+        else image
+    )
+    out = cv2.copyMakeBorder(
+        resized, top, pad_h - top, left, pad_w - left, cv2.BORDER_CONSTANT, value=(pad_value,) * 3
+    )
+    return out, Letterbox(scale, left, top, input_shape, img_shape)
+
+
+@dataclass(frozen=True)
+class OnnxParams:
+    conf_threshold: float = 0.25
+    iou_threshold: float = 0.45
+    default_input: ImageShape = ImageShape(640, 640)  # noqa: RUF009 (immutable)  used when the input is dynamic
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+
+
+class OnnxDetector:
+    """A YOLO-format ONNX detector (ultralytics `export format=onnx` layout).
+
+    Input: 1x3xHxW float32 RGB in [0, 1], letterboxed with grey (114) padding.
+    Output: 1x(4+nc)xN with rows cx, cy, w, h (input pixels) then class scores.
+    Providers are tried in order; unavailable ones (CUDA, TensorRT) are skipped.
+    """
+
+    name = "onnx"
+
+    def __init__(self, model_path: str | Path, params: OnnxParams | None = None) -> None:
+        import onnxruntime as ort
+
+        self.params = params or OnnxParams()
+        self.model_path = Path(model_path)
+        if not self.model_path.is_file():
+            raise OnnxModelError(f"ONNX model {str(self.model_path)!r} does not exist")
+        available = set(ort.get_available_providers())
+        providers = [p for p in self.params.providers if p in available] or ["CPUExecutionProvider"]
+        try:
+            self.session = ort.InferenceSession(str(self.model_path), providers=providers)
+        except Exception as err:  # onnxruntime raises its own exception types
+            raise OnnxModelError(
+                f"ONNX model {str(self.model_path)!r} could not be loaded: {err}"
+            ) from None
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1 or len(outputs) < 1:
+            raise OnnxModelError(
+                f"ONNX model {self.model_path.name}: expected 1 input and >= 1 output, got {len(inputs)} and {len(outputs)}"
+            )
+        shape = list(inputs[0].shape)
+        if (
+            len(shape) != 4
+            or shape[1] not in (3, "3")
+            or (isinstance(shape[0], int) and shape[0] != 1)
+        ):
+            raise OnnxModelError(
+                f"ONNX model {self.model_path.name}: input {inputs[0].name!r} has shape {shape}, expected [1, 3, height, width]"
+            )
+        h = shape[2] if isinstance(shape[2], int) else self.params.default_input.height
+        w = shape[3] if isinstance(shape[3], int) else self.params.default_input.width
+        self.input_name = inputs[0].name
+        self.input_shape = ImageShape(height=int(h), width=int(w))
+        out_shape = list(outputs[0].shape)
+        if len(out_shape) != 3 or (isinstance(out_shape[1], int) and out_shape[1] < 5):
+            raise OnnxModelError(
+                f"ONNX model {self.model_path.name}: output {outputs[0].name!r} has shape {out_shape}, expected [1, 4 + classes, boxes]"
+            )
+
+    def detect(self, top: TopLayer) -> list[Detection]:
+        return self.detect_image(top.image)
+
+    def detect_image(self, image_rgb: npt.NDArray[np.uint8]) -> list[Detection]:
+        if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or image_rgb.dtype != np.uint8:
+            raise InputError(
+                f"detector image has shape {image_rgb.shape} and dtype {image_rgb.dtype}: expected (height, width, 3) uint8 RGB"
+            )
+        boxed, lb = letterbox(image_rgb, self.input_shape)
+        x = np.ascontiguousarray(boxed.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(
+            255.0
+        )
+        out: Any = self.session.run(None, {self.input_name: x})[0]
+        return self.decode(np.asarray(out), lb)
+
+    def decode(self, output: npt.NDArray[np.floating[Any]], lb: Letterbox) -> list[Detection]:
+        """Boxes from a 1x(4+nc)xN output, NMS, mapped back through the letterbox."""
+        if output.ndim != 3 or output.shape[0] != 1 or output.shape[1] < 5:
+            raise PerceptionError(
+                f"ONNX model {self.model_path.name} produced output of shape {list(output.shape)}, expected [1, 4 + classes, boxes]"
+            )
+        pred = output[0].T  # (N, 4 + nc)
+        scores = pred[:, 4:].max(axis=1)
+        keep = scores >= self.params.conf_threshold
+        pred, scores = pred[keep], scores[keep]
+        if len(pred) == 0:
+            return []
+        cx = (pred[:, 0] - lb.pad_left) / lb.scale
+        cy = (pred[:, 1] - lb.pad_top) / lb.scale
+        w = pred[:, 2] / lb.scale
+        h = pred[:, 3] / lb.scale
+        x0 = np.clip(cx - w / 2, 0, lb.image_shape.width)
+        y0 = np.clip(cy - h / 2, 0, lb.image_shape.height)
+        x1 = np.clip(cx + w / 2, 0, lb.image_shape.width)
+        y1 = np.clip(cy + h / 2, 0, lb.image_shape.height)
+        boxes = [
+            [float(a), float(b), float(c - a), float(d - b)]
+            for a, b, c, d in zip(x0, y0, x1, y1, strict=True)
+        ]
+        idx = cv2.dnn.NMSBoxes(
+            boxes, [float(s) for s in scores], self.params.conf_threshold, self.params.iou_threshold
+        )
+        out = []
+        for i in np.asarray(idx, dtype=int).reshape(-1):
+            bx, by, bw, bh = boxes[i]
+            out.append(
+                Detection(
+                    box_xywh=(bx, by, bw, bh),
+                    score=float(scores[i]),
+                    center_px=(bx + bw / 2, by + bh / 2),
+                )
+            )
+        return out

@@ -1,0 +1,26 @@
+"""What an intersection detector returns, in original-image pixels."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected intersection.
+
+    box_xywh: top-left x, y and width, height in pixels of the original image.
+    center_px: (u, v) of the crossing (not necessarily the box centre for a grid detector).
+    score: confidence in [0, 1].
+    """
+
+    box_xywh: tuple[float, float, float, float]
+    score: float
+    center_px: tuple[float, float]
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "box_xywh": list(self.box_xywh),
+            "score": self.score,
+            "center_px": list(self.center_px),
+        }

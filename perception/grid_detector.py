@@ -1,0 +1,345 @@
+"""GridDetector: intersections from the geometry of the tying layer, no model needed.
+
+The layer's points are mapped into the plane (metres, perspective removed), rasterised to an
+occupancy grid, and the two dominant bar directions are found from the gradient-orientation
+histogram and refined by projection-profile sharpness. Bars are the narrow peaks of each
+direction's projection profile (a plateau such as a board gives none). Every pair of bars
+gives a candidate crossing, refined locally (bent bars) and kept only when the centre and
+the bar arms around it are occupied. Works for inclined views, rotated grids, bowed bars and
+6 mm bars.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+from scipy.ndimage import uniform_filter1d
+from scipy.signal import find_peaks, peak_widths
+
+from perception.detection_types import Detection
+from perception.layers import TopLayer
+
+
+@dataclass(frozen=True)
+class GridParams:
+    cell_m: float = 0.002  # occupancy grid resolution in the plane
+    min_spacing_m: float = 0.06  # bars closer than this are one bar
+    min_bar_angle_deg: float = 30.0  # the two bar directions differ by at least this
+    peak_rel_height: float = (
+        0.12  # of the 90th percentile bar peak (short bars at the image corners are low)
+    )
+    max_bar_width_m: float = 0.03  # wider profile peaks are not bars
+    arm_support_min: float = 0.5  # fraction of an arm's samples that must be occupied
+    box_bar_diameters: float = 6.0  # box side in bar diameters
+    min_box_px: float = 16.0
+    max_grid_cells: int = 2_000_000
+    border_margin_px: float = 12.0
+
+
+@dataclass(frozen=True)
+class BarSet:
+    direction: npt.NDArray[np.float64]  # unit 2-D direction of the bars in plane coords
+    normal: npt.NDArray[np.float64]  # unit 2-D normal (offset axis)
+    offsets_m: npt.NDArray[np.float64]
+    diameter_m: float
+
+
+class GridDetector:
+    """Geometric intersection detector over a `TopLayer`."""
+
+    name = "grid"
+
+    def __init__(self, params: GridParams | None = None) -> None:
+        self.params = params or GridParams()
+        self.last_bar_diameter_m: float | None = None
+        self.last_mid_plane_offset_m: float | None = None
+        self.last_spacing_m: float | None = None
+
+    def detect(self, top: TopLayer) -> list[Detection]:
+        p = self.params
+        pts = top.points_cam
+        if len(pts) < 200:
+            return []
+        u_axis, v_axis = top.plane.basis()
+        origin = -top.plane.d * top.plane.n
+        rel = pts - origin
+        ab = np.stack([rel @ u_axis, rel @ v_axis], axis=1)
+        lo = np.percentile(ab, 0.2, axis=0) - 0.02
+        hi = np.percentile(ab, 99.8, axis=0) + 0.02
+        size = np.ceil((hi - lo) / p.cell_m).astype(int)
+        if size[0] * size[1] > p.max_grid_cells or (size < 20).any():
+            return []
+        ij = np.floor((ab - lo) / p.cell_m).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < size[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < size[1])
+        ij = ij[inside]
+        # Mean height of the points above the plane per cell (toward the camera), to put
+        # each crossing on the layer's mid-plane rather than on the fitted surface plane.
+        flat = ij[:, 1] * size[0] + ij[:, 0]
+        height = top.plane.distance(pts[inside])
+        count = np.bincount(flat, minlength=size[0] * size[1])
+        mean_h = (
+            np.bincount(flat, weights=height, minlength=size[0] * size[1]) / np.maximum(count, 1)
+        ).reshape(size[1], size[0])
+        has = (count > 0).reshape(size[1], size[0])
+        occ = np.zeros((size[1], size[0]), dtype=np.uint8)  # rows = b, cols = a
+        occ[ij[:, 1], ij[:, 0]] = 1
+        occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        cells = np.argwhere(occ > 0)[:, ::-1].astype(np.float64) * p.cell_m + lo + p.cell_m / 2
+
+        sets = self._bar_sets(occ, cells)
+        if sets is None:
+            return []
+        a_set, b_set = sets
+        self.last_bar_diameter_m = 0.5 * (a_set.diameter_m + b_set.diameter_m)
+        # The smallest spacing (grids may mix 100 and 200 mm); rows are split at half of it.
+        spacings = [np.percentile(np.diff(s.offsets_m), 10) for s in sets if len(s.offsets_m) > 1]
+        self.last_spacing_m = float(np.min(spacings)) if spacings else None
+
+        intr = top.frame.intrinsics
+        dets: list[Detection] = []
+        accepted: list[tuple[npt.NDArray[np.float64], float, float | None]] = []
+        for oa in a_set.offsets_m:
+            for ob in b_set.offsets_m:
+                x = _cross(a_set.normal, oa, b_set.normal, ob)
+                if x is None or not ((lo < x) & (x < hi)).all():
+                    continue
+                x = self._refine(cells, x, a_set, b_set)
+                score = self._support(occ, lo, x, a_set, b_set, top)
+                if score is None:
+                    continue
+                accepted.append(
+                    (x, float(score), self._mid_plane_offset(mean_h, has, lo, x, a_set, b_set))
+                )
+        # One mid-plane offset for the layer (the median over its crossings): a single
+        # crossing's ridge reading is noisy (+-2.5 mm), the layer's is not.
+        offsets = [o for _, _, o in accepted if o is not None]
+        offset = float(np.median(offsets)) if offsets else 0.0
+        self.last_mid_plane_offset_m = offset
+        for x, score, _ in accepted:
+            p3 = origin + x[0] * u_axis + x[1] * v_axis + offset * top.plane.n
+            if p3[2] <= 0:
+                continue
+            uv = intr.project(p3[None])[0]
+            # Crossings at the very border have arms outside the image that cannot be
+            # verified, and their centres come out biased inward: not reported.
+            m = p.border_margin_px
+            if not (m <= uv[0] < intr.width - m and m <= uv[1] < intr.height - m):
+                continue
+            dpx = intr.fx * max(a_set.diameter_m, b_set.diameter_m) / p3[2]
+            side = float(max(p.min_box_px, p.box_bar_diameters * dpx))
+            box = (float(uv[0] - side / 2), float(uv[1] - side / 2), side, side)
+            dets.append(
+                Detection(box_xywh=box, score=score, center_px=(float(uv[0]), float(uv[1])))
+            )
+        return dets
+
+    def _mid_plane_offset(
+        self,
+        mean_h: npt.NDArray[np.float64],
+        has: npt.NDArray[np.bool_],
+        lo: npt.NDArray[np.float64],
+        x: npt.NDArray[np.float64],
+        a: BarSet,
+        b: BarSet,
+    ) -> float | None:
+        """Signed offset along n from the fitted plane to the crossing's mid-plane.
+
+        The fitted plane runs through the visible bar surfaces, a few mm in front of the
+        crossing origin. The back bar of the crossing has its axis r_f/2 + r_b/2 below the
+        mid-plane and its ridge r_b above its axis: with equal diameters the back bar's
+        ridge is exactly on the mid-plane ((r_b - r_f)/2 off otherwise, 1 mm for 10 and
+        8 mm bars). So the offset is the height of the lower of the two bars' ridges, read
+        on their arms next to the crossing; no diameter estimate is needed.
+        """
+        d = max(a.diameter_m, b.diameter_m, 0.005)
+        cell = self.params.cell_m
+        h, w = has.shape
+        ridges = []
+        for s_ in (a, b):
+            vals = []
+            for t in np.linspace(1.5 * d, 4.0 * d, 8):
+                for sign in (1.0, -1.0):
+                    c = np.floor((x + sign * t * s_.direction - lo) / cell).astype(int)
+                    if 0 <= c[0] < w and 0 <= c[1] < h and has[c[1], c[0]]:
+                        vals.append(mean_h[c[1], c[0]])
+            if len(vals) >= 3:
+                # Upper quartile: cells at the silhouette average in side surfaces too.
+                ridges.append(float(np.percentile(vals, 75)))
+        return min(ridges) if len(ridges) == 2 else None
+
+    # -- bar directions and positions -------------------------------------------------
+
+    def _bar_sets(
+        self, occ: npt.NDArray[np.uint8], cells: npt.NDArray[np.float64]
+    ) -> tuple[BarSet, BarSet] | None:
+        p = self.params
+        blur = cv2.GaussianBlur(occ.astype(np.float32), (0, 0), 1.5)
+        gx = cv2.Sobel(blur, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(blur, cv2.CV_32F, 0, 1, ksize=3)
+        mag = gx * gx + gy * gy
+        strong = mag > mag.max() * 0.05
+        if strong.sum() < 50:
+            return None
+        ang = np.degrees(np.arctan2(gy[strong], gx[strong])) % 180.0
+        hist, _ = np.histogram(ang, bins=180, range=(0, 180), weights=mag[strong])
+        hist = np.convolve(np.r_[hist[-3:], hist, hist[:3]], np.ones(5) / 5, mode="same")[3:-3]
+        g1 = int(np.argmax(hist))
+        dist = np.abs(((np.arange(180) - g1) + 90) % 180 - 90)
+        masked = np.where(dist >= p.min_bar_angle_deg, hist, -1.0)
+        g2 = int(np.argmax(masked))
+        if masked[g2] <= 0:
+            return None
+        sets = []
+        for g in (g1, g2):
+            # The gradient is across the bar: the bar direction is 90 deg away.
+            theta = self._refine_angle(cells, np.deg2rad(g + 90.0))
+            s = self._bars_along(cells, theta)
+            if s is None or len(s.offsets_m) == 0:
+                return None
+            sets.append(s)
+        # Set A: the bars closer to the plane's u axis (image x), so rows run along them.
+        sets.sort(key=lambda s: -abs(s.direction[0]))
+        return sets[0], sets[1]
+
+    def _profile(
+        self, cells: npt.NDArray[np.float64], theta: float
+    ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64]]:
+        n = np.array([-np.sin(theta), np.cos(theta)])
+        off = cells @ n
+        lo = off.min() - 0.01
+        nb = int((off.max() - lo) / (self.params.cell_m) + 2)
+        prof = np.bincount(((off - lo) / self.params.cell_m).astype(int), minlength=nb).astype(
+            np.float64
+        )
+        return prof, lo, n
+
+    def _refine_angle(self, cells: npt.NDArray[np.float64], theta0: float) -> float:
+        sub = cells[:: max(1, len(cells) // 40000)]
+        best, best_score = theta0, -1.0
+        for dt in np.deg2rad(np.arange(-2.0, 2.01, 0.2)):
+            prof, _, _ = self._profile(sub, theta0 + dt)
+            score = float((prof * prof).sum())
+            if score > best_score:
+                best, best_score = theta0 + dt, score
+        return best
+
+    def _bars_along(self, cells: npt.NDArray[np.float64], theta: float) -> BarSet | None:
+        p = self.params
+        prof, lo, n = self._profile(cells, theta)
+        # Top-hat: a bar is a narrow excess over its surroundings; a board is a plateau.
+        background = uniform_filter1d(prof, size=int(0.06 / p.cell_m) | 1, mode="nearest")
+        th = np.clip(prof - background, 0.0, None)
+        peaks, _ = find_peaks(th, distance=max(1, int(p.min_spacing_m / p.cell_m)))
+        if len(peaks) == 0:
+            return None
+        heights = th[peaks]
+        ref = np.percentile(heights, 90)
+        keep = heights >= p.peak_rel_height * ref
+        peaks = peaks[keep]
+        widths = peak_widths(th, peaks, rel_height=0.5)[0] * p.cell_m
+        narrow = widths <= p.max_bar_width_m
+        peaks, widths = peaks[narrow], widths[narrow]
+        if len(peaks) == 0:
+            return None
+        # Sub-bin peak position: centroid of the profile within the peak's half width.
+        offsets = []
+        for pk, w in zip(peaks, widths, strict=True):
+            r = max(1, int(round(w / p.cell_m)))
+            sl = slice(max(0, pk - r), pk + r + 1)
+            idx = np.arange(len(prof))[sl]
+            wts = prof[sl]
+            offsets.append(lo + (float((idx * wts).sum() / max(wts.sum(), 1e-9)) + 0.5) * p.cell_m)
+        direction = np.array([np.cos(theta), np.sin(theta)])
+        return BarSet(direction, n, np.asarray(offsets), float(np.median(widths)))
+
+    # -- crossings ---------------------------------------------------------------------
+
+    def _refine(
+        self, cells: npt.NDArray[np.float64], x: npt.NDArray[np.float64], a: BarSet, b: BarSet
+    ) -> npt.NDArray[np.float64]:
+        """Re-fit both bars from the cells near the crossing: bowed bars are straight locally."""
+        d = max(a.diameter_m, b.diameter_m, 0.005)
+        win = max(0.03, 5.0 * d)
+        near = cells[np.abs(cells - x).max(axis=1) <= win]
+        if len(near) < 10:
+            return x
+        oa, ob = float(x @ a.normal), float(x @ b.normal)
+        for _ in range(2):
+            ra = near @ a.normal - oa
+            rb = near @ b.normal - ob
+            on_a = (np.abs(ra) < 1.5 * d) & (np.abs(rb) > 1.5 * d)
+            on_b = (np.abs(rb) < 1.5 * d) & (np.abs(ra) > 1.5 * d)
+            if on_a.sum() >= 5:
+                oa += float(np.median(ra[on_a]))
+            if on_b.sum() >= 5:
+                ob += float(np.median(rb[on_b]))
+        y = _cross(a.normal, oa, b.normal, ob)
+        return x if y is None else y
+
+    def _support(
+        self,
+        occ: npt.NDArray[np.uint8],
+        lo: npt.NDArray[np.float64],
+        x: npt.NDArray[np.float64],
+        a: BarSet,
+        b: BarSet,
+        top: TopLayer,
+    ) -> float | None:
+        """Mean occupancy of the four bar arms around the crossing; None when unsupported."""
+        p = self.params
+        d = max(a.diameter_m, b.diameter_m, 0.005)
+        h, w = occ.shape
+
+        def occupied(pt: npt.NDArray[np.float64], radius_m: float) -> bool | None:
+            c = np.floor((pt - lo) / p.cell_m).astype(int)
+            r = max(1, int(radius_m / p.cell_m))
+            if c[0] < 0 or c[1] < 0 or c[0] >= w or c[1] >= h:
+                return None
+            return bool(occ[max(0, c[1] - r) : c[1] + r + 1, max(0, c[0] - r) : c[0] + r + 1].any())
+
+        centre = occupied(x, 1.0 * d)
+        if not centre:
+            return None
+        steps = np.linspace(1.5 * d, max(0.025, 4.0 * d), 6)
+        # A bar is occupied along its axis and empty beside it; a filled surface (a board)
+        # is occupied beside the "bar" too and is rejected.
+        flank = 1.5 * d + 0.004
+        fractions, per_bar = [], {0: 0, 1: 0}
+        for k, s in enumerate((a, b)):
+            side = np.array([-s.direction[1], s.direction[0]])
+            for sign in (1.0, -1.0):
+                samples = [occupied(x + sign * t * s.direction, 0.5 * d) for t in steps]
+                known = [v for v in samples if v is not None]
+                if len(known) < 3:
+                    continue  # the arm leaves the observed area
+                beside = [
+                    occupied(x + sign * t * s.direction + o * side, 0.25 * d)
+                    for t in steps[2:]
+                    for o in (flank, -flank)
+                ]
+                beside_known = [v for v in beside if v is not None]
+                empty_beside = (
+                    1.0 - (sum(beside_known) / len(beside_known)) if beside_known else 1.0
+                )
+                frac = sum(known) / len(known) if empty_beside >= 0.6 else 0.0
+                fractions.append(frac)
+                if frac >= p.arm_support_min:
+                    per_bar[k] += 1
+        if len(fractions) < 2 or per_bar[0] == 0 or per_bar[1] == 0:
+            return None
+        supported = sum(f >= p.arm_support_min for f in fractions)
+        if supported < min(3, len(fractions)):
+            return None
+        return float(np.mean(fractions))
+
+
+def _cross(
+    na: npt.NDArray[np.float64], oa: float, nb: npt.NDArray[np.float64], ob: float
+) -> npt.NDArray[np.float64] | None:
+    m = np.stack([na, nb])
+    if abs(np.linalg.det(m)) < 1e-6:
+        return None
+    return np.asarray(np.linalg.solve(m, np.array([oa, ob])), dtype=np.float64)

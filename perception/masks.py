@@ -1,0 +1,95 @@
+"""Per-intersection binary masks by adaptive mean thresholding (paper 000 §3.2.2, eq. 1).
+
+T(x, y) = mean over the neighbourhood Omega of I - C (cv2.adaptiveThreshold, MEAN_C) on the
+grey top-layer image inside the box; pixels above T are foreground. The background of the
+top-layer image is already removed, so the result is AND-ed with the layer mask (a black
+background would otherwise pass `0 > 0 - C`). The component under the crossing is kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from perception.detection_types import Detection
+
+
+@dataclass(frozen=True)
+class IntersectionMask:
+    """A mask crop: `mask` covers image rows y0:y1 and columns x0:x1."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    mask: npt.NDArray[np.bool_]
+
+    @property
+    def pixel_count(self) -> int:
+        return int(self.mask.sum())
+
+    def full(self, height: int, width: int) -> npt.NDArray[np.bool_]:
+        m = np.zeros((height, width), dtype=bool)
+        m[self.y0 : self.y1, self.x0 : self.x1] = self.mask
+        return m
+
+
+def intersection_masks(
+    top_image: npt.NDArray[np.uint8],
+    layer_mask: npt.NDArray[np.bool_],
+    detections: list[Detection],
+    block_px: int = 21,
+    c: float = 5.0,
+) -> list[IntersectionMask]:
+    """One mask per detection, in the same order."""
+    gray = cv2.cvtColor(top_image, cv2.COLOR_RGB2GRAY)
+    h, w = gray.shape
+    out = []
+    for det in detections:
+        x, y, bw, bh = det.box_xywh
+        x0, y0 = max(0, int(np.floor(x))), max(0, int(np.floor(y)))
+        x1, y1 = min(w, int(np.ceil(x + bw))), min(h, int(np.ceil(y + bh)))
+        if x1 - x0 < 3 or y1 - y0 < 3:
+            out.append(
+                IntersectionMask(
+                    x0,
+                    y0,
+                    max(x0, x1),
+                    max(y0, y1),
+                    np.zeros((max(0, y1 - y0), max(0, x1 - x0)), bool),
+                )
+            )
+            continue
+        # Threshold on a padded crop so the neighbourhood is complete at the box border.
+        pad = block_px // 2 + 1
+        px0, py0 = max(0, x0 - pad), max(0, y0 - pad)
+        px1, py1 = min(w, x1 + pad), min(h, y1 + pad)
+        crop = gray[py0:py1, px0:px1]
+        binary = cv2.adaptiveThreshold(
+            crop, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, block_px, c
+        )
+        fg = (binary > 0) & layer_mask[py0:py1, px0:px1]
+        fg = fg[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
+        out.append(
+            IntersectionMask(
+                x0, y0, x1, y1, _component_at(fg, det.center_px[0] - x0, det.center_px[1] - y0)
+            )
+        )
+    return out
+
+
+def _component_at(fg: npt.NDArray[np.bool_], u: float, v: float) -> npt.NDArray[np.bool_]:
+    if not fg.any():
+        return fg
+    _, labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
+    ui = int(np.clip(round(u), 0, fg.shape[1] - 1))
+    vi = int(np.clip(round(v), 0, fg.shape[0] - 1))
+    label = labels[vi, ui]
+    if label == 0:  # the centre fell in a depth hole: take the component nearest to it
+        ys, xs = np.nonzero(labels)
+        k = int(np.argmin((xs - u) ** 2 + (ys - v) ** 2))
+        label = labels[ys[k], xs[k]]
+    return np.asarray(labels == label, dtype=bool)

@@ -1,0 +1,173 @@
+"""One RGB-D frame in, the ordered intersections of the tying layer out.
+
+`Perception.run(frame)`: tying layer (histogram or semantic) -> detections -> S-order ->
+masks, with per-stage timings and diagnostics. A frame with no cage in view gives an empty
+result with a diagnostic, not an exception. 6-DoF poses (`cam_T_obj`) are filled in by the
+pose stage when one is attached.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from perception.detect import Detector, GridDetector
+from perception.detection_types import Detection
+from perception.frames import RGBDFrame
+from perception.layers import (
+    LayerParams,
+    LayerSearch,
+    TopLayer,
+    segment_histogram,
+    segment_semantic,
+)
+from perception.masks import IntersectionMask, intersection_masks
+from perception.order import Ordering, s_order_pixel, s_order_plane
+from perception.planes import Plane
+
+
+@dataclass(frozen=True)
+class PerceptionParams:
+    layer_method: Literal["histogram", "semantic"] = "semantic"
+    order_method: Literal["plane", "pixel"] = "plane"
+    row_threshold_px: float = 50.0
+    mask_block_px: int = 21
+    mask_c: float = 5.0
+    layer: LayerParams = field(default_factory=LayerParams)
+    seed: int = 0  # RANSAC draws: every frame starts from this seed, so results are repeatable
+
+
+@dataclass
+class PerceivedIntersection:
+    order: int
+    detection: Detection
+    mask: IntersectionMask
+    point_cam: npt.NDArray[np.float64]  # the crossing's ray on the layer plane, camera frame
+    cam_T_obj: npt.NDArray[np.float64] | None = None
+    pose_info: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "order": self.order,
+            "box_xywh": [float(v) for v in self.detection.box_xywh],
+            "score": float(self.detection.score),
+            "center_px": [float(v) for v in self.detection.center_px],
+            "cam_T_obj": None if self.cam_T_obj is None else self.cam_T_obj.tolist(),
+        }
+
+
+@dataclass
+class PerceptionResult:
+    plane: Plane | None
+    intersections: list[PerceivedIntersection]
+    timings_ms: dict[str, float]
+    diagnostics: list[str]
+    layer: TopLayer | None = None
+    ordering: Ordering | None = None
+    bar_diameter_m: float | None = None
+    bar_spacing_m: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "plane": None if self.plane is None else self.plane.to_json(),
+            "intersections": [i.to_json() for i in self.intersections],
+            "timings_ms": dict(self.timings_ms),
+            "diagnostics": list(self.diagnostics),
+            "path_length": None
+            if self.ordering is None
+            else {"value": self.ordering.path_length, "unit": self.ordering.unit},
+            "bar_diameter_m": self.bar_diameter_m,
+        }
+
+
+PoseStage = Callable[[RGBDFrame, TopLayer, list[PerceivedIntersection]], None]
+
+
+class Perception:
+    """The perception front end; optionally with a pose stage that fills `cam_T_obj`."""
+
+    def __init__(
+        self,
+        params: PerceptionParams | None = None,
+        detector: Detector | None = None,
+        pose_stage: PoseStage | None = None,
+    ) -> None:
+        self.params = params or PerceptionParams()
+        self.detector: Detector = detector if detector is not None else GridDetector()
+        self.pose_stage = pose_stage
+
+    def run(self, frame: RGBDFrame, rng: np.random.Generator | None = None) -> PerceptionResult:
+        p = self.params
+        rng = rng if rng is not None else np.random.default_rng(p.seed)
+        timings: dict[str, float] = {}
+        diagnostics: list[str] = []
+        t0 = time.perf_counter()
+
+        def lap(name: str) -> None:
+            nonlocal t0
+            now = time.perf_counter()
+            timings[name] = (now - t0) * 1e3
+            t0 = now
+
+        if frame.valid_fraction < 0.01:
+            diagnostics.append(
+                f"no valid depth: only {frame.valid_fraction:.1%} of the pixels have depth"
+            )
+            return PerceptionResult(None, [], timings, diagnostics)
+        search = LayerSearch()
+        if p.layer_method == "semantic":
+            found = segment_semantic(frame, self.detector, rng, p.layer, search)
+            lap("layer+detect")
+            if found is None:
+                diagnostics.append("no cage in view: no plane holds intersections")
+                diagnostics += search.notes
+                return PerceptionResult(None, [], timings, diagnostics)
+            top, dets = found
+        else:
+            top_or_none = segment_histogram(frame, rng, p.layer, search)
+            lap("layer")
+            if top_or_none is None:
+                diagnostics.append("no cage in view: no dense layer in the depth histogram")
+                diagnostics += search.notes
+                return PerceptionResult(None, [], timings, diagnostics)
+            top = top_or_none
+            dets = self.detector.detect(top)
+            lap("detect")
+        bar_d = getattr(self.detector, "last_bar_diameter_m", None)
+        spacing = getattr(self.detector, "last_spacing_m", None)
+        if not dets:
+            diagnostics.append("no intersections detected on the tying layer")
+            return PerceptionResult(top.plane, [], timings, diagnostics, top, None, bar_d, spacing)
+
+        centers = np.array([d.center_px for d in dets])
+        if p.order_method == "plane":
+            ordering = s_order_plane(centers, top.plane, frame.intrinsics, spacing)
+        else:
+            ordering = s_order_pixel(centers, p.row_threshold_px)
+        lap("order")
+        ordered = [dets[i] for i in ordering.order]
+        masks = intersection_masks(top.image, top.inlier_mask, ordered, p.mask_block_px, p.mask_c)
+        lap("masks")
+        intr = frame.intrinsics
+        rays = np.array(
+            [
+                [(d.center_px[0] - intr.cx) / intr.fx, (d.center_px[1] - intr.cy) / intr.fy, 1.0]
+                for d in ordered
+            ]
+        )
+        points = top.plane.ray_intersection(rays)
+        items = [
+            PerceivedIntersection(k, d, m, points[k])
+            for k, (d, m) in enumerate(zip(ordered, masks, strict=True))
+        ]
+        if self.pose_stage is not None:
+            self.pose_stage(frame, top, items)
+            lap("pose")
+        return PerceptionResult(
+            top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing
+        )
