@@ -99,6 +99,7 @@ class GridDetector:
         self.last_spacing_m = float(np.min(spacings)) if spacings else None
 
         intr = top.frame.intrinsics
+        integral = cv2.integral(occ)
         dets: list[Detection] = []
         accepted: list[tuple[npt.NDArray[np.float64], float, float | None]] = []
         for oa in a_set.offsets_m:
@@ -106,8 +107,8 @@ class GridDetector:
                 x = _cross(a_set.normal, oa, b_set.normal, ob)
                 if x is None or not ((lo < x) & (x < hi)).all():
                     continue
-                x = self._refine(cells, x, a_set, b_set)
-                score = self._support(occ, lo, x, a_set, b_set, top)
+                x = self._refine(occ, lo, x, a_set, b_set)
+                score = self._support(integral, lo, x, a_set, b_set)
                 if score is None:
                     continue
                 accepted.append(
@@ -257,15 +258,19 @@ class GridDetector:
 
     # -- crossings ---------------------------------------------------------------------
 
-    def _refine(
-        self, cells: npt.NDArray[np.float64], x: npt.NDArray[np.float64], a: BarSet, b: BarSet
-    ) -> npt.NDArray[np.float64]:
+    def _refine(self, occ: npt.NDArray[np.uint8], lo: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
+                a: BarSet, b: BarSet) -> npt.NDArray[np.float64]:
         """Re-fit both bars from the cells near the crossing: bowed bars are straight locally."""
         d = max(a.diameter_m, b.diameter_m, 0.005)
+        cell = self.params.cell_m
         win = max(0.03, 5.0 * d)
-        near = cells[np.abs(cells - x).max(axis=1) <= win]
-        if len(near) < 10:
+        c = np.floor((x - lo) / cell).astype(int)
+        r = int(win / cell)
+        r0, c0 = max(0, c[1] - r), max(0, c[0] - r)
+        ys, xs = np.nonzero(occ[r0 : c[1] + r + 1, c0 : c[0] + r + 1])
+        if len(xs) < 10:
             return x
+        near = np.stack([xs + c0, ys + r0], axis=1) * cell + lo + cell / 2
         oa, ob = float(x @ a.normal), float(x @ b.normal)
         for _ in range(2):
             ra = near @ a.normal - oa
@@ -279,52 +284,36 @@ class GridDetector:
         y = _cross(a.normal, oa, b.normal, ob)
         return x if y is None else y
 
-    def _support(
-        self,
-        occ: npt.NDArray[np.uint8],
-        lo: npt.NDArray[np.float64],
-        x: npt.NDArray[np.float64],
-        a: BarSet,
-        b: BarSet,
-        top: TopLayer,
-    ) -> float | None:
-        """Mean occupancy of the four bar arms around the crossing; None when unsupported."""
+    def _support(self, integral: npt.NDArray[np.int32], lo: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
+                 a: BarSet, b: BarSet) -> float | None:
+        """Mean occupancy of the four bar arms around the crossing; None when unsupported.
+
+        All samples of a crossing are looked up at once as box sums of the occupancy's
+        integral image.
+        """
         p = self.params
         d = max(a.diameter_m, b.diameter_m, 0.005)
-        h, w = occ.shape
-
-        def occupied(pt: npt.NDArray[np.float64], radius_m: float) -> bool | None:
-            c = np.floor((pt - lo) / p.cell_m).astype(int)
-            r = max(1, int(radius_m / p.cell_m))
-            if c[0] < 0 or c[1] < 0 or c[0] >= w or c[1] >= h:
-                return None
-            return bool(occ[max(0, c[1] - r) : c[1] + r + 1, max(0, c[0] - r) : c[0] + r + 1].any())
-
-        centre = occupied(x, 1.0 * d)
-        if not centre:
+        centre = _box_any(integral, lo, p.cell_m, x[None], 1.0 * d)[0]
+        if centre != 1:
             return None
         steps = np.linspace(1.5 * d, max(0.025, 4.0 * d), 6)
         # A bar is occupied along its axis and empty beside it; a filled surface (a board)
         # is occupied beside the "bar" too and is rejected.
         flank = 1.5 * d + 0.004
         fractions, per_bar = [], {0: 0, 1: 0}
-        for k, s in enumerate((a, b)):
-            side = np.array([-s.direction[1], s.direction[0]])
+        for k, s_ in enumerate((a, b)):
+            side = np.array([-s_.direction[1], s_.direction[0]])
             for sign in (1.0, -1.0):
-                samples = [occupied(x + sign * t * s.direction, 0.5 * d) for t in steps]
-                known = [v for v in samples if v is not None]
+                axis_pts = x + sign * steps[:, None] * s_.direction
+                known = _box_any(integral, lo, p.cell_m, axis_pts, 0.5 * d)
+                known = known[known >= 0]
                 if len(known) < 3:
                     continue  # the arm leaves the observed area
-                beside = [
-                    occupied(x + sign * t * s.direction + o * side, 0.25 * d)
-                    for t in steps[2:]
-                    for o in (flank, -flank)
-                ]
-                beside_known = [v for v in beside if v is not None]
-                empty_beside = (
-                    1.0 - (sum(beside_known) / len(beside_known)) if beside_known else 1.0
-                )
-                frac = sum(known) / len(known) if empty_beside >= 0.6 else 0.0
+                beside_pts = np.concatenate([axis_pts[2:] + flank * side, axis_pts[2:] - flank * side])
+                beside = _box_any(integral, lo, p.cell_m, beside_pts, 0.25 * d)
+                beside = beside[beside >= 0]
+                empty_beside = 1.0 - float(beside.mean()) if len(beside) else 1.0
+                frac = float(known.mean()) if empty_beside >= 0.6 else 0.0
                 fractions.append(frac)
                 if frac >= p.arm_support_min:
                     per_bar[k] += 1
@@ -334,6 +323,22 @@ class GridDetector:
         if supported < min(3, len(fractions)):
             return None
         return float(np.mean(fractions))
+
+
+def _box_any(integral: npt.NDArray[np.int32], lo: npt.NDArray[np.float64], cell_m: float,
+             pts: npt.NDArray[np.float64], radius_m: float) -> npt.NDArray[np.int64]:
+    """For each point: 1 if any occupied cell lies within the square of `radius_m`, 0 if
+    none, -1 if the point is outside the grid."""
+    h, w = integral.shape[0] - 1, integral.shape[1] - 1
+    c = np.floor((pts - lo) / cell_m).astype(np.int64)
+    r = max(1, int(radius_m / cell_m))
+    outside = (c[:, 0] < 0) | (c[:, 1] < 0) | (c[:, 0] >= w) | (c[:, 1] >= h)
+    x0 = np.clip(c[:, 0] - r, 0, w)
+    x1 = np.clip(c[:, 0] + r + 1, 0, w)
+    y0 = np.clip(c[:, 1] - r, 0, h)
+    y1 = np.clip(c[:, 1] + r + 1, 0, h)
+    total = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+    return np.where(outside, -1, (total > 0).astype(np.int64))
 
 
 def _cross(

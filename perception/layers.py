@@ -38,10 +38,10 @@ class LayerParams:
     bin_m: float = 0.005  # histogram bin along the normal
     ransac_threshold_m: float = 0.012
     ransac_iterations: int = 160
-    ransac_eval_points: int = 3000  # hypotheses are scored on a subset of this size
+    ransac_eval_points: int = 2000  # hypotheses are scored on a subset of this size
     min_layer_points: int = 400  # at full resolution
     peak_fraction: float = 0.015  # a layer peak's band holds at least this share of the points
-    max_planes: int = 5  # sequential RANSAC planes tried by the semantic method
+    max_planes: int = 4  # sequential RANSAC planes tried by the semantic method
     min_detections: int = 4  # semantic acceptance: at least this many intersections
     max_incidence_deg: float = 60.0  # planes seen more obliquely than this are not the cage
 
@@ -246,6 +246,7 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
     pts = cloud.sub_points
     sequential = sequential_planes(pts, params, rng)
     normal = dominant_normal(sequential)
+    sparse = pts[::4]  # enough to place and order planes
     layers: list[Plane] = []
     for s, _ in histogram_peaks(pts, normal, params):
         p = _plane_in_band(cloud, normal, s, params, rng)
@@ -256,17 +257,17 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
     def usable(p: Plane, kept: list[Plane]) -> bool:
         # The ground seen at a grazing angle is no tying layer: the cage faces the camera
         # within ~40 deg.
-        on = np.abs(p.distance(pts)) <= params.band_m
+        on = np.abs(p.distance(sparse)) <= params.band_m
         if not on.any():
             return False
-        c = np.median(pts[on], axis=0)
+        c = sparse[on].mean(axis=0)
         if abs(float(p.n @ c)) / max(float(np.linalg.norm(c)), 1e-9) < max_cos:
             return False
         return not any(p.angle_to(q) < np.deg2rad(3.0) and abs(p.d - q.d) < 0.02 for q in kept)
 
     def nearness(p: Plane) -> float:
-        on = np.abs(p.distance(pts)) <= params.band_m
-        return float(np.median(np.linalg.norm(pts[on], axis=1))) if on.any() else float("inf")
+        on = np.abs(p.distance(sparse)) <= params.band_m
+        return float(np.median(np.linalg.norm(sparse[on], axis=1))) if on.any() else float("inf")
 
     out: list[Plane] = []
     for group in (layers, [p for p, _ in sequential]):

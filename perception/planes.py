@@ -44,7 +44,9 @@ class Plane:
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         return np.asarray(p - np.outer(self.distance(p), self.n), dtype=np.float64)
 
-    def basis(self, right_hint: npt.ArrayLike = (1.0, 0.0, 0.0)) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    def basis(
+        self, right_hint: npt.ArrayLike = (1.0, 0.0, 0.0)
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """In-plane unit axes (u, v): u is `right_hint` (image x by default) made
         perpendicular to n, v = n x u (image-up-ish for a plane facing the camera)."""
         u = np.asarray(right_hint, dtype=np.float64) - (np.asarray(right_hint) @ self.n) * self.n
@@ -77,7 +79,9 @@ def fit_plane_lsq(points: npt.ArrayLike) -> Plane:
     return Plane.make(n, -float(n @ c))
 
 
-def planes_from_triples(p0: Points, p1: Points, p2: Points) -> tuple[Points, npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+def planes_from_triples(
+    p0: Points, p1: Points, p2: Points
+) -> tuple[Points, npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
     """Vectorised planes through point triples: (normals (k, 3), d (k,), valid (k,))."""
     n = np.cross(p1 - p0, p2 - p0)
     norm = np.linalg.norm(n, axis=1)
@@ -116,9 +120,15 @@ def ransac_plane(
         h = np.asarray(normal_hint, dtype=np.float64)
         valid &= np.abs(n @ h) >= np.cos(max_angle_rad)
     if not valid.any():
-        raise InputError("RANSAC found no valid plane hypothesis (degenerate or no points near the hint)")
+        raise InputError(
+            "RANSAC found no valid plane hypothesis (degenerate or no points near the hint)"
+        )
     n, d = n[valid], d[valid]
-    counts = (np.abs(sub @ n.T + d) <= threshold_m).sum(axis=0)
+    # float32 scoring: the (points x hypotheses) matrix is the cost of RANSAC, and
+    # millimetre thresholds are far above float32 resolution.
+    dist = sub.astype(np.float32) @ n.T.astype(np.float32)
+    dist += d.astype(np.float32)
+    counts = np.count_nonzero(np.abs(dist) <= np.float32(threshold_m), axis=0)
     best = int(np.argmax(counts))
     plane = Plane(n[best], float(d[best]))
     inliers = np.abs(plane.distance(p)) <= threshold_m
