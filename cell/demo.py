@@ -1,8 +1,11 @@
 """`rebar-cell demo`: the end-to-end dry run of what exists so far.
 
 It grows with every issue. Now: build a simulated site (cage, wall, ground), render the
-robot camera's RGB-D frame, and write an overlay with the ground-truth intersections and
-their canonical axes, the depth image and a JSON summary to `runs/<timestamp>/`.
+robot camera's RGB-D frame, run the perception front end on it (tying layer, intersections,
+S-order, masks), score it against the simulator's ground truth, and write to
+`runs/<timestamp>/`: `overlay.png` (the tying layer tinted, detections with their tying
+order and the S-path), `ground_truth.png` (GT intersections with canonical axes),
+`depth.png` and `summary.json`.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ def register(app: typer.Typer) -> None:
 
 
 def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
-    from cell.overlays import depth_colormap, draw_axes
+    from cell.bench.detect import evaluate_frame
+    from cell.overlays import depth_colormap, draw_axes, perception_overlay
+    from perception.pipeline import Perception
     from drivers.sim.presets import GroupScenes, preset_groups
     from drivers.sim.render import render
     from perception.bop import write_png
@@ -44,6 +49,10 @@ def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
     frame = render(scene, fs.world_T_cam, intr, rng, lighting=fs.lighting)
     render_ms = (time.perf_counter() - t0) * 1e3
 
+    result = Perception().run(frame.rgbd)
+    score = evaluate_frame(result, frame, scene)
+    write_png(out / "overlay.png", perception_overlay(frame.rgbd, result))
+
     overlay = frame.rgbd.color.copy()
     import cv2
 
@@ -51,7 +60,7 @@ def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
         u, v = g.center_px
         cv2.circle(overlay, (int(round(u)), int(round(v))), 7, (255, 255, 0), 2, cv2.LINE_AA)
         draw_axes(overlay, intr, g.cam_T_obj, 0.04)
-    write_png(out / "overlay.png", overlay)
+    write_png(out / "ground_truth.png", overlay)
     write_png(out / "depth.png", depth_colormap(frame.rgbd.depth_m))
     n, d = frame.planes_cam["front"]
     summary: dict[str, Any] = {
@@ -68,6 +77,10 @@ def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
             "intersections_in_view": len(frame.targets),
         },
         "front_plane_cam": {"n": [float(x) for x in n], "d": float(d)},
+        "perception": {
+            **result.to_json(),
+            "vs_ground_truth": {k: v for k, v in score.items() if k != "errors"},
+        },
         "intersections": [
             {
                 "row": g.row,
@@ -90,9 +103,16 @@ def demo(
 ) -> None:
     """Run the dry-run demo and write its report."""
     out, summary = run_demo(out_dir, seed)
+    per = summary["perception"]
+    gt = per["vs_ground_truth"]
     console.print(
-        f"[bold]rebar-cell demo[/]: rendered a simulated cage, "
-        f"{summary['frame']['intersections_in_view']} intersections in view, "
-        f"render {summary['frame']['render_ms']:.0f} ms"
+        f"[bold]rebar-cell demo[/]: rendered a simulated cage "
+        f"({summary['frame']['intersections_in_view']} intersections in view, "
+        f"{summary['frame']['render_ms']:.0f} ms); perception found {len(per['intersections'])} "
+        f"in S-order (true {gt['tp']}, false {gt['fp']}, missed {gt['fn']}; "
+        f"front layer {'correct' if gt['layer_ok'] else 'WRONG'}) in "
+        f"{sum(per['timings_ms'].values()):.0f} ms"
     )
-    console.print(f"report written to [bold]{out}[/] (overlay.png, depth.png, summary.json)")
+    console.print(
+        f"report written to [bold]{out}[/] (overlay.png, ground_truth.png, depth.png, summary.json)"
+    )

@@ -15,7 +15,11 @@ def test_demo_writes_overlay_and_summary(tmp_path):
     assert summary["frame"]["intersections_in_view"] > 5
     assert len(summary["intersections"]) == summary["frame"]["intersections_in_view"]
     assert (run / "overlay.png").stat().st_size > 10_000
-    assert (run / "depth.png").is_file()
+    assert (run / "depth.png").is_file() and (run / "ground_truth.png").is_file()
+    per = summary["perception"]
+    assert per["vs_ground_truth"]["layer_ok"]
+    assert per["vs_ground_truth"]["tp"] >= 5 and per["vs_ground_truth"]["fp"] == 0
+    assert [i["order"] for i in per["intersections"]] == list(range(len(per["intersections"])))
 
 
 def test_bench_sim_writes_json(tmp_path):
