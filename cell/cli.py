@@ -29,7 +29,7 @@ app.add_typer(bench_app, name="bench")
 err_console = Console(stderr=True)
 
 # Modules that add commands; each exposes `register(app)` for its group.
-SIM_MODULES = ["cell.sim_cli"]
+SIM_MODULES = ["cell.sim_cli", "cell.ursim_cli"]
 BENCH_MODULES: list[str] = [
     "cell.bench.sim",
     "cell.bench.plan",

@@ -30,11 +30,11 @@ def register(app: typer.Typer) -> None:
 def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
     from cell.bench.detect import evaluate_frame
     from cell.overlays import depth_colormap, draw_axes, perception_overlay
-    from perception.pipeline import Perception
     from drivers.sim.presets import GroupScenes, preset_groups
     from drivers.sim.render import render
     from perception.bop import write_png
     from perception.camera_presets import camera_preset
+    from perception.pipeline import Perception
 
     t_start = time.perf_counter()
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")

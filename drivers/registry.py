@@ -131,6 +131,7 @@ def create(role: str, name: str, params: dict[str, Any] | None = None, **deps: A
 
 # Built-in drivers.
 register("arm", "sim", "drivers.sim.twins:SimArm", "drivers.sim.twins:SimArmConfig")
+register("arm", "ur_rtde", "drivers.ur:URArm", "drivers.ur:URArmConfig")
 register("base", "sim", "drivers.sim.twins:SimBase", "drivers.sim.twins:SimBaseConfig")
 register("tool", "sim", "drivers.sim.twins:SimTool", "drivers.sim.twins:SimToolConfig")
 register("camera", "sim", "drivers.sim.twins:SimCamera", "drivers.sim.twins:SimCameraConfig")

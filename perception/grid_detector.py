@@ -258,8 +258,14 @@ class GridDetector:
 
     # -- crossings ---------------------------------------------------------------------
 
-    def _refine(self, occ: npt.NDArray[np.uint8], lo: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
-                a: BarSet, b: BarSet) -> npt.NDArray[np.float64]:
+    def _refine(
+        self,
+        occ: npt.NDArray[np.uint8],
+        lo: npt.NDArray[np.float64],
+        x: npt.NDArray[np.float64],
+        a: BarSet,
+        b: BarSet,
+    ) -> npt.NDArray[np.float64]:
         """Re-fit both bars from the cells near the crossing: bowed bars are straight locally."""
         d = max(a.diameter_m, b.diameter_m, 0.005)
         cell = self.params.cell_m
@@ -284,8 +290,14 @@ class GridDetector:
         y = _cross(a.normal, oa, b.normal, ob)
         return x if y is None else y
 
-    def _support(self, integral: npt.NDArray[np.int32], lo: npt.NDArray[np.float64], x: npt.NDArray[np.float64],
-                 a: BarSet, b: BarSet) -> float | None:
+    def _support(
+        self,
+        integral: npt.NDArray[np.int32],
+        lo: npt.NDArray[np.float64],
+        x: npt.NDArray[np.float64],
+        a: BarSet,
+        b: BarSet,
+    ) -> float | None:
         """Mean occupancy of the four bar arms around the crossing; None when unsupported.
 
         All samples of a crossing are looked up at once as box sums of the occupancy's
@@ -309,7 +321,9 @@ class GridDetector:
                 known = known[known >= 0]
                 if len(known) < 3:
                     continue  # the arm leaves the observed area
-                beside_pts = np.concatenate([axis_pts[2:] + flank * side, axis_pts[2:] - flank * side])
+                beside_pts = np.concatenate(
+                    [axis_pts[2:] + flank * side, axis_pts[2:] - flank * side]
+                )
                 beside = _box_any(integral, lo, p.cell_m, beside_pts, 0.25 * d)
                 beside = beside[beside >= 0]
                 empty_beside = 1.0 - float(beside.mean()) if len(beside) else 1.0
@@ -325,8 +339,13 @@ class GridDetector:
         return float(np.mean(fractions))
 
 
-def _box_any(integral: npt.NDArray[np.int32], lo: npt.NDArray[np.float64], cell_m: float,
-             pts: npt.NDArray[np.float64], radius_m: float) -> npt.NDArray[np.int64]:
+def _box_any(
+    integral: npt.NDArray[np.int32],
+    lo: npt.NDArray[np.float64],
+    cell_m: float,
+    pts: npt.NDArray[np.float64],
+    radius_m: float,
+) -> npt.NDArray[np.int64]:
     """For each point: 1 if any occupied cell lies within the square of `radius_m`, 0 if
     none, -1 if the point is outside the grid."""
     h, w = integral.shape[0] - 1, integral.shape[1] - 1

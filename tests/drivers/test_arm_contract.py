@@ -26,8 +26,20 @@ def ramp(q0: np.ndarray, dq: np.ndarray, n: int, period_s: float = PERIOD_S) -> 
     return JointTrajectory(q_rad=q, qd_rad_s=qd, period_s=period_s, label="ramp")
 
 
-@pytest.fixture(params=["sim"])
-def arm(request: pytest.FixtureRequest, world: SimWorld) -> Iterator[SimArm]:
+@pytest.fixture(params=["sim", "ur", pytest.param("ur_hardware", marks=pytest.mark.hardware)])
+def arm(request: pytest.FixtureRequest, world: SimWorld) -> Iterator[ArmDriver]:
+    if request.param == "ur":  # URArm + the real ur_rtde library + the emulator process
+        from tests_drivers_ur import ur_arm
+
+        with ur_arm() as (ur, _sim):
+            yield ur
+        return
+    if request.param == "ur_hardware":  # a real controller at $REBAR_UR_HOST
+        from tests_drivers_ur import hardware_arm
+
+        with hardware_arm() as ur:
+            yield ur
+        return
     drv = SimArm(SimArmConfig(), world)
     drv.connect()
     yield drv
