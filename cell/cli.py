@@ -34,6 +34,7 @@ BENCH_MODULES: list[str] = [
     "cell.bench.sim",
     "cell.bench.plan",
     "cell.bench.detect",
+    "cell.bench.docking",
 ]
 TOP_MODULES = ["cell.demo", "cell.camera_cli", "cell.perceive_cli"]
 

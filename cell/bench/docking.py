@@ -2,9 +2,9 @@
 dense-cloud RANSAC baselines (Table 1-3), scored against the ground-truth front plane.
 
 `run_docking_methods` does one frame given its detections; `summarise` folds many frames
-into the per-method entries of the `rebar-cell bench docking` JSON (issue 4). The CLI
-command itself (presets, front end, table) is wired elsewhere; this module registers
-nothing yet.
+into the per-method entries of the `rebar-cell bench docking` JSON (issue 4). `bench_docking`
+is the CLI: frames from the simulator presets, detections from the perception front end
+(semantic layer + GridDetector), every method on the same frames.
 
 Errors are in the camera frame: the angle between the estimated and the true normal, and
 |d_est - d_gt| (both planes oriented toward the camera, DESIGN §3). A method succeeds on a
@@ -18,10 +18,12 @@ import math
 import statistics
 import time
 from collections.abc import Sequence
-from typing import Any
+from pathlib import Path
+from typing import Annotated, Any
 
 import numpy as np
 import numpy.typing as npt
+import typer
 
 from perception.detection_types import Detection
 from perception.docking import (
@@ -107,6 +109,7 @@ def run_docking_methods(
     max_depth_m: float | None = None,
     run_reference: bool = True,
     methods: Sequence[str] = METHODS,
+    sc_params: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Every method on one frame, scored against `gt_plane` (camera frame).
 
@@ -146,7 +149,11 @@ def run_docking_methods(
         t0 = time.perf_counter()
         try:
             fast = sc_ransac(
-                kps.points, frame.intrinsics, threshold_m=threshold_m, rng=streams["sc_ransac"]
+                kps.points,
+                frame.intrinsics,
+                threshold_m=threshold_m,
+                rng=streams["sc_ransac"],
+                **(sc_params or {}),
             )
             ms = (time.perf_counter() - t0) * 1e3
             results["sc_ransac"] = {
@@ -169,6 +176,7 @@ def run_docking_methods(
                     frame.intrinsics,
                     threshold_m=threshold_m,
                     rng=ref_rng,
+                    **(sc_params or {}),
                 )
                 ms_ref = (time.perf_counter() - t0) * 1e3
                 same = fast is not None and bool(
@@ -319,3 +327,152 @@ def sc_ransac_timing(
             "n_distinct_sets": fast.diagnostics["n_distinct_sets"],
         }
     return out
+
+
+# -- the CLI ------------------------------------------------------------------------------
+
+#: SC-RANSAC settings of the bench and the service: every triple up to 30 keypoints, above
+#: that 3000 distinct triples drawn from the generator. Exhaustive C(60, 3) = 34220 triples
+#: cost ~65 ms here; the sampled mode picked the exhaustive inlier set in 30 of 30 seeded
+#: trials and meets the 10 ms budget.
+PRODUCTION_SC_PARAMS: dict[str, Any] = {"max_exhaustive_n": 30, "max_hypotheses": 3000}
+PRESET_GROUPS = {
+    "viewpoint": ("viewpoint",),
+    "diameter": ("diameter",),
+    "occlusion": ("occlusion",),
+    "all": ("viewpoint", "diameter", "occlusion"),
+}
+
+
+def register(app: Any) -> None:
+    app.command("docking")(bench_docking)
+
+
+def run_docking_bench(
+    preset: str,
+    frames: int,
+    seed: int,
+    baseline_max_depth_m: float | None = 1.5,
+    reference_every: int = 1,
+    exhaustive: bool = False,
+    camera: str = "d435",
+) -> dict[str, Any]:
+    """The paper 004 protocol on simulated frames; see the module docstring."""
+    from cell.bench.detect import _frames
+    from perception.pipeline import Perception
+
+    if preset not in PRESET_GROUPS:
+        raise ValueError(f"--preset {preset!r}: expected one of {', '.join(PRESET_GROUPS)}")
+    rng = np.random.default_rng(seed)
+    pipe = Perception()
+    sc_params = {} if exhaustive else dict(PRODUCTION_SC_PARAMS)
+    per_group: dict[str, list[dict[str, Any]]] = {}
+    all_frames: list[dict[str, Any]] = []
+    k = 0
+    for name in PRESET_GROUPS[preset]:
+        for group, _, sim in _frames(name, frames, seed, camera):
+            result = pipe.run(sim.rgbd)
+            dets = [i.detection for i in result.intersections]
+            bar_d = result.bar_diameter_m or 0.01
+            n, d = sim.planes_cam["front"]
+            if not dets:
+                row = {
+                    "n_detections": 0,
+                    "methods": {m: _failed("no detections", 0.0) for m in METHODS},
+                    "sc_ransac_reference": None,
+                }
+            else:
+                row = run_docking_methods(
+                    sim.rgbd,
+                    dets,
+                    bar_d,
+                    (n, d),
+                    rng,
+                    max_depth_m=baseline_max_depth_m,
+                    run_reference=(k % reference_every == 0),
+                    sc_params=sc_params,
+                )
+            per_group.setdefault(group, []).append(row)
+            all_frames.append(row)
+            k += 1
+    presets = {
+        g: {m: v for m, v in summarise(rows).items() if m in METHODS}
+        for g, rows in per_group.items()
+    }
+    overall = summarise(all_frames)
+    n_kp = [f.get("n_keypoints", 0) for f in all_frames]
+    return {
+        "frames_per_preset": frames,
+        "seed": seed,
+        "success_criterion": {"angle_deg": SUCCESS_ANGLE_DEG, "distance_mm": SUCCESS_DISTANCE_MM},
+        "presets": presets,
+        "sc_ransac_speedup_vs_reference": overall["sc_ransac_speedup_vs_reference"],
+        "sc_ransac_same_selection_rate": overall["sc_ransac_same_selection_rate"],
+        "sc_ransac_settings": sc_params or {"max_exhaustive_n": 60, "max_hypotheses": 20000},
+        "keypoints_per_frame": {"median": float(np.median(n_kp)), "max": int(max(n_kp))},
+        "baseline_cloud": {
+            "max_depth_m": baseline_max_depth_m,
+            "voxel_m": 0.01,
+            "max_points": 20000,
+        },
+    }
+
+
+def bench_docking(
+    preset: Annotated[str, typer.Option(help="viewpoint | diameter | occlusion | all")] = "all",
+    frames: Annotated[int, typer.Option(min=1, help="frames per scene group")] = 5,
+    seed: Annotated[int, typer.Option()] = 0,
+    baseline_max_depth_m: Annotated[
+        float, typer.Option(help="passthrough cut of the baselines' cloud (0: none)")
+    ] = 1.5,
+    reference_every: Annotated[
+        int, typer.Option(min=1, help="run the reference loop on every k-th frame")
+    ] = 1,
+    exhaustive: Annotated[
+        bool, typer.Option(help="all C(n,3) triples up to 60 keypoints (paper-literal)")
+    ] = False,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="write the JSON result here")
+    ] = None,
+) -> None:
+    """Docking plane: SC-RANSAC on semantic keypoints vs five dense-cloud baselines."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    result = run_docking_bench(
+        preset,
+        frames,
+        seed,
+        baseline_max_depth_m if baseline_max_depth_m > 0 else None,
+        max(1, reference_every),
+        exhaustive,
+    )
+    table = Table(
+        title=f"bench docking (paper 004 Tables 1-3 layout), {frames} frames per set, seed {seed}"
+    )
+    for col in ("set", "method", "success", "angle err deg", "dist err mm", "ms"):
+        table.add_column(col, justify="right")
+
+    def fmt(m: Any, s: Any, digits: int = 2) -> str:
+        return "-" if m is None else f"{m:.{digits}f} +- {s:.{digits}f}"
+
+    for group, methods in result["presets"].items():
+        for name, v in methods.items():
+            table.add_row(
+                group,
+                name,
+                "-" if v["success_rate"] is None else f"{100 * v['success_rate']:.0f} %",
+                fmt(v["angle_err_deg_mean"], v["angle_err_deg_std"]),
+                fmt(v["dist_err_mm_mean"], v["dist_err_mm_std"], 1),
+                "-" if v["ms_median"] is None else f"{v['ms_median']:.1f}",
+            )
+    Console().print(table)
+    text = json.dumps(result, indent=1)
+    if json_out is not None:
+        path = Path(json_out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+    else:
+        print(text)
