@@ -52,16 +52,22 @@ _BASE_T_CAM = (
 def _open_source(source: Source) -> tuple[RGBDCamera, Callable[[RGBDFrame], float]]:
     """The camera, and how old a frame from it is now (each source stamps on its own clock)."""
     if source is Source.sim:
+        import numpy as np
+
         from drivers.sim.clock import SimClock
-        from drivers.sim.twins import SimCamera, SimCameraConfig, wall_render_fn
+        from drivers.sim.render import scene_render_fn
+        from drivers.sim.scene import SceneSpec, build_scene
+        from drivers.sim.twins import SimCamera, SimCameraConfig
         from drivers.sim.world import SimWorld
 
         world = SimWorld(clock=SimClock(time_scale=1.0))
         intrinsics = CAMERA_PRESETS["d435"].scaled(0.5)
+        # The default simulated site: the cage 1.5 m ahead of the base camera.
+        scene = build_scene(SceneSpec(), np.random.default_rng(0))
         cam = SimCamera(
             SimCameraConfig(name="sim", mount="base", mount_T_cam=_BASE_T_CAM),
             world,
-            render_fn=wall_render_fn(intrinsics),
+            render_fn=scene_render_fn(scene, intrinsics, np.random.default_rng(1)),
             intrinsics=intrinsics,
         )
         return cam, lambda f: world.clock.now_s() - f.stamp_s

@@ -10,6 +10,7 @@ n.p + d = 0 with n toward the camera).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -439,3 +440,28 @@ def _ground_truth(
             )
         )
     return out
+
+
+def scene_render_fn(
+    scene: SimScene,
+    intrinsics: CameraIntrinsics,
+    rng: np.random.Generator,
+    noise: DepthNoise | None = None,
+    lighting: Lighting | None = None,
+) -> Callable[[Mat4, float], RGBDFrame]:
+    """A `render_fn(world_T_cam, stamp_s) -> RGBDFrame` for `SimCamera`: the simulated scene
+    from wherever the camera is now, without ground truth (a camera does not know it)."""
+
+    def render_fn(world_T_cam: Mat4, stamp_s: float) -> RGBDFrame:
+        return render(
+            scene,
+            world_T_cam,
+            intrinsics,
+            rng,
+            noise=noise,
+            lighting=lighting,
+            stamp_s=stamp_s,
+            with_gt=False,
+        ).rgbd
+
+    return render_fn

@@ -135,3 +135,31 @@ def test_same_seed_same_frame_and_other_seed_differs():
     np.testing.assert_array_equal(a.rgbd.depth_m, b.rgbd.depth_m)
     np.testing.assert_array_equal(a.rgbd.color, b.rgbd.color)
     assert not np.array_equal(a.rgbd.depth_m, c.rgbd.depth_m)
+
+
+def test_scene_render_fn_drives_a_sim_camera():
+    from drivers.sim.clock import SimClock
+    from drivers.sim.render import scene_render_fn
+    from drivers.sim.twins import SimCamera, SimCameraConfig
+    from drivers.sim.world import SimWorld
+
+    scene = build_scene(SceneSpec(), np.random.default_rng(0))
+    world = SimWorld(clock=SimClock(time_scale=0.0))
+    base_T_cam = (
+        (0.0, 0.0, 1.0, 0.0),
+        (-1.0, 0.0, 0.0, 0.0),
+        (0.0, -1.0, 0.0, 0.9),
+        (0.0, 0.0, 0.0, 1.0),
+    )
+    cam = SimCamera(
+        SimCameraConfig(name="sim", mount="base", mount_T_cam=base_T_cam),
+        world,
+        render_fn=scene_render_fn(scene, INTR, np.random.default_rng(1)),
+        intrinsics=INTR,
+    )
+    with cam:
+        frame = cam.read(max_age_s=10.0)
+    assert frame.shape == (INTR.height, INTR.width)
+    # The cage front layer is 1.5 m ahead of the base: most depth is the cage and the wall.
+    z = frame.depth_m[frame.valid]
+    assert 1.45 < float(np.percentile(z, 1)) < 1.56
