@@ -47,10 +47,9 @@ def test_bench_plan_cli_writes_json(tmp_path: Path) -> None:
 
 
 def test_bench_is_listed_in_the_cli() -> None:
-    # Read, not imported: importing cell.cli would import every other bench module too.
-    cli = Path(__file__).resolve().parents[2] / "cell" / "cli.py"
-    line = next(x for x in cli.read_text().splitlines() if x.startswith("BENCH_MODULES"))
-    assert '"cell.bench.plan"' in line
+    from cell.cli import BENCH_MODULES
+
+    assert "cell.bench.plan" in BENCH_MODULES
 
 
 def test_bench_is_seeded() -> None:
