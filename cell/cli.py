@@ -6,6 +6,13 @@ commands (`sim ...`) in `cell.sim_cli`, benchmarks (`bench ...`) in `cell.bench.
 
 from __future__ import annotations
 
+import os
+
+# Perception runs many small matrix products (RANSAC scoring, SC-RANSAC); a multi-threaded
+# BLAS spins on them and doubles CPU time on a 2-core machine. One thread unless the
+# operator says otherwise; must be set before numpy is first imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import importlib
 import sys
 

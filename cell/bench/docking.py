@@ -294,6 +294,7 @@ def sc_ransac_timing(
     reference_repeats: int = 1,
     seed: int = 0,
     camera: str = "d435",
+    sc_params: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Median wall time of `sc_ransac` and `sc_ransac_reference` on synthetic keypoint sets
     of each size (the speed target of issue 4), and whether they selected the same plane."""
@@ -305,13 +306,14 @@ def sc_ransac_timing(
     for n in ns:
         pts = synthetic_keypoints(rng, n)
         fast_ms, ref_ms = [], []
+        kw = dict(sc_params or {})
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fast = sc_ransac(pts, intr)
+            fast = sc_ransac(pts, intr, rng=np.random.default_rng(seed), **kw)
             fast_ms.append((time.perf_counter() - t0) * 1e3)
         for _ in range(reference_repeats):
             t0 = time.perf_counter()
-            ref = sc_ransac_reference(pts, intr)
+            ref = sc_ransac_reference(pts, intr, rng=np.random.default_rng(seed), **kw)
             ref_ms.append((time.perf_counter() - t0) * 1e3)
         f, r = statistics.median(fast_ms), statistics.median(ref_ms)
         out["sizes"][str(n)] = {
@@ -415,6 +417,11 @@ def run_docking_bench(
             "voxel_m": 0.01,
             "max_points": 20000,
         },
+        # The scenes hold fewer keypoints than the 60 of the speed target: docking-like
+        # synthetic sets of 20, 40 and 60 keypoints are timed with the same settings too.
+        "sc_ransac_timing_synthetic": sc_ransac_timing(
+            (20, 40, 60), repeats=9, seed=seed, camera=camera, sc_params=sc_params
+        ),
     }
 
 
