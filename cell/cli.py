@@ -42,6 +42,7 @@ BENCH_MODULES: list[str] = [
     "cell.bench.plan",
     "cell.bench.detect",
     "cell.bench.docking",
+    "cell.bench.pose",
 ]
 TOP_MODULES = ["cell.demo", "cell.camera_cli", "cell.perceive_cli"]
 

@@ -79,6 +79,10 @@ def perceive(
     model: Annotated[Path | None, typer.Option(help="ONNX model for --detector onnx")] = None,
     layer_method: Annotated[str, typer.Option(help="semantic | histogram")] = "semantic",
     overlay: Annotated[Path | None, typer.Option(help="write overlay PNGs here")] = None,
+    pose: Annotated[bool, typer.Option(help="estimate each intersection's 6-DoF pose")] = True,
+    bar_diameter_mm: Annotated[
+        float | None, typer.Option(help="bar diameter (default: estimated)")
+    ] = None,
 ) -> None:
     """Tying layer, intersections, S-order and masks per frame, as JSON (and overlays)."""
     from cell.overlays import perception_overlay
@@ -93,7 +97,10 @@ def perceive(
         raise InputError("give --dataset DIR, or all of --rgb, --depth and --camera")
     if dataset is not None and any(x is not None for x in single):
         raise InputError("give either --dataset or --rgb/--depth/--camera, not both")
-    pipe = Perception(PerceptionParams(layer_method=layer_method), make_detector(detector, model))  # type: ignore[arg-type]
+    params = PerceptionParams(layer_method=layer_method)  # type: ignore[arg-type]
+    det = make_detector(detector, model)
+    bar_d = None if bar_diameter_mm is None else bar_diameter_mm / 1000.0
+    pipe = Perception.with_poses(params, det, bar_d) if pose else Perception(params, det)
     frames: list[tuple[int, int, Any]] = []
     if dataset is not None:
         ds = BopDataset(dataset)

@@ -58,6 +58,7 @@ class PerceivedIntersection:
             "score": float(self.detection.score),
             "center_px": [float(v) for v in self.detection.center_px],
             "cam_T_obj": None if self.cam_T_obj is None else self.cam_T_obj.tolist(),
+            "pose": dict(self.pose_info) if self.pose_info else None,
         }
 
 
@@ -100,6 +101,23 @@ class Perception:
         self.params = params or PerceptionParams()
         self.detector: Detector = detector if detector is not None else GridDetector()
         self.pose_stage = pose_stage
+
+    @classmethod
+    def with_poses(
+        cls,
+        params: PerceptionParams | None = None,
+        detector: Detector | None = None,
+        bar_diameter_m: float | None = None,
+    ) -> Perception:
+        """The front end plus the fuzzy-oriented pose stage (paper 000 §3.3)."""
+        from perception.pose_stage import IntersectionPoseStage
+
+        pipe = cls(params, detector)
+        pipe.pose_stage = IntersectionPoseStage(
+            bar_diameter_m,
+            diameter_source=lambda: getattr(pipe.detector, "last_bar_diameter_m", None),
+        )
+        return pipe
 
     def run(self, frame: RGBDFrame, rng: np.random.Generator | None = None) -> PerceptionResult:
         p = self.params

@@ -157,3 +157,27 @@ def test_masks_keep_the_crossing_component_only():
     assert full[50, 50] and full[50, 15] and full[15, 50]
     assert not full[8, 85], "an unconnected blob must not join the mask"
     assert not full[20, 20], "the removed background must stay background"
+
+
+def test_pose_stage_fills_cam_T_obj(viewpoint):
+    from perception.detection_metrics import match_centres
+
+    pipe = Perception.with_poses()
+    _, _, frame = viewpoint[0]
+    result = pipe.run(frame.rgbd)
+    posed = [i for i in result.intersections if i.cam_T_obj is not None]
+    assert len(posed) >= 0.5 * len(result.intersections) and "pose" in result.timings_ms
+    m = match_centres(
+        [i.detection.center_px for i in posed], [t.center_px for t in frame.targets], 8.0
+    )
+    t_err = [
+        np.linalg.norm(posed[i].cam_T_obj[:3, 3] - frame.targets[j].cam_T_obj[:3, 3])
+        for i, j in m.pairs
+    ]
+    assert np.median(t_err) < 0.004
+    for i, _ in m.pairs:
+        R = posed[i].cam_T_obj[:3, :3]
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+        assert R[2, 2] < 0  # z toward the camera
+    records = result.to_json()["intersections"]
+    assert any(r["cam_T_obj"] is not None and r["pose"]["ok"] for r in records)

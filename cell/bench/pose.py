@@ -1,0 +1,304 @@
+"""`rebar-cell bench pose`: the paper-000 pose benchmark (Tables 1-2) on simulated frames.
+
+Frames come from the simulator, rendered on the fly with a Generator seeded by `--seed`
+(`turntable`: one 12 x 12 mm crossing on a board, the camera orbiting it once over the N
+frames; `shapes`: the cube, pyramid, cylinder and cone on the same orbit). Per frame each
+estimator gets:
+
+- the mask: the ground-truth visible mask of the object. The detector and mask front end
+  are benchmarked on their own (`bench detect`, `bench masks`), so this measures the pose
+  stage alone, as paper 000 §4.1.1 does with annotated masks;
+- the layer plane: a RANSAC + least-squares fit of the board-top depth points around the
+  object (a ring of the image around the mask), never the ground-truth plane;
+- the object model.
+
+Metrics are against the ground-truth pose canonicalised among the model's symmetries by
+eq. 7. The fuzzy estimator resolves its output by the same rule; the full search returns
+whichever symmetric equivalent won, as FoundationPose does, and is scored as it comes.
+
+A **flip** is a consecutive pair of frames k, k+1 of one orbit whose estimates differ by a
+symmetry transform rather than by the true motion. With G the canonical ground truth and
+S_i the model symmetries, each estimate E_k gets the label s_k = argmin_i ADD(E_k, G_k S_i)
+when that ADD is at most 0.1 d (otherwise the estimate is wrong, not flipped, and has no
+label). Since (G_{k+1} G_k^-1) E_k = G_{k+1} S_{s_k}, the pair differs by the true motion
+exactly when s_k = s_{k+1}; it is a flip when both labels exist and S_{s_k}^-1 S_{s_k+1}
+is not a turn about an axis of continuous symmetry (`ObjectModel.symmetries_continuous`).
+Every angle about such an axis is an equally right answer, which eq. 7 resolves only to
+the model's 10 deg discretisation, so a cone whose estimate sits 10 deg to one side of
+the ground truth's grid angle in one frame and to the other in the next has not flipped;
+a cylinder turned end for end has. For models with discrete symmetries only (the
+intersection, cube, pyramid) every change of label is a flip.
+
+Times are per object and estimate: `--clock wall` (default) is `PoseEstimate.ms`; `--clock
+cpu` is this process's CPU time over the call, steadier on a machine shared with other
+work. BLAS is held to one thread during the run (threadpoolctl, when installed), see
+`_one_blas_thread`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import statistics
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console()
+
+METHODS = ("fuzzy", "full")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("pose")(bench_pose)
+
+
+def board_plane(
+    depth_m: npt.NDArray[np.float32],
+    intrinsics: Any,
+    mask: npt.NDArray[np.bool_],
+    rng: np.random.Generator,
+    threshold_m: float = 0.003,
+) -> Any:
+    """The plane the object stands on, from the depth around it: the pixels of the mask's
+    box grown by its own size on every side, minus the mask dilated by a quarter of the box,
+    fitted by RANSAC and refitted by least squares (n toward the camera)."""
+    from perception.frames import backproject
+    from perception.planes import ransac_plane
+
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    bh, bw = int(ys.max() - ys.min() + 1), int(xs.max() - xs.min() + 1)
+    region = np.zeros_like(mask)
+    region[
+        max(0, int(ys.min()) - bh) : min(h, int(ys.max()) + bh + 1),
+        max(0, int(xs.min()) - bw) : min(w, int(xs.max()) + bw + 1),
+    ] = True
+    k = max(3, (max(bh, bw) // 4) | 1)
+    grown = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    pts, _ = backproject(depth_m, intrinsics, region & ~grown)
+    plane, _ = ransac_plane(pts, threshold_m, rng, iterations=200)
+    return plane
+
+
+def _label(
+    est: npt.NDArray[np.float64],
+    gt: npt.NDArray[np.float64],
+    syms: npt.NDArray[np.float64],
+    pts: npt.NDArray[np.float64],
+    limit_m: float,
+) -> int | None:
+    from perception.metrics import add
+
+    errs = [add(est, gt @ S, pts) for S in syms]
+    i = int(np.argmin(errs))
+    return i if errs[i] <= limit_m else None
+
+
+def _same_class(rel: npt.NDArray[np.float64], axes: list[npt.NDArray[np.float64]]) -> bool:
+    """Is the object-frame transform `rel` the identity or a turn about one of `axes`?"""
+    if np.allclose(rel, np.eye(4), atol=1e-6):
+        return True
+    return any(np.allclose(rel[:3, :3] @ a, a, atol=1e-6) for a in axes)
+
+
+def count_flips(labels: list[int | None], model: Any) -> int:
+    """Flips in a sequence of symmetry labels (see the module docstring)."""
+    syms = np.asarray(model.symmetries, dtype=np.float64)
+    axes = [
+        np.asarray(c["axis"], dtype=np.float64) / np.linalg.norm(c["axis"])
+        for c in model.symmetries_continuous
+    ]
+    flips = 0
+    for a, b in itertools.pairwise(labels):
+        if a is None or b is None or a == b:
+            continue
+        if not _same_class(np.linalg.inv(syms[a]) @ syms[b], axes):
+            flips += 1
+    return flips
+
+
+def run_pose_bench(
+    preset: str,
+    frames: int,
+    seed: int,
+    camera: str = "d435",
+    scale: float = 1.0,
+    clock: str = "wall",
+) -> dict[str, Any]:
+    """Render the preset's frames, run both estimators on each, and gather the metrics.
+
+    `clock`: "wall" reports each estimate's own wall time (`PoseEstimate.ms`); "cpu" the
+    CPU time of this process over the call, which on a shared machine does not count the
+    time other processes held the cores (the estimators are single-threaded by default).
+    """
+    from drivers.sim.presets import GroupScenes, preset_groups
+    from drivers.sim.render import render
+    from perception.camera_presets import camera_preset
+    from perception.metrics import add, adds
+    from perception.pose import FullSearchEstimator, FuzzyOrientedEstimator, ModelIndex
+    from perception.symmetry import canonical_pose
+
+    if preset not in ("turntable", "shapes"):
+        raise typer.BadParameter(f"preset {preset!r}: expected turntable or shapes")
+    if clock not in ("wall", "cpu"):
+        raise typer.BadParameter(f"clock {clock!r}: expected wall or cpu")
+    rng = np.random.default_rng(seed)
+    # Separate streams, so the rendered frames match every other bench with this seed.
+    plane_rng = np.random.default_rng([seed, 1])
+    points_rng = np.random.default_rng([seed, 2])
+    intr = camera_preset(camera)
+    if scale != 1.0:
+        intr = intr.scaled(scale)
+    objects: dict[str, Any] = {}
+    for group in preset_groups(preset, frames, rng):
+        scenes = GroupScenes(group, intr)
+        estimators: dict[str, Any] = {}
+        rows: dict[str, dict[str, list[Any]]] = {
+            m: {"add": [], "adds": [], "ms": [], "hyp": [], "labels": []} for m in METHODS
+        }
+        model = None
+        pts = np.zeros((0, 3))
+        for fs in group.frames:
+            scene = scenes.scene_for(fs)
+            sim = render(scene, fs.world_T_cam, intr, rng, lighting=fs.lighting)
+            if not sim.targets or sim.targets[0].px_count_valid < 30:
+                for m in METHODS:
+                    rows[m]["labels"].append(None)
+                continue
+            target = sim.targets[0]
+            if model is None:
+                model = scene.targets[target.target_index].model
+                index = ModelIndex(model)
+                estimators = {
+                    "fuzzy": FuzzyOrientedEstimator(model, index=index),
+                    "full": FullSearchEstimator(model, index=index),
+                }
+                pts = model.sample_points(2000, points_rng)
+            limit = 0.1 * model.diameter_m
+            mask = target.mask_visib
+            plane = board_plane(sim.rgbd.depth_m, intr, mask, plane_rng)
+            gt, _ = canonical_pose(target.cam_T_obj, model.symmetries)
+            for m in METHODS:
+                cpu0 = time.process_time()
+                est = estimators[m].estimate(sim.rgbd, mask, plane)
+                cpu_ms = (time.process_time() - cpu0) * 1e3
+                r = rows[m]
+                r["add"].append(add(est.cam_T_obj, gt, pts))
+                r["adds"].append(adds(est.cam_T_obj, gt, pts))
+                r["ms"].append(est.ms if clock == "wall" else cpu_ms)
+                r["hyp"].append(est.n_hypotheses)
+                r["labels"].append(_label(est.cam_T_obj, gt, model.symmetries, pts, limit))
+        if model is None:
+            continue
+        limit = 0.1 * model.diameter_m
+        entry: dict[str, Any] = {}
+        for m in METHODS:
+            r = rows[m]
+            a, s = np.asarray(r["add"]), np.asarray(r["adds"])
+            entry[m] = {
+                "add_mean_m": float(a.mean()),
+                "adds_mean_m": float(s.mean()),
+                "add_01d_pct": float(100.0 * np.mean(a <= limit)),
+                "adds_01d_pct": float(100.0 * np.mean(s <= limit)),
+                "ms_median": float(statistics.median(r["ms"])),
+                "hypotheses": int(round(statistics.median(r["hyp"]))),
+                "flips": count_flips(r["labels"], model),
+            }
+        entry["speedup"] = entry["full"]["ms_median"] / max(entry["fuzzy"]["ms_median"], 1e-9)
+        objects[group.group] = entry
+    return {"preset": preset, "frames": frames, "seed": seed, "objects": objects}
+
+
+def _one_blas_thread() -> contextlib.AbstractContextManager[Any]:
+    """Limit BLAS to one thread while benchmarking, when threadpoolctl is installed.
+
+    The renderer's large matrix products wake OpenBLAS's worker threads, which then spin
+    for about 0.1 s and take the second core from the estimate timed right after; the
+    estimators' own products are too small to use them.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    limits: contextlib.AbstractContextManager[Any] = threadpool_limits(limits=1, user_api="blas")
+    return limits
+
+
+def _print_tables(result: dict[str, Any], clock: str = "wall") -> None:
+    objects = result["objects"]
+    names = {"fuzzy": "Ours", "full": "Full search"}
+    if "intersection" in objects:
+        t1 = Table(title="Table 1. Rebar intersection, recall (%)")
+        t1.add_column("Method")
+        t1.add_column("ADD-0.1d", justify="right")
+        t1.add_column("ADD-S-0.1d", justify="right")
+        for m in ("full", "fuzzy"):
+            e = objects["intersection"][m]
+            t1.add_row(names[m], f"{e['add_01d_pct']:.2f}", f"{e['adds_01d_pct']:.2f}")
+        console.print(t1)
+    shapes = [o for o in objects if o != "intersection"]
+    if shapes:
+        t2 = Table(
+            title="Table 2. Symmetric objects (Ours: fuzzy-oriented; Full search: 252 hypotheses)"
+        )
+        for col in ("Object", "Method", "FPS", "ADD", "ADD-S", "ADD-0.1d", "ADD-S-0.1d"):
+            t2.add_column(col, justify="left" if col in ("Object", "Method") else "right")
+        for o in shapes:
+            for i, m in enumerate(("full", "fuzzy")):
+                e = objects[o][m]
+                t2.add_row(
+                    o.capitalize() if i == 0 else "",
+                    names[m],
+                    f"{1000.0 / max(e['ms_median'], 1e-9):.1f}",  # FPS of the pose stage
+                    f"{e['add_mean_m']:.6f}",
+                    f"{e['adds_mean_m']:.6f}",
+                    f"{e['add_01d_pct']:.2f}",
+                    f"{e['adds_01d_pct']:.2f}",
+                )
+        console.print(t2)
+    t3 = Table(title=f"Speed ({clock} clock, median ms per object) and stability (flips)")
+    for col in ("Object", "Method", "ms", "hypotheses", "flips", "speedup"):
+        t3.add_column(col, justify="left" if col in ("Object", "Method") else "right")
+    for o, entry in objects.items():
+        for i, m in enumerate(("full", "fuzzy")):
+            e = entry[m]
+            t3.add_row(
+                o if i == 0 else "",
+                m,
+                f"{e['ms_median']:.1f}",
+                str(e["hypotheses"]),
+                str(e["flips"]),
+                f"{entry['speedup']:.1f}x" if m == "fuzzy" else "",
+            )
+    console.print(t3)
+
+
+def bench_pose(
+    preset: Annotated[str, typer.Option(help="turntable or shapes")] = "turntable",
+    frames: Annotated[int, typer.Option(min=1, help="frames per object (one orbit)")] = 50,
+    seed: Annotated[int, typer.Option()] = 0,
+    camera: Annotated[str, typer.Option(help="camera preset")] = "d435",
+    scale: Annotated[float, typer.Option(min=0.1, max=1.0, help="resolution factor")] = 1.0,
+    clock: Annotated[
+        str, typer.Option(help="wall, or cpu: process CPU time (steadier on a shared machine)")
+    ] = "wall",
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="write the JSON result here")
+    ] = None,
+) -> None:
+    """Fuzzy-oriented vs full-search 6-DoF pose: ADD, ADD-S, recall at 0.1 d, time, flips."""
+    with _one_blas_thread():
+        result = run_pose_bench(preset, frames, seed, camera, scale, clock)
+    _print_tables(result, clock)
+    if json_out is not None:
+        json_out.write_text(json.dumps(result, indent=2) + "\n")
+        console.print(f"wrote {json_out}")
