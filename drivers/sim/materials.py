@@ -55,6 +55,9 @@ def _texture(seed: int) -> npt.NDArray[np.float32]:
     return _TEXTURE_CACHE[seed]
 
 
+_TEX_UV = np.stack([_TEX_U, _TEX_V], axis=1)  # (3, 2)
+
+
 def surface_texture(
     points_m: npt.NDArray[np.floating[Any]], scale_m: npt.NDArray[np.floating[Any]], seed: int
 ) -> npt.NDArray[np.float32]:
@@ -65,10 +68,9 @@ def surface_texture(
     """
     table = _texture(seed)
     mask = _TEXTURE_SIZE - 1
-    a = (points_m @ _TEX_U) / scale_m
-    b = (points_m @ _TEX_V) / scale_m
-    fine = table[np.floor(a).astype(np.int64) & mask, np.floor(b).astype(np.int64) & mask]
-    coarse = table[
-        np.floor(a * 0.25).astype(np.int64) & mask, np.floor(b * 0.25).astype(np.int64) & mask
-    ]
+    ab = (points_m @ _TEX_UV) / scale_m[:, None]
+    fine_ij = np.floor(ab).astype(np.int32) & mask
+    coarse_ij = np.floor(ab * np.float32(0.25)).astype(np.int32) & mask
+    fine = table[fine_ij[:, 0], fine_ij[:, 1]]
+    coarse = table[coarse_ij[:, 0], coarse_ij[:, 1]]
     return np.asarray(0.6 * fine + 0.4 * coarse, dtype=np.float32)

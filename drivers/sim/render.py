@@ -125,12 +125,17 @@ class _BarTable:
             self.ds[i] = (b.axis_points_c[-1, k] - b.axis_points_c[0, k]) / (n_pts - 1)
         self.n_pts = n_pts
 
-    def normals_c(
-        self, cage_T_cam: Mat4, mesh: npt.NDArray[np.int32], pts_cam: npt.NDArray[np.float32]
+    def normals(
+        self,
+        cage_T_pts: Mat4,
+        out_R_cage: npt.NDArray[np.float64],
+        mesh: npt.NDArray[np.int32],
+        pts: npt.NDArray[np.float32],
     ) -> npt.NDArray[np.float32]:
-        """Analytic tube normals, in the camera frame, of bar pixels at camera points."""
-        R = cage_T_cam[:3, :3].astype(np.float32)
-        p_c = pts_cam @ R.T + cage_T_cam[:3, 3].astype(np.float32)
+        """Analytic tube normals of bar pixels: `pts` in some frame F with `cage_T_pts`
+        mapping F to the cage frame; normals returned rotated by `out_R_cage`."""
+        R = cage_T_pts[:3, :3].astype(np.float32)
+        p_c = pts @ R.T + cage_T_pts[:3, 3].astype(np.float32)
         flat_axes = self.axes.reshape(-1, 3)
         nrm = np.empty_like(p_c)
         # Horizontal and vertical bars apart, so the along-bar coordinate is a plain column.
@@ -151,8 +156,8 @@ class _BarTable:
             d = p - q
             d[:, k] = 0.0  # bars are nearly straight: drop the along-axis part
             nrm[sel] = d
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), np.float32(1e-9))
-        return (nrm @ R).astype(np.float32)
+        nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], np.float32(1e-9))
+        return (nrm @ out_R_cage.T.astype(np.float32)).astype(np.float32)
 
 
 _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-render")
@@ -196,7 +201,8 @@ class _HitsByMesh:
         order = keep[np.argsort(mesh[keep], kind="stable")]
         self.pixel_idx = pixel_idx[order]
         self.v, self.u = np.divmod(self.pixel_idx, width)
-        self.pts_w = pts_w[order]
+        # `pts_w` is either per hit (same length as pixel_idx) or per pixel of the image.
+        self.pts_w = pts_w[order] if len(pts_w) == len(pixel_idx) else pts_w[self.pixel_idx]
         self.bounds = np.searchsorted(mesh[order], np.arange(len(is_target_mesh) + 1))
 
     def target_pixels(self, target: Target, box: tuple[int, int, int, int]) -> npt.NDArray[np.intp]:
@@ -236,9 +242,10 @@ def render(
     R = world_T_cam[:3, :3].astype(np.float32)
     origin = world_T_cam[:3, 3].astype(np.float32)
     dirs_c, unit_c = _camera_rays(intrinsics)
+    dirs_w = dirs_c @ R.T  # z = 1 in the camera frame, so t_hit is the z-depth
     rays = np.empty((n_px, 6), dtype=np.float32)
+    rays[:, 3:] = dirs_w
     rays[:, :3] = origin
-    rays[:, 3:] = dirs_c @ R.T  # z = 1 in the camera frame, so t_hit is the z-depth
     hits = scene.raycaster.cast_rays(o3d_tensor(rays), nthreads=0)
     t = hits["t_hit"].numpy()
     gid = hits["geometry_ids"].numpy()
@@ -247,15 +254,17 @@ def render(
     # that hit nothing use the extra table row `n_mesh` ("sky").
     mesh = np.where(hit, gid, n_mesh).astype(np.int32)
     depth_true = np.where(hit, t, np.float32(0.0)).astype(np.float32)
-    # Camera-frame points: float32 is ample (2.4e-7 relative is < 1 um at site distances).
-    pts_c = dirs_c * depth_true[:, None]
+    # World points: float32 is ample (2.4e-7 relative is < 1 um at site distances).
+    pts_w = dirs_w * depth_true[:, None]
+    pts_w += origin
     normals_c = hits["primitive_normals"].numpy() @ R  # world -> camera: R^T n, row form n R
     table = _BarTable(scene)
     on_bar = np.flatnonzero(np.append(table.is_bar, False)[mesh])
     cam_T_world = inv_T(world_T_cam)
     if len(on_bar):
-        cage_T_cam = inv_T(scene.world_T_cage) @ world_T_cam
-        normals_c[on_bar] = table.normals_c(cage_T_cam, mesh[on_bar], pts_c[on_bar])
+        cage_T_world = inv_T(scene.world_T_cage)
+        cam_R_cage = (cam_T_world @ scene.world_T_cage)[:3, :3]
+        normals_c[on_bar] = table.normals(cage_T_world, cam_R_cage, mesh[on_bar], pts_w[on_bar])
     facing = np.einsum("ij,ij->i", normals_c, unit_c)
     flip = facing > 0
     normals_c[flip] *= -1.0  # toward the camera
@@ -280,15 +289,27 @@ def render(
     )
     width_px = np.float32(intrinsics.fx) * bar_d[mesh] / np.maximum(depth_true, np.float32(1e-3))
     depth_true = depth_true.reshape(shape)
-    depth_job = _POOL.submit(
-        apply_depth_noise,
-        depth_true,
-        metal_t[mesh].reshape(shape),
-        width_px.reshape(shape),
-        cos_inc.reshape(shape),
-        noise,
-        noise_rng,
-    )
+    mesh_idx = np.where(hit, mesh, -1).astype(np.int32)
+    hit_idx = np.flatnonzero(hit)
+
+    def noise_and_truth() -> tuple[npt.NDArray[np.float32], list[TargetGT]]:
+        depth = apply_depth_noise(
+            depth_true,
+            metal_t[mesh].reshape(shape),
+            width_px.reshape(shape),
+            cos_inc.reshape(shape),
+            noise,
+            noise_rng,
+        )
+        if not with_gt:
+            return depth, []
+        return depth, _ground_truth(
+            scene, cam_T_world, intrinsics, rays, mesh_idx, pts_w, hit_idx, depth_true, depth
+        )
+
+    # Depth noise and ground truth run in a worker thread while this thread shades the
+    # colour image (numpy, OpenCV and Open3D release the GIL on large arrays).
+    depth_job = _POOL.submit(noise_and_truth)
 
     # Shading with per-pixel material parameters looked up by mesh.
     mats = [MATERIALS[m.material] for m in scene.meshes]
@@ -302,12 +323,11 @@ def render(
     shin_t = table_of([m.shininess for m in mats], 1.0)
     albedo_t = np.array([*[m.albedo_rgb for m in mats], (0.08, 0.09, 0.11)], dtype=np.float32)
     # The texture is fixed to world positions, so it follows the surface as the camera moves.
-    pts_w = pts_c @ R.T + origin
     tex = 1.0 + amp_t[mesh] * surface_texture(pts_w, scale_t[mesh], scene.spec.texture_seed)
     key_c = (R.T @ normalize(np.asarray(lighting.key_dir_w)).astype(np.float32)).astype(np.float32)
     diff_key = np.clip(normals_c @ key_c, 0.0, None)
     half = key_c[None] - unit_c
-    half /= np.linalg.norm(half, axis=1, keepdims=True)
+    half /= np.sqrt(np.einsum("ij,ij->i", half, half))[:, None]
     shin = shin_t[mesh]
     spec = np.clip(np.einsum("ij,ij->i", normals_c, half), 1e-6, None) ** shin
     gloss = spec_t[mesh] * (
@@ -323,31 +343,18 @@ def render(
     offset = np.float32(255.0) * gloss + np.float32(lighting.rgb_noise_sigma) * rng.standard_normal(
         n_px, dtype=np.float32
     )
-    color = albedo_t[mesh] * lum[:, None] + offset[:, None]
+    # Per channel: three 1-D gathers are cheaper than one (N, 3) gather.
+    color = np.empty((n_px, 3), dtype=np.float32)
+    for ch in range(3):
+        np.multiply(albedo_t[:, ch][mesh], lum, out=color[:, ch])
+        color[:, ch] += offset
     color_u8 = np.clip(color, 0, 255).astype(np.uint8).reshape(shape.height, shape.width, 3)
-    depth = depth_job.result()
-    mesh_idx = np.where(hit, mesh, -1).astype(np.int32)
-    hit_idx = np.flatnonzero(hit)
+    depth, targets = depth_job.result()
     frame = RGBDFrame(color=color_u8, depth_m=depth, intrinsics=intrinsics, stamp_s=stamp_s)
     planes = {
         name: plane_in_camera(cam_T_world, n_w, p_w)
         for name, (n_w, p_w) in scene.planes_world().items()
     }
-    targets = (
-        _ground_truth(
-            scene,
-            cam_T_world,
-            intrinsics,
-            rays,
-            mesh_idx,
-            pts_w[hit_idx],
-            hit_idx,
-            depth_true,
-            depth,
-        )
-        if with_gt
-        else []
-    )
     return SimFrame(frame, depth_true, mesh_idx.reshape(shape), world_T_cam, targets, planes)
 
 
