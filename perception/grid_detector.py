@@ -37,6 +37,7 @@ class GridParams:
     min_box_px: float = 16.0
     max_grid_cells: int = 2_000_000
     border_margin_px: float = 12.0
+    border_margin_bar_diameters: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -124,12 +125,14 @@ class GridDetector:
             if p3[2] <= 0:
                 continue
             uv = intr.project(p3[None])[0]
-            # Crossings at the very border have arms outside the image that cannot be
-            # verified, and their centres come out biased inward: not reported.
-            m = p.border_margin_px
+            dpx = intr.fx * max(a_set.diameter_m, b_set.diameter_m) / p3[2]
+            # Crossings at the border have arms outside the image that cannot be verified,
+            # and their centres come out biased inward: only crossings whose arms are in
+            # view for `border_margin_bar_diameters` are reported (the robot sees the
+            # others again after it moves).
+            m = max(p.border_margin_px, p.border_margin_bar_diameters * dpx)
             if not (m <= uv[0] < intr.width - m and m <= uv[1] < intr.height - m):
                 continue
-            dpx = intr.fx * max(a_set.diameter_m, b_set.diameter_m) / p3[2]
             side = float(max(p.min_box_px, p.box_bar_diameters * dpx))
             box = (float(uv[0] - side / 2), float(uv[1] - side / 2), side, side)
             dets.append(
@@ -167,8 +170,9 @@ class GridDetector:
                     if 0 <= c[0] < w and 0 <= c[1] < h and has[c[1], c[0]]:
                         vals.append(mean_h[c[1], c[0]])
             if len(vals) >= 3:
-                # Upper quartile: cells at the silhouette average in side surfaces too.
-                ridges.append(float(np.percentile(vals, 75)))
+                # 90th percentile: cells at the silhouette average in side surfaces and
+                # multipath pushes steel edges back, so lower readings are biased low.
+                ridges.append(float(np.percentile(vals, 90)))
         return min(ridges) if len(ridges) == 2 else None
 
     # -- bar directions and positions -------------------------------------------------
