@@ -44,7 +44,7 @@ BENCH_MODULES: list[str] = [
     "cell.bench.docking",
     "cell.bench.pose",
 ]
-TOP_MODULES = ["cell.demo", "cell.camera_cli", "cell.perceive_cli"]
+TOP_MODULES = ["cell.demo", "cell.camera_cli", "cell.perceive_cli", "cell.service_cli"]
 
 
 def _register() -> None:

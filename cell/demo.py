@@ -1,11 +1,19 @@
-"""`rebar-cell demo`: the end-to-end dry run of what exists so far.
+"""`rebar-cell demo`: the whole cell as a dry run, through the real zenoh API.
 
-It grows with every issue. Now: build a simulated site (cage, wall, ground), render the
-robot camera's RGB-D frame, run the perception front end on it (tying layer, intersections,
-S-order, masks), score it against the simulator's ground truth, and write to
-`runs/<timestamp>/`: `overlay.png` (the tying layer tinted, detections with their tying
-order and the S-path), `ground_truth.png` (GT intersections with canonical axes),
-`depth.png` and `summary.json`.
+It starts the cell service with every driver simulated (UR10e on the mobile base, an
+eye-in-hand D435-like camera, the tying tool, a synthetic cage that stands offset and
+turned from the docking pose), listening on a free loopback port only. A separate zenoh
+client session submits a `cage` job for 2 zones and shows its live progress; the service
+docks (closed loop on SC-RANSAC), perceives, plans and ties each zone and moves the base
+along the cage between them. The report goes to `runs/<timestamp>/`:
+
+- `summary.json`: per zone and per intersection the order, pose (`base_T_tcp`), tie result
+  and timings; the docking residuals; the job record; wall time.
+- `overlay_zone<k>.png`: detections, S-path and pose axes on the zone's frame.
+- `plan_zone<k>.png`: the zone's joint trajectories.
+- `job.mcap`: RGB and depth images, point cloud, transforms (world, base, flange, camera,
+  targets) and the plan, recorded with foxglove-sdk (opens in Foxglove).
+- `journal.sqlite`: the service's job journal.
 """
 
 from __future__ import annotations
@@ -16,7 +24,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import typer
 from rich.console import Console
 
@@ -27,70 +34,90 @@ def register(app: typer.Typer) -> None:
     app.command("demo")(demo)
 
 
-def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
-    from cell.bench.detect import evaluate_frame
-    from cell.overlays import depth_colormap, draw_axes, perception_overlay
-    from drivers.sim.presets import GroupScenes, preset_groups
-    from drivers.sim.render import render
-    from perception.bop import write_png
-    from perception.camera_presets import camera_preset
-    from perception.pipeline import Perception
+def run_demo(
+    out_root: Path,
+    seed: int,
+    zones: int = 2,
+    half_resolution: bool = False,
+    timeout_s: float = 240.0,
+    show_progress: bool = True,
+) -> tuple[Path, dict[str, Any]]:
+    from cell.config import config_from_dict
+    from cell.report import JobRecorder
+    from cell.service import CellClient, CellService, free_tcp_endpoint
+    from cell.service_cli import follow_with_progress
 
     t_start = time.perf_counter()
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     out = out_root / stamp
-    out.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    intr = camera_preset("d435")
-    group = preset_groups("viewpoint", 1, rng)[0]
-    fs = group.frames[0]
-    scene = GroupScenes(group, intr).scene_for(fs)
-    t0 = time.perf_counter()
-    frame = render(scene, fs.world_T_cam, intr, rng, lighting=fs.lighting)
-    render_ms = (time.perf_counter() - t0) * 1e3
+    k = 1
+    while out.exists():
+        k += 1
+        out = out_root / f"{stamp}-{k}"
+    out.mkdir(parents=True)
+    endpoint = free_tcp_endpoint()
+    cfg = config_from_dict(
+        {
+            "cell_id": "demo",
+            "zenoh": {"listen": [endpoint]},
+            "sim": {"seed": seed, "time_scale": 0.0},
+            "journal_path": str(out / "journal.sqlite"),
+        }
+    )
+    intr = cfg.camera.camera_intrinsics()
+    if half_resolution:
+        intr = intr.scaled(0.5)
+    service = CellService(cfg, intrinsics=intr)
+    recorder = JobRecorder(out, service.cell)
+    service.runner._on_zone = recorder.on_zone
+    world = service.cell.world
+    start_T = world.world_T_base.copy()
+    service.start()
+    try:
+        with CellClient(cfg.cell_id, [endpoint], timeout_s=15.0) as client:
+            if not client.wait_alive(10.0):
+                raise RuntimeError("the demo service did not come up")
+            t_job = time.perf_counter()
+            rec = client.submit({"kind": "cage", "zones": zones})
+            if show_progress:
+                rec = follow_with_progress(client, rec, timeout_s)
+            else:
+                rec = client.follow(rec["job_id"], timeout_s)
+            job_wall_s = time.perf_counter() - t_job
+    finally:
+        service.close()
+        recorder.close()
 
-    result = Perception().run(frame.rgbd)
-    score = evaluate_frame(result, frame, scene)
-    write_png(out / "overlay.png", perception_overlay(frame.rgbd, result))
-
-    overlay = frame.rgbd.color.copy()
-    import cv2
-
-    for g in frame.targets:
-        u, v = g.center_px
-        cv2.circle(overlay, (int(round(u)), int(round(v))), 7, (255, 255, 0), 2, cv2.LINE_AA)
-        draw_axes(overlay, intr, g.cam_T_obj, 0.04)
-    write_png(out / "ground_truth.png", overlay)
-    write_png(out / "depth.png", depth_colormap(frame.rgbd.depth_m))
-    n, d = frame.planes_cam["front"]
+    results = rec["results"]
+    zones_out = []
+    for z in range(zones):
+        ix = [i for i in results["intersections"] if i["zone"] == z]
+        dock = [d for d in results["docking"] if d["zone"] == z]
+        zinfo = recorder.zones.get(z, {})
+        zones_out.append(
+            {
+                "zone": z,
+                "docking": dock[0] if dock else None,
+                "intersections": sorted(ix, key=lambda i: i["order"]),
+                "tied": sum(1 for i in ix if i["tie"] == "ok"),
+                "skipped": sum(1 for i in ix if i["tie"] == "skipped"),
+                "plan": zinfo.get("plan"),
+                "perception_timings_ms": (zinfo.get("perception") or {}).get("timings_ms"),
+                "world_T_base_at_perception": zinfo.get("world_T_base"),
+                "overlay": f"overlay_zone{z}.png",
+                "plan_plot": f"plan_zone{z}.png",
+            }
+        )
     summary: dict[str, Any] = {
         "seed": seed,
-        "camera": {"preset": "d435", "height": intr.height, "width": intr.width},
-        "scene": {
-            "preset": "viewpoint",
-            "bars": sum(1 for m in scene.meshes if m.kind == "bar"),
-            "front_layer_intersections": len(scene.targets),
-        },
-        "frame": {
-            "render_ms": render_ms,
-            "valid_depth_fraction": frame.rgbd.valid_fraction,
-            "intersections_in_view": len(frame.targets),
-        },
-        "front_plane_cam": {"n": [float(x) for x in n], "d": float(d)},
-        "perception": {
-            **result.to_json(),
-            "vs_ground_truth": {k: v for k, v in score.items() if k != "errors"},
-        },
-        "intersections": [
-            {
-                "row": g.row,
-                "col": g.col,
-                "center_px": list(g.center_px),
-                "visib_fract": g.visib_fract,
-                "cam_T_obj": g.cam_T_obj.tolist(),
-            }
-            for g in frame.targets
-        ],
+        "cell_id": cfg.cell_id,
+        "endpoint": endpoint,
+        "camera": {"height": intr.height, "width": intr.width, "mount": cfg.camera.mount},
+        "start_world_T_base": start_T.tolist(),
+        "job": {k: v for k, v in rec.items() if k != "results"},
+        "zones": zones_out,
+        "report_errors": recorder.errors,
+        "job_wall_s": job_wall_s,
         "wall_time_s": time.perf_counter() - t_start,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -100,19 +127,30 @@ def run_demo(out_root: Path, seed: int) -> tuple[Path, dict[str, Any]]:
 def demo(
     out_dir: Annotated[Path, typer.Option(help="where runs/<timestamp>/ goes")] = Path("runs"),
     seed: Annotated[int, typer.Option()] = 0,
+    zones: Annotated[int, typer.Option(help="zones of the cage job")] = 2,
+    half_resolution: Annotated[
+        bool, typer.Option("--half-resolution", help="render at 640x360 (faster)")
+    ] = False,
 ) -> None:
-    """Run the dry-run demo and write its report."""
-    out, summary = run_demo(out_dir, seed)
-    per = summary["perception"]
-    gt = per["vs_ground_truth"]
+    """Run the dry-run demo (service + client over zenoh, a 2-zone cage job) and report."""
+    out, summary = run_demo(out_dir, seed, zones=zones, half_resolution=half_resolution)
+    job = summary["job"]
+    for z in summary["zones"]:
+        d = z["docking"] or {}
+        console.print(
+            f"zone {z['zone']}: docked in {d.get('iterations', '?')} iteration(s) (heading "
+            f"{(d.get('heading_err_rad') or 0) * 57.2958:.3f} deg, distance error "
+            f"{(d.get('distance_err_m') or 0) * 1e3:.1f} mm); tied {z['tied']}, skipped {z['skipped']}"
+        )
     console.print(
-        f"[bold]rebar-cell demo[/]: rendered a simulated cage "
-        f"({summary['frame']['intersections_in_view']} intersections in view, "
-        f"{summary['frame']['render_ms']:.0f} ms); perception found {len(per['intersections'])} "
-        f"in S-order (true {gt['tp']}, false {gt['fp']}, missed {gt['fn']}; "
-        f"front layer {'correct' if gt['layer_ok'] else 'WRONG'}) in "
-        f"{sum(per['timings_ms'].values()):.0f} ms"
+        f"[bold]rebar-cell demo[/]: cage job {job['job_id']} [bold]{job['state']}[/]"
+        + (f" ({job['reason']})" if job.get("reason") else "")
+        + f", {job['progress']['done']}/{job['progress']['total']} tied, in "
+        f"{summary['wall_time_s']:.1f} s wall"
     )
     console.print(
-        f"report written to [bold]{out}[/] (overlay.png, ground_truth.png, depth.png, summary.json)"
+        f"report written to [bold]{out}[/] (summary.json, overlay_zone*.png, plan_zone*.png, "
+        "job.mcap)"
     )
+    if job["state"] != "done":
+        raise typer.Exit(1)

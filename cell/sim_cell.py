@@ -1,0 +1,241 @@
+"""The cell's hardware, assembled from the config: drivers per role, robot model, camera.
+
+`build_cell(config)` returns a `Cell`: the four drivers (each `sim` or real, chosen per role
+through `drivers.registry`), the UR model with its TCP, the camera extrinsic, the survey
+pose the arm takes to perceive, and the perception front end. When any role is simulated a
+`SimWorld` holds the truth: a synthetic cage (drivers.sim.scene) in front of the robot, the
+true base pose (offset and turned from the docking pose, so docking has work to do), the
+arm's joints and a clock that runs faster than real time.
+
+Geometry of the default simulated cell (world: z up, robot at the origin facing +x):
+the cage's front layer stands `CAGE_DISTANCE_M` ahead; the docking pose is `stand-off`
+in front of it; the robot starts `START_OFFSET` away from that pose but within reach of
+its first zone, so a bare `tie` job succeeds without docking.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.config import CellConfig
+from cell.pose_stage import FuzzyPoseStage
+from drivers import registry
+from drivers.interfaces import ArmDriver, BaseDriver, RGBDCamera, TyingTool, planar_T
+from motion.ik import IKSolver
+from motion.model import RobotModel
+from motion.se3 import make_T
+from perception.frames import CameraIntrinsics, RGBDFrame
+from perception.pipeline import Perception, PerceptionParams, PoseStage
+from rebar_common.errors import ConfigError
+
+F64 = npt.NDArray[np.float64]
+
+#: World x of the cage's front layer (drivers.sim.scene.world_T_cage_for's default).
+CAGE_DISTANCE_M = 1.5
+#: Base origin to the front layer when docked (the `dock` job's default stand-off).
+DEFAULT_STANDOFF_M = 1.00
+#: Height of the cage centre above the floor in the simulated scene.
+CAGE_CENTRE_HEIGHT_M = 0.70
+#: The simulated robot starts this far from the docking pose: (dx toward the cage, dy, yaw).
+START_OFFSET = (-0.035, 0.02, math.radians(2.5))
+#: The survey pose: TCP this far in front of the layer, this high, tool pointing at the cage.
+SURVEY_TCP_DISTANCE_M = 0.40
+SURVEY_HEIGHT_M = 0.72
+
+
+def survey_q(robot: RobotModel, ik: IKSolver, standoff_m: float, height_m: float) -> F64:
+    """Arm pose to perceive from: tool (and camera) level, pointing +x of the base, the
+    flange (and the camera on it) upright: x = base -y (image right), y = base -z (down)."""
+    R = np.stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], axis=1)
+    target = make_T(R, (standoff_m - SURVEY_TCP_DISTANCE_M, 0.0, height_m))
+    seed = np.array([np.pi, -2.0, -1.9, -2.4, -np.pi / 2, 0.0])
+    sol = ik.solve_or_raise(target, seed, np.random.default_rng(0), name="survey")
+    return np.asarray(sol.q_rad, dtype=np.float64)
+
+
+def make_perception(config: CellConfig, pose_stage: PoseStage | None = None) -> Perception:
+    p = config.perception
+    params = PerceptionParams(
+        layer_method=p.layer_method,
+        order_method=p.order_method,
+        row_threshold_px=p.row_threshold_px,
+        mask_block_px=p.mask_block_px,
+        mask_c=p.mask_c,
+        seed=config.sim.seed,
+    )
+    detector = None
+    if p.detector == "onnx":
+        from perception.detect import OnnxDetector
+
+        if p.model_path is None:
+            raise ConfigError("perception.detector = 'onnx' needs perception.model_path")
+        detector = OnnxDetector(p.model_path)  # type: ignore[call-arg]
+    pipe = Perception(params, detector)
+    pipe.pose_stage = pose_stage if pose_stage is not None else FuzzyPoseStage(pipe.detector)
+    return pipe
+
+
+@dataclass
+class Cell:
+    config: CellConfig
+    arm: ArmDriver
+    base: BaseDriver
+    tool: TyingTool
+    camera: RGBDCamera
+    robot: RobotModel
+    ik: IKSolver
+    perception: Perception
+    intrinsics: CameraIntrinsics
+    mount: str  # "tool" or "base"
+    mount_T_cam: F64
+    q_survey: F64
+    standoff_m: float
+    world: Any = None  # drivers.sim.world.SimWorld when any device is simulated
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def base_T_cam(self, q_rad: F64) -> F64:
+        if self.mount == "base":
+            return self.mount_T_cam.copy()
+        return np.asarray(self.robot.base_T_flange(q_rad) @ self.mount_T_cam, dtype=np.float64)
+
+    def connect(self) -> None:
+        for dev in (self.arm, self.base, self.tool, self.camera):
+            dev.connect()
+
+    def close(self) -> None:
+        for dev in (self.arm, self.base, self.tool, self.camera):
+            dev.close()
+
+    @property
+    def is_sim_clock(self) -> bool:
+        return self.world is not None
+
+    def sleep_s(self, duration_s: float) -> None:
+        """Sleep on the cell's clock (the sim clock when there is one)."""
+        if self.world is not None:
+            self.world.clock.sleep_s(duration_s)
+        else:
+            import time
+
+            time.sleep(duration_s)
+
+    def now_s(self) -> float:
+        if self.world is not None:
+            return float(self.world.clock.now_s())
+        import time
+
+        return time.monotonic()
+
+
+def build_cell(
+    config: CellConfig,
+    *,
+    intrinsics: CameraIntrinsics | None = None,
+    start_pose: tuple[float, float, float] | None = None,
+    q0_rad: F64 | None = None,
+    pose_stage: PoseStage | None = None,
+) -> Cell:
+    """Build (not connect) the cell. `intrinsics` overrides the camera's (tests use half
+    resolution); `start_pose` is the simulated base's true (x, y, yaw) in the world and
+    `q0_rad` its arm's joints (a restarted service restores them from the journal)."""
+    from drivers.sim.clock import SimClock
+    from drivers.sim.world import SimWorld
+
+    intr = intrinsics if intrinsics is not None else config.camera.camera_intrinsics()
+    base_T_arm = np.asarray(config.robot.base_T_arm, dtype=np.float64)
+    robot = RobotModel.ur(
+        config.robot.model, tcp_offset_m=config.robot.tcp_offset_m, base_T_arm=base_T_arm
+    )
+    ik = IKSolver(robot)
+    standoff = DEFAULT_STANDOFF_M
+    q_survey = survey_q(robot, ik, standoff, SURVEY_HEIGHT_M)
+    mount_T_cam = np.asarray(config.camera.mount_T_cam, dtype=np.float64)
+    d = config.drivers
+    world = None
+    if any(s.type == "sim" for s in (d.arm, d.base, d.tool, d.camera)):
+        from drivers.sim.cage import CageSpec
+        from drivers.sim.scene import SceneSpec, build_scene
+
+        rng = np.random.default_rng(config.sim.seed)
+        spec = SceneSpec(
+            cage=CageSpec(width_m=3.0, height_m=1.2), cage_center_height_m=CAGE_CENTRE_HEIGHT_M
+        )
+        scene = build_scene(spec, rng)
+        if start_pose is None:
+            dx, dy, yaw = START_OFFSET
+            start_pose = (CAGE_DISTANCE_M - standoff + dx, dy, yaw)
+        world = SimWorld(
+            clock=SimClock(time_scale=config.sim.time_scale),
+            rng=np.random.default_rng(config.sim.seed + 1),
+            scene=scene,
+            world_T_base=planar_T(*start_pose),
+            q0_rad=tuple(q_survey if q0_rad is None else q0_rad),
+            base_T_flange_fn=robot.base_T_flange,
+        )
+
+    def deps(role: str) -> dict[str, Any]:
+        spec = getattr(d, role)
+        if spec.type != "sim":
+            return {}
+        out: dict[str, Any] = {"world": world}
+        if role == "camera":
+            out["render_fn"] = _render_fn(world, intr, config.sim.seed)
+            out["flange_pose_fn"] = robot.base_T_flange
+            out["intrinsics"] = intr
+        return out
+
+    def params(role: str) -> dict[str, Any]:
+        spec = getattr(d, role)
+        p = dict(spec.params)
+        if role == "camera" and spec.type == "sim":
+            p.setdefault("mount", "flange" if config.camera.mount == "tool" else "base")
+            p.setdefault("mount_T_cam", config.camera.mount_T_cam)
+        return p
+
+    arm = registry.create("arm", d.arm.type, params("arm"), **deps("arm"))
+    if d.camera.type == "sim" and d.arm.type != "sim":
+        # A simulated camera on a real arm renders from the real arm's measured joints.
+        def real_flange(_q: F64) -> F64:
+            return np.asarray(robot.base_T_flange(arm.joint_state().q_rad), dtype=np.float64)
+
+        flange_fn = real_flange
+    else:
+        flange_fn = robot.base_T_flange
+    base = registry.create("base", d.base.type, params("base"), **deps("base"))
+    tool = registry.create("tool", d.tool.type, params("tool"), **deps("tool"))
+    cam_deps = deps("camera")
+    if "flange_pose_fn" in cam_deps:
+        cam_deps["flange_pose_fn"] = flange_fn
+    camera = registry.create("camera", d.camera.type, params("camera"), **cam_deps)
+    return Cell(
+        config=config,
+        arm=arm,
+        base=base,
+        tool=tool,
+        camera=camera,
+        robot=robot,
+        ik=ik,
+        perception=make_perception(config, pose_stage),
+        intrinsics=intr,
+        mount=config.camera.mount,
+        mount_T_cam=mount_T_cam,
+        q_survey=q_survey,
+        standoff_m=standoff,
+        world=world,
+    )
+
+
+def _render_fn(world: Any, intr: CameraIntrinsics, seed: int) -> Any:
+    from drivers.sim.render import render
+
+    rng = np.random.default_rng(seed + 2)
+
+    def fn(world_T_cam: F64, stamp_s: float) -> RGBDFrame:
+        return render(world.scene, world_T_cam, intr, rng, stamp_s=stamp_s, with_gt=False).rgbd
+
+    return fn

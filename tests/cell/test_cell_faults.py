@@ -1,0 +1,133 @@
+"""Cancel, e-stop and driver faults in the middle of a job, over zenoh on loopback.
+
+The sim clock runs at 10x real time here, so a zone takes a few seconds of wall time and a
+request can land mid-job; every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cell.service import RemoteError
+
+SCALE = 10.0
+
+
+def _wait_for_ties(svc: Any, job_id: str, n: int, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if sum(1 for r in svc.journal.ties(job_id) if r.status == "ok") >= n:
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"job {job_id} did not tie {n} intersection(s) in {timeout_s} s")
+
+
+def _arm_is_still(svc: Any, wall_s: float = 0.3) -> bool:
+    q0 = svc.cell.arm.joint_state().q_rad.copy()
+    time.sleep(wall_s)
+    q1 = svc.cell.arm.joint_state().q_rad
+    return bool(np.allclose(q0, q1, atol=1e-9)) and not svc.cell.arm.status().executing
+
+
+def test_cancel_mid_job(make_service: Any) -> None:
+    svc, client = make_service(time_scale=SCALE)
+    job = client.submit({"kind": "tie"})
+    queued = client.submit({"kind": "tie"})
+    _wait_for_ties(svc, job["job_id"], 1)
+    # A queued job is cancelled at once.
+    q = client.cancel(queued["job_id"])
+    assert q["state"] == "cancelled" and q["reason"]
+    rec = client.cancel(job["job_id"])
+    assert rec["state"] == "cancelled" and rec["reason"]
+    n_ok = sum(1 for i in rec["results"]["intersections"] if i["tie"] == "ok")
+    assert 1 <= n_ok < rec["progress"]["total"]
+    assert _arm_is_still(svc)
+    ties_after = svc.cell.tool.ties_done
+    time.sleep(0.3)
+    assert svc.cell.tool.ties_done == ties_after
+
+
+@pytest.mark.parametrize("path", ["queryable", "subscriber"])
+def test_estop_mid_job(make_service: Any, path: str) -> None:
+    svc, client = make_service(time_scale=SCALE)
+    job = client.submit({"kind": "tie"})
+    waiting = client.submit({"kind": "dock"})
+    _wait_for_ties(svc, job["job_id"], 1)
+    if path == "queryable":
+        state = client.estop(True)
+        assert state["estop"] and state["mode"] == "estop"
+    else:
+        client.session.put(f"{client.prefix}/estop", b"")
+    rec = client.follow(job["job_id"], 10.0)
+    assert rec["state"] == "failed" and rec["reason"] == "estop"
+    w = client.job(waiting["job_id"])
+    assert w["state"] == "cancelled" and w["reason"] == "estop"
+    ties = svc.cell.tool.ties_done
+    assert _arm_is_still(svc)
+    assert svc.cell.base.status().v_mps == pytest.approx(0.0, abs=1e-6)
+    assert client.state()["mode"] == "estop"
+    # Nothing is accepted while engaged.
+    with pytest.raises(RemoteError) as ei:
+        client.submit({"kind": "tie"})
+    assert ei.value.code == "estop_engaged"
+    # Released: still nothing moves until a new job comes.
+    assert not client.estop(False)["estop"]
+    assert _arm_is_still(svc) and svc.cell.tool.ties_done == ties
+    again = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 60.0)
+    assert again["state"] == "done", again["reason"]
+    assert svc.cell.tool.ties_done == ties + 1
+
+
+def test_protective_stop_mid_job_fails_with_reason(make_service: Any) -> None:
+    svc, client = make_service(time_scale=SCALE)
+    job = client.submit({"kind": "tie"})
+    _wait_for_ties(svc, job["job_id"], 1)
+    svc.cell.arm.inject_protective_stop(svc.cell.world.clock.now_s() + 0.5)
+    rec = client.follow(job["job_id"], 30.0)
+    assert rec["state"] == "failed"
+    assert rec["reason"].startswith("protective_stop")
+    assert svc.cell.arm.status().protective_stop
+    assert _arm_is_still(svc)
+    state = client.state()
+    assert state["mode"] == "fault" and any("protective" in f for f in state["faults"])
+    # A job now fails at once with the same reason; an e-stop cycle is the operator's reset.
+    again = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 30.0)
+    assert again["state"] == "failed" and again["reason"].startswith("protective_stop")
+    client.estop(True)
+    client.estop(False)
+    assert not svc.cell.arm.status().protective_stop and client.state()["mode"] == "idle"
+    ok = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 60.0)
+    assert ok["state"] == "done", ok["reason"]
+
+
+def test_tool_jam_mid_job_fails_with_reason(make_service: Any) -> None:
+    svc, client = make_service(time_scale=SCALE)
+    job = client.submit({"kind": "tie"})
+    _wait_for_ties(svc, job["job_id"], 1)
+    svc.cell.tool.inject_jam()
+    rec = client.follow(job["job_id"], 30.0)
+    assert rec["state"] == "failed" and rec["reason"].startswith("tool jam")
+    jammed = [i for i in rec["results"]["intersections"] if i["tie"] == "jam"]
+    assert len(jammed) == 1
+    assert _arm_is_still(svc)
+    assert any("jam" in f for f in client.state()["faults"])
+    client.estop(True)
+    client.estop(False)
+    assert client.state()["faults"] == []
+
+
+def test_arm_link_lost_mid_job(make_service: Any) -> None:
+    svc, client = make_service(time_scale=SCALE)
+    job = client.submit({"kind": "tie"})
+    _wait_for_ties(svc, job["job_id"], 1)
+    svc.cell.arm.inject_disconnect(after_samples=10)
+    rec = client.follow(job["job_id"], 30.0)
+    assert rec["state"] == "failed" and rec["reason"].startswith("connection_lost")
+    assert client.alive()
+    # The service keeps answering with the arm gone.
+    assert json.dumps(client.state())

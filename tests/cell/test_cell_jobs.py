@@ -1,0 +1,126 @@
+"""The job runner in-process: docking residuals, camera mounts, failures with reasons."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from cell.config import config_from_dict
+from cell.jobs import JobRunner
+from cell.journal import Journal
+from cell.schemas import JobState
+from cell.sim_cell import CAGE_DISTANCE_M, DEFAULT_STANDOFF_M, build_cell
+
+HALF = {"fx": 455.0, "fy": 455.0, "cx": 320.0, "cy": 180.0, "width": 640, "height": 360}
+BASE_CAMERA = [[0, 0, 1, 0.05], [-1, 0, 0, 0], [0, -1, 0, 0.75], [0, 0, 0, 1]]
+
+
+@pytest.fixture
+def runner_factory(tmp_path: Path) -> Iterator[Any]:
+    made: list[JobRunner] = []
+
+    def make(camera: dict[str, Any] | None = None, **kw: Any) -> JobRunner:
+        cfg = config_from_dict({"camera": {"intrinsics": HALF, **(camera or {})}})
+        cell = build_cell(cfg, **kw)
+        cell.connect()
+        r = JobRunner(cell, Journal(tmp_path / f"j{len(made)}.sqlite"))
+        r.start()
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.shutdown()
+        r.cell.close()
+        r.journal.close()
+
+
+def test_docking_fails_with_residuals_when_out_of_iterations(runner_factory: Any) -> None:
+    r = runner_factory()
+    rec = r.wait(r.submit({"kind": "dock", "max_iterations": 1}).job_id, 60)
+    assert rec.state == JobState.FAILED
+    assert "did not converge in 1 iterations" in (rec.reason or "")
+    (d,) = rec.results.docking
+    assert not d.ok and abs(d.heading_err_rad or 0) > math.radians(0.5)
+    assert d.distance_err_m is not None
+
+
+def test_dock_to_another_standoff(runner_factory: Any) -> None:
+    r = runner_factory()
+    rec = r.wait(r.submit({"kind": "dock", "standoff_m": 1.05}).job_id, 60)
+    assert rec.state == JobState.DONE, rec.reason
+    x = r.cell.world.world_T_base[0, 3]
+    assert abs((CAGE_DISTANCE_M - x) - 1.05) < 0.02
+
+
+def test_base_mounted_camera_cage_job(runner_factory: Any) -> None:
+    r = runner_factory({"mount": "base", "mount_T_cam": BASE_CAMERA})
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2, "max_count": 3}).job_id, 120)
+    assert rec.state == JobState.DONE, rec.reason
+    assert rec.progress.done == 6 and rec.results.zones_done == 2
+    assert all(d.ok for d in rec.results.docking)
+
+
+def test_no_cage_in_view_fails_with_a_reason(runner_factory: Any) -> None:
+    # Turned away from the cage: nothing to perceive.
+    r = runner_factory(start_pose=(CAGE_DISTANCE_M - DEFAULT_STANDOFF_M, 0.0, math.pi / 2))
+    rec = r.wait(r.submit({"kind": "tie"}).job_id, 60)
+    assert rec.state == JobState.FAILED and "perception" in (rec.reason or "")
+    rec = r.wait(r.submit({"kind": "dock"}).job_id, 60)
+    assert rec.state == JobState.FAILED and "docking" in (rec.reason or "")
+
+
+def test_max_count_and_journal_before_events(runner_factory: Any) -> None:
+    r = runner_factory()
+    seen: list[tuple[str, int]] = []
+
+    def publish(key: str, ev: dict[str, Any]) -> None:
+        if ev["type"] == "intersection":
+            ix = ev["intersection"]
+            rows = {row.order: row.status for row in r.journal.ties(ev["job_id"])}
+            seen.append((rows.get(ix["order"], "missing"), ix["order"]))
+
+    r._publish = publish
+    rec = r.wait(r.submit({"kind": "tie", "max_count": 3}).job_id, 60)
+    assert rec.state == JobState.DONE and rec.progress.done == 3
+    assert [s for s, _ in seen] == ["ok", "ok", "ok"]
+
+
+def test_resumed_job_never_overwrites_a_journalled_tie(tmp_path: Path) -> None:
+    from cell.schemas import JobRecord
+
+    j = Journal(tmp_path / "resume.sqlite")
+    rec = JobRecord(
+        job_id="r1",
+        kind="tie",
+        spec={"kind": "tie", "max_count": 3},
+        state=JobState.TYING,
+        created_s=0.0,
+        updated_s=0.0,
+    )
+    j.put_job(rec.model_dump(mode="json"))
+    # Tied before the "restart", somewhere the new perception does not see, under order 0.
+    j.tie_started("r1", 0, 0, (5.0, 5.0, 5.0))
+    j.tie_finished("r1", 0, 0, "ok", {"message": "", "timings_s": {}})
+    cfg = config_from_dict({"camera": {"intrinsics": HALF}})
+    cell = build_cell(cfg)
+    cell.connect()
+    r = JobRunner(cell, j)
+    r.start()
+    try:
+        done = r.wait("r1", 60)
+        assert done.state == JobState.DONE, done.reason
+        rows = j.ties("r1")
+        far = [row for row in rows if row.position_base_m == (5.0, 5.0, 5.0)]
+        assert len(far) == 1 and far[0].order == 0 and far[0].status == "ok"
+        # max_count 3 counts the one tied before: two new ties, under fresh keys.
+        assert sum(1 for row in rows if row.status == "ok") == 3
+        assert len({row.order for row in rows}) == 3
+    finally:
+        r.shutdown()
+        cell.close()
+        j.close()
