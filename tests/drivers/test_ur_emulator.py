@@ -60,8 +60,14 @@ def test_movej_ends_at_the_target(rtde: tuple[Any, Any]) -> None:
     ctrl, recv = rtde
     target = np.asarray(recv.getActualQ()) + np.array([0.3, -0.2, 0.1, 0.0, 0.2, -0.3])
     assert ctrl.moveJ(target.tolist(), 1.0, 3.0)
+    # moveJ returns when the script reports done; the receive interface may still hold the
+    # data package of the last control step before standstill (seen: 3e-7 rad off).
+    assert wait_until(
+        lambda: np.allclose(recv.getActualQ(), target, atol=1e-9)
+        and max(abs(v) for v in recv.getActualQd()) == 0.0,
+        0.5,
+    )
     np.testing.assert_allclose(recv.getActualQ(), target, atol=1e-9)
-    assert wait_until(lambda: max(abs(v) for v in recv.getActualQd()) == 0.0, 0.5)
 
 
 def test_streamed_servoj_setpoints_are_recorded_and_followed(
