@@ -63,8 +63,10 @@ def test_movej_ends_at_the_target(rtde: tuple[Any, Any]) -> None:
     # moveJ returns when the script reports done; the receive interface may still hold the
     # data package of the last control step before standstill (seen: 3e-7 rad off).
     assert wait_until(
-        lambda: np.allclose(recv.getActualQ(), target, atol=1e-9)
-        and max(abs(v) for v in recv.getActualQd()) == 0.0,
+        lambda: (
+            np.allclose(recv.getActualQ(), target, atol=1e-9)
+            and max(abs(v) for v in recv.getActualQd()) == 0.0
+        ),
         0.5,
     )
     np.testing.assert_allclose(recv.getActualQ(), target, atol=1e-9)
