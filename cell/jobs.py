@@ -428,12 +428,31 @@ class JobRunner:
         self._resumed.discard(rec.job_id)
         if resumed:
             log.warning("job %s: resuming from zone %d", rec.job_id, rec.zone)
+            self._restore_finished_zones(rec)
         if isinstance(spec, DockSpec):
             self._dock(rec, spec, 0)
         elif isinstance(spec, TieSpec):
             self._tie(rec, 0, spec.max_count, spec.order_method, band_m=None)
         else:
             self._cage(rec, spec)
+
+    def _restore_finished_zones(self, rec: JobRecord) -> None:
+        """Rebuild the results of the zones a resumed job had finished from the journal.
+
+        The tie rows are written before every event, the job record only now and then, so
+        after a kill the record may miss the last ties of a finished zone; the journal does
+        not.
+        """
+        rows = [r for r in self.journal.ties(rec.job_id) if r.zone < rec.results.zones_done]
+        if not rows:
+            return
+        finished = {r.zone for r in rows}
+        with self._lock:
+            rec.results.intersections = [
+                r for r in rec.results.intersections if r.zone not in finished
+            ] + [_result_from_row(r) for r in rows]
+            self._recount(rec)
+            self._save(rec)
 
     def _cage(self, rec: JobRecord, spec: CageJobSpec) -> None:
         sign = -1.0 if spec.direction == "right" else 1.0
@@ -678,20 +697,7 @@ class JobRunner:
             # This zone's results are rebuilt from the journal (a resumed job re-perceives).
             rec.results.intersections = [r for r in rec.results.intersections if r.zone != zone]
             for row in done_idx.values():
-                res = row.result or {}
-                rec.results.intersections.append(
-                    IntersectionResult(
-                        zone=zone,
-                        order=row.order,
-                        base_T_tcp=res.get("base_T_tcp"),
-                        position_base_m=[float(v) for v in row.position_base_m],
-                        tie=row.status if row.status != "started" else "unknown",
-                        message=res.get("message", "")
-                        if row.status != "started"
-                        else "the service stopped during this tie: not tied again, inspect it",
-                        timings_s=res.get("timings_s", {}),
-                    )
-                )
+                rec.results.intersections.append(_result_from_row(row))
             self._recount(rec)
             self._save(rec)
 
@@ -841,3 +847,20 @@ class JobRunner:
     def _recount(rec: JobRecord) -> None:
         done = sum(1 for r in rec.results.intersections if r.tie in ("ok", "unknown"))
         rec.progress = Progress(done=done, total=max(rec.progress.total, done))
+
+
+def _result_from_row(row: Any) -> IntersectionResult:
+    """A per-intersection result from its journal row ("started": the tool may have fired)."""
+    res = row.result or {}
+    started = row.status == "started"
+    return IntersectionResult(
+        zone=row.zone,
+        order=row.order,
+        base_T_tcp=res.get("base_T_tcp"),
+        position_base_m=[float(v) for v in row.position_base_m],
+        tie="unknown" if started else row.status,
+        message="the service stopped during this tie: not tied again, inspect it"
+        if started
+        else res.get("message", ""),
+        timings_s=res.get("timings_s", {}),
+    )

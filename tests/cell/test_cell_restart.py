@@ -139,15 +139,24 @@ def test_sigkill_while_moving_between_zones_finishes_the_same_move(tmp_path: Pat
         proc.wait(10.0)
         conn = sqlite3.connect(tmp_path / "journal.sqlite")
         (move,) = conn.execute("SELECT value FROM kv WHERE key=?", (f"move/{job_id}",)).fetchone()
+        zone0_before = conn.execute(
+            "SELECT COUNT(*) FROM ties WHERE job_id=? AND zone=0 AND status='ok'", (job_id,)
+        ).fetchone()[0]
         conn.close()
         assert json.loads(move)["zone"] == 0
+        assert zone0_before >= 1
         proc2 = _start(cfg, log)
         assert client.wait_alive(60.0), log.read_text()
         final = client.follow(job_id, 90.0)
         assert final["state"] == "done", (final["reason"], log.read_text()[-3000:])
         assert "finishing the move" in log.read_text()
-        zones = [i["zone"] for i in final["results"]["intersections"] if i["tie"] == "ok"]
-        assert zones.count(0) == 2 and zones.count(1) == 2
+        ok = [i for i in final["results"]["intersections"] if i["tie"] == "ok"]
+        zones = [i["zone"] for i in ok]
+        # Zone 0 keeps exactly what it tied before the kill (how many depends on what the
+        # planner could reach from where docking ended); zone 1 ties its max_count.
+        assert zones.count(0) == zone0_before and zones.count(1) == 2
+        positions = [(*(round(v, 3) for v in i["position_base_m"]), i["zone"]) for i in ok]
+        assert len(set(positions)) == len(positions), "an intersection was tied twice"
         conn = sqlite3.connect(tmp_path / "journal.sqlite")
         (st,) = conn.execute("SELECT value FROM kv WHERE key='sim_state'").fetchone()
         conn.close()
