@@ -22,6 +22,9 @@ from scipy.signal import find_peaks, peak_widths
 from perception.detection_types import Detection
 from perception.layers import TopLayer
 
+#: Bar widths from profile peaks on the 2 mm grid (closed by one cell) read about 2 mm wide.
+WIDTH_BIAS_M = 0.002
+
 
 @dataclass(frozen=True)
 class GridParams:
@@ -120,7 +123,8 @@ class GridDetector:
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
-        for x, score, _ in accepted:
+        for x0, score, _ in accepted:
+            x = self._visible_half_correction(x0, origin, u_axis, v_axis, top.plane.n, a_set, b_set)
             p3 = origin + x[0] * u_axis + x[1] * v_axis + offset * top.plane.n
             if p3[2] <= 0:
                 continue
@@ -139,6 +143,39 @@ class GridDetector:
                 Detection(box_xywh=box, score=score, center_px=(float(uv[0]), float(uv[1])))
             )
         return dets
+
+    def _visible_half_correction(
+        self,
+        x: npt.NDArray[np.float64],
+        origin: npt.NDArray[np.float64],
+        u_axis: npt.NDArray[np.float64],
+        v_axis: npt.NDArray[np.float64],
+        n: npt.NDArray[np.float64],
+        a: BarSet,
+        b: BarSet,
+    ) -> npt.NDArray[np.float64]:
+        """Move each bar's centre line back onto its axis.
+
+        The camera sees the half of a bar facing it. Projected onto the plane, the visible
+        surface spans [-r cos(theta), r] across the bar, theta the viewing angle in the plane
+        across the bar, so the occupied cells' centre lies r (1 - cos theta) / 2 toward the
+        camera: crossings seen obliquely came out pulled toward the image centre.
+        """
+        p = origin + x[0] * u_axis + x[1] * v_axis
+        view = -p / max(float(np.linalg.norm(p)), 1e-9)  # toward the camera
+        oa, ob = float(x @ a.normal), float(x @ b.normal)
+        for k, s_ in enumerate((a, b)):
+            across = s_.normal[0] * u_axis + s_.normal[1] * v_axis
+            c_n, c_a = float(view @ n), float(view @ across)
+            cos_t = abs(c_n) / max(float(np.hypot(c_n, c_a)), 1e-9)
+            r = 0.5 * max(s_.diameter_m - WIDTH_BIAS_M, 0.002)
+            shift = 0.5 * r * (1.0 - cos_t) * float(np.sign(c_a))
+            if k == 0:
+                oa -= shift
+            else:
+                ob -= shift
+        y = _cross(a.normal, oa, b.normal, ob)
+        return x if y is None else y
 
     def _mid_plane_offset(
         self,
