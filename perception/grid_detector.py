@@ -40,7 +40,7 @@ class GridParams:
     min_box_px: float = 16.0
     max_grid_cells: int = 2_000_000
     border_margin_px: float = 12.0
-    border_margin_bar_diameters: float = 2.0
+    border_margin_bar_diameters: float = 1.0
 
 
 @dataclass(frozen=True)
