@@ -7,8 +7,9 @@ the segments to the arm and triggers the tool at each tie; a `cage` job docks an
 `zones` zones, moving the base by the zone width between them.
 
 Safety and faults:
-- E-stop (`set_estop(True)`): arm and base are stopped at once from the caller's thread
-  (the sim arm stops at its next control sample), the tool gets no further trigger, the
+- E-stop (`set_estop(True)`): arm, base and tool are stopped at once from the caller's
+  thread (the sim arm stops at its next control sample, a tie in progress is aborted and
+  ends `aborted`), the tool gets no further trigger, the
   running job fails with reason `estop`, queued jobs are cancelled (reason `estop`) and no
   job is accepted until the e-stop is released; then nothing moves until a new job comes.
 - A driver fault (protective stop, lost link, tool jam or missing wire) fails the job with
@@ -218,6 +219,7 @@ class JobRunner:
             # Stop first, bookkeeping after: these calls are bounded and never raise.
             self.cell.arm.stop()
             self.cell.base.stop()
+            self.cell.tool.stop()
             with self._wake:
                 for jid in list(self._queue):
                     if jid != self._current:
@@ -421,6 +423,7 @@ class JobRunner:
     def _safe_stop(self) -> None:
         self.cell.arm.stop()
         self.cell.base.stop()
+        self.cell.tool.stop()
 
     def _run(self, rec: JobRecord) -> None:
         spec = parse_job_spec(rec.spec)
@@ -827,6 +830,8 @@ class JobRunner:
             self._emit(rec, "intersection", intersection=ir)
         if result.status is not TieStatus.OK:
             cell.arm.stop()
+            # A tie the e-stop aborted fails the job as `estop`, not as a tool fault.
+            self._check(rec)
             raise _Abort(JobState.FAILED, f"tool {result.status.value}: {result.message}")
 
     def _add_timing(self, rec: JobRecord, zone: int, order: int, t: dict[str, float]) -> None:

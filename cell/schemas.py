@@ -126,7 +126,9 @@ class IntersectionResult(_Msg):
     order: int
     base_T_tcp: Matrix4 | None = None
     position_base_m: list[float]
-    tie: Literal["ok", "jam", "no_wire", "timeout", "fault", "skipped", "unknown", "pending"]
+    tie: Literal[
+        "ok", "jam", "no_wire", "timeout", "fault", "aborted", "skipped", "unknown", "pending"
+    ]
     message: str = ""
     timings_s: dict[str, float] = Field(default_factory=dict)
 

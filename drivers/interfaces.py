@@ -354,6 +354,9 @@ class TieStatus(enum.StrEnum):
     #: The tool accepted the trigger but did not report completion within the timeout.
     TIMEOUT = "timeout"
     FAULT = "fault"
+    #: The cycle was interrupted by `TyingTool.stop()` (an e-stop); the tool is idle again
+    #: and the crossing may be half tied.
+    ABORTED = "aborted"
 
 
 @dataclass(frozen=True)
@@ -387,6 +390,17 @@ class TyingTool(Device):
 
         Jams, missing wire and a cycle that does not finish in time are results (the tool
         answered); a link that does not answer raises `DeviceTimeout` / `ConnectionLost`.
+        A cycle interrupted by `stop()` ends with `TieStatus.ABORTED`.
+        """
+
+    @abstractmethod
+    def stop(self) -> bool:
+        """Abort a running tie cycle; never raises; True when the tool confirmed.
+
+        Safe to call from another thread while `tie()` blocks: that `tie()` then returns
+        `TieStatus.ABORTED` promptly, and the tool is left idle (not mid-cycle, not
+        faulted), so the next `tie()` works. Idle, it is a confirmed no-op. Bounded by the
+        driver's reply timeout (and retries); a tool that does not answer gives False.
         """
 
     @abstractmethod

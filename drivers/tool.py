@@ -3,12 +3,15 @@
 A tie is trigger -> `TieAccepted` -> `TieDone`. Lost frames are handled without ever tying
 twice: a retried trigger reuses its SEQ (the tool re-acknowledges instead of starting a new
 cycle), and while waiting for `TieDone` the driver polls `Status`, which names the SEQ and
-result of the last finished tie.
+result of the last finished tie. `stop()` sends `Abort` from any thread (the link lets it
+interleave with a `tie()` waiting for `TieDone`); the tool then ends the cycle and the
+waiting `tie()` returns `aborted`.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from typing import TypeVar
@@ -29,6 +32,7 @@ _RESULTS = {
     tp.RESULT_JAM: TieStatus.JAM,
     tp.RESULT_NO_WIRE: TieStatus.NO_WIRE,
     tp.RESULT_FAULT: TieStatus.FAULT,
+    tp.RESULT_ABORTED: TieStatus.ABORTED,
 }
 _FAULT_RESULTS = {tp.FAULT_JAM: TieStatus.JAM, tp.FAULT_NO_WIRE: TieStatus.NO_WIRE}
 
@@ -55,6 +59,9 @@ class SerialTool(TyingTool):
         self.config = config
         self.link = SerialLink(config.port, config.baudrate, tp.TOOL_MESSAGES, "tool")
         self._connected = False
+        # Bumped by every stop(); a tie whose trigger raced a stop aborts its own cycle.
+        self._stop_generation = 0
+        self._stop_lock = threading.Lock()
 
     def connect(self) -> None:
         self.link.open(write_timeout_s=self.config.timeout_s)
@@ -89,6 +96,8 @@ class SerialTool(TyingTool):
     def tie(self, timeout_s: float | None = None) -> TieResult:
         self._check()
         timeout = self.config.tie_timeout_s if timeout_s is None else timeout_s
+        with self._stop_lock:
+            generation = self._stop_generation
         seq = self.link.next_seq()
         t0 = time.monotonic()
         try:
@@ -102,6 +111,10 @@ class SerialTool(TyingTool):
             if err.reason == NACK_BUSY:
                 raise DeviceFault("tool is busy with an earlier tie (a timed-out cycle?)") from None
             raise
+        if self._stop_generation != generation:
+            # stop() ran while the trigger was on its way: its Abort may have reached the
+            # tool before the cycle started, so end this cycle too.
+            self._abort()
         deadline = t0 + timeout
         next_poll = time.monotonic() + self.config.status_poll_s
         while True:
@@ -131,6 +144,23 @@ class SerialTool(TyingTool):
         if status is not TieStatus.OK:
             log.warning("tool: tie ended with %s", status.value)
         return TieResult(status, cycle_ms / 1000.0, message)
+
+    def _abort(self) -> tp.AbortAck:
+        return self._request(tp.Abort(), tp.AbortAck)
+
+    def stop(self) -> bool:
+        with self._stop_lock:
+            self._stop_generation += 1
+        if not self._connected:
+            return False
+        try:
+            ack = self._abort()
+        except DriverError as err:  # never raises: the e-stop path stops the others too
+            log.error("tool: stop not confirmed: %s", err)
+            return False
+        if ack.aborted:
+            log.warning("tool: tie cycle aborted by stop")
+        return True
 
     def status(self, timeout_s: float | None = None) -> ToolStatus:
         self._check()

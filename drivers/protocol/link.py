@@ -5,6 +5,11 @@ carrying the same SEQ; replies to earlier (timed-out) attempts are recognised by
 and dropped, and frames the device sends unprompted are kept in a small inbox for
 `wait_for()`. A port error (cable pulled, device closed) becomes `ConnectionLost`; a device
 that stays silent past the retries becomes `DeviceTimeout`.
+
+Threads may share a link: a `request()` (an abort, a status poll) can run while another
+thread waits in `wait_for()`. No wait holds the link for longer than one short port read;
+whoever reads files the frames meant for the other waiter in the shared inbox, where that
+waiter finds them on its next turn (within one read slice).
 """
 
 from __future__ import annotations
@@ -54,7 +59,12 @@ class SerialLink:
         # matches a stale reply.
         self._inbox: collections.deque[tuple[float, Frame]] = collections.deque(maxlen=32)
         self._seq = 0
+        # `_lock`: port lifecycle, writes and the SEQ counter. `_read_lock`: the port's read
+        # side and the decoder (one reader at a time). `_inbox_lock`: the inbox. Never held
+        # across a whole wait, so concurrent requests interleave.
         self._lock = threading.RLock()
+        self._read_lock = threading.Lock()
+        self._inbox_lock = threading.Lock()
         self._lost: str | None = None
         self.retries_used = 0
         self.protocol_errors = 0
@@ -150,45 +160,44 @@ class SerialLink:
         `Refused` naming the device's reason (a refusal is not retried: the device
         did answer).
         """
-        with self._lock:
-            if seq is None:
-                seq = self.next_seq()
-            frame_bytes = encode_frame(message.to_frame(seq))
-            for attempt in range(retries + 1):
-                if attempt:
-                    self.retries_used += 1
-                    log.debug("%s: retry %d of %s seq %d", self.name, attempt, message, seq)
+        if seq is None:
+            seq = self.next_seq()
+        frame_bytes = encode_frame(message.to_frame(seq))
+        for attempt in range(retries + 1):
+            if attempt:
+                self.retries_used += 1
+                log.debug("%s: retry %d of %s seq %d", self.name, attempt, message, seq)
+            with self._lock:
                 self._write(frame_bytes)
-                reply = self._await(lambda f: f.seq == seq, timeout_s)
-                if reply is None:
-                    continue
-                msg = self._decode(reply)
-                if isinstance(msg, Nack):
-                    raise Refused(
-                        f"{self.name}: device refused {type(message).__name__} "
-                        f"(seq {seq}): {msg.reason_name}",
-                        msg.reason,
-                    )
-                if isinstance(msg, reply_type):
-                    return msg
-                self.protocol_errors += 1
-                log.warning(
-                    "%s: %s answered with %s (seq %d)",
-                    self.name,
-                    type(message).__name__,
-                    type(msg).__name__,
-                    seq,
+            reply = self._await(lambda f: f.seq == seq, timeout_s)
+            if reply is None:
+                continue
+            msg = self._decode(reply)
+            if isinstance(msg, Nack):
+                raise Refused(
+                    f"{self.name}: device refused {type(message).__name__} "
+                    f"(seq {seq}): {msg.reason_name}",
+                    msg.reason,
                 )
-            raise DeviceTimeout(
-                f"{self.name} on {self.port}: no reply to {type(message).__name__} after "
-                f"{retries + 1} attempt(s) of {timeout_s:.3g} s"
+            if isinstance(msg, reply_type):
+                return msg
+            self.protocol_errors += 1
+            log.warning(
+                "%s: %s answered with %s (seq %d)",
+                self.name,
+                type(message).__name__,
+                type(msg).__name__,
+                seq,
             )
+        raise DeviceTimeout(
+            f"{self.name} on {self.port}: no reply to {type(message).__name__} after "
+            f"{retries + 1} attempt(s) of {timeout_s:.3g} s"
+        )
 
     def wait_for(self, predicate: Callable[[Frame], bool], timeout_s: float) -> Message | None:
         """The first frame (inbox first) matching `predicate` within `timeout_s`, decoded."""
-        with self._lock:
-            frame = self._await(predicate, timeout_s)
-            return None if frame is None else self._decode(frame)
+        frame = self._await(predicate, timeout_s)
+        return None if frame is None else self._decode(frame)
 
     def _decode(self, frame: Frame) -> Message:
         try:
@@ -197,20 +206,42 @@ class SerialLink:
             self.protocol_errors += 1
             raise
 
-    def _await(self, predicate: Callable[[Frame], bool], timeout_s: float) -> Frame | None:
-        now = time.monotonic()
-        while self._inbox and now - self._inbox[0][0] > _INBOX_TTL_S:
-            self._inbox.popleft()
-        for i, (_, frame) in enumerate(self._inbox):
-            if predicate(frame):
-                del self._inbox[i]
-                return frame
-        deadline = now + timeout_s
-        while True:
-            for frame in self._read_frames():
+    def _take_from_inbox(self, predicate: Callable[[Frame], bool]) -> Frame | None:
+        with self._inbox_lock:
+            now = time.monotonic()
+            while self._inbox and now - self._inbox[0][0] > _INBOX_TTL_S:
+                self._inbox.popleft()
+            for i, (_, frame) in enumerate(self._inbox):
                 if predicate(frame):
+                    del self._inbox[i]
                     return frame
-                # Unprompted frames (a TieDone) and late replies to earlier attempts.
-                self._inbox.append((time.monotonic(), frame))
-            if time.monotonic() >= deadline:
+            return None
+
+    def _await(self, predicate: Callable[[Frame], bool], timeout_s: float) -> Frame | None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            frame = self._take_from_inbox(predicate)
+            if frame is not None:
+                return frame
+            remaining_s = deadline - time.monotonic()
+            if remaining_s <= 0.0:
                 return None
+            # Another thread reading files our frames in the inbox: wait at most one slice
+            # for the read side, then look in the inbox again.
+            if not self._read_lock.acquire(timeout=min(remaining_s, _READ_SLICE_S)):
+                continue
+            try:
+                found: Frame | None = None
+                frames = self._read_frames()
+                with self._inbox_lock:
+                    for f in frames:
+                        if found is None and predicate(f):
+                            found = f
+                        else:
+                            # Unprompted frames (a TieDone), late replies to earlier
+                            # attempts, and replies another thread is waiting for.
+                            self._inbox.append((time.monotonic(), f))
+            finally:
+                self._read_lock.release()
+            if found is not None:
+                return found

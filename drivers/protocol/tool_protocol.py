@@ -4,7 +4,9 @@ A tie is a trigger (`Tie`, acknowledged at once by `TieAccepted`) followed by `T
 with the trigger's SEQ when the cycle ends. The tool treats a repeated `Tie` with the SEQ
 of the tie in progress (or just finished) as a retry and re-acknowledges it without
 starting a second tie, so a lost acknowledgement never ties a crossing twice. If `TieDone`
-is lost, `Status` reports the SEQ and result of the last tie.
+is lost, `Status` reports the SEQ and result of the last tie. `Abort` (with its own SEQ)
+ends a cycle in progress at once: the tool answers `AbortAck` and sends the pending
+`TieDone` (trigger's SEQ) with `RESULT_ABORTED`.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ RESULT_OK = 0
 RESULT_JAM = 1
 RESULT_NO_WIRE = 2
 RESULT_FAULT = 3
+RESULT_ABORTED = 4
 RESULT_NONE = 0xFF
 
 
@@ -50,6 +53,13 @@ class GetStatus(Message):
 @dataclass(frozen=True)
 class ClearFault(Message):
     TYPE: ClassVar[int] = 0x13
+
+
+@dataclass(frozen=True)
+class Abort(Message):
+    """Stop the tie cycle in progress (e-stop); harmless when idle."""
+
+    TYPE: ClassVar[int] = 0x14
 
 
 @dataclass(frozen=True)
@@ -87,6 +97,24 @@ class ClearFaultAck(Message):
     fault: int
 
 
+@dataclass(frozen=True)
+class AbortAck(Message):
+    """`aborted` is 1 when a cycle was running and has been stopped, 0 when idle."""
+
+    TYPE: ClassVar[int] = 0x95
+    FORMAT: ClassVar[str] = "B"
+    aborted: int
+
+
 TOOL_MESSAGES = make_table(
-    Tie, GetStatus, ClearFault, TieAccepted, TieDone, ToolStatusReport, ClearFaultAck, Nack
+    Tie,
+    GetStatus,
+    ClearFault,
+    Abort,
+    TieAccepted,
+    TieDone,
+    ToolStatusReport,
+    ClearFaultAck,
+    AbortAck,
+    Nack,
 )

@@ -295,6 +295,8 @@ class ToolEmulator(PtyDevice):
         self.last_result = tp.RESULT_NONE
         self.last_cycle_ms = 0
         self.drop_tie_done = 0
+        #: Cycles stopped by an `Abort`.
+        self.aborts = 0
 
     def inject_jam(self) -> None:
         self._jam_next = True
@@ -354,6 +356,12 @@ class ToolEmulator(PtyDevice):
                 if self.fault == tp.FAULT_JAM:
                     self.fault = tp.FAULT_NONE
             return [(tp.ClearFaultAck(self.fault), seq)]
+        if isinstance(message, tp.Abort):
+            if self._tying_seq is None:
+                return [(tp.AbortAck(0), seq)]
+            self.aborts += 1
+            # Ack first, then the pending TieDone: the waiting host learns the outcome.
+            return [(tp.AbortAck(1), seq), *self._finish(tp.RESULT_ABORTED, now_s, send=True)]
         return [(Nack(NACK_UNKNOWN_TYPE, message.TYPE), seq)]
 
     def _start_tie(self, seq: int, now_s: float) -> None:

@@ -518,10 +518,14 @@ class SimToolConfig:
     tie_timeout_s: float = 5.0
     wire_capacity: int = 300
     timeout_s: float = 1.0
+    #: A running cycle checks for `stop()` this often (sim time), like the tool's controller.
+    control_period_s: float = 0.008
 
 
 class SimTool(TyingTool):
     def __init__(self, config: SimToolConfig, world: SimWorld) -> None:
+        if not config.control_period_s > 0:
+            raise DriverConfigError("SimToolConfig.control_period_s must be positive")
         self.config = config
         self.world = world
         self._connected = False
@@ -532,6 +536,35 @@ class SimTool(TyingTool):
         self._busy = False
         self.wire_left = config.wire_capacity
         self.ties_done = 0
+        # A stop bumps the generation; a cycle aborts when it changed since the cycle began,
+        # so a stop can never be lost between the check and the wait. The event only wakes
+        # a wall-clock wait early.
+        self._stop_lock = threading.Lock()
+        self._stop_generation = 0
+        self._stop_wake = threading.Event()
+        self._stops = 0
+        self._aborted_ties = 0
+        self._last_status: TieStatus | None = None
+
+    @property
+    def stop_count(self) -> int:
+        """How many times `stop()` was called (read-only, for tests and diagnostics)."""
+        return self._stops
+
+    @property
+    def aborted_ties(self) -> int:
+        """How many tie cycles `stop()` interrupted."""
+        return self._aborted_ties
+
+    @property
+    def last_tie_status(self) -> TieStatus | None:
+        """The status of the last `tie()` that started a cycle (None before the first)."""
+        return self._last_status
+
+    @property
+    def busy(self) -> bool:
+        """A cycle is running (read without the link checks of `status()`)."""
+        return self._busy
 
     def inject_jam(self) -> None:
         """The next tie jams."""
@@ -569,38 +602,80 @@ class SimTool(TyingTool):
         if self._lost:
             raise ConnectionLost("sim tool: link lost")
 
+    def _run_for_s(self, duration_s: float, generation: int) -> bool:
+        """Let the cycle run `duration_s` of sim time; False as soon as a stop came."""
+        clock = self.world.clock
+        end_s = clock.now_s() + duration_s
+        while True:
+            if self._stop_generation != generation:
+                return False
+            remaining_s = end_s - clock.now_s()
+            if remaining_s <= 0.0:
+                return True
+            step_s = min(remaining_s, self.config.control_period_s)
+            if clock.is_virtual:
+                clock.advance_s(step_s)
+            else:
+                self._stop_wake.wait(clock.wall_timeout_s(step_s))
+
     def tie(self, timeout_s: float | None = None) -> TieResult:
         self._check_link()
         timeout = self.config.tie_timeout_s if timeout_s is None else timeout_s
         if self._fault is not None:
             status = TieStatus.NO_WIRE if self._fault == "no_wire" else TieStatus.JAM
             return TieResult(status, 0.0, f"tool faulted ({self._fault}) before the tie")
-        clock = self.world.clock
+        with self._stop_lock:
+            generation = self._stop_generation
+            self._stop_wake.clear()
         self._busy = True
+        t0_s = self.world.clock.now_s()
         try:
-            if self._hang_next:
-                self._hang_next = False
-                clock.sleep_s(timeout)
-                return TieResult(TieStatus.TIMEOUT, timeout, "no completion within the timeout")
-            if self.wire_left <= 0:
-                clock.sleep_s(self.config.fault_detect_s)
-                self._fault = "no_wire"
-                return TieResult(TieStatus.NO_WIRE, self.config.fault_detect_s, "wire spool empty")
-            if self._jam_next:
-                self._jam_next = False
-                clock.sleep_s(self.config.fault_detect_s)
-                self._fault = "jam"
-                self.wire_left -= 1
-                return TieResult(TieStatus.JAM, self.config.fault_detect_s, "wire jammed")
-            if self.config.cycle_time_s > timeout:
-                clock.sleep_s(timeout)
-                return TieResult(TieStatus.TIMEOUT, timeout, "cycle longer than the timeout")
-            clock.sleep_s(self.config.cycle_time_s)
-            self.wire_left -= 1
-            self.ties_done += 1
-            return TieResult(TieStatus.OK, self.config.cycle_time_s)
+            result = self._cycle(timeout, generation)
         finally:
             self._busy = False
+        if result is None:
+            self._aborted_ties += 1
+            elapsed_s = self.world.clock.now_s() - t0_s
+            log.warning("sim tool: tie aborted by stop after %.3f s", elapsed_s)
+            result = TieResult(TieStatus.ABORTED, elapsed_s, "stopped during the cycle")
+        self._last_status = result.status
+        return result
+
+    def _cycle(self, timeout: float, generation: int) -> TieResult | None:
+        """One cycle's outcome, or None when a stop interrupted it (nothing latched)."""
+        if self._hang_next:
+            self._hang_next = False
+            if not self._run_for_s(timeout, generation):
+                return None
+            return TieResult(TieStatus.TIMEOUT, timeout, "no completion within the timeout")
+        if self.wire_left <= 0:
+            if not self._run_for_s(self.config.fault_detect_s, generation):
+                return None
+            self._fault = "no_wire"
+            return TieResult(TieStatus.NO_WIRE, self.config.fault_detect_s, "wire spool empty")
+        if self._jam_next:
+            if not self._run_for_s(self.config.fault_detect_s, generation):
+                return None  # stopped before the jam happened: the next tie still jams
+            self._jam_next = False
+            self._fault = "jam"
+            self.wire_left -= 1
+            return TieResult(TieStatus.JAM, self.config.fault_detect_s, "wire jammed")
+        if self.config.cycle_time_s > timeout:
+            if not self._run_for_s(timeout, generation):
+                return None
+            return TieResult(TieStatus.TIMEOUT, timeout, "cycle longer than the timeout")
+        if not self._run_for_s(self.config.cycle_time_s, generation):
+            return None
+        self.wire_left -= 1
+        self.ties_done += 1
+        return TieResult(TieStatus.OK, self.config.cycle_time_s)
+
+    def stop(self) -> bool:
+        with self._stop_lock:
+            self._stop_generation += 1
+            self._stops += 1
+            self._stop_wake.set()
+        return self.is_connected
 
     def status(self, timeout_s: float | None = None) -> ToolStatus:
         self._check_link()

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from cell.service import RemoteError
+from drivers.interfaces import TieStatus
 
 SCALE = 10.0
 
@@ -81,6 +82,38 @@ def test_estop_mid_job(make_service: Any, path: str) -> None:
     again = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 60.0)
     assert again["state"] == "done", again["reason"]
     assert svc.cell.tool.ties_done == ties + 1
+
+
+def test_estop_during_a_tie_aborts_the_tool(make_service: Any) -> None:
+    svc, client = make_service(time_scale=SCALE)
+    tool = svc.cell.tool
+    job = client.submit({"kind": "tie"})
+    _wait_for_ties(svc, job["job_id"], 1)
+    # The next cycle runs until its timeout (0.5 s wall at 10x) unless the e-stop stops it,
+    # so the e-stop surely lands mid-tie and a missed stop shows up as a `timeout`.
+    tool.inject_hang()
+    deadline = time.monotonic() + 30.0
+    while not tool.busy:
+        assert time.monotonic() < deadline, "the next tie never started"
+        time.sleep(0.002)
+    t0 = time.monotonic()
+    assert client.estop(True)["estop"]
+    # Stopped within a few control periods of the request, not at the cycle's end.
+    while tool.busy:
+        assert time.monotonic() - t0 < 0.3, "the tool was not stopped"
+        time.sleep(0.002)
+    assert tool.stop_count >= 1 and tool.aborted_ties == 1
+    assert tool.last_tie_status is TieStatus.ABORTED
+    rec = client.follow(job["job_id"], 10.0)
+    assert rec["state"] == "failed" and rec["reason"] == "estop"
+    assert [i["tie"] for i in rec["results"]["intersections"]][-1] == "aborted"
+    assert _arm_is_still(svc)
+    # Released: the tool is idle and ties again.
+    ties = tool.ties_done
+    client.estop(False)
+    again = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 60.0)
+    assert again["state"] == "done", again["reason"]
+    assert tool.ties_done == ties + 1
 
 
 def test_protective_stop_mid_job_fails_with_reason(make_service: Any) -> None:

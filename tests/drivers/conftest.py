@@ -81,8 +81,11 @@ def base(base_factory: Callable[[BaseLimits], BaseHarness]) -> Iterator[BaseHarn
 
 
 @pytest.fixture(params=["sim", "serial"])
-def tool(request: pytest.FixtureRequest, world: SimWorld) -> Iterator[ToolHarness]:
+def tool(request: pytest.FixtureRequest) -> Iterator[ToolHarness]:
     if request.param == "sim":
+        # 10x real time rather than virtual: a tie must really be running while another
+        # thread stops it (a virtual clock finishes the cycle before the stop can land).
+        world = SimWorld(clock=SimClock(time_scale=10.0), rng=np.random.default_rng(7))
         sim = SimTool(SimToolConfig(cycle_time_s=1.0, tie_timeout_s=3.0), world)
         h = ToolHarness(
             sim,
