@@ -59,12 +59,16 @@ from cell.sim_cell import Cell
 from drivers.interfaces import TieStatus
 from motion.collision import CagePlane
 from motion.plan import PlanOptions, TyingPlan, plan_tying
-from motion.trajectory import joint_motion
+from motion.trajectory import cartesian_line, joint_motion
 from perception.docking import estimate_docking
 from perception.pipeline import PerceptionResult
-from rebar_common.errors import CellError, DriverError, JobError
+from rebar_common.errors import CellError, DriverError, JobError, MotionError
 
 log = logging.getLogger(__name__)
+
+#: How far the tool backs out along its axis before a recovery move (the approach
+#: stand-off of the tying plan).
+RETRACT_M = 0.10
 F64 = npt.NDArray[np.float64]
 
 #: Perceived intersections closer than this to a journalled one are the same intersection.
@@ -124,6 +128,10 @@ class JobRunner:
         self._stopping = False
         self._thread: threading.Thread | None = None
         self._resumed: set[str] = set()
+        # The tool may be among the bars: set when an approach starts, cleared when its
+        # retract completes. Start-up assumes the worst (a restart may find the arm
+        # anywhere), so the first move to the survey pose backs the tool out first.
+        self._tool_in_cage = True
         self._jord: dict[tuple[int, int], int] = {}
         self._load_journal()
 
@@ -489,12 +497,49 @@ class JobRunner:
     def _move_arm_to(self, rec: JobRecord, q_target: F64, label: str) -> None:
         q_now = self.cell.arm.joint_state().q_rad
         if float(np.max(np.abs(q_now - q_target))) < 1e-4:
+            self._tool_in_cage = False
             return
+        if self._tool_in_cage:
+            self._retract_tool(rec)
+            q_now = self.cell.arm.joint_state().q_rad
         lim = self.cell.robot.limits.scaled(0.5, 0.5, 0.5)
         traj = joint_motion(
             q_now, q_target, lim, joint_names=self.cell.robot.joint_names, label=label
         )
         self._execute(rec, traj)
+
+    def _retract_tool(self, rec: JobRecord) -> None:
+        """Back the tool out along its own axis before a joint-space move.
+
+        After an e-stop, a cancel or a fault the tool may still straddle a crossing; a
+        joint move from there would drag it through the bars. If the straight retract is
+        not reachable (the tool was already clear, near a joint limit), the joint move
+        goes ahead and the reason is logged.
+        """
+        cell = self.cell
+        q_now = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
+        base_T_tcp = cell.robot.base_T_tcp(q_now)
+        back = np.eye(4)
+        back[2, 3] = -RETRACT_M  # tool z points into the cage
+        try:
+            line = cartesian_line(
+                cell.ik,
+                base_T_tcp,
+                base_T_tcp @ back,
+                q_now,
+                cell.robot.limits.scaled(0.5, 0.5, 0.5),
+                label="recover-retract",
+            )
+        except MotionError as err:
+            log.warning(
+                "job %s: no straight retract from the current pose (%s): moving in joint space",
+                rec.job_id,
+                err,
+            )
+            self._tool_in_cage = False
+            return
+        self._execute(rec, line.trajectory)
+        self._tool_in_cage = False
 
     def _servo(
         self,
@@ -778,9 +823,13 @@ class JobRunner:
                 continue
             t = times.setdefault(i, {})
             if s.kind != "tie":
+                if s.kind == "approach":
+                    self._tool_in_cage = True
                 t0s = cell.now_s()
                 self._execute(rec, s.trajectory)
                 t[f"{s.kind}_s"] = cell.now_s() - t0s
+                if s.kind == "retract":
+                    self._tool_in_cage = False
                 if s.kind == "retract":  # the tie was reported already: add its retract
                     self._add_timing(rec, zone, order_of[i], t)
             else:

@@ -108,12 +108,33 @@ def test_estop_during_a_tie_aborts_the_tool(make_service: Any) -> None:
     assert rec["state"] == "failed" and rec["reason"] == "estop"
     assert [i["tie"] for i in rec["results"]["intersections"]][-1] == "aborted"
     assert _arm_is_still(svc)
-    # Released: the tool is idle and ties again.
+    # Released: the tool is idle and ties again. The tool was among the bars when the
+    # e-stop hit, so the next job first backs it out along its own axis, in a straight line.
+    runner = svc.runner
+    q_stopped = np.asarray(svc.cell.arm.joint_state().q_rad, dtype=np.float64)
+    base_T_tcp0 = svc.cell.robot.base_T_tcp(q_stopped)
+    labels: list[str] = []
+    ends: list[np.ndarray] = []
+    execute = runner._execute
+
+    def recording(rec: Any, traj: Any) -> None:
+        labels.append(traj.label)
+        ends.append(np.asarray(traj.q_rad[-1]))
+        execute(rec, traj)
+
+    runner._execute = recording  # type: ignore[method-assign]
     ties = tool.ties_done
     client.estop(False)
     again = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 60.0)
     assert again["state"] == "done", again["reason"]
     assert tool.ties_done == ties + 1
+    runner._execute = execute  # type: ignore[method-assign]
+    assert labels[0] == "recover-retract", labels[:3]
+    # Where the retract ended: 0.10 m back along the tool z axis, same orientation.
+    base_T_tcp1 = svc.cell.robot.base_T_tcp(ends[0])
+    back = np.eye(4)
+    back[2, 3] = -0.10
+    np.testing.assert_allclose(base_T_tcp1, base_T_tcp0 @ back, atol=1e-4)
 
 
 def test_protective_stop_mid_job_fails_with_reason(make_service: Any) -> None:
