@@ -25,7 +25,7 @@ from scipy.signal import find_peaks
 
 from perception.detection_types import Detection
 from perception.frames import RGBDFrame
-from perception.planes import Plane, fit_plane_lsq, ransac_plane
+from perception.planes import Plane, ransac_plane
 from rebar_common.errors import InputError
 
 LayerMethod = Literal["histogram", "semantic"]
@@ -317,8 +317,3 @@ def segment_semantic(
         if dets and (best is None or len(dets) > len(best[1])):
             best = (top, dets)
     return best
-
-
-def refit_plane(top: TopLayer) -> Plane:
-    """Least-squares plane of a layer's inliers (for reporting a plane that uses all points)."""
-    return fit_plane_lsq(top.points_cam)

@@ -243,24 +243,27 @@ def _check_common(max_iterations: int, confidence: float) -> None:
         raise PlaneFitInputError(f"confidence={confidence}: expected in (0, 1)")
 
 
-def _count_search(
-    cloud: _Cloud,
-    threshold_m: float,
-    rng: np.random.Generator,
+Improve = Callable[[Plane, float, int], tuple[Plane, float, float]]
+
+
+def _search(
+    p: F64,
     max_iterations: int,
-    confidence: float,
     sampler: Callable[[int], Idx],
-    local_opt: Callable[[Plane, int], tuple[Plane, int]] | None = None,
-) -> tuple[Plane, int, int, int]:
-    """The RANSAC loop shared by the count-scored methods: batches of samples from
-    `sampler`, most inliers wins, optional local optimisation of each new best.
-    Returns (best plane, its inlier count, samples drawn, local optimisations run)."""
-    p = cloud.points
-    n = len(p)
+    score: Callable[[F64, F64], F64],
+    improve: Improve,
+) -> tuple[Plane, float, int]:
+    """The hypothesise-and-verify loop shared by the five baselines.
+
+    Batches of minimal samples from `sampler` become planes; `score(normals, d)` rates all
+    of a batch at once (lower is better). Each new so-far-the-best hypothesis j goes to
+    `improve(plane, score, j)`, which may polish it and returns (plane, its score, the
+    number of samples needed for the confidence), so the loop stops adaptively.
+    Returns (best plane, its score, samples drawn).
+    """
     best: Plane | None = None
-    best_count = -1
+    best_score = math.inf
     drawn = 0
-    n_lo = 0
     needed = float(max_iterations)
     while drawn < min(needed, max_iterations):
         k = int(min(BATCH, max_iterations - drawn))
@@ -272,18 +275,45 @@ def _count_search(
         if not valid.any():
             continue
         normals, d = normals[valid], d[valid]
-        counts = (_residuals(p, normals, d) <= threshold_m).sum(axis=0)
-        j = int(np.argmax(counts))
-        if counts[j] > best_count:
-            best = Plane(normals[j], float(d[j]))
-            best_count = int(counts[j])
-            if local_opt is not None:
-                best, best_count = local_opt(best, best_count)
-                n_lo += 1
-            needed = _needed_iterations(best_count / n, confidence)
+        scores = score(normals, d)
+        j = int(np.argmin(scores))
+        if scores[j] < best_score:
+            best, best_score, needed = improve(Plane(normals[j], float(d[j])), float(scores[j]), j)
     if best is None:
         raise PlaneFitError("no valid (non-collinear) sample was drawn")
-    return best, best_count, drawn, n_lo
+    return best, best_score, drawn
+
+
+def _count_search(
+    cloud: _Cloud,
+    threshold_m: float,
+    rng: np.random.Generator,
+    max_iterations: int,
+    confidence: float,
+    sampler: Callable[[int], Idx],
+    local_opt: Callable[[Plane, int], tuple[Plane, int]] | None = None,
+) -> tuple[Plane, int, int, int]:
+    """`_search` scored by inlier count (most inliers wins), with optional local
+    optimisation of each new best. Returns (best plane, its inlier count, samples drawn,
+    local optimisations run)."""
+    p = cloud.points
+    n = len(p)
+    n_lo = 0
+
+    def count_score(normals: F64, d: F64) -> F64:
+        counts = (_residuals(p, normals, d) <= threshold_m).sum(axis=0)
+        return np.asarray(-counts, dtype=np.float64)
+
+    def improve(plane: Plane, score: float, _: int) -> tuple[Plane, float, float]:
+        nonlocal n_lo
+        best_count = int(-score)
+        if local_opt is not None:
+            plane, best_count = local_opt(plane, best_count)
+            n_lo += 1
+        return plane, -float(best_count), _needed_iterations(best_count / n, confidence)
+
+    best, score, drawn = _search(p, max_iterations, sampler, count_score, improve)
+    return best, int(-score), drawn, n_lo
 
 
 # --------------------------------------------------------------------------------------
@@ -464,30 +494,22 @@ def fit_mlesac(
         lik = gamma * p_in + (1.0 - gamma) * p_out
         return -np.log(lik).sum(axis=0), gamma, z
 
-    best: Plane | None = None
-    best_nll = math.inf
+    gammas: F64 = np.zeros(0)
     best_gamma = 0.0
-    drawn = 0
-    needed = float(max_iterations)
-    while drawn < min(needed, max_iterations):
-        k = int(min(BATCH, max_iterations - drawn))
-        tri = _random_triples(rng, n, k)
-        drawn += k
-        normals, d, valid = planes_from_triples(p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]])
-        if not valid.any():
-            continue
-        normals, d = normals[valid], d[valid]
-        nll, gamma, _ = nll_and_gamma(_residuals(p, normals, d))
-        j = int(np.argmin(nll))
-        if nll[j] < best_nll:
-            best, best_nll, best_gamma = (
-                Plane(normals[j], float(d[j])),
-                float(nll[j]),
-                float(gamma[j]),
-            )
-            needed = _needed_iterations(best_gamma, confidence)
-    if best is None:
-        raise PlaneFitError("no valid (non-collinear) sample was drawn")
+
+    def nll_score(normals: F64, d: F64) -> F64:
+        nonlocal gammas
+        nll, gammas, _ = nll_and_gamma(_residuals(p, normals, d))
+        return nll
+
+    def improve(plane: Plane, score: float, j: int) -> tuple[Plane, float, float]:
+        nonlocal best_gamma
+        best_gamma = float(gammas[j])
+        return plane, score, _needed_iterations(best_gamma, confidence)
+
+    best, best_nll, drawn = _search(
+        p, max_iterations, lambda k: _random_triples(rng, n, k), nll_score, improve
+    )
     # Final estimate: re-weighted by the posterior inlier probabilities (the ML refinement).
     plane = best
     for _ in range(3):
@@ -568,31 +590,23 @@ def fit_magsac_pp(
                 break
         return plane
 
-    best: Plane | None = None
-    best_loss = math.inf
-    drawn = 0
     n_polish = 0
-    needed = float(max_iterations)
-    while drawn < min(needed, max_iterations):
-        k = int(min(BATCH, max_iterations - drawn))
-        tri = _random_triples(rng, n, k)
-        drawn += k
-        normals, d, valid = planes_from_triples(p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]])
-        if not valid.any():
-            continue
-        normals, d = normals[valid], d[valid]
-        loss = table_loss(_residuals(p, normals, d)).sum(axis=0)
-        j = int(np.argmin(loss))
-        if loss[j] < best_loss:
-            best, best_loss = Plane(normals[j], float(d[j])), float(loss[j])
-            polished = irls(best)
-            n_polish += 1
-            if (pl := total_loss(polished)) < best_loss:
-                best, best_loss = polished, pl
-            ratio = float((np.abs(best.distance(p)) <= threshold_m).mean())
-            needed = _needed_iterations(ratio, confidence)
-    if best is None:
-        raise PlaneFitError("no valid (non-collinear) sample was drawn")
+
+    def loss_score(normals: F64, d: F64) -> F64:
+        return np.asarray(table_loss(_residuals(p, normals, d)).sum(axis=0), dtype=np.float64)
+
+    def improve(plane: Plane, score: float, _: int) -> tuple[Plane, float, float]:
+        nonlocal n_polish
+        polished = irls(plane)
+        n_polish += 1
+        if (pl := total_loss(polished)) < score:
+            plane, score = polished, pl
+        ratio = float((np.abs(plane.distance(p)) <= threshold_m).mean())
+        return plane, score, _needed_iterations(ratio, confidence)
+
+    best, best_loss, drawn = _search(
+        p, max_iterations, lambda k: _random_triples(rng, n, k), loss_score, improve
+    )
     return _finish(
         cloud,
         best,

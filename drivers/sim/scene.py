@@ -19,7 +19,7 @@ import numpy.typing as npt
 import open3d as o3d
 
 from drivers.sim.cage import Bar, Cage, CageSpec, build_cage
-from drivers.sim.geometry import Mat4, inv_T, make_T, normalize, rot_x, transform_points
+from drivers.sim.geometry import Mat4, make_T, normalize, rot_x, transform_points
 from perception.frames import CameraIntrinsics
 from perception.models import (
     SHAPE_BUILDERS,
@@ -409,7 +409,3 @@ def _build_tabletop(spec: SceneSpec) -> SimScene:
         )
         target = Target(model.name, model, world_T_obj, (2,))
     return SimScene(spec, meshes, [target], np.eye(4), None)
-
-
-def camera_T_world(world_T_cam: Mat4) -> Mat4:
-    return inv_T(world_T_cam)
