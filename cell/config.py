@@ -90,6 +90,15 @@ class CameraConfig(_Strict):
         return CAMERA_PRESETS[self.preset]
 
 
+class FootprintConfig(_Strict):
+    """The mobile base's chassis as a box around its turning centre (base frame)."""
+
+    front_m: float = Field(default=0.45, ge=0, le=5.0)
+    rear_m: float = Field(default=0.45, ge=0, le=5.0)
+    half_width_m: float = Field(default=0.32, ge=0, le=5.0)
+    height_m: float = Field(default=0.40, ge=0, le=5.0)
+
+
 class RobotConfig(_Strict):
     """The arm model: a built-in UR model name or a URDF path, and the tool centre point."""
 
@@ -97,6 +106,19 @@ class RobotConfig(_Strict):
     urdf: Path | None = None
     tcp_offset_m: float = Field(default=0.25, gt=0, le=1.0, description="TCP along flange z")
     base_T_arm: Matrix4 = Field(default_factory=_identity)
+    tool_radius_m: float = Field(
+        default=0.06,
+        ge=0,
+        le=0.5,
+        description="radius of the tying tool's body from the flange to the TCP",
+    )
+    footprint: FootprintConfig = Field(default_factory=lambda: FootprintConfig())
+    base_clearance_m: float = Field(
+        default=0.05,
+        ge=0,
+        le=1.0,
+        description="least clearance of any robot part to the cage while the base moves",
+    )
 
     @field_validator("base_T_arm")
     @classmethod

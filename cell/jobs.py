@@ -57,7 +57,8 @@ from cell.schemas import (
 )
 from cell.sim_cell import Cell
 from drivers.interfaces import TieStatus
-from motion.collision import CagePlane
+from motion.base_sweep import BaseLeg, Footprint, check_base_sweep, robot_parts, sample_base_path
+from motion.collision import CagePlane, CollisionChecker, sample_indices
 from motion.plan import PlanOptions, TyingPlan, plan_tying
 from motion.trajectory import cartesian_line, joint_motion
 from perception.docking import estimate_docking
@@ -69,6 +70,9 @@ log = logging.getLogger(__name__)
 #: How far the tool backs out along its axis before a recovery move (the approach
 #: stand-off of the tying plan).
 RETRACT_M = 0.10
+#: The bars' front surface lies this far in front of the crossing centres (a bar radius
+#: and some), toward the robot.
+CAGE_FRONT_M = 0.02
 F64 = npt.NDArray[np.float64]
 
 #: Perceived intersections closer than this to a journalled one are the same intersection.
@@ -133,6 +137,11 @@ class JobRunner:
         # anywhere), so the first move to the survey pose backs the tool out first.
         self._tool_in_cage = True
         self._jord: dict[tuple[int, int], int] = {}
+        # The cage's front surface in the base frame as last perceived (None until a
+        # perception has seen it; the base moves keep it in step), for the clearance
+        # checks of arm and base moves.
+        self._cage_front: CagePlane | None = None
+        self._checker: CollisionChecker | None = None
         self._load_journal()
 
     # -- start-up ------------------------------------------------------------------------
@@ -437,6 +446,8 @@ class JobRunner:
         spec = parse_job_spec(rec.spec)
         resumed = rec.job_id in self._resumed
         self._resumed.discard(rec.job_id)
+        # The base may have been moved since the last job: the cage is perceived anew.
+        self._cage_front = None
         if resumed:
             log.warning("job %s: resuming from zone %d", rec.job_id, rec.zone)
             self._restore_finished_zones(rec)
@@ -506,7 +517,67 @@ class JobRunner:
         traj = joint_motion(
             q_now, q_target, lim, joint_names=self.cell.robot.joint_names, label=label
         )
+        self._check_arm_path(traj.q_rad, label)
         self._execute(rec, traj)
+
+    def _check_arm_path(self, q_rad: F64, label: str) -> None:
+        """Refuse a joint move that would sweep an arm link into the cage as last seen.
+
+        The start state is not checked: a move that begins too close is the way out."""
+        if self._cage_front is None:
+            return
+        if self._checker is None:
+            self._checker = CollisionChecker(self.cell.robot)
+        self._checker.set_cage(self._cage_front)
+        for i in sample_indices(q_rad, 0.02)[1:]:
+            hit = self._checker.first_collision(q_rad[i])
+            if hit is not None:
+                raise JobError(
+                    f"joint move {label!r} would bring {hit[0]} into {hit[1]} "
+                    f"(sample {int(i)} of {q_rad.shape[0]})"
+                )
+
+    def _check_base_move(
+        self,
+        rec: JobRecord,
+        legs: list[BaseLeg],
+        cage: CagePlane | None,
+        start_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """Refuse a base move that would bring the arm, the tool or the chassis nearer the
+        cage than `robot.base_clearance_m`, before anything moves."""
+        if cage is None:
+            log.warning(
+                "job %s: no cage surface known: base move not clearance-checked", rec.job_id
+            )
+            return
+        cfg = self.cell.config.robot
+        q = np.asarray(self.cell.arm.joint_state().q_rad, dtype=np.float64)
+        parts = robot_parts(
+            self.cell.robot,
+            q,
+            tool_radius_m=cfg.tool_radius_m,
+            footprint=Footprint(**cfg.footprint.model_dump()),
+        )
+        res = check_base_sweep(parts, cage, legs, cfg.base_clearance_m, start_xy_yaw=start_xy_yaw)
+        log.info(
+            "job %s: base move clear of the cage by %.3f m at least (%s, leg %d)",
+            rec.job_id,
+            res.min_clearance_m,
+            res.part,
+            res.leg,
+        )
+
+    def _cage_after(self, legs: list[BaseLeg]) -> None:
+        """Carry the known cage surface into the base frame the legs end in."""
+        if self._cage_front is None or not legs:
+            return
+        poses, _ = sample_base_path(legs, reach_m=0.0, step_m=1e3)
+        x, y, yaw = poses[-1]
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        p = self._cage_front.point_m - np.array([x, y, 0.0])
+        self._cage_front = CagePlane(R.T @ p, R.T @ self._cage_front.normal)
 
     def _retract_tool(self, rec: JobRecord) -> None:
         """Back the tool out along its own axis before a joint-space move.
@@ -597,10 +668,20 @@ class JobRunner:
         self._move_arm_to(rec, self.cell.q_survey, "survey")
         quarter = math.copysign(math.pi / 2, lateral_m)
         legs = [(quarter, True), (abs(lateral_m), False), (-quarter, True)]
+        base_legs = [BaseLeg("turn" if ang else "drive", amt) for amt, ang in legs]
         key = f"move/{rec.job_id}"
         st = self.journal.get_value(key)
         if not (isinstance(st, dict) and st.get("zone") == zone):
-            st = {"zone": zone, "leg": 0, "done": 0.0}
+            cage = self._cage_front
+            # The cage surface in the move's start frame goes into the journal, so a move
+            # finished after a restart is checked against the same surface.
+            st = {
+                "zone": zone,
+                "leg": 0,
+                "done": 0.0,
+                "cage": None if cage is None else [cage.point_m.tolist(), cage.normal.tolist()],
+            }
+            self.journal.set_value(key, st)
         elif st["leg"] < len(legs):
             log.warning(
                 "job %s: finishing the move after zone %d from leg %d (%.4f done)",
@@ -609,17 +690,37 @@ class JobRunner:
                 st["leg"],
                 st["done"],
             )
+        cage_js = st.get("cage")
+        cage_start = CagePlane(np.asarray(cage_js[0]), np.asarray(cage_js[1])) if cage_js else None
+        first, done0 = int(st["leg"]), float(st["done"])
+        if first < len(legs):
+            # Where the base stands now, in the move's start frame.
+            walked = [*base_legs[:first], BaseLeg(base_legs[first].kind, done0)]
+            here = sample_base_path(walked, reach_m=0.0, step_m=1e3)[0][-1]
+            rest = [BaseLeg(base_legs[first].kind, base_legs[first].amount - done0)]
+            self._check_base_move(
+                rec,
+                rest + base_legs[first + 1 :],
+                cage_start,
+                start_xy_yaw=(float(here[0]), float(here[1]), float(here[2])),
+            )
+        self._cage_front = cage_start
         for leg in range(int(st["leg"]), len(legs)):
             target, angular = legs[leg]
             already = float(st["done"]) if leg == st["leg"] else 0.0
 
             def note(done: float, leg: int = leg, already: float = already) -> None:
-                self.journal.set_value(key, {"zone": zone, "leg": leg, "done": already + done})
+                self.journal.set_value(
+                    key, {"zone": zone, "leg": leg, "done": already + done, "cage": cage_js}
+                )
                 self._save_sim_state()
 
             self._servo(rec, target - already, angular, progress=note)
-            st = {"zone": zone, "leg": leg + 1, "done": 0.0}
+            st = {"zone": zone, "leg": leg + 1, "done": 0.0, "cage": cage_js}
             self.journal.set_value(key, st)
+        # The cage surface as it stands from the next zone's base pose (it is re-perceived
+        # there; this is what the arm's move to the survey pose is checked against).
+        self._cage_after(base_legs)
         self._save_sim_state()
 
     # -- perception ----------------------------------------------------------------------
@@ -678,9 +779,19 @@ class JobRunner:
             )
             if ok:
                 break
-            self._servo(rec, est.heading_err_rad, angular=True)
+            if result.plane is not None:
+                n_b = b_T_c[:3, :3] @ np.asarray(result.plane.n, dtype=np.float64)
+                p_b = b_T_c[:3, :3] @ (-result.plane.d * np.asarray(result.plane.n)) + b_T_c[:3, 3]
+                self._cage_front = CagePlane(p_b + CAGE_FRONT_M * n_b, n_b)
             # After the turn the base faces the layer, so driving forward closes the gap.
-            self._servo(rec, d_err * math.cos(est.heading_err_rad), angular=False)
+            legs = [
+                BaseLeg("turn", est.heading_err_rad),
+                BaseLeg("drive", d_err * math.cos(est.heading_err_rad)),
+            ]
+            self._check_base_move(rec, legs, self._cage_front)
+            self._servo(rec, legs[0].amount, angular=True)
+            self._servo(rec, legs[1].amount, angular=False)
+            self._cage_after(legs)
             self._save_sim_state()
         assert last is not None
         if not last.ok:
@@ -754,7 +865,10 @@ class JobRunner:
         cage_plane = None
         if n_b is not None and poses:
             p0 = np.mean([T[:3, 3] for T in poses], axis=0)
+            # The tool reaches into the front layer to tie, so the tying plan's cage starts
+            # behind the crossings; the moves around it keep clear of the bars' front.
             cage_plane = CagePlane(p0 - 0.02 * n_b, n_b)
+            self._cage_front = CagePlane(p0 + CAGE_FRONT_M * n_b, n_b)
         q_start = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
         t0 = time.perf_counter()
         plan = plan_tying(

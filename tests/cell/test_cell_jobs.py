@@ -23,8 +23,12 @@ BASE_CAMERA = [[0, 0, 1, 0.05], [-1, 0, 0, 0], [0, -1, 0, 0.75], [0, 0, 0, 1]]
 def runner_factory(tmp_path: Path) -> Iterator[Any]:
     made: list[JobRunner] = []
 
-    def make(camera: dict[str, Any] | None = None, **kw: Any) -> JobRunner:
-        cfg = config_from_dict({"camera": {"intrinsics": HALF, **(camera or {})}})
+    def make(
+        camera: dict[str, Any] | None = None, robot: dict[str, Any] | None = None, **kw: Any
+    ) -> JobRunner:
+        cfg = config_from_dict(
+            {"camera": {"intrinsics": HALF, **(camera or {})}, "robot": robot or {}}
+        )
         cell = build_cell(cfg, **kw)
         cell.connect()
         r = JobRunner(cell, Journal(tmp_path / f"j{len(made)}.sqlite"))
@@ -124,3 +128,23 @@ def test_resumed_job_never_overwrites_a_journalled_tie(tmp_path: Path) -> None:
         r.shutdown()
         cell.close()
         j.close()
+
+
+def test_base_move_that_would_sweep_into_the_cage_is_refused(runner_factory: Any) -> None:
+    # A chassis 0.88 m long in front of its turning centre and 0.8 m wide clears the cage
+    # while docked (about 0.10 m) and through the small docking turns, but its front corners
+    # (0.97 m from the centre) would swing into the bars on the quarter turn toward the
+    # next zone: the job must fail there, before the base starts that move.
+    r = runner_factory(robot={"footprint": {"front_m": 0.88, "half_width_m": 0.40}})
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2, "max_count": 2}).job_id, 120)
+    assert rec.state == JobState.FAILED
+    assert "base_sweep_collision" in (rec.reason or "") and "chassis_corner" in (rec.reason or "")
+    assert rec.results.zones_done == 1 and rec.progress.done == 2
+    assert all(d.ok for d in rec.results.docking)
+    # Refused before moving: still facing the cage (no quarter turn started).
+    yaw = math.atan2(r.cell.world.world_T_base[1, 0], r.cell.world.world_T_base[0, 0])
+    assert abs(yaw) < math.radians(1.0)
+    # The default chassis passes the same check on the same job.
+    r2 = runner_factory()
+    rec2 = r2.wait(r2.submit({"kind": "cage", "zones": 2, "max_count": 1}).job_id, 120)
+    assert rec2.state == JobState.DONE, rec2.reason
