@@ -56,7 +56,7 @@ from cell.schemas import (
     parse_job_spec,
 )
 from cell.sim_cell import Cell
-from drivers.interfaces import TieStatus
+from drivers.interfaces import TieStatus, planar_T
 from motion.base_sweep import BaseLeg, Footprint, check_base_sweep, robot_parts, sample_base_path
 from motion.collision import CagePlane, CollisionChecker, sample_indices
 from motion.plan import PlanOptions, TyingPlan, plan_tying
@@ -73,6 +73,11 @@ RETRACT_M = 0.10
 #: The bars' front surface lies this far in front of the crossing centres (a bar radius
 #: and some), toward the robot.
 CAGE_FRONT_M = 0.02
+#: How far past its band's edge a zone looks for crossings the zone before it left out
+#: (odometry slip on the shift between zones); well under half a bar spacing.
+SEAM_MARGIN_M = 0.06
+#: Crossings seen from two zones pair up within this distance after the odometry carry-over.
+REGISTER_TOL_M = 0.07
 F64 = npt.NDArray[np.float64]
 
 #: Perceived intersections closer than this to a journalled one are the same intersection.
@@ -484,7 +489,15 @@ class JobRunner:
                 self._save(rec)
             if rec.results.zones_done <= zone:  # a resumed job may have tied it already
                 self._dock(rec, spec, zone)
-                self._tie(rec, zone, spec.max_count, spec.order_method, band_m=spec.zone_width_m)
+                self._tie(
+                    rec,
+                    zone,
+                    spec.max_count,
+                    spec.order_method,
+                    band_m=spec.zone_width_m,
+                    # The zone tied before lies on the side the base came from.
+                    seam_side=0.0 if zone == 0 else -sign,
+                )
                 with self._lock:
                     rec.results.zones_done = zone + 1
                     self._save(rec)
@@ -820,6 +833,7 @@ class JobRunner:
         max_count: int | None,
         order_method: str,
         band_m: float | None,
+        seam_side: float = 0.0,
     ) -> None:
         cell = self.cell
         self._set_state(rec, JobState.PERCEIVING)
@@ -836,9 +850,27 @@ class JobRunner:
             )
         poses = [b_T_c @ i.cam_T_obj for i in items]  # type: ignore[operator]
         if band_m is not None:  # a cage zone: only the band in front of the base
-            keep = [k for k, T in enumerate(poses) if abs(T[1, 3]) <= band_m / 2]
+            elsewhere = self._tied_in_other_zones(rec, zone, [T[:3, 3] for T in poses])
+            keep, dropped = [], 0
+            for k, T in enumerate(poses):
+                if not self._in_zone(T[1, 3], band_m, seam_side):
+                    continue
+                if any(np.linalg.norm(T[:3, 3] - q) <= MATCH_TOL_M for q in elsewhere):
+                    dropped += 1
+                    continue
+                keep.append(k)
             items = [items[k] for k in keep]
             poses = [poses[k] for k in keep]
+            if dropped:
+                log.info(
+                    "job %s zone %d: %d crossings at the seam were tied in another zone",
+                    rec.job_id,
+                    zone,
+                    dropped,
+                )
+                with self._lock:
+                    rec.results.tied_in_other_zone += dropped
+                    self._save(rec)
         # Resume: intersections already tied (or started: the tool may have fired) are
         # matched by position and never tied again.
         prior = self.journal.ties(rec.job_id, zone)
@@ -950,6 +982,62 @@ class JobRunner:
                 self._tie_one(rec, zone, order_of[i], pos_of[i], plan, i, t)
         self._move_arm_to(rec, cell.q_survey, "survey")
 
+    @staticmethod
+    def _in_zone(y_m: float, band_m: float, seam_side: float) -> bool:
+        """Within the zone's band, or within SEAM_MARGIN_M beyond its edge toward the zone
+        tied before (`seam_side`: +1 left, -1 right, 0 none). The base's shift between
+        zones is measured by odometry, which slips; a crossing the shift left out of both
+        bands would never be tied, so the seam is overlapped and `_not_tied_elsewhere`
+        drops what the other zone tied already."""
+        if abs(y_m) <= band_m / 2:
+            return True
+        return seam_side != 0.0 and 0.0 < y_m * seam_side <= band_m / 2 + SEAM_MARGIN_M
+
+    def _tied_in_other_zones(self, rec: JobRecord, zone: int, seen_m: list[F64]) -> list[F64]:
+        """Where the job's other zones journalled ties, in this zone's base frame.
+
+        Each zone journals the odometry and every crossing it perceived (`seen_m`, base
+        frame) at its capture. Odometry alone carries the other zone's ties over with its
+        slip (a few cm over a zone shift); the crossings both zones saw pin the residual
+        down: the median offset between this zone's crossings and the other zone's carried
+        over, paired nearest to nearest within REGISTER_TOL_M (under half a bar spacing,
+        so a pair never skips to the neighbouring crossing)."""
+        odo = self.cell.base.odometry()
+        here_inv = np.linalg.inv(odo.odom_T_base)
+        self.journal.set_value(
+            f"zone/{rec.job_id}/{zone}",
+            {"odom": [odo.x_m, odo.y_m, odo.yaw_rad], "seen_m": [p.tolist() for p in seen_m]},
+        )
+        by_zone: dict[int, list[Any]] = {}
+        for row in self.journal.ties(rec.job_id):
+            if row.zone != zone:
+                by_zone.setdefault(row.zone, []).append(row)
+        now = np.asarray(seen_m, dtype=np.float64).reshape(-1, 3)
+        out: list[F64] = []
+        for j, rows in sorted(by_zone.items()):
+            z = self.journal.get_value(f"zone/{rec.job_id}/{j}")
+            if not (isinstance(z, dict) and len(z.get("odom", [])) == 3):
+                log.warning(
+                    "job %s: zone %d has no journalled odometry: not matched", rec.job_id, j
+                )
+                continue
+            M = here_inv @ planar_T(*(float(v) for v in z["odom"]))
+
+            def carry(pts: Any, M: F64 = M) -> F64:
+                P = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+                return np.asarray(P @ M[:3, :3].T + M[:3, 3], dtype=np.float64)
+
+            shift = _register(now, carry(z.get("seen_m", [])))
+            log.info(
+                "job %s zone %d: zone %d carried over by odometry, corrected by %s m",
+                rec.job_id,
+                zone,
+                j,
+                np.round(shift, 4).tolist(),
+            )
+            out.extend(carry([r.position_base_m for r in rows]) + shift)
+        return out
+
     def _tie_one(
         self,
         rec: JobRecord,
@@ -1015,6 +1103,19 @@ class JobRunner:
     def _recount(rec: JobRecord) -> None:
         done = sum(1 for r in rec.results.intersections if r.tie in ("ok", "unknown"))
         rec.progress = Progress(done=done, total=max(rec.progress.total, done))
+
+
+def _register(now_m: F64, before_m: F64) -> F64:
+    """Median offset from `before_m` to `now_m` over nearest-neighbour pairs closer than
+    REGISTER_TOL_M; zero when fewer than 3 pairs (too little overlap to trust)."""
+    if len(now_m) == 0 or len(before_m) == 0:
+        return np.zeros(3)
+    d = np.linalg.norm(now_m[:, None, :] - before_m[None, :, :], axis=2)
+    j = np.argmin(d, axis=1)
+    ok = d[np.arange(len(now_m)), j] <= REGISTER_TOL_M
+    if int(ok.sum()) < 3:
+        return np.zeros(3)
+    return np.asarray(np.median(now_m[ok] - before_m[j[ok]], axis=0), dtype=np.float64)
 
 
 def _result_from_row(row: Any) -> IntersectionResult:

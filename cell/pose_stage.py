@@ -21,6 +21,11 @@ from perception.pipeline import PerceivedIntersection
 
 F64 = npt.NDArray[np.float64]
 
+#: Largest angle between an estimated intersection z axis and the layer normal that the
+#: cell accepts; beyond it the plane pose stands in. Real layers bend and tilt a few
+#: degrees between crossings, not tens.
+MAX_TILT_DEG = 15.0
+
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
     """Median in-plane direction between neighbours that lie along image x (same row)."""
@@ -85,8 +90,20 @@ class FuzzyPoseStage:
 
     def __call__(self, frame: RGBDFrame, top: TopLayer, items: list[PerceivedIntersection]) -> None:
         self.fuzzy(frame, top, items)
+        n = np.asarray(top.plane.n, dtype=np.float64)
+        for item in items:
+            if item.cam_T_obj is None:
+                continue
+            # A crossing lies in its layer: a z axis far off the layer normal (fitted to
+            # thousands of points) is a refinement that slid on a few noisy bar pixels,
+            # and would send the tool in from the side.
+            tilt = float(np.degrees(np.arccos(np.clip(item.cam_T_obj[:3, 2] @ n, -1.0, 1.0))))
+            if tilt > MAX_TILT_DEG:
+                item.cam_T_obj = None
+                item.pose_info = {**item.pose_info, "rejected_tilt_deg": round(tilt, 1)}
         missing = [i for i in items if i.cam_T_obj is None]
         if missing:
+            before = [dict(i.pose_info) for i in missing]
             plane_pose_stage(frame, top, missing)
-            for item in missing:
-                item.pose_info = {**item.pose_info, "fallback": "plane"}
+            for item, info in zip(missing, before, strict=True):
+                item.pose_info = {**info, **item.pose_info, "fallback": "plane"}

@@ -147,6 +147,9 @@ class JobResults(_Msg):
     docking: list[DockingResult] = Field(default_factory=list)
     intersections: list[IntersectionResult] = Field(default_factory=list)
     zones_done: int = 0
+    #: Crossings a cage zone saw at its seam that the zone before had tied already
+    #: (matched through odometry), left out so nothing is tied twice.
+    tied_in_other_zone: int = 0
 
 
 class JobRecord(_Msg):

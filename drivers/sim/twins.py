@@ -536,6 +536,7 @@ class SimTool(TyingTool):
         self._busy = False
         self.wire_left = config.wire_capacity
         self.ties_done = 0
+        self.world_T_flange_at_ties: list[FloatArray] = []
         # A stop bumps the generation; a cycle aborts when it changed since the cycle began,
         # so a stop can never be lost between the check and the wait. The event only wakes
         # a wall-clock wait early.
@@ -668,6 +669,9 @@ class SimTool(TyingTool):
             return None
         self.wire_left -= 1
         self.ties_done += 1
+        # Where the tool was when the wire went round: the ground truth a test checks
+        # "never tied twice" against, independent of what the cell believes.
+        self.world_T_flange_at_ties.append(self.world.world_T_flange())
         return TieResult(TieStatus.OK, self.config.cycle_time_s)
 
     def stop(self) -> bool:

@@ -24,10 +24,17 @@ def runner_factory(tmp_path: Path) -> Iterator[Any]:
     made: list[JobRunner] = []
 
     def make(
-        camera: dict[str, Any] | None = None, robot: dict[str, Any] | None = None, **kw: Any
+        camera: dict[str, Any] | None = None,
+        robot: dict[str, Any] | None = None,
+        drivers: dict[str, Any] | None = None,
+        **kw: Any,
     ) -> JobRunner:
         cfg = config_from_dict(
-            {"camera": {"intrinsics": HALF, **(camera or {})}, "robot": robot or {}}
+            {
+                "camera": {"intrinsics": HALF, **(camera or {})},
+                "robot": robot or {},
+                "drivers": drivers or {},
+            }
         )
         cell = build_cell(cfg, **kw)
         cell.connect()
@@ -148,3 +155,49 @@ def test_base_move_that_would_sweep_into_the_cage_is_refused(runner_factory: Any
     r2 = runner_factory()
     rec2 = r2.wait(r2.submit({"kind": "cage", "zones": 2, "max_count": 1}).job_id, 120)
     assert rec2.state == JobState.DONE, rec2.reason
+
+
+@pytest.mark.parametrize(
+    ("dy_m", "odometry_scale_error"),
+    [
+        # A column of crossings 5 mm inside zone 0's band edge, and odometry that reads 3 %
+        # long (the base drives 13 mm short): zone 1 sees that column inside its own band.
+        (0.07, 0.03),
+        # A column 5 mm outside zone 0's band edge, odometry 3 % short (the base drives
+        # 14 mm too far): the column falls outside zone 1's band as well.
+        (0.079, -0.03),
+        # 12 % long: zone 0's ties carried over by odometry alone land 5 cm off, further
+        # than the matching tolerance; the crossings both zones saw correct it.
+        (0.07, 0.12),
+    ],
+)
+def test_cage_seam_under_odometry_slip_ties_every_crossing_once(
+    runner_factory: Any, dy_m: float, odometry_scale_error: float
+) -> None:
+    import numpy as np
+
+    from cell.sim_cell import START_OFFSET
+
+    dx, _, yaw = START_OFFSET
+    r = runner_factory(
+        start_pose=(CAGE_DISTANCE_M - DEFAULT_STANDOFF_M + dx, dy_m, yaw),
+        drivers={"base": {"params": {"noise": {"v_scale_error": odometry_scale_error}}}},
+    )
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2}).job_id, 300)
+    assert rec.state == JobState.DONE, rec.reason
+    # Ground truth: where the simulated tool actually fired, in the world.
+    tcp = np.array([0.0, 0.0, r.cell.config.robot.tcp_offset_m, 1.0])
+    world = np.array([(T @ tcp)[:3] for T in r.cell.tool.world_T_flange_at_ties])
+    gaps = np.linalg.norm(world[:, None] - world[None], axis=2) + 9.0 * np.eye(len(world))
+    assert gaps.min() > 0.1, "a crossing was tied twice"
+    # The cage runs along world y with 0.15 m columns: two zones of 0.45 m tie five or six
+    # neighbouring columns (as the grid falls), none left out at the seam, every
+    # crossing of each column tied.
+    columns = np.unique(np.round(world[:, 1] / 0.15))
+    assert len(columns) >= 5 and np.all(np.diff(columns) == 1), columns
+    rows = np.unique(np.round(world[:, 2] / 0.15))
+    skipped = [i for i in rec.results.intersections if i.tie == "skipped"]
+    assert not skipped, [i.message for i in skipped]
+    assert len(world) == rec.progress.done == len(columns) * len(rows)
+    # Where zone 1 saw zone 0's seam column inside its band, it left it out.
+    assert (rec.results.tied_in_other_zone > 0) == (odometry_scale_error > 0)
