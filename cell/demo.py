@@ -70,6 +70,7 @@ def run_demo(
     service = CellService(cfg, intrinsics=intr)
     recorder = JobRecorder(out, service.cell)
     service.runner._on_zone = recorder.on_zone
+    service.runner.on_base_motion = recorder.on_base_motion
     world = service.cell.world
     start_T = world.world_T_base.copy()
     service.start()
@@ -117,6 +118,7 @@ def run_demo(
         "job": {k: v for k, v in rec.items() if k != "results"},
         "zones": zones_out,
         "report_errors": recorder.errors,
+        "base_poses_recorded": recorder.base_poses_recorded,
         "job_wall_s": job_wall_s,
         "wall_time_s": time.perf_counter() - t_start,
     }

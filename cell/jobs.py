@@ -125,6 +125,9 @@ class JobRunner:
         self.journal = journal
         self._publish = publish or (lambda key, payload: None)
         self._on_zone = on_zone
+        #: Called with the cell time every control period while the base moves (the
+        #: report logs the base's path); must not raise.
+        self.on_base_motion: Callable[[float], None] | None = None
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
         self._jobs: dict[str, JobRecord] = {}
@@ -656,6 +659,8 @@ class JobRunner:
                 err = target - done
                 if progress is not None:
                     progress(done)
+                if self.on_base_motion is not None:
+                    self.on_base_motion(cell.now_s())
                 if abs(err) < tol and abs(speed) < 5e-3:
                     break
                 if cell.now_s() > t_end:

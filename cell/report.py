@@ -13,6 +13,9 @@ frame, the perception result and the plan, and logs to `job.mcap`:
 |                       |                   | base->tie targets; along the plan           |
 | `/arm/joint_states`   | JointStates       | the planned joint trajectory (25 Hz)        |
 | `/plan`               | JSON              | segment timing, tied and skipped            |
+| `/tf` (base moves)    | FrameTransforms   | world->base (sim) or odom->base (real base) |
+|                       |                   | at 10 Hz while the base drives              |
+| `/scene`              | SceneUpdate       | the simulated site as triangle meshes (sim) |
 
 `plan_image` draws the joint trajectories with OpenCV (matplotlib is not a dependency).
 """
@@ -35,6 +38,15 @@ from cell.sim_cell import Cell
 from perception.bop import write_png
 
 F64 = npt.NDArray[np.float64]
+_GREY = (0.6, 0.6, 0.6, 1.0)
+_MESH_COLOURS = {
+    "bar_front": (0.72, 0.36, 0.18, 1.0),
+    "bar_back": (0.45, 0.25, 0.15, 1.0),
+    "ground": (0.5, 0.5, 0.48, 1.0),
+    "wall": (0.75, 0.73, 0.7, 0.6),
+    "board": (0.95, 0.95, 0.92, 1.0),
+    "box": (0.3, 0.45, 0.7, 1.0),
+}
 _COLOURS = [
     (230, 25, 75),
     (60, 180, 75),
@@ -140,6 +152,8 @@ class JobRecorder:
         self._writer: Any = None
         self._ch: dict[str, Any] = {}
         self.errors: list[str] = []
+        self._last_base_t_s = -math.inf
+        self.base_poses_recorded = 0
         if mcap:
             self._open_mcap(out_dir / "job.mcap")
 
@@ -153,6 +167,7 @@ class JobRecorder:
             JointStatesChannel,
             PointCloudChannel,
             RawImageChannel,
+            SceneUpdateChannel,
         )
 
         self._ctx = foxglove.Context()
@@ -171,7 +186,64 @@ class JobRecorder:
                 message_encoding="json",
                 context=c,
             ),
+            "scene": SceneUpdateChannel("/scene", context=c),
         }
+        if self.cell.world is not None and getattr(self.cell.world, "scene", None) is not None:
+            self._log_scene(self.cell.world.scene, float(self.cell.now_s()) + 1.0)
+
+    def _log_scene(self, scene: Any, t_s: float) -> None:
+        """The simulated site, one entity per kind of mesh, in the world frame."""
+        from foxglove.messages import (
+            Color,
+            Point3,
+            SceneEntity,
+            SceneUpdate,
+            TriangleListPrimitive,
+        )
+
+        groups: dict[str, list[Any]] = {}
+        for m in scene.meshes:
+            key = f"{m.kind}_{m.layer}" if m.layer else str(m.kind)
+            groups.setdefault(key, []).append(m)
+        entities = []
+        for key, meshes in sorted(groups.items()):
+            r, g, b, a = _MESH_COLOURS.get(key.split("_")[0] if "bar" not in key else key, _GREY)
+            prims = []
+            for m in meshes:
+                v = np.asarray(m.vertices_w, dtype=np.float64)
+                prims.append(
+                    TriangleListPrimitive(
+                        points=[Point3(x=float(x), y=float(y), z=float(z)) for x, y, z in v],
+                        color=Color(r=r, g=g, b=b, a=a),
+                        indices=[int(i) for i in np.asarray(m.triangles).reshape(-1)],
+                    )
+                )
+            entities.append(
+                SceneEntity(timestamp=self._ts(t_s), frame_id="world", id=key, triangles=prims)
+            )
+        self._ch["scene"].log(SceneUpdate(entities=entities), log_time=int(t_s * 1e9))
+
+    def on_base_motion(self, t_s: float) -> None:
+        """Called by the job runner every control period while the base moves; logs the
+        base pose at most every 0.1 s. Never raises."""
+        if self._writer is None or t_s - self._last_base_t_s < 0.1:
+            return
+        self._last_base_t_s = t_s
+        self.base_poses_recorded += 1
+        from foxglove.messages import FrameTransforms
+
+        try:
+            world = self.cell.world
+            if world is not None:
+                tf = self._tf("world", "base", world.world_T_base, t_s + 1.0)
+            else:
+                tf = self._tf("odom", "base", self.cell.base.odometry().odom_T_base, t_s + 1.0)
+            with self._lock:
+                self._ch["tf"].log(
+                    FrameTransforms(transforms=[tf]), log_time=int((t_s + 1.0) * 1e9)
+                )
+        except Exception as err:  # a report problem must not stop the base
+            self.errors.append(f"base motion: {type(err).__name__}: {err}")
 
     def close(self) -> None:
         if self._writer is not None:

@@ -71,8 +71,11 @@ def test_demo_runs_a_cage_job_and_writes_the_report(tmp_path):
         "/tf",
         "/arm/joint_states",
         "/plan",
+        "/scene",
     ):
         assert t in topics, topics
+    # The base's path between the zones (quarter turns and a 0.45 m drive at 10 Hz).
+    assert summary["base_poses_recorded"] > 20
     assert not summary["report_errors"]
 
 
