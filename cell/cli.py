@@ -44,7 +44,13 @@ BENCH_MODULES: list[str] = [
     "cell.bench.docking",
     "cell.bench.pose",
 ]
-TOP_MODULES = ["cell.demo", "cell.camera_cli", "cell.perceive_cli", "cell.service_cli"]
+TOP_MODULES = [
+    "cell.demo",
+    "cell.camera_cli",
+    "cell.perceive_cli",
+    "cell.service_cli",
+    "cell.teach_cli",
+]
 
 
 def _register() -> None:

@@ -50,6 +50,11 @@ model (`ModelIndex`, about 0.2 s; share one between estimators). Ray casting run
 `raycast_threads` threads (1: the estimate is single-threaded, so its cost is the same
 on a loaded machine and the time ratio between the two estimators is the work ratio).
 
+The steps are also module functions, reused by the model-free reference-model estimator
+(`perception.reference`): `observe` (step 1 and the scoring grid), `refine_point_to_plane`
+(step 3, against any closest-point lookup), `raycast_depth` + `score_rendered` (step 4,
+the renderer and the comparison apart) and `visible_centroid_translation`.
+
 Bad input (empty mask, wrong shapes, a plane facing away from the camera, a model without
 symmetries) raises `PoseInputError`; a valid input that cannot give a pose (too few valid
 depth points, no hypothesis that explains the data) returns `ok=False` with a reason.
@@ -58,6 +63,7 @@ depth points, no hypothesis that explains the data) returns `ok=False` with a re
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -233,6 +239,198 @@ class _Observation:
     pix_rays: npt.NDArray[np.float32]  # (p, 3) camera rays (z = 1) of the scoring grid
     pix_depth: F64  # (p,) observed depth, 0 = invalid
     pix_mask: npt.NDArray[np.bool_]  # (p,) inside the mask
+    # The scoring grid, for renderers that splat points instead of casting rays: pixel
+    # (x0 + step * j, y0 + step * i) is grid cell (i, j) of a (rows, cols) grid, row-major.
+    grid_x0_px: int = 0
+    grid_y0_px: int = 0
+    grid_step_px: int = 1
+    grid_shape: tuple[int, int] = (0, 0)
+    fx: float = 1.0
+    fy: float = 1.0
+    cx: float = 0.0
+    cy: float = 0.0
+
+
+def observe(
+    frame: RGBDFrame, mask: npt.NDArray[np.bool_], config: PoseConfig, diameter_m: float
+) -> _Observation | str:
+    """The masked observation every estimator starts from (module docstring, step 1 and
+    the scoring grid of step 4), or the reason a valid input cannot give a pose.
+
+    `diameter_m`: the object's size, to drop flying pixels and background that leak into
+    the mask (farther than one diameter from the median masked depth).
+    """
+    if not isinstance(frame, RGBDFrame):
+        raise PoseInputError(f"frame: expected an RGBDFrame, got {type(frame).__name__}")
+    m = np.asarray(mask)
+    if m.shape != frame.shape:
+        raise PoseInputError(f"mask has shape {m.shape}: expected {tuple(frame.shape)}")
+    if m.dtype != np.bool_:
+        raise PoseInputError(f"mask has dtype {m.dtype}: expected bool")
+    rows = np.flatnonzero(m.any(axis=1))
+    if len(rows) == 0:
+        raise PoseInputError("mask is empty: no pixel selects the object")
+    cols = np.flatnonzero(m.any(axis=0))
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    intr = frame.intrinsics
+    depth = frame.depth_m[y0:y1, x0:x1]
+    mcrop = m[y0:y1, x0:x1]
+    good = mcrop & frame.valid[y0:y1, x0:x1]
+    vv, uu = np.nonzero(good)
+    cfg = config
+    if len(vv) < cfg.min_points:
+        return (
+            f"only {len(vv)} valid depth points in the mask (need {cfg.min_points}): "
+            "depth dropouts or a mask off the object"
+        )
+    z = depth[vv, uu].astype(np.float64)
+    z_med = float(np.median(z))
+    # Flying pixels and background leaking into the mask lie far off the object.
+    keep = np.abs(z - z_med) <= diameter_m
+    if keep.sum() < cfg.min_points:
+        return f"only {int(keep.sum())} masked points near the median depth {z_med:.3f} m"
+    # Nothing downstream uses more than the polish set: back-project only that many.
+    sel = np.flatnonzero(keep)
+    n_max = max(cfg.polish_points, cfg.n_points)
+    if len(sel) > n_max:
+        sel = sel[np.linspace(0, len(sel) - 1, n_max).astype(np.int64)]
+    u = uu[sel] + x0
+    v = vv[sel] + y0
+    z = z[sel]
+    pts = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], axis=1)
+    uc, vc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
+    t0 = np.array([(uc - intr.cx) / intr.fx * z_med, (vc - intr.cy) / intr.fy * z_med, z_med])
+    # Scoring grid over the box grown by a quarter of its size, so a hypothesis that
+    # sticks out of the mask is seen sticking out.
+    gy, gx = max(2, (y1 - y0) // 4), max(2, (x1 - x0) // 4)
+    by0, by1 = max(0, y0 - gy), min(frame.shape.height, y1 + gy)
+    bx0, bx1 = max(0, x0 - gx), min(frame.shape.width, x1 + gx)
+    step = max(1, round(np.sqrt((by1 - by0) * (bx1 - bx0) / cfg.score_pixels)))
+    ys = np.arange(by0 + step // 2, by1, step)
+    xs = np.arange(bx0 + step // 2, bx1, step)
+    grid_y, grid_x = np.meshgrid(ys, xs, indexing="ij")
+    gyy, gxx = grid_y.ravel(), grid_x.ravel()
+    pix_rays = np.stack(
+        [(gxx - intr.cx) / intr.fx, (gyy - intr.cy) / intr.fy, np.ones(len(gxx))], axis=1
+    ).astype(np.float32)
+    pix_depth = frame.depth_m[gyy, gxx].astype(np.float64)
+    pix_depth[~np.isfinite(pix_depth)] = 0.0
+    return _Observation(
+        points=pts,
+        t0=t0,
+        ray=t0 / np.linalg.norm(t0),
+        pix_rays=pix_rays,
+        pix_depth=pix_depth,
+        pix_mask=m[gyy, gxx],
+        grid_x0_px=int(xs[0]),
+        grid_y0_px=int(ys[0]),
+        grid_step_px=int(step),
+        grid_shape=(len(ys), len(xs)),
+        fx=float(intr.fx),
+        fy=float(intr.fy),
+        cx=float(intr.cx),
+        cy=float(intr.cy),
+    )
+
+
+def refine_point_to_plane(
+    lookup: Callable[[F64], tuple[F64, F64]],
+    R: F64,
+    t: F64,
+    pts: F64,
+    iterations: int,
+    g0: float,
+    g1: float,
+    tilt: bool = True,
+) -> tuple[F64, F64]:
+    """Robust point-to-plane Gauss-Newton on all hypotheses at once (object frame).
+
+    `lookup` maps object-frame points (h, n, 3) to their closest model points and
+    outward normals (`ModelIndex.lookup` or any model with the same contract); R (h, 3, 3)
+    and t (h, 3) are cam_R_obj and cam_t_obj; `pts` (n, 3) the observed camera-frame
+    points. Tukey weights with a correspondence gate shrinking geometrically from `g0` to
+    `g1` metres over `iterations` steps. `tilt=False` keeps the object z axis: only the
+    turn about it and the translation move (4 degrees of freedom).
+    """
+    Ro = R.transpose(0, 2, 1)  # obj_R_cam
+    to = -np.einsum("hij,hj->hi", Ro, t)
+    gates = np.geomspace(g0, g1, iterations)
+    eye6 = np.eye(6)[None]
+    for c in gates:
+        q = pts[None] @ Ro.transpose(0, 2, 1) + to[:, None]
+        cp, nrm = lookup(q)
+        diff = q - cp
+        r = np.einsum("hnk,hnk->hn", diff, nrm)
+        dist2 = np.einsum("hnk,hnk->hn", diff, diff)
+        u = 1.0 - (r / c) ** 2
+        w = np.where((dist2 < c * c) & (u > 0.0), u * u, 0.0)
+        J = np.empty((*q.shape[:2], 6))
+        J[..., 0] = q[..., 1] * nrm[..., 2] - q[..., 2] * nrm[..., 1]
+        J[..., 1] = q[..., 2] * nrm[..., 0] - q[..., 0] * nrm[..., 2]
+        J[..., 2] = q[..., 0] * nrm[..., 1] - q[..., 1] * nrm[..., 0]
+        J[..., 3:] = nrm
+        if not tilt:
+            J[..., :2] = 0.0  # no rotation about the object x and y axes
+        Jw = J * w[..., None]
+        A = Jw.transpose(0, 2, 1) @ J
+        b = np.einsum("hnk,hn->hk", Jw, r)
+        # Levenberg damping keeps unobservable directions (the axis of a solid of
+        # revolution, a hypothesis with no correspondences) still.
+        diag = np.einsum("hii->hi", A)
+        A = A + eye6 * (1e-3 * diag[:, :, None] + 1e-9)
+        x = np.linalg.solve(A, -b[..., None])[..., 0]
+        dR = _rodrigues(x[:, :3])
+        Ro = dR @ Ro
+        to = np.einsum("hij,hj->hi", dR, to) + x[:, 3:]
+    R_out = Ro.transpose(0, 2, 1)
+    return R_out, -np.einsum("hij,hj->hi", R_out, to)
+
+
+def raycast_depth(scene: Any, obs: _Observation, R: F64, t: F64, threads: int = 1) -> F64:
+    """Rendered z-depth (h, p) of a mesh ray-casting scene at the scoring grid, inf where
+    a ray misses, for hypotheses cam_R_obj (h, 3, 3), cam_t_obj (h, 3)."""
+    h, p = len(R), len(obs.pix_rays)
+    Ro = R.transpose(0, 2, 1)
+    origin = -np.einsum("hij,hj->hi", Ro, t)
+    dirs = np.einsum("hij,pj->hpi", Ro, obs.pix_rays.astype(np.float64))
+    rays = np.empty((h, p, 6), dtype=np.float32)
+    rays[..., :3] = origin[:, None]
+    rays[..., 3:] = dirs
+    # Ray directions keep z = 1 in the camera frame, so t_hit is the rendered z-depth.
+    hits = scene.cast_rays(_o3d(rays.reshape(-1, 6)), nthreads=threads)
+    z_ren = hits["t_hit"].numpy()
+    return np.asarray(z_ren.reshape(h, p).astype(np.float64), dtype=np.float64)
+
+
+def score_rendered(
+    obs: _Observation, z_ren: F64, inlier_tol_m: float, free_space_weight: float
+) -> F64:
+    """Render-and-compare score of every hypothesis from its rendered depth (h, p) at the
+    scoring grid (inf where nothing is rendered); see the module docstring, step 4."""
+    z_obs = obs.pix_depth[None]
+    valid = z_obs > 0.0
+    hit = np.isfinite(z_ren)
+    tol = inlier_tol_m
+    with np.errstate(invalid="ignore"):
+        inlier = obs.pix_mask[None] & valid & hit & (np.abs(z_obs - z_ren) < tol)
+        violation = valid & hit & (z_obs > z_ren + tol)
+    n_mask = max(int((obs.pix_mask & (obs.pix_depth > 0.0)).sum()), 1)
+    score = inlier.sum(axis=1) - free_space_weight * violation.sum(axis=1)
+    return np.asarray(score / n_mask, dtype=np.float64)
+
+
+def visible_centroid_translation(
+    samples: F64, sample_normals: F64, obs: _Observation, R: F64
+) -> F64:
+    """cam_t_obj (h, 3) putting, per rotation cam_R_obj (h, 3, 3), the projected-area-
+    weighted centroid of the model surface facing the camera on the centroid of the
+    observed points: the observed points sample that surface, not the whole model."""
+    view_obj = np.einsum("hji,j->hi", R, obs.ray)  # viewing direction in object axes
+    w = np.clip(-(sample_normals @ view_obj.T), 0.0, None)  # (m, h)
+    wsum = np.maximum(w.sum(axis=0), 1e-12)
+    c_vis = (w.T @ samples) / wsum[:, None]
+    c_obs = obs.points.mean(axis=0)
+    return np.asarray(c_obs[None] - np.einsum("hij,hj->hi", R, c_vis), dtype=np.float64)
 
 
 class _Estimator:
@@ -261,69 +459,7 @@ class _Estimator:
 
     # -- inputs -------------------------------------------------------------------------
     def _observe(self, frame: RGBDFrame, mask: npt.NDArray[np.bool_]) -> _Observation | str:
-        if not isinstance(frame, RGBDFrame):
-            raise PoseInputError(f"frame: expected an RGBDFrame, got {type(frame).__name__}")
-        m = np.asarray(mask)
-        if m.shape != frame.shape:
-            raise PoseInputError(f"mask has shape {m.shape}: expected {tuple(frame.shape)}")
-        if m.dtype != np.bool_:
-            raise PoseInputError(f"mask has dtype {m.dtype}: expected bool")
-        rows = np.flatnonzero(m.any(axis=1))
-        if len(rows) == 0:
-            raise PoseInputError("mask is empty: no pixel selects the object")
-        cols = np.flatnonzero(m.any(axis=0))
-        y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
-        intr = frame.intrinsics
-        depth = frame.depth_m[y0:y1, x0:x1]
-        mcrop = m[y0:y1, x0:x1]
-        good = mcrop & frame.valid[y0:y1, x0:x1]
-        vv, uu = np.nonzero(good)
-        cfg = self.config
-        if len(vv) < cfg.min_points:
-            return (
-                f"only {len(vv)} valid depth points in the mask (need {cfg.min_points}): "
-                "depth dropouts or a mask off the object"
-            )
-        z = depth[vv, uu].astype(np.float64)
-        z_med = float(np.median(z))
-        # Flying pixels and background leaking into the mask lie far off the object.
-        keep = np.abs(z - z_med) <= self.model.diameter_m
-        if keep.sum() < cfg.min_points:
-            return f"only {int(keep.sum())} masked points near the median depth {z_med:.3f} m"
-        # Nothing downstream uses more than the polish set: back-project only that many.
-        sel = np.flatnonzero(keep)
-        n_max = max(cfg.polish_points, cfg.n_points)
-        if len(sel) > n_max:
-            sel = sel[np.linspace(0, len(sel) - 1, n_max).astype(np.int64)]
-        u = uu[sel] + x0
-        v = vv[sel] + y0
-        z = z[sel]
-        pts = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], axis=1)
-        uc, vc = 0.5 * (x0 + x1 - 1), 0.5 * (y0 + y1 - 1)
-        t0 = np.array([(uc - intr.cx) / intr.fx * z_med, (vc - intr.cy) / intr.fy * z_med, z_med])
-        # Scoring grid over the box grown by a quarter of its size, so a hypothesis that
-        # sticks out of the mask is seen sticking out.
-        gy, gx = max(2, (y1 - y0) // 4), max(2, (x1 - x0) // 4)
-        by0, by1 = max(0, y0 - gy), min(frame.shape.height, y1 + gy)
-        bx0, bx1 = max(0, x0 - gx), min(frame.shape.width, x1 + gx)
-        step = max(1, round(np.sqrt((by1 - by0) * (bx1 - bx0) / cfg.score_pixels)))
-        ys = np.arange(by0 + step // 2, by1, step)
-        xs = np.arange(bx0 + step // 2, bx1, step)
-        grid_y, grid_x = np.meshgrid(ys, xs, indexing="ij")
-        gyy, gxx = grid_y.ravel(), grid_x.ravel()
-        pix_rays = np.stack(
-            [(gxx - intr.cx) / intr.fx, (gyy - intr.cy) / intr.fy, np.ones(len(gxx))], axis=1
-        ).astype(np.float32)
-        pix_depth = frame.depth_m[gyy, gxx].astype(np.float64)
-        pix_depth[~np.isfinite(pix_depth)] = 0.0
-        return _Observation(
-            points=pts,
-            t0=t0,
-            ray=t0 / np.linalg.norm(t0),
-            pix_rays=pix_rays,
-            pix_depth=pix_depth,
-            pix_mask=m[gyy, gxx],
-        )
+        return observe(frame, mask, self.config, self.model.diameter_m)
 
     # -- hypotheses ---------------------------------------------------------------------
     def _hypotheses(self, obs: _Observation, plane: Plane | None) -> F64:
@@ -334,14 +470,7 @@ class _Estimator:
         """cam_R_obj (h, 3, 3) and cam_t_obj (h, 3) of the hypotheses."""
         cam_R_ray = _ray_frame(obs.ray)
         R = cam_R_ray[None] @ obj_R_vcam.transpose(0, 2, 1)
-        # Projected-area-weighted centroid of the model surface facing the camera, per
-        # hypothesis: the observed points sample that surface, not the whole model.
-        view_obj = np.einsum("hji,j->hi", R, obs.ray)  # viewing direction in object axes
-        w = np.clip(-(self.index.sample_normals @ view_obj.T), 0.0, None)  # (m, h)
-        wsum = np.maximum(w.sum(axis=0), 1e-12)
-        c_vis = (w.T @ self.index.samples) / wsum[:, None]
-        c_obs = obs.points.mean(axis=0)
-        t = c_obs[None] - np.einsum("hij,hj->hi", R, c_vis)
+        t = visible_centroid_translation(self.index.samples, self.index.sample_normals, obs, R)
         return R, t
 
     # -- refinement ---------------------------------------------------------------------
@@ -357,66 +486,15 @@ class _Estimator:
     ) -> tuple[F64, F64]:
         """Robust point-to-plane Gauss-Newton on all hypotheses at once (object frame);
         `tilt=False` keeps the object z axis: only the turn about it and the translation
-        move (4 degrees of freedom)."""
-        Ro = R.transpose(0, 2, 1)  # obj_R_cam
-        to = -np.einsum("hij,hj->hi", Ro, t)
-        gates = np.geomspace(g0, g1, iterations)
-        eye6 = np.eye(6)[None]
-        for c in gates:
-            q = pts[None] @ Ro.transpose(0, 2, 1) + to[:, None]
-            cp, nrm = self.index.lookup(q)
-            diff = q - cp
-            r = np.einsum("hnk,hnk->hn", diff, nrm)
-            dist2 = np.einsum("hnk,hnk->hn", diff, diff)
-            u = 1.0 - (r / c) ** 2
-            w = np.where((dist2 < c * c) & (u > 0.0), u * u, 0.0)
-            J = np.empty((*q.shape[:2], 6))
-            J[..., 0] = q[..., 1] * nrm[..., 2] - q[..., 2] * nrm[..., 1]
-            J[..., 1] = q[..., 2] * nrm[..., 0] - q[..., 0] * nrm[..., 2]
-            J[..., 2] = q[..., 0] * nrm[..., 1] - q[..., 1] * nrm[..., 0]
-            J[..., 3:] = nrm
-            if not tilt:
-                J[..., :2] = 0.0  # no rotation about the object x and y axes
-            Jw = J * w[..., None]
-            A = Jw.transpose(0, 2, 1) @ J
-            b = np.einsum("hnk,hn->hk", Jw, r)
-            # Levenberg damping keeps unobservable directions (the axis of a solid of
-            # revolution, a hypothesis with no correspondences) still.
-            diag = np.einsum("hii->hi", A)
-            A = A + eye6 * (1e-3 * diag[:, :, None] + 1e-9)
-            x = np.linalg.solve(A, -b[..., None])[..., 0]
-            dR = _rodrigues(x[:, :3])
-            Ro = dR @ Ro
-            to = np.einsum("hij,hj->hi", dR, to) + x[:, 3:]
-        R_out = Ro.transpose(0, 2, 1)
-        return R_out, -np.einsum("hij,hj->hi", R_out, to)
+        move (4 degrees of freedom). See `refine_point_to_plane`."""
+        return refine_point_to_plane(self.index.lookup, R, t, pts, iterations, g0, g1, tilt)
 
     # -- scoring ------------------------------------------------------------------------
     def _score(self, obs: _Observation, R: F64, t: F64) -> F64:
         """Render-and-compare score of every hypothesis (see the module docstring)."""
-        h, p = len(R), len(obs.pix_rays)
-        Ro = R.transpose(0, 2, 1)
-        origin = -np.einsum("hij,hj->hi", Ro, t)
-        dirs = np.einsum("hij,pj->hpi", Ro, obs.pix_rays.astype(np.float64))
-        rays = np.empty((h, p, 6), dtype=np.float32)
-        rays[..., :3] = origin[:, None]
-        rays[..., 3:] = dirs
-        # Ray directions keep z = 1 in the camera frame, so t_hit is the rendered z-depth.
-        hits = self.index.scene.cast_rays(
-            _o3d(rays.reshape(-1, 6)), nthreads=self.config.raycast_threads
-        )
-        z_ren = hits["t_hit"].numpy()
-        z_ren = z_ren.reshape(h, p).astype(np.float64)
-        z_obs = obs.pix_depth[None]
-        valid = z_obs > 0.0
-        hit = np.isfinite(z_ren)
-        tol = self.config.inlier_tol_m
-        with np.errstate(invalid="ignore"):
-            inlier = obs.pix_mask[None] & valid & hit & (np.abs(z_obs - z_ren) < tol)
-            violation = valid & hit & (z_obs > z_ren + tol)
-        n_mask = max(int((obs.pix_mask & (obs.pix_depth > 0.0)).sum()), 1)
-        score = inlier.sum(axis=1) - self.config.free_space_weight * violation.sum(axis=1)
-        return np.asarray(score / n_mask, dtype=np.float64)
+        z_ren = raycast_depth(self.index.scene, obs, R, t, self.config.raycast_threads)
+        cfg = self.config
+        return score_rendered(obs, z_ren, cfg.inlier_tol_m, cfg.free_space_weight)
 
     # -- the pipeline -------------------------------------------------------------------
     def estimate(
@@ -433,7 +511,7 @@ class _Estimator:
         if len(views) == 0:
             return self._fail("no icosphere viewpoint matches the observation angle", start, 0)
         R, t = self._initial_poses(obs, views)
-        pts = _even_subset(obs.points, cfg.n_points)
+        pts = even_subset(obs.points, cfg.n_points)
         R, t = self._refine(R, t, pts, cfg.iterations, cfg.gate_start_m, cfg.gate_end_m)
         scores = self._score(obs, R, t)
         best = int(np.argmax(scores))
@@ -462,7 +540,7 @@ class _Estimator:
     def _polish(self, obs: _Observation, plane: Plane | None, R: F64, t: F64) -> tuple[F64, F64]:
         """Refine the winner (1 hypothesis) against `polish_points` points."""
         g = self.config.polish_gate_m
-        pts = _even_subset(obs.points, self.config.polish_points)
+        pts = even_subset(obs.points, self.config.polish_points)
         return self._refine(R, t, pts, self.config.polish_iterations, g, g)
 
     def _fail(self, reason: str, start: float, n_hyp: int) -> PoseEstimate:
@@ -470,7 +548,7 @@ class _Estimator:
         return PoseEstimate(np.eye(4), 0.0, n_hyp, 0, ms, ok=False, reason=reason)
 
 
-def _even_subset(points: F64, n: int) -> F64:
+def even_subset(points: F64, n: int) -> F64:
     """At most `n` points spread evenly over the (image-ordered) array: deterministic."""
     if len(points) <= n:
         return points
@@ -559,7 +637,7 @@ class FuzzyOrientedEstimator(_Estimator):
             return super()._polish(obs, plane, R, t)
         R2 = R if s < 1e-12 else (_rodrigues((axis / s * angle)[None])[0] @ R[0])[None]
         g = self.config.polish_gate_m
-        pts = _even_subset(obs.points, self.config.polish_points)
+        pts = even_subset(obs.points, self.config.polish_points)
         return self._refine(R2, t, pts, self.config.polish_iterations, g, g, tilt=False)
 
     def observation_angle(self, frame_ray: F64, plane: Plane) -> float:

@@ -33,6 +33,25 @@ Times are per object and estimate: `--clock wall` (default) is `PoseEstimate.ms`
 cpu` is this process's CPU time over the call, steadier on a machine shared with other
 work. BLAS is held to one thread during the run (threadpoolctl, when installed), see
 `_one_blas_thread`.
+
+**`--mode reference`** (paper 003 Tables 1-2): the CAD-model fuzzy estimator beside the
+model-free reference-model estimator (`perception.reference`) built from k posed reference
+views, for every k of `--refs` (default 1,2,4,8), on the same query frames and masks.
+The reference views are never query frames: they are rendered from their own stream,
+`np.random.default_rng([seed, 3])`, of the same object and scene, with the camera on the
+orbit's mean elevation (52.5 deg) at 0.40-0.50 m and azimuths phase + 360 deg * f_i, f_i the
+van der Corput sequence (0, 1/2, 1/4, 3/4, 1/8, ...), so the first k views of the largest
+set are evenly spread around the object and each smaller set is a prefix of each larger
+one (1 view; 2 opposite; 4 at 90 deg; 8 at 45 deg). Each view comes with its ground-truth
+`cam_T_obj` (what a calibration board would give), ground-truth visible mask and the board
+plane fitted around the mask as for the queries (stream `[seed, 4]`), which gives the
+model's support normal; the card carries the object's discrete symmetries, given at teach
+time. Both estimators get the same query inputs: frame, mask and board plane. Per object and method
+(`fuzzy`, `reference.<k>`) the JSON has the CAD-mode fields plus `auc_adds`, and
+`adds_01d_pct` / `auc_adds` use ADD(-S) as paper 003 does: ADD-S for an object with
+symmetries (all preset objects: the intersection, cube, pyramid, cylinder, cone), ADD for
+one without (`objects.<obj>.adds_metric` says which). `auc_adds` is the area under the
+ADD(-S) recall curve over thresholds [0, 0.1 d] divided by 0.1 d, in percent.
 """
 
 from __future__ import annotations
@@ -55,6 +74,9 @@ from rich.table import Table
 console = Console()
 
 METHODS = ("fuzzy", "full")
+MODES = ("cad", "reference")
+DEFAULT_REFS = (1, 2, 4, 8)
+REF_ELEVATION_DEG = 52.5  # the turntable orbit's mean elevation (drivers.sim.presets)
 
 
 def register(app: typer.Typer) -> None:
@@ -133,13 +155,21 @@ def run_pose_bench(
     camera: str = "d435",
     scale: float = 1.0,
     clock: str = "wall",
+    mode: str = "cad",
+    refs: tuple[int, ...] = DEFAULT_REFS,
 ) -> dict[str, Any]:
     """Render the preset's frames, run both estimators on each, and gather the metrics.
 
     `clock`: "wall" reports each estimate's own wall time (`PoseEstimate.ms`); "cpu" the
     CPU time of this process over the call, which on a shared machine does not count the
     time other processes held the cores (the estimators are single-threaded by default).
+    `mode`: "cad" (fuzzy vs full search) or "reference" (fuzzy vs reference models from
+    each k in `refs` reference views; see the module docstring).
     """
+    if mode not in MODES:
+        raise typer.BadParameter(f"mode {mode!r}: expected cad or reference")
+    if mode == "reference":
+        return run_reference_bench(preset, frames, seed, refs, camera, scale, clock)
     from drivers.sim.presets import GroupScenes, preset_groups
     from drivers.sim.render import render
     from perception.camera_presets import camera_preset
@@ -218,6 +248,193 @@ def run_pose_bench(
     return {"preset": preset, "frames": frames, "seed": seed, "objects": objects}
 
 
+def van_der_corput(n: int) -> npt.NDArray[np.float64]:
+    """The first `n` terms of the base-2 van der Corput sequence: 0, 1/2, 1/4, 3/4, ..."""
+    out = np.zeros(n)
+    for i in range(n):
+        k, f, x = i, 0.5, 0.0
+        while k:
+            x += f * (k & 1)
+            k >>= 1
+            f *= 0.5
+        out[i] = x
+    return out
+
+
+def reference_cameras(n: int, rng: np.random.Generator) -> list[Any]:
+    """`n` reference camera poses (world_T_cam) and lightings around the tabletop object,
+    spread so that every prefix is evenly spaced (see the module docstring)."""
+    from drivers.sim.presets import orbit_camera
+    from drivers.sim.render import Lighting
+
+    phase = float(rng.uniform(0.0, 2.0 * np.pi))
+    el = np.deg2rad(REF_ELEVATION_DEG)
+    out = []
+    for f in van_der_corput(n):
+        pose = orbit_camera(float(rng.uniform(0.40, 0.50)), el, phase + 2.0 * np.pi * f)
+        out.append((pose, Lighting.random(rng)))
+    return out
+
+
+def auc_percent(errors_m: npt.ArrayLike, diameter_m: float, steps: int = 100) -> float:
+    """Area under the recall curve over thresholds [0, 0.1 d], over 0.1 d, in percent."""
+    e = np.asarray(errors_m, dtype=np.float64)
+    if len(e) == 0:
+        return 0.0
+    thr = np.linspace(0.0, 0.1 * diameter_m, steps + 1)
+    recall = (e[None, :] <= thr[:, None]).mean(axis=1)
+    return float(100.0 * np.trapezoid(recall, thr) / (0.1 * diameter_m))
+
+
+def run_reference_bench(
+    preset: str,
+    frames: int,
+    seed: int,
+    refs: tuple[int, ...] = DEFAULT_REFS,
+    camera: str = "d435",
+    scale: float = 1.0,
+    clock: str = "wall",
+) -> dict[str, Any]:
+    """The fuzzy CAD-model estimator beside reference-model estimators built from k
+    reference views for each k in `refs`, on the same query frames (module docstring)."""
+    from drivers.sim.presets import GroupScenes, preset_groups
+    from drivers.sim.render import render
+    from perception.camera_presets import camera_preset
+    from perception.metrics import add, adds
+    from perception.pose import FuzzyOrientedEstimator
+    from perception.reference import ReferenceEstimator, ReferenceModel, ReferenceView
+    from perception.symmetry import canonical_pose
+
+    if preset not in ("turntable", "shapes"):
+        raise typer.BadParameter(f"preset {preset!r}: expected turntable or shapes")
+    if clock not in ("wall", "cpu"):
+        raise typer.BadParameter(f"clock {clock!r}: expected wall or cpu")
+    ks = tuple(sorted(set(int(k) for k in refs)))
+    if not ks or ks[0] < 1:
+        raise typer.BadParameter(f"refs {refs!r}: expected positive reference counts")
+    rng = np.random.default_rng(seed)
+    plane_rng = np.random.default_rng([seed, 1])
+    points_rng = np.random.default_rng([seed, 2])
+    ref_rng = np.random.default_rng([seed, 3])
+    ref_plane_rng = np.random.default_rng([seed, 4])
+    intr = camera_preset(camera)
+    if scale != 1.0:
+        intr = intr.scaled(scale)
+    methods = ["fuzzy", *[f"reference.{k}" for k in ks]]
+    objects: dict[str, Any] = {}
+    for group in preset_groups(preset, frames, rng):
+        scenes = GroupScenes(group, intr)
+        # Reference views first, from their own stream: the queries' draws stay as in
+        # the CAD mode, so both modes see the same query frames.
+        ref_views = []
+        for i, (world_T_cam, lighting) in enumerate(reference_cameras(max(ks), ref_rng)):
+            sim = render(
+                scenes.scene_for(group.frames[0]), world_T_cam, intr, ref_rng, lighting=lighting
+            )
+            if not sim.targets or sim.targets[0].px_count_valid < 30:
+                continue
+            tg = sim.targets[0]
+            ref_plane = board_plane(sim.rgbd.depth_m, intr, tg.mask_visib, ref_plane_rng)
+            ref_views.append(
+                ReferenceView(sim.rgbd, tg.mask_visib, tg.cam_T_obj, f"ref {i}", ref_plane)
+            )
+        rows: dict[str, dict[str, list[Any]]] = {
+            m: {"add": [], "adds": [], "ms": [], "hyp": [], "labels": []} for m in methods
+        }
+        estimators: dict[str, Any] = {}
+        model = None
+        pts = np.zeros((0, 3))
+        for fs in group.frames:
+            scene = scenes.scene_for(fs)
+            sim = render(scene, fs.world_T_cam, intr, rng, lighting=fs.lighting)
+            if not sim.targets or sim.targets[0].px_count_valid < 30:
+                for m in methods:
+                    rows[m]["labels"].append(None)
+                continue
+            target = sim.targets[0]
+            if model is None:
+                model = scene.targets[target.target_index].model
+                estimators = {"fuzzy": FuzzyOrientedEstimator(model)}
+                for k in ks:
+                    ref = ReferenceModel.from_views(
+                        ref_views[:k], name=group.group, symmetries=model.symmetries
+                    )
+                    estimators[f"reference.{k}"] = ReferenceEstimator(ref)
+                pts = model.sample_points(2000, points_rng)
+            limit = 0.1 * model.diameter_m
+            mask = target.mask_visib
+            plane = board_plane(sim.rgbd.depth_m, intr, mask, plane_rng)
+            gt, _ = canonical_pose(target.cam_T_obj, model.symmetries)
+            for m in methods:
+                cpu0 = time.process_time()
+                est = estimators[m].estimate(sim.rgbd, mask, plane)
+                cpu_ms = (time.process_time() - cpu0) * 1e3
+                r = rows[m]
+                r["add"].append(add(est.cam_T_obj, gt, pts))
+                r["adds"].append(adds(est.cam_T_obj, gt, pts))
+                r["ms"].append(est.ms if clock == "wall" else cpu_ms)
+                r["hyp"].append(est.n_hypotheses)
+                r["labels"].append(_label(est.cam_T_obj, gt, model.symmetries, pts, limit))
+        if model is None:
+            continue
+        symmetric = len(model.symmetries) > 1 or bool(model.symmetries_continuous)
+        limit = 0.1 * model.diameter_m
+        entry: dict[str, Any] = {"adds_metric": "ADD-S" if symmetric else "ADD"}
+        reference: dict[str, Any] = {}
+        for m in methods:
+            r = rows[m]
+            a, s = np.asarray(r["add"]), np.asarray(r["adds"])
+            e = s if symmetric else a  # ADD(-S), paper 003 §4.2
+            stats = {
+                "add_mean_m": float(a.mean()),
+                "adds_mean_m": float(s.mean()),
+                "add_01d_pct": float(100.0 * np.mean(a <= limit)),
+                "adds_01d_pct": float(100.0 * np.mean(e <= limit)),
+                "auc_adds": auc_percent(e, model.diameter_m),
+                "ms_median": float(statistics.median(r["ms"])),
+                "hypotheses": int(round(statistics.median(r["hyp"]))),
+                "flips": count_flips(r["labels"], model),
+            }
+            if m == "fuzzy":
+                entry["fuzzy"] = stats
+            else:
+                reference[m.split(".", 1)[1]] = stats
+        entry["reference"] = reference
+        entry["reference_views"] = len(ref_views)
+        objects[group.group] = entry
+    return {
+        "preset": preset,
+        "frames": frames,
+        "seed": seed,
+        "mode": "reference",
+        "refs": list(ks),
+        "objects": objects,
+    }
+
+
+def _print_reference_tables(result: dict[str, Any], clock: str = "wall") -> None:
+    t = Table(
+        title=f"Paper 003 Tables 1-2 layout: ADD(-S) recall at 0.1 d (%), AUC (%), "
+        f"median ms ({clock} clock)"
+    )
+    for col in ("Object", "Method", "CAD model", "Refs", "ADD(-S)-0.1d", "AUC", "ms"):
+        t.add_column(col, justify="left" if col in ("Object", "Method") else "right")
+    for o, entry in result["objects"].items():
+        rows = [("fuzzy", "yes", "-", entry["fuzzy"])]
+        rows += [("reference", "no", k, e) for k, e in entry["reference"].items()]
+        for i, (name, cad, k, e) in enumerate(rows):
+            t.add_row(
+                o if i == 0 else "",
+                name,
+                cad,
+                k,
+                f"{e['adds_01d_pct']:.1f}",
+                f"{e['auc_adds']:.1f}",
+                f"{e['ms_median']:.1f}",
+            )
+    console.print(t)
+
+
 def _one_blas_thread() -> contextlib.AbstractContextManager[Any]:
     """Limit BLAS to one thread while benchmarking, when threadpoolctl is installed.
 
@@ -294,11 +511,28 @@ def bench_pose(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write the JSON result here")
     ] = None,
+    mode: Annotated[
+        str, typer.Option(help="cad: fuzzy vs full search; reference: fuzzy vs reference models")
+    ] = "cad",
+    refs: Annotated[
+        str, typer.Option(help="reference-view counts for --mode reference, e.g. 1,2,4,8")
+    ] = "1,2,4,8",
 ) -> None:
-    """Fuzzy-oriented vs full-search 6-DoF pose: ADD, ADD-S, recall at 0.1 d, time, flips."""
+    """6-DoF pose: fuzzy-oriented vs full search (ADD, ADD-S, recall at 0.1 d, time,
+    flips), or with --mode reference the fuzzy CAD-model estimator vs model-free reference
+    models from k posed views (ADD(-S) recall at 0.1 d, AUC, time)."""
+    try:
+        ks = tuple(int(k) for k in refs.split(",") if k.strip())
+    except ValueError:
+        raise typer.BadParameter(f"--refs {refs!r}: expected comma-separated integers") from None
+    if not ks or min(ks) < 1:
+        raise typer.BadParameter(f"--refs {refs!r}: expected positive integers")
     with _one_blas_thread():
-        result = run_pose_bench(preset, frames, seed, camera, scale, clock)
-    _print_tables(result, clock)
+        result = run_pose_bench(preset, frames, seed, camera, scale, clock, mode, ks)
+    if mode == "reference":
+        _print_reference_tables(result, clock)
+    else:
+        _print_tables(result, clock)
     if json_out is not None:
         json_out.write_text(json.dumps(result, indent=2) + "\n")
         console.print(f"wrote {json_out}")
