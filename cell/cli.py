@@ -49,6 +49,7 @@ TOP_MODULES = [
     "cell.camera_cli",
     "cell.perceive_cli",
     "cell.service_cli",
+    "cell.train_cli",
     "cell.teach_cli",
 ]
 

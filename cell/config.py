@@ -164,7 +164,8 @@ class ZenohConfig(_Strict):
 
 class PerceptionConfig(_Strict):
     layer_method: Literal["histogram", "semantic"] = "semantic"
-    detector: Literal["grid", "onnx"] = "grid"
+    # "default": whichever the shipped model card's bench measurement chose (docs/detector.md).
+    detector: Literal["default", "grid", "onnx"] = "default"
     model_path: Path | None = None
     order_method: Literal["plane", "pixel"] = "plane"
     row_threshold_px: float = Field(default=50.0, gt=0)

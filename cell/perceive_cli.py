@@ -50,18 +50,17 @@ def load_single_frame(rgb: Path, depth: Path, camera: Path) -> Any:
 
 
 def make_detector(detector: str, model: Path | None) -> Any:
-    from perception.detect import GridDetector, OnnxDetector
+    from perception.detect import SHIPPED_MODEL, GridDetector, OnnxDetector, default_detector
     from rebar_common.errors import InputError
 
+    if detector == "default":
+        # The bench-measured choice recorded in the shipped model card (docs/detector.md).
+        return default_detector() if model is None else OnnxDetector(model)
     if detector == "grid":
         return GridDetector()
     if detector == "onnx":
-        if model is None:
-            from cell.bench.detect import SHIPPED_MODEL
-
-            model = SHIPPED_MODEL
-        return OnnxDetector(model)
-    raise InputError(f"--detector {detector!r}: expected grid or onnx")
+        return OnnxDetector(model if model is not None else SHIPPED_MODEL)
+    raise InputError(f"--detector {detector!r}: expected default, grid or onnx")
 
 
 def perceive(
@@ -75,8 +74,12 @@ def perceive(
     camera: Annotated[
         Path | None, typer.Option(help="camera JSON: cam_K, depth_scale (BOP style)")
     ] = None,
-    detector: Annotated[str, typer.Option(help="grid | onnx")] = "grid",
-    model: Annotated[Path | None, typer.Option(help="ONNX model for --detector onnx")] = None,
+    detector: Annotated[
+        str, typer.Option(help="default (the model card's measured choice) | grid | onnx")
+    ] = "default",
+    model: Annotated[
+        Path | None, typer.Option(help="ONNX model (default: the shipped one)")
+    ] = None,
     layer_method: Annotated[str, typer.Option(help="semantic | histogram")] = "semantic",
     overlay: Annotated[Path | None, typer.Option(help="write overlay PNGs here")] = None,
     pose: Annotated[bool, typer.Option(help="estimate each intersection's 6-DoF pose")] = True,

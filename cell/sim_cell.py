@@ -31,7 +31,6 @@ from motion.model import RobotModel
 from motion.se3 import make_T
 from perception.frames import CameraIntrinsics, RGBDFrame
 from perception.pipeline import Perception, PerceptionParams, PoseStage
-from rebar_common.errors import ConfigError
 
 F64 = npt.NDArray[np.float64]
 
@@ -68,13 +67,18 @@ def make_perception(config: CellConfig, pose_stage: PoseStage | None = None) -> 
         mask_c=p.mask_c,
         seed=config.sim.seed,
     )
-    detector = None
-    if p.detector == "onnx":
-        from perception.detect import OnnxDetector
+    from perception.detect import SHIPPED_MODEL, GridDetector, OnnxDetector
 
-        if p.model_path is None:
-            raise ConfigError("perception.detector = 'onnx' needs perception.model_path")
-        detector = OnnxDetector(p.model_path)  # type: ignore[call-arg]
+    detector: Any
+    if p.detector == "onnx":
+        # Without a model_path the shipped model (perception/models/intersections.onnx).
+        detector = OnnxDetector(p.model_path if p.model_path is not None else SHIPPED_MODEL)
+    elif p.detector == "grid":
+        detector = GridDetector()
+    else:  # any other value: the bench-measured choice of the model card
+        from perception.detect import default_detector
+
+        detector = default_detector()
     pipe = Perception(params, detector)
     pipe.pose_stage = pose_stage if pose_stage is not None else FuzzyPoseStage(pipe.detector)
     return pipe

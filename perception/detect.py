@@ -6,6 +6,7 @@ Every detector returns `Detection`s in original-image pixels. `GridDetector` liv
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
@@ -21,6 +22,8 @@ from perception.layers import TopLayer
 from rebar_common.errors import InputError, PerceptionError
 
 __all__ = [
+    "SHIPPED_CARD",
+    "SHIPPED_MODEL",
     "Detection",
     "Detector",
     "GridDetector",
@@ -28,8 +31,14 @@ __all__ = [
     "Letterbox",
     "OnnxDetector",
     "OnnxModelError",
+    "default_detector",
+    "default_detector_name",
     "letterbox",
 ]
+
+#: The intersection model shipped with the package and its model card (docs/detector.md).
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "intersections.onnx"
+SHIPPED_CARD = SHIPPED_MODEL.with_suffix(".json")
 
 
 class Detector(Protocol):
@@ -188,3 +197,26 @@ class OnnxDetector:
                 )
             )
         return out
+
+
+def default_detector_name(card_path: Path = SHIPPED_CARD, model_path: Path = SHIPPED_MODEL) -> str:
+    """'onnx' or 'grid': the detector the model card's bench measurement chose.
+
+    The one place that decides the cell's default detector. `GridDetector` whenever the
+    model or its card is missing or unreadable, so a stripped install still perceives.
+    """
+    if not model_path.is_file() or not card_path.is_file():
+        return "grid"
+    try:
+        card = json.loads(card_path.read_text())
+        name = card.get("default_detector", {}).get("name")
+    except (OSError, ValueError, AttributeError):
+        return "grid"
+    return "onnx" if name == "onnx" else "grid"
+
+
+def default_detector() -> Detector:
+    """The default detector instance (see `default_detector_name`)."""
+    if default_detector_name() == "onnx":
+        return OnnxDetector(SHIPPED_MODEL)
+    return GridDetector()

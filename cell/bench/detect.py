@@ -27,7 +27,6 @@ from rich.console import Console
 from rich.table import Table
 
 console = Console()
-SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "perception" / "models" / "intersections.onnx"
 
 
 def register(app: typer.Typer) -> None:
@@ -201,7 +200,7 @@ def bench_detect(
     ] = None,
 ) -> None:
     """Precision, recall, centre error, layer and S-order correctness, and speed."""
-    from perception.detect import GridDetector, OnnxDetector
+    from perception.detect import SHIPPED_MODEL, GridDetector, OnnxDetector
     from rebar_common.errors import InputError
 
     if detector not in ("grid", "onnx", "all"):
