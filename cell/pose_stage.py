@@ -80,12 +80,12 @@ class FuzzyPoseStage:
     and the plane pose above for those it cannot estimate (too few depth points on a thin
     bar, a score below its threshold), marked in `pose_info` so a report shows which."""
 
-    def __init__(self, perception_detector: object, bar_diameter_m: float | None = None) -> None:
+    def __init__(self, perception: object, bar_diameter_m: float | None = None) -> None:
         from perception.pose_stage import IntersectionPoseStage
 
         self.fuzzy = IntersectionPoseStage(
             bar_diameter_m,
-            diameter_source=lambda: getattr(perception_detector, "last_bar_diameter_m", None),
+            diameter_source=lambda: getattr(perception, "last_bar_diameter_m", None),
         )
 
     def __call__(self, frame: RGBDFrame, top: TopLayer, items: list[PerceivedIntersection]) -> None:

@@ -80,7 +80,7 @@ def make_perception(config: CellConfig, pose_stage: PoseStage | None = None) -> 
 
         detector = default_detector()
     pipe = Perception(params, detector)
-    pipe.pose_stage = pose_stage if pose_stage is not None else FuzzyPoseStage(pipe.detector)
+    pipe.pose_stage = pose_stage if pose_stage is not None else FuzzyPoseStage(pipe)
     return pipe
 
 

@@ -51,6 +51,21 @@ class BarSet:
     diameter_m: float
 
 
+@dataclass(frozen=True)
+class _LayerGrid:
+    """The layer's points binned on its plane (rows = b, cols = a), and its bar sets."""
+
+    sets: tuple[BarSet, BarSet]
+    u_axis: npt.NDArray[np.float64]
+    v_axis: npt.NDArray[np.float64]
+    origin: npt.NDArray[np.float64]
+    lo: npt.NDArray[np.float64]
+    hi: npt.NDArray[np.float64]
+    occ: npt.NDArray[np.uint8]
+    mean_h: npt.NDArray[np.float64]
+    has: npt.NDArray[np.bool_]
+
+
 class GridDetector:
     """Geometric intersection detector over a `TopLayer`."""
 
@@ -62,11 +77,30 @@ class GridDetector:
         self.last_mid_plane_offset_m: float | None = None
         self.last_spacing_m: float | None = None
 
-    def detect(self, top: TopLayer) -> list[Detection]:
+    def measure_bars(self, top: TopLayer) -> tuple[float | None, float | None]:
+        """The layer's bar diameter and smallest spacing (m), without finding the crossings:
+        what the cell needs from a detector that reports only boxes (a YOLO model) for
+        docking keypoints and the pose model. (None, None) when no two bar sets are found."""
+        grid = self._layer_grid(top)
+        self.last_bar_diameter_m = self.last_spacing_m = None
+        if grid is None:
+            return None, None
+        self._set_bar_stats(grid.sets)
+        return self.last_bar_diameter_m, self.last_spacing_m
+
+    def _set_bar_stats(self, sets: tuple[BarSet, BarSet]) -> None:
+        a_set, b_set = sets
+        self.last_bar_diameter_m = 0.5 * (a_set.diameter_m + b_set.diameter_m)
+        # The smallest spacing (grids may mix 100 and 200 mm); rows are split at half of it.
+        spacings = [np.percentile(np.diff(s.offsets_m), 10) for s in sets if len(s.offsets_m) > 1]
+        self.last_spacing_m = float(np.min(spacings)) if spacings else None
+
+    def _layer_grid(self, top: TopLayer) -> _LayerGrid | None:
+        """The layer's points binned on the plane, and its two bar sets."""
         p = self.params
         pts = top.points_cam
         if len(pts) < 200:
-            return []
+            return None
         u_axis, v_axis = top.plane.basis()
         origin = -top.plane.d * top.plane.n
         rel = pts - origin
@@ -75,7 +109,7 @@ class GridDetector:
         hi = np.percentile(ab, 99.8, axis=0) + 0.02
         size = np.ceil((hi - lo) / p.cell_m).astype(int)
         if size[0] * size[1] > p.max_grid_cells or (size < 20).any():
-            return []
+            return None
         ij = np.floor((ab - lo) / p.cell_m).astype(int)
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < size[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < size[1])
         ij = ij[inside]
@@ -95,12 +129,19 @@ class GridDetector:
 
         sets = self._bar_sets(occ, cells)
         if sets is None:
+            return None
+        return _LayerGrid(sets, u_axis, v_axis, origin, lo, hi, occ, mean_h, has)
+
+    def detect(self, top: TopLayer) -> list[Detection]:
+        p = self.params
+        grid = self._layer_grid(top)
+        if grid is None:
             return []
+        sets = grid.sets
+        u_axis, v_axis, origin = grid.u_axis, grid.v_axis, grid.origin
+        lo, hi, occ, mean_h, has = grid.lo, grid.hi, grid.occ, grid.mean_h, grid.has
         a_set, b_set = sets
-        self.last_bar_diameter_m = 0.5 * (a_set.diameter_m + b_set.diameter_m)
-        # The smallest spacing (grids may mix 100 and 200 mm); rows are split at half of it.
-        spacings = [np.percentile(np.diff(s.offsets_m), 10) for s in sets if len(s.offsets_m) > 1]
-        self.last_spacing_m = float(np.min(spacings)) if spacings else None
+        self._set_bar_stats(sets)
 
         intr = top.frame.intrinsics
         integral = cv2.integral(occ)

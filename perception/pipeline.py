@@ -101,6 +101,10 @@ class Perception:
         self.params = params or PerceptionParams()
         self.detector: Detector = detector if detector is not None else GridDetector()
         self.pose_stage = pose_stage
+        # Measures the bars for detectors that do not (see `run`).
+        self._bar_probe = GridDetector()
+        #: The bar diameter of the last frame's tying layer (m), for the pose stage.
+        self.last_bar_diameter_m: float | None = None
 
     @classmethod
     def with_poses(
@@ -115,7 +119,7 @@ class Perception:
         pipe = cls(params, detector)
         pipe.pose_stage = IntersectionPoseStage(
             bar_diameter_m,
-            diameter_source=lambda: getattr(pipe.detector, "last_bar_diameter_m", None),
+            diameter_source=lambda: pipe.last_bar_diameter_m,
         )
         return pipe
 
@@ -156,8 +160,15 @@ class Perception:
             top = top_or_none
             dets = self.detector.detect(top)
             lap("detect")
-        bar_d = getattr(self.detector, "last_bar_diameter_m", None)
-        spacing = getattr(self.detector, "last_spacing_m", None)
+        if hasattr(self.detector, "last_bar_diameter_m"):
+            bar_d = self.detector.last_bar_diameter_m
+            spacing = getattr(self.detector, "last_spacing_m", None)
+        else:
+            # A detector that reports boxes only (a YOLO model): docking keypoints, the
+            # plane S-order and the pose model still need the bars' diameter and spacing.
+            bar_d, spacing = self._bar_probe.measure_bars(top)
+            lap("bars")
+        self.last_bar_diameter_m = bar_d
         if not dets:
             diagnostics.append("no intersections detected on the tying layer")
             return PerceptionResult(top.plane, [], timings, diagnostics, top, None, bar_d, spacing)

@@ -670,8 +670,10 @@ class SimTool(TyingTool):
         self.wire_left -= 1
         self.ties_done += 1
         # Where the tool was when the wire went round: the ground truth a test checks
-        # "never tied twice" against, independent of what the cell believes.
-        self.world_T_flange_at_ties.append(self.world.world_T_flange())
+        # "never tied twice" against, independent of what the cell believes (a world
+        # without arm kinematics, as in the tool's own tests, has nothing to record).
+        if self.world.base_T_flange_fn is not None:
+            self.world_T_flange_at_ties.append(self.world.world_T_flange())
         return TieResult(TieStatus.OK, self.config.cycle_time_s)
 
     def stop(self) -> bool:

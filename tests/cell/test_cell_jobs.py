@@ -27,6 +27,7 @@ def runner_factory(tmp_path: Path) -> Iterator[Any]:
         camera: dict[str, Any] | None = None,
         robot: dict[str, Any] | None = None,
         drivers: dict[str, Any] | None = None,
+        perception: dict[str, Any] | None = None,
         **kw: Any,
     ) -> JobRunner:
         cfg = config_from_dict(
@@ -34,6 +35,7 @@ def runner_factory(tmp_path: Path) -> Iterator[Any]:
                 "camera": {"intrinsics": HALF, **(camera or {})},
                 "robot": robot or {},
                 "drivers": drivers or {},
+                "perception": perception or {},
             }
         )
         cell = build_cell(cfg, **kw)
@@ -201,3 +203,14 @@ def test_cage_seam_under_odometry_slip_ties_every_crossing_once(
     assert len(world) == rec.progress.done == len(columns) * len(rows)
     # Where zone 1 saw zone 0's seam column inside its band, it left it out.
     assert (rec.results.tied_in_other_zone > 0) == (odometry_scale_error > 0)
+
+
+def test_cage_job_with_the_shipped_onnx_detector(runner_factory: Any) -> None:
+    # The YOLO-format model reports boxes only; docking and the pose stage get the bar
+    # diameter from the pipeline's own measurement of the layer.
+    r = runner_factory(perception={"detector": "onnx"})
+    assert type(r.cell.perception.detector).__name__ == "OnnxDetector"
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2, "max_count": 2}).job_id, 200)
+    assert rec.state == JobState.DONE, rec.reason
+    assert rec.progress.done == 4 and all(d.ok for d in rec.results.docking)
+    assert r.cell.perception.last_bar_diameter_m is not None

@@ -181,3 +181,34 @@ def test_pose_stage_fills_cam_T_obj(viewpoint):
         assert R[2, 2] < 0  # z toward the camera
     records = result.to_json()["intersections"]
     assert any(r["cam_T_obj"] is not None and r["pose"]["ok"] for r in records)
+
+
+class _BoxesOnly:
+    """A detector that reports boxes and nothing about the bars, as a YOLO model does:
+    the grid detector's boxes, without its bar measurements."""
+
+    name = "boxes_only"
+
+    def __init__(self) -> None:
+        from perception.grid_detector import GridDetector
+
+        self._grid = GridDetector()
+
+    def detect(self, top):
+        return self._grid.detect(top)
+
+
+def test_bars_are_measured_for_a_detector_that_reports_boxes_only(viewpoint):
+    # Docking keypoints, the plane S-order and the pose model need the bar diameter and
+    # spacing; a box detector gives neither, so the pipeline measures them from the layer.
+    for _, scene, frame in viewpoint:
+        grid = Perception().run(frame.rgbd)
+        boxes = Perception(detector=_BoxesOnly())
+        result = boxes.run(frame.rgbd)
+        front = scene.spec.cage.front
+        gt_d = 0.5 * (front.d_horizontal_m + front.d_vertical_m)
+        assert result.bar_diameter_m == pytest.approx(grid.bar_diameter_m)
+        assert result.bar_diameter_m == pytest.approx(gt_d, abs=0.003)
+        assert result.bar_spacing_m == pytest.approx(grid.bar_spacing_m)
+        assert boxes.last_bar_diameter_m == result.bar_diameter_m
+        assert "bars" in result.timings_ms
