@@ -57,7 +57,7 @@ from cell.schemas import (
 )
 from cell.sim_cell import Cell
 from drivers.interfaces import TieStatus, planar_T
-from motion.base_sweep import BaseLeg, Footprint, check_base_sweep, robot_parts, sample_base_path
+from motion.base_sweep import BaseLeg, Footprint, check_base_sweep, end_pose, robot_parts
 from motion.collision import CagePlane, CollisionChecker, sample_indices
 from motion.plan import PlanOptions, TyingPlan, plan_tying
 from motion.trajectory import cartesian_line, joint_motion
@@ -542,16 +542,21 @@ class JobRunner:
         The start state is not checked: a move that begins too close is the way out."""
         if self._cage_front is None:
             return
-        if self._checker is None:
-            self._checker = CollisionChecker(self.cell.robot)
-        self._checker.set_cage(self._cage_front)
+        checker = self._collision_checker()
+        checker.set_cage(self._cage_front)
         for i in sample_indices(q_rad, 0.02)[1:]:
-            hit = self._checker.first_collision(q_rad[i])
+            hit = checker.first_collision(q_rad[i])
             if hit is not None:
                 raise JobError(
                     f"joint move {label!r} would bring {hit[0]} into {hit[1]} "
                     f"(sample {int(i)} of {q_rad.shape[0]})"
                 )
+
+    def _collision_checker(self) -> CollisionChecker:
+        """The cell's one collision checker (building it loads the robot's geometry)."""
+        if self._checker is None:
+            self._checker = CollisionChecker(self.cell.robot)
+        return self._checker
 
     def _check_base_move(
         self,
@@ -588,8 +593,7 @@ class JobRunner:
         """Carry the known cage surface into the base frame the legs end in."""
         if self._cage_front is None or not legs:
             return
-        poses, _ = sample_base_path(legs, reach_m=0.0, step_m=1e3)
-        x, y, yaw = poses[-1]
+        x, y, yaw = end_pose(legs)
         c, s = math.cos(yaw), math.sin(yaw)
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         p = self._cage_front.point_m - np.array([x, y, 0.0])
@@ -714,13 +718,9 @@ class JobRunner:
         if first < len(legs):
             # Where the base stands now, in the move's start frame.
             walked = [*base_legs[:first], BaseLeg(base_legs[first].kind, done0)]
-            here = sample_base_path(walked, reach_m=0.0, step_m=1e3)[0][-1]
             rest = [BaseLeg(base_legs[first].kind, base_legs[first].amount - done0)]
             self._check_base_move(
-                rec,
-                rest + base_legs[first + 1 :],
-                cage_start,
-                start_xy_yaw=(float(here[0]), float(here[1]), float(here[2])),
+                rec, rest + base_legs[first + 1 :], cage_start, start_xy_yaw=end_pose(walked)
             )
         self._cage_front = cage_start
         for leg in range(int(st["leg"]), len(legs)):
@@ -915,6 +915,8 @@ class JobRunner:
             cage=cage_plane,
             options=PlanOptions(return_to_start=False),
             ik=cell.ik,
+            # One checker for the plans and the survey moves (plan_tying places its cage).
+            checker=self._collision_checker(),
             rng=np.random.default_rng(zone),
         )
         plan_s = time.perf_counter() - t0
@@ -992,7 +994,7 @@ class JobRunner:
         """Within the zone's band, or within SEAM_MARGIN_M beyond its edge toward the zone
         tied before (`seam_side`: +1 left, -1 right, 0 none). The base's shift between
         zones is measured by odometry, which slips; a crossing the shift left out of both
-        bands would never be tied, so the seam is overlapped and `_not_tied_elsewhere`
+        bands would never be tied, so the seam is overlapped and `_tied_in_other_zones`
         drops what the other zone tied already."""
         if abs(y_m) <= band_m / 2:
             return True

@@ -774,24 +774,31 @@ class URLink(ArmDriver):
             self._executing = False
             self._stopped_ok.set()
 
+    def _settled_on(self, q_goal: FloatArray) -> tuple[bool, float]:
+        """Whether the measured joints rest on `q_goal` (within the settle tolerances),
+        and the largest joint error (rad)."""
+        c = self.config
+        q = np.asarray(self._recv.getActualQ(), dtype=np.float64)
+        qd = np.asarray(self._recv.getActualQd(), dtype=np.float64)
+        err = float(np.abs(q - q_goal).max())
+        return (
+            err <= c.settle_tolerance_rad and np.abs(qd).max() <= c.settle_speed_tolerance_rad_s
+        ), err
+
     def _settle(self, q_goal: FloatArray, result: Any) -> None:
         """Wait until the arm rests on the last sample (bounded)."""
         c = self.config
         deadline = time.monotonic() + c.settle_timeout_s
         while True:
             self._check_alive_executing(result)
-            q = np.asarray(self._recv.getActualQ(), dtype=np.float64)
-            qd = np.asarray(self._recv.getActualQd(), dtype=np.float64)
-            if (
-                np.abs(q - q_goal).max() <= c.settle_tolerance_rad
-                and np.abs(qd).max() <= c.settle_speed_tolerance_rad_s
-            ):
+            settled, err = self._settled_on(q_goal)
+            if settled:
                 return
             if time.monotonic() > deadline:
                 self._stop_servo()
                 raise DeviceTimeout(
                     f"UR {c.host}: the arm did not settle on the last sample within "
-                    f"{c.settle_timeout_s} s (error {np.abs(q - q_goal).max():.2e} rad)",
+                    f"{c.settle_timeout_s} s (error {err:.2e} rad)",
                     executed=result(False, "timeout"),
                 )
             time.sleep(c.controller_period_s)
@@ -857,12 +864,7 @@ class URLink(ArmDriver):
                     if self._stop_requested.is_set():
                         self._stop_j()
                         break
-                    q = np.asarray(self._recv.getActualQ(), dtype=np.float64)
-                    qd = np.asarray(self._recv.getActualQd(), dtype=np.float64)
-                    if (
-                        np.abs(q - target).max() <= c.settle_tolerance_rad
-                        and np.abs(qd).max() <= c.settle_speed_tolerance_rad_s
-                    ):
+                    if self._settled_on(target)[0]:
                         break
                     if time.monotonic() > deadline:
                         self._stop_j()

@@ -145,6 +145,19 @@ def robot_parts(
     )
 
 
+def end_pose(
+    legs: Sequence[BaseLeg], start_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0)
+) -> tuple[float, float, float]:
+    """The base pose (x_m, y_m, yaw_rad) after driving `legs` from `start_xy_yaw`."""
+    x, y, yaw = (float(v) for v in start_xy_yaw)
+    for leg in legs:
+        if leg.kind == "turn":
+            yaw += leg.amount
+        else:
+            x, y = x + leg.amount * math.cos(yaw), y + leg.amount * math.sin(yaw)
+    return x, y, yaw
+
+
 def sample_base_path(
     legs: Sequence[BaseLeg],
     reach_m: float,

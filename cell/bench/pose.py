@@ -148,6 +148,48 @@ def count_flips(labels: list[int | None], model: Any) -> int:
     return flips
 
 
+def _check_args(preset: str, clock: str) -> None:
+    if preset not in ("turntable", "shapes"):
+        raise typer.BadParameter(f"preset {preset!r}: expected turntable or shapes")
+    if clock not in ("wall", "cpu"):
+        raise typer.BadParameter(f"clock {clock!r}: expected wall or cpu")
+
+
+def _new_rows(methods: Any) -> dict[str, dict[str, list[Any]]]:
+    return {m: {"add": [], "adds": [], "ms": [], "hyp": [], "labels": []} for m in methods}
+
+
+def _score_frame(
+    estimators: dict[str, Any],
+    rows: dict[str, dict[str, list[Any]]],
+    sim: Any,
+    target: Any,
+    model: Any,
+    pts: npt.NDArray[np.float64],
+    intr: Any,
+    plane_rng: np.random.Generator,
+    clock: str,
+) -> None:
+    """Run every estimator of `rows` on one frame (GT mask, the board plane fitted from
+    depth) and append its errors, time, hypotheses and symmetry label."""
+    from perception.metrics import add, adds
+    from perception.symmetry import canonical_pose
+
+    limit = 0.1 * model.diameter_m
+    mask = target.mask_visib
+    plane = board_plane(sim.rgbd.depth_m, intr, mask, plane_rng)
+    gt, _ = canonical_pose(target.cam_T_obj, model.symmetries)
+    for m, r in rows.items():
+        cpu0 = time.process_time()
+        est = estimators[m].estimate(sim.rgbd, mask, plane)
+        cpu_ms = (time.process_time() - cpu0) * 1e3
+        r["add"].append(add(est.cam_T_obj, gt, pts))
+        r["adds"].append(adds(est.cam_T_obj, gt, pts))
+        r["ms"].append(est.ms if clock == "wall" else cpu_ms)
+        r["hyp"].append(est.n_hypotheses)
+        r["labels"].append(_label(est.cam_T_obj, gt, model.symmetries, pts, limit))
+
+
 def run_pose_bench(
     preset: str,
     frames: int,
@@ -173,14 +215,9 @@ def run_pose_bench(
     from drivers.sim.presets import GroupScenes, preset_groups
     from drivers.sim.render import render
     from perception.camera_presets import camera_preset
-    from perception.metrics import add, adds
     from perception.pose import FullSearchEstimator, FuzzyOrientedEstimator, ModelIndex
-    from perception.symmetry import canonical_pose
 
-    if preset not in ("turntable", "shapes"):
-        raise typer.BadParameter(f"preset {preset!r}: expected turntable or shapes")
-    if clock not in ("wall", "cpu"):
-        raise typer.BadParameter(f"clock {clock!r}: expected wall or cpu")
+    _check_args(preset, clock)
     rng = np.random.default_rng(seed)
     # Separate streams, so the rendered frames match every other bench with this seed.
     plane_rng = np.random.default_rng([seed, 1])
@@ -192,9 +229,7 @@ def run_pose_bench(
     for group in preset_groups(preset, frames, rng):
         scenes = GroupScenes(group, intr)
         estimators: dict[str, Any] = {}
-        rows: dict[str, dict[str, list[Any]]] = {
-            m: {"add": [], "adds": [], "ms": [], "hyp": [], "labels": []} for m in METHODS
-        }
+        rows = _new_rows(METHODS)
         model = None
         pts = np.zeros((0, 3))
         for fs in group.frames:
@@ -213,20 +248,7 @@ def run_pose_bench(
                     "full": FullSearchEstimator(model, index=index),
                 }
                 pts = model.sample_points(2000, points_rng)
-            limit = 0.1 * model.diameter_m
-            mask = target.mask_visib
-            plane = board_plane(sim.rgbd.depth_m, intr, mask, plane_rng)
-            gt, _ = canonical_pose(target.cam_T_obj, model.symmetries)
-            for m in METHODS:
-                cpu0 = time.process_time()
-                est = estimators[m].estimate(sim.rgbd, mask, plane)
-                cpu_ms = (time.process_time() - cpu0) * 1e3
-                r = rows[m]
-                r["add"].append(add(est.cam_T_obj, gt, pts))
-                r["adds"].append(adds(est.cam_T_obj, gt, pts))
-                r["ms"].append(est.ms if clock == "wall" else cpu_ms)
-                r["hyp"].append(est.n_hypotheses)
-                r["labels"].append(_label(est.cam_T_obj, gt, model.symmetries, pts, limit))
+            _score_frame(estimators, rows, sim, target, model, pts, intr, plane_rng, clock)
         if model is None:
             continue
         limit = 0.1 * model.diameter_m
@@ -300,15 +322,10 @@ def run_reference_bench(
     from drivers.sim.presets import GroupScenes, preset_groups
     from drivers.sim.render import render
     from perception.camera_presets import camera_preset
-    from perception.metrics import add, adds
     from perception.pose import FuzzyOrientedEstimator
     from perception.reference import ReferenceEstimator, ReferenceModel, ReferenceView
-    from perception.symmetry import canonical_pose
 
-    if preset not in ("turntable", "shapes"):
-        raise typer.BadParameter(f"preset {preset!r}: expected turntable or shapes")
-    if clock not in ("wall", "cpu"):
-        raise typer.BadParameter(f"clock {clock!r}: expected wall or cpu")
+    _check_args(preset, clock)
     ks = tuple(sorted(set(int(k) for k in refs)))
     if not ks or ks[0] < 1:
         raise typer.BadParameter(f"refs {refs!r}: expected positive reference counts")
@@ -338,9 +355,7 @@ def run_reference_bench(
             ref_views.append(
                 ReferenceView(sim.rgbd, tg.mask_visib, tg.cam_T_obj, f"ref {i}", ref_plane)
             )
-        rows: dict[str, dict[str, list[Any]]] = {
-            m: {"add": [], "adds": [], "ms": [], "hyp": [], "labels": []} for m in methods
-        }
+        rows = _new_rows(methods)
         estimators: dict[str, Any] = {}
         model = None
         pts = np.zeros((0, 3))
@@ -361,20 +376,7 @@ def run_reference_bench(
                     )
                     estimators[f"reference.{k}"] = ReferenceEstimator(ref)
                 pts = model.sample_points(2000, points_rng)
-            limit = 0.1 * model.diameter_m
-            mask = target.mask_visib
-            plane = board_plane(sim.rgbd.depth_m, intr, mask, plane_rng)
-            gt, _ = canonical_pose(target.cam_T_obj, model.symmetries)
-            for m in methods:
-                cpu0 = time.process_time()
-                est = estimators[m].estimate(sim.rgbd, mask, plane)
-                cpu_ms = (time.process_time() - cpu0) * 1e3
-                r = rows[m]
-                r["add"].append(add(est.cam_T_obj, gt, pts))
-                r["adds"].append(adds(est.cam_T_obj, gt, pts))
-                r["ms"].append(est.ms if clock == "wall" else cpu_ms)
-                r["hyp"].append(est.n_hypotheses)
-                r["labels"].append(_label(est.cam_T_obj, gt, model.symmetries, pts, limit))
+            _score_frame(estimators, rows, sim, target, model, pts, intr, plane_rng, clock)
         if model is None:
             continue
         symmetric = len(model.symmetries) > 1 or bool(model.symmetries_continuous)
