@@ -25,12 +25,12 @@ import numpy.typing as npt
 from cell.config import CellConfig
 from cell.pose_stage import FuzzyPoseStage
 from drivers import registry
-from drivers.interfaces import ArmDriver, BaseDriver, RGBDCamera, TyingTool, planar_T
+from drivers.interfaces import ArmDriver, BaseDriver, RGBDCamera, TyingTool
 from motion.ik import IKSolver
 from motion.model import RobotModel
-from motion.se3 import make_T
 from perception.frames import CameraIntrinsics, RGBDFrame
 from perception.pipeline import Perception, PerceptionParams, PoseStage
+from rebar_common.se3 import make_T, planar_T
 
 F64 = npt.NDArray[np.float64]
 

@@ -29,6 +29,7 @@ import numpy.typing as npt
 from drivers.errors import LimitExceeded
 from motion.types import JointTrajectory
 from perception.frames import CameraIntrinsics, RGBDFrame
+from rebar_common.se3 import planar_T
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -290,15 +291,6 @@ class Odometry:
     @property
     def odom_T_base(self) -> FloatArray:
         return planar_T(self.x_m, self.y_m, self.yaw_rad)
-
-
-def planar_T(x_m: float, y_m: float, yaw_rad: float) -> FloatArray:
-    """4x4 pose of a planar (x, y, yaw) in REP-103 axes (z up)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    T = np.eye(4)
-    T[0, 0], T[0, 1], T[1, 0], T[1, 1] = c, -s, s, c
-    T[0, 3], T[1, 3] = x_m, y_m
-    return T
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,9 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from motion.errors import MotionInputError
+from motion.errors import MotionInputError, PoseError
 from motion.model import RobotModel
-from motion.se3 import Mat4, check_pose, make_T
+from rebar_common.se3 import Mat4, check_pose, make_T
 
 Vec = npt.NDArray[np.float64]
 
@@ -38,7 +38,7 @@ class CagePlane:
     ) -> CagePlane:
         """From the cage pose (z = front normal toward the robot, origin on the front layer's
         mid-plane); `front_offset_m` moves the surface out to the front of the bars."""
-        T = check_pose(base_T_cage, "base_T_cage")
+        T = check_pose(base_T_cage, "base_T_cage", error=PoseError)
         n = T[:3, 2]
         return cls(T[:3, 3] + front_offset_m * n, n.copy())
 

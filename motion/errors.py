@@ -49,9 +49,3 @@ class TrajectoryError(MotionError):
     """A trajectory could not be computed, or its samples violate the joint limits."""
 
     code = "trajectory_failed"
-
-
-class CollisionError(MotionError):
-    """A motion collides with the cage or with the robot itself."""
-
-    code = "collision"

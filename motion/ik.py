@@ -20,9 +20,9 @@ import numpy.typing as npt
 import pinocchio as pin
 from scipy.linalg import lapack
 
-from motion.errors import UnreachableError
+from motion.errors import PoseError, UnreachableError
 from motion.model import RobotModel
-from motion.se3 import Mat4, check_pose, inv, rotation_angle_rad
+from rebar_common.se3 import Mat4, check_pose, inv, rotation_angle_rad
 
 Vec = npt.NDArray[np.float64]
 SeedKind = Literal["current", "analytic", "random", "none"]
@@ -184,7 +184,7 @@ class IKSolver:
         name: str = "base_T_tcp",
     ) -> IKResult:
         """Best IK solution for `base_T_tcp`; `converged` is False (with a reason) if none."""
-        target = check_pose(base_T_tcp, name)
+        target = check_pose(base_T_tcp, name, error=PoseError)
         q0 = self.robot.check_q(q_current, "q_current")
         best: IKResult | None = None
         best_d = np.inf

@@ -13,9 +13,9 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from motion.errors import JointStateError, LimitsError, RobotModelError
+from motion.errors import JointStateError, LimitsError, PoseError, RobotModelError
 from motion.robots.ur import DEFAULT_TCP_OFFSET_M, ur_spec, ur_urdf
-from motion.se3 import Mat4, check_pose, translation
+from rebar_common.se3 import Mat4, check_pose, translation
 
 Vec = npt.NDArray[np.float64]
 
@@ -245,7 +245,7 @@ class RobotModel:
             f_T_tcp = (
                 translation(0.0, 0.0, DEFAULT_TCP_OFFSET_M)
                 if flange_T_tcp is None
-                else check_pose(flange_T_tcp, "flange_T_tcp")
+                else check_pose(flange_T_tcp, "flange_T_tcp", error=PoseError)
             )
             fid = model.getFrameId(flange_frame)
             parent = model.frames[fid]

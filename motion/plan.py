@@ -12,10 +12,9 @@ import numpy as np
 import numpy.typing as npt
 
 from motion.collision import CagePlane, CollisionChecker
-from motion.errors import MotionInputError
+from motion.errors import MotionInputError, PoseError
 from motion.ik import IKSolver
 from motion.model import RobotModel
-from motion.se3 import Mat4, check_pose
 from motion.targets import DEFAULT_STANDOFF_M, tool_targets
 from motion.trajectory import (
     DEFAULT_PERIOD_S,
@@ -27,6 +26,7 @@ from motion.trajectory import (
 )
 from motion.types import JointTrajectory
 from rebar_common.errors import MotionError
+from rebar_common.se3 import Mat4, check_pose
 
 Vec = npt.NDArray[np.float64]
 SegmentKind = Literal["transit", "approach", "tie", "retract"]
@@ -132,7 +132,9 @@ def plan_tying(
     opt = options or PlanOptions()
     q_start = robot.check_q(q_start_rad, "q_start_rad")
     q_now = q_start
-    poses: list[Mat4] = [check_pose(T, f"base_T_objs[{i}]") for i, T in enumerate(base_T_objs)]
+    poses: list[Mat4] = [
+        check_pose(T, f"base_T_objs[{i}]", error=PoseError) for i, T in enumerate(base_T_objs)
+    ]
     if opt.tie_dwell_s < 0.0 or not np.isfinite(opt.tie_dwell_s):
         raise MotionInputError(f"tie_dwell_s={opt.tie_dwell_s}: must be >= 0")
     solver = ik or IKSolver(robot)

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from motion.errors import MotionInputError
+from motion.errors import MotionInputError, PoseError
 from motion.model import RobotModel
-from motion.se3 import Mat4, check_pose, make_T, rot_x, rot_z, rotation_angle_rad
+from rebar_common.se3 import Mat4, check_pose, make_T, rot_x, rot_z, rotation_angle_rad
 
 DEFAULT_STANDOFF_M = 0.10
 JAW_ROLL_RAD = np.pi / 4
@@ -28,7 +28,9 @@ class BaseCamera:
     base_T_cam: Mat4
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "base_T_cam", check_pose(self.base_T_cam, "base_T_cam"))
+        object.__setattr__(
+            self, "base_T_cam", check_pose(self.base_T_cam, "base_T_cam", error=PoseError)
+        )
 
 
 @dataclass(frozen=True)
@@ -38,7 +40,9 @@ class ArmCamera:
     flange_T_cam: Mat4
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "flange_T_cam", check_pose(self.flange_T_cam, "flange_T_cam"))
+        object.__setattr__(
+            self, "flange_T_cam", check_pose(self.flange_T_cam, "flange_T_cam", error=PoseError)
+        )
 
 
 CameraMount = BaseCamera | ArmCamera
@@ -52,7 +56,7 @@ def base_T_obj_from_camera(
 ) -> Mat4:
     """`base_T_obj` of an object seen by a camera: `base_T_cam @ cam_T_obj` for a base camera,
     `base_T_flange(q) @ flange_T_cam @ cam_T_obj` for an arm camera (q when the image was taken)."""
-    c_T_o = check_pose(cam_T_obj, "cam_T_obj")
+    c_T_o = check_pose(cam_T_obj, "cam_T_obj", error=PoseError)
     if isinstance(mount, BaseCamera):
         return mount.base_T_cam @ c_T_o
     if robot is None or q_rad is None:
@@ -91,7 +95,7 @@ def tool_targets(
     and `retract_m` (default: the stand-off). `previous_base_T_tcp` (the last tool target or
     the current tool pose) picks which of the two symmetric jaw rolls is used.
     """
-    b_T_o = check_pose(base_T_obj, "base_T_obj")
+    b_T_o = check_pose(base_T_obj, "base_T_obj", error=PoseError)
     if not (np.isfinite(standoff_m) and 0.0 < standoff_m <= 1.0):
         raise MotionInputError(f"standoff_m={standoff_m}: expected 0 < standoff_m <= 1 m")
     r_m = standoff_m if retract_m is None else retract_m
@@ -100,7 +104,7 @@ def tool_targets(
     rolls = (JAW_ROLL_RAD, JAW_ROLL_RAD + np.pi)
     roll = rolls[0]
     if previous_base_T_tcp is not None:
-        prev = check_pose(previous_base_T_tcp, "previous_base_T_tcp")
+        prev = check_pose(previous_base_T_tcp, "previous_base_T_tcp", error=PoseError)
         costs = [rotation_angle_rad(prev[:3, :3].T @ tie_rotation(b_T_o, r)) for r in rolls]
         roll = rolls[int(np.argmin(costs))]
     R = tie_rotation(b_T_o, roll)

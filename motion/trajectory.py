@@ -20,11 +20,11 @@ import pinocchio as pin
 import ruckig
 from scipy.interpolate import CubicSpline
 
-from motion.errors import LimitsError, TrajectoryError, UnreachableError
+from motion.errors import LimitsError, PoseError, TrajectoryError, UnreachableError
 from motion.ik import IKSolver
 from motion.model import JointLimits
-from motion.se3 import Mat4, check_pose, make_T, rotation_angle_rad
 from motion.types import JointTrajectory
+from rebar_common.se3 import Mat4, check_pose, make_T, rotation_angle_rad
 
 Vec = npt.NDArray[np.float64]
 
@@ -236,8 +236,8 @@ def cartesian_line(
     lim_c = cartesian or CartesianLimits()
     if not (np.isfinite(max_step_m) and 0.0 < max_step_m <= MAX_LINE_STEP_M):
         raise TrajectoryError(f"{label}: max_step_m={max_step_m}: expected 0 < step <= 5 mm")
-    T0 = check_pose(base_T_start, "base_T_start")
-    T1 = check_pose(base_T_goal, "base_T_goal")
+    T0 = check_pose(base_T_start, "base_T_start", error=PoseError)
+    T1 = check_pose(base_T_goal, "base_T_goal", error=PoseError)
     q = _joint_vector(q_start_rad, limits, "q_start_rad")
     length_m = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
     if length_m < 1e-6:

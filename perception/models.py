@@ -22,27 +22,9 @@ import numpy as np
 import numpy.typing as npt
 
 from rebar_common.errors import InputError
+from rebar_common.se3 import axis_angle, make_T, rot_z
 
 CONTINUOUS_STEP_DEG = 10.0
-
-
-def _rz(a: float) -> npt.NDArray[np.float64]:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_about(axis: npt.ArrayLike, a: float) -> npt.NDArray[np.float64]:
-    k = np.asarray(axis, dtype=np.float64)
-    k = k / np.linalg.norm(k)
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.asarray(np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * (K @ K), dtype=np.float64)
-
-
-def _T(R: npt.NDArray[np.float64], t: npt.ArrayLike = (0.0, 0.0, 0.0)) -> npt.NDArray[np.float64]:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = np.asarray(t, dtype=np.float64)
-    return T
 
 
 @dataclass(frozen=True)
@@ -143,10 +125,10 @@ def _merge(
 def intersection_symmetries(d_x_m: float, d_y_m: float) -> npt.NDArray[np.float64]:
     """Proper symmetries of two crossing bars: 180 deg about z always; with equal diameters
     also 180 deg about the two in-plane diagonals (front and back bar swap places)."""
-    syms = [np.eye(4), _T(_rz(np.pi))]
+    syms = [np.eye(4), make_T(rot_z(np.pi))]
     if abs(d_x_m - d_y_m) < 1e-9:
-        syms.append(_T(_rot_about([1.0, 1.0, 0.0], np.pi)))
-        syms.append(_T(_rot_about([1.0, -1.0, 0.0], np.pi)))
+        syms.append(make_T(axis_angle([1.0, 1.0, 0.0], np.pi)))
+        syms.append(make_T(axis_angle([1.0, -1.0, 0.0], np.pi)))
     return np.stack(syms)
 
 
@@ -182,9 +164,9 @@ def intersection_model(
 
 def _continuous_z(step_deg: float, with_flip: bool) -> npt.NDArray[np.float64]:
     angles = np.deg2rad(np.arange(0.0, 360.0, step_deg))
-    syms = [_T(_rz(a)) for a in angles]
+    syms = [make_T(rot_z(a)) for a in angles]
     if with_flip:
-        syms += [_T(_rz(a) @ _rot_about([1.0, 0.0, 0.0], np.pi)) for a in angles]
+        syms += [make_T(rot_z(a) @ axis_angle([1.0, 0.0, 0.0], np.pi)) for a in angles]
     return np.stack(syms)
 
 
@@ -205,7 +187,7 @@ def cube_model(edge_m: float = 0.05) -> ObjectModel:
             for i, j in enumerate(perm):
                 R[i, j] = signs[i]
             if np.linalg.det(R) > 0:
-                syms.append(_T(R, centre - R @ centre))
+                syms.append(make_T(R, centre - R @ centre))
     syms.sort(key=lambda s: (not np.allclose(s, np.eye(4)),))
     return ObjectModel(
         "cube", v, np.asarray(tris, dtype=np.int32), np.stack(syms), params={"edge_m": edge_m}
@@ -217,7 +199,7 @@ def pyramid_model(base_m: float = 0.06, height_m: float = 0.05) -> ObjectModel:
     b = base_m / 2.0
     v = np.array([[-b, -b, 0.0], [b, -b, 0.0], [b, b, 0.0], [-b, b, 0.0], [0.0, 0.0, height_m]])
     tris = [[0, 2, 1], [0, 3, 2], [0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
-    syms = np.stack([_T(_rz(k * np.pi / 2)) for k in range(4)])
+    syms = np.stack([make_T(rot_z(k * np.pi / 2)) for k in range(4)])
     return ObjectModel(
         "pyramid",
         v,

@@ -28,10 +28,10 @@ from motion.collision import CagePlane, CollisionChecker
 from motion.ik import IKSolver
 from motion.model import RobotModel
 from motion.plan import PlanOptions, TyingPlan, plan_tying
-from motion.se3 import inv, make_T, pose_residual, rot_z, translation
 from motion.targets import BaseCamera, base_T_obj_from_camera, tool_targets
 from motion.trajectory import limit_violations
 from rebar_common.errors import InputError
+from rebar_common.se3 import inv, make_T, pose_residual, rot_z, translation
 
 Mat4 = npt.NDArray[np.float64]
 

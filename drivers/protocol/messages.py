@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from typing import Any, ClassVar, Self
 
 from drivers.errors import ProtocolError
-from drivers.protocol.framing import Frame, decode_frame, encode_frame
+from drivers.protocol.framing import Frame, encode_frame
 
 
 class UnknownMessage(ProtocolError):
@@ -76,12 +76,6 @@ def decode_message(frame: Frame, table: MessageTable) -> Message:
 
 def encode_message(message: Message, seq: int) -> bytes:
     return encode_frame(message.to_frame(seq))
-
-
-def decode_message_bytes(data: bytes, table: MessageTable) -> tuple[Message, int]:
-    """Decode one whole frame's bytes to (message, seq)."""
-    frame = decode_frame(data)
-    return decode_message(frame, table), frame.seq
 
 
 # Shared by both device protocols: the device refuses a request.

@@ -18,8 +18,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from drivers.sim.geometry import Mat4, make_T, normalize
-from perception.models import intersection_half_length_m
+from rebar_common.se3 import Mat4, make_T, normalize
 
 Orientation = Literal["horizontal", "vertical"]
 
@@ -220,8 +219,3 @@ def _crossing(index: int, row: int, col: int, hb: Bar, vb: Bar, x_front: bool) -
         x_front=x_front,
         bar_ids=(hb.bar_id, vb.bar_id),
     )
-
-
-def crossing_radius_m(ix: Intersection) -> float:
-    """Radius around the crossing that the cropped intersection model covers."""
-    return intersection_half_length_m(ix.d_x_m, ix.d_y_m)

@@ -58,7 +58,3 @@ class SimClock:
     def wall_timeout_s(self, sim_duration_s: float) -> float:
         """Wall-clock seconds that `sim_duration_s` of sim time takes (0 when virtual)."""
         return 0.0 if self.is_virtual else sim_duration_s / self.time_scale
-
-
-def real_time_clock() -> SimClock:
-    return SimClock(time_scale=1.0)

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.sim.geometry import inv_T
 from drivers.sim.noise import DepthNoise
 from drivers.sim.presets import GroupScenes, preset_groups
 from drivers.sim.render import SimFrame, render
@@ -17,6 +16,7 @@ from perception import bop
 from perception.camera_presets import camera_preset
 from perception.frames import depth_to_mm_uint16
 from perception.models import ObjectModel
+from rebar_common.se3 import inv
 
 #: Depth PNG units: 0.1 mm per count (BOP depth_scale), so sub-millimetre noise survives
 #: and 6.5 m still fits in 16 bits.
@@ -94,7 +94,7 @@ def generate_dataset(
             )
             render_ms.append((time.perf_counter() - t0) * 1000.0)
             key = str(im_id)
-            cam_T_world = inv_T(fs.world_T_cam)
+            cam_T_world = inv(fs.world_T_cam)
             cams[key] = {
                 "cam_K": [float(v) for v in intr.K.reshape(-1)],
                 "depth_scale": DEPTH_SCALE_MM,

@@ -22,10 +22,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from drivers.sim.cage import CageSpec, LayerSpec
-from drivers.sim.geometry import Mat4, axis_angle, look_at, normalize
 from drivers.sim.render import Lighting
 from drivers.sim.scene import BoardSpec, SceneSpec, SimScene, build_scene, world_T_cage_for
 from perception.frames import CameraIntrinsics
+from rebar_common.se3 import Mat4, axis_angle, look_at, normalize
 
 PRESETS = ("viewpoint", "diameter", "occlusion", "turntable", "shapes", "random")
 SITE_PRESETS = ("viewpoint", "diameter", "occlusion", "random")

@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from drivers.sim.geometry import Mat4, inv_T, normalize
 from drivers.sim.materials import MATERIALS, surface_texture
 from drivers.sim.noise import DepthNoise, apply_depth_noise
 from drivers.sim.scene import SimScene, Target, o3d_tensor
 from perception.frames import CameraIntrinsics, ImageShape, RGBDFrame
 from perception.symmetry import canonical_pose
+from rebar_common.se3 import Mat4, inv, normalize
 
 
 @dataclass(frozen=True)
@@ -214,7 +214,7 @@ class _HitsByMesh:
         u, v = self.u[sel], self.v[sel]
         sel = sel[(u >= x0) & (u < x1) & (v >= y0) & (v < y1)]
         if target.crop_half_m is not None and len(sel):
-            obj_T_world = inv_T(target.world_T_obj).astype(np.float32)
+            obj_T_world = inv(target.world_T_obj).astype(np.float32)
             p = self.pts_w[sel] @ obj_T_world[:3, :3].T + obj_T_world[:3, 3]
             inside = (np.abs(p[:, 0]) <= target.crop_half_m) & (
                 np.abs(p[:, 1]) <= target.crop_half_m
@@ -260,9 +260,9 @@ def render(
     normals_c = hits["primitive_normals"].numpy() @ R  # world -> camera: R^T n, row form n R
     table = _BarTable(scene)
     on_bar = np.flatnonzero(np.append(table.is_bar, False)[mesh])
-    cam_T_world = inv_T(world_T_cam)
+    cam_T_world = inv(world_T_cam)
     if len(on_bar):
-        cage_T_world = inv_T(scene.world_T_cage)
+        cage_T_world = inv(scene.world_T_cage)
         cam_R_cage = (cam_T_world @ scene.world_T_cage)[:3, :3]
         normals_c[on_bar] = table.normals(cage_T_world, cam_R_cage, mesh[on_bar], pts_w[on_bar])
     facing = np.einsum("ij,ij->i", normals_c, unit_c)

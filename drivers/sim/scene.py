@@ -19,7 +19,6 @@ import numpy.typing as npt
 import open3d as o3d
 
 from drivers.sim.cage import Bar, Cage, CageSpec, build_cage
-from drivers.sim.geometry import Mat4, make_T, normalize, rot_x, transform_points
 from perception.frames import CameraIntrinsics
 from perception.models import (
     SHAPE_BUILDERS,
@@ -28,6 +27,7 @@ from perception.models import (
     intersection_half_length_m,
     intersection_model,
 )
+from rebar_common.se3 import Mat4, make_T, normalize, rot_x, transform_points
 
 
 def o3d_tensor(array: npt.NDArray[Any]) -> Any:

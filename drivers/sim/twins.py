@@ -49,25 +49,17 @@ from drivers.interfaces import (
     VelocityCommand,
     check_trajectory,
     clamp_symmetric,
-    planar_T,
 )
 from drivers.sim.world import FlangePoseFn, SimWorld
 from motion.types import JointTrajectory
 from perception.frames import CameraIntrinsics, RGBDFrame
+from rebar_common.se3 import planar_from_T, planar_T, wrap_angle
 
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 #: Renders the scene: (world_T_cam 4x4, stamp_s) -> RGBDFrame.
 RenderFn = Callable[[FloatArray, float], RGBDFrame]
-
-
-def _wrap_angle(a_rad: float) -> float:
-    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _planar_from_T(T: FloatArray) -> tuple[float, float, float]:
-    return float(T[0, 3]), float(T[1, 3]), math.atan2(float(T[1, 0]), float(T[0, 0]))
 
 
 # ============================================================================================
@@ -369,7 +361,7 @@ class UnicycleModel:
             yaw_mid = self.yaw_rad + 0.5 * w_mid * dt
             self.x_m += v_mid * math.cos(yaw_mid) * dt
             self.y_m += v_mid * math.sin(yaw_mid) * dt
-            self.yaw_rad = _wrap_angle(self.yaw_rad + w_mid * dt)
+            self.yaw_rad = wrap_angle(self.yaw_rad + w_mid * dt)
             # Wheel odometry: what the encoders believe, with scale errors, drift and noise.
             ov = v_mid * (1.0 + nz.v_scale_error)
             ow = w_mid * (1.0 + nz.omega_scale_error) + nz.yaw_drift_radps
@@ -379,7 +371,7 @@ class UnicycleModel:
             oyaw_mid = self.odom_yaw_rad + 0.5 * ow * dt
             self.odom_x_m += ov * math.cos(oyaw_mid) * dt
             self.odom_y_m += ov * math.sin(oyaw_mid) * dt
-            self.odom_yaw_rad = _wrap_angle(self.odom_yaw_rad + ow * dt)
+            self.odom_yaw_rad = wrap_angle(self.odom_yaw_rad + ow * dt)
             self.odom_v_mps, self.odom_omega_radps = ov, ow
             self.t_s += dt
 
@@ -400,7 +392,7 @@ class SimBase(BaseDriver):
     ) -> None:
         self.config = config
         self.world = world
-        x, y, yaw = _planar_from_T(world.world_T_base)
+        x, y, yaw = planar_from_T(world.world_T_base)
         self._z_m = float(world.world_T_base[2, 3])
         self.model = UnicycleModel(
             config.limits,

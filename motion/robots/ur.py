@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from motion.errors import RobotModelError
-from motion.se3 import Mat4, check_pose, translation
+from motion.errors import PoseError, RobotModelError
+from rebar_common.se3 import Mat4, check_pose, translation
 
 JOINT_NAMES: tuple[str, ...] = (
     "shoulder_pan_joint",
@@ -208,9 +208,15 @@ def ur_urdf(
             raise RobotModelError(f"tcp_offset_m={tcp_offset_m}: expected 0..1 m")
         f_T_tcp = translation(0.0, 0.0, tcp_offset_m)
     else:
-        f_T_tcp = check_pose(flange_T_tcp, "flange_T_tcp")
-    f_T_cam = np.eye(4) if flange_T_cam is None else check_pose(flange_T_cam, "flange_T_cam")
-    b_T_arm = np.eye(4) if base_T_arm is None else check_pose(base_T_arm, "base_T_arm")
+        f_T_tcp = check_pose(flange_T_tcp, "flange_T_tcp", error=PoseError)
+    f_T_cam = (
+        np.eye(4)
+        if flange_T_cam is None
+        else check_pose(flange_T_cam, "flange_T_cam", error=PoseError)
+    )
+    b_T_arm = (
+        np.eye(4) if base_T_arm is None else check_pose(base_T_arm, "base_T_arm", error=PoseError)
+    )
 
     s = spec
     lo, hi = s.position_lower_rad, s.position_upper_rad

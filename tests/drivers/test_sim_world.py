@@ -10,7 +10,7 @@ import pytest
 from tests_drivers_helpers import look_forward_T, small_intrinsics
 
 from drivers.errors import StaleFrame
-from drivers.interfaces import BaseLimits, planar_T
+from drivers.interfaces import BaseLimits
 from drivers.sim.clock import SimClock
 from drivers.sim.twins import (
     SimBase,
@@ -23,6 +23,7 @@ from drivers.sim.twins import (
 )
 from drivers.sim.world import SimWorld
 from rebar_common.errors import ConfigError
+from rebar_common.se3 import planar_T
 
 
 def test_virtual_clock_advances_only_on_sleep() -> None:

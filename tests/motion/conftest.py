@@ -7,7 +7,7 @@ import pytest
 
 from motion.ik import IKSolver
 from motion.model import RobotModel
-from motion.se3 import translation
+from rebar_common.se3 import translation
 
 # A ready pose of the UR10e facing +x of the base (elbow up, tool level).
 Q_READY = np.array([np.pi, -2.0, -1.9, -2.4, -np.pi / 2, 0.0])

@@ -8,7 +8,7 @@ import pytest
 from motion.errors import JointStateError, PoseError, UnreachableError
 from motion.ik import IKOptions, IKSolver
 from motion.model import RobotModel
-from motion.se3 import make_T, pose_residual, translation
+from rebar_common.se3 import make_T, pose_residual, translation
 
 
 def _random_regular_q(robot: RobotModel, rng: np.random.Generator, w_min: float) -> np.ndarray:
@@ -99,7 +99,7 @@ def test_bad_inputs(ik10: IKSolver, q_ready: np.ndarray) -> None:
 
 
 def test_analytic_seeds_with_mount_and_tilted_tcp(rng: np.random.Generator) -> None:
-    from motion.se3 import rot_x, rot_z
+    from rebar_common.se3 import rot_x, rot_z
 
     robot = RobotModel.ur(
         "ur5e",

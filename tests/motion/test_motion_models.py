@@ -8,7 +8,7 @@ import pytest
 from motion.errors import JointStateError, LimitsError, RobotModelError
 from motion.model import JointLimits, RobotModel
 from motion.robots import SHIPPED, ur_urdf, urdf_path
-from motion.se3 import make_T, rot_x, rot_z, translation
+from rebar_common.se3 import make_T, rot_x, rot_z, translation
 
 ur_analytic_ik = pytest.importorskip("ur_analytic_ik")
 

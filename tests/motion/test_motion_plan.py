@@ -8,8 +8,8 @@ from motion.errors import MotionInputError, PoseError
 from motion.ik import IKSolver
 from motion.model import RobotModel
 from motion.plan import PlanOptions, plan_tying
-from motion.se3 import make_T
 from motion.trajectory import limit_violations
+from rebar_common.se3 import make_T
 
 # Cage frame in the base: x = -base y, y = base z (up), z = -base x (toward the robot).
 R_CAGE = np.stack([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]], axis=1)

@@ -5,8 +5,8 @@ import pytest
 
 from motion.errors import MotionInputError, PoseError
 from motion.model import RobotModel
-from motion.se3 import inv, make_T, rot_x, rot_z, rotation_angle_rad
 from motion.targets import ArmCamera, BaseCamera, base_T_obj_from_camera, tool_targets
+from rebar_common.se3 import inv, make_T, rot_x, rot_z, rotation_angle_rad
 
 
 def _obj(yaw: float = 0.2, p: tuple[float, float, float] = (0.9, 0.1, 1.0)) -> np.ndarray:

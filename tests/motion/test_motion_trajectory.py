@@ -147,7 +147,7 @@ def test_zero_cartesian_limits() -> None:
 
 
 def test_cartesian_line_with_rotation(ur10e: RobotModel, ik10: IKSolver) -> None:
-    from motion.se3 import make_T, rot_x, rotation_angle_rad
+    from rebar_common.se3 import make_T, rot_x, rotation_angle_rad
 
     start = ur10e.base_T_tcp(Q_A)
     goal = start @ make_T(rot_x(0.2), (0.0, 0.0, 0.05))

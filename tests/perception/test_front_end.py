@@ -5,7 +5,6 @@ import pytest
 
 from cell.bench.detect import evaluate_frame
 from drivers.sim.cage import CageSpec, LayerSpec
-from drivers.sim.geometry import look_at
 from drivers.sim.presets import GroupScenes, preset_groups, site_camera
 from drivers.sim.render import Lighting, render
 from drivers.sim.scene import SceneSpec, build_scene
@@ -17,6 +16,7 @@ from perception.order import boustrophedon_from_grid, s_order_pixel, s_order_pla
 from perception.pipeline import Perception, PerceptionParams
 from perception.planes import Plane
 from rebar_common.errors import FrameError
+from rebar_common.se3 import look_at
 
 INTR = camera_preset("d435")
 

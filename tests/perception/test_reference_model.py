@@ -5,7 +5,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from drivers.sim.geometry import look_at
 from drivers.sim.presets import GroupScenes, orbit_camera, preset_groups
 from drivers.sim.render import Lighting, render
 from perception.camera_presets import camera_preset
@@ -22,6 +21,7 @@ from perception.reference import (
     ReferenceView,
 )
 from rebar_common.errors import DatasetError, InputError
+from rebar_common.se3 import look_at
 
 INTR = camera_preset("d435").scaled(0.5)
 

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from drivers.sim.geometry import look_at
 from drivers.sim.noise import NO_NOISE
 from drivers.sim.presets import GroupScenes, preset_groups
 from drivers.sim.render import render
 from drivers.sim.scene import SceneSpec, build_scene
 from perception.camera_presets import camera_preset
 from perception.frames import backproject
+from rebar_common.se3 import look_at
 
 INTR = camera_preset("d435").scaled(0.5)
 
