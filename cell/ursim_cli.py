@@ -1,4 +1,4 @@
-"""`rebar-cell sim ursim`: run the UR controller emulator (drivers/sim/ursim.py) in the foreground."""
+"""`rebar-cell sim ursim`: run the UR controller emulator (drivers/sim/ursim/) in the foreground."""
 
 from __future__ import annotations
 

@@ -130,11 +130,16 @@ def create(role: str, name: str, params: dict[str, Any] | None = None, **deps: A
 
 
 # Built-in drivers.
-register("arm", "sim", "drivers.sim.twins:SimArm", "drivers.sim.twins:SimArmConfig")
+register("arm", "sim", "drivers.sim.twins.arm:SimArm", "drivers.sim.twins.arm:SimArmConfig")
 register("arm", "ur_rtde", "drivers.ur:URArm", "drivers.ur:URArmConfig")
-register("base", "sim", "drivers.sim.twins:SimBase", "drivers.sim.twins:SimBaseConfig")
-register("tool", "sim", "drivers.sim.twins:SimTool", "drivers.sim.twins:SimToolConfig")
-register("camera", "sim", "drivers.sim.twins:SimCamera", "drivers.sim.twins:SimCameraConfig")
+register("base", "sim", "drivers.sim.twins.base:SimBase", "drivers.sim.twins.base:SimBaseConfig")
+register("tool", "sim", "drivers.sim.twins.tool:SimTool", "drivers.sim.twins.tool:SimToolConfig")
+register(
+    "camera",
+    "sim",
+    "drivers.sim.twins.camera:SimCamera",
+    "drivers.sim.twins.camera:SimCameraConfig",
+)
 register("base", "serial", "drivers.chassis:SerialBase", "drivers.chassis:SerialBaseConfig")
 register("tool", "serial", "drivers.tool:SerialTool", "drivers.tool:SerialToolConfig")
 register(

@@ -197,8 +197,8 @@ class ZenohCamera(RGBDCamera):
     def intrinsics(self) -> CameraIntrinsics:
         """Known from the first frame; waits up to the config timeout for it."""
         if self._intrinsics is None:
-            self.read(max_age_s=float("inf"))
-        assert self._intrinsics is not None
+            # `read` records the intrinsics of the frame it decodes; that frame carries them.
+            return self.read(max_age_s=float("inf")).intrinsics
         return self._intrinsics
 
     def stats(self) -> CameraStats:

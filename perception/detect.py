@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, cast
 
 import cv2
 import numpy as np
@@ -84,7 +84,8 @@ def letterbox(
     out = cv2.copyMakeBorder(
         resized, top, pad_h - top, left, pad_w - left, cv2.BORDER_CONSTANT, value=(pad_value,) * 3
     )
-    return out, Letterbox(scale, left, top, input_shape, img_shape)
+    # OpenCV keeps the dtype: uint8 in, uint8 out (its stubs only say MatLike).
+    return cast(npt.NDArray[np.uint8], out), Letterbox(scale, left, top, input_shape, img_shape)
 
 
 @dataclass(frozen=True)

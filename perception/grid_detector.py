@@ -124,7 +124,9 @@ class GridDetector:
         has = (count > 0).reshape(size[1], size[0])
         occ = np.zeros((size[1], size[0]), dtype=np.uint8)  # rows = b, cols = a
         occ[ij[:, 1], ij[:, 0]] = 1
-        occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        occ = np.asarray(
+            cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)), dtype=np.uint8
+        )
         cells = np.argwhere(occ > 0)[:, ::-1].astype(np.float64) * p.cell_m + lo + p.cell_m / 2
 
         sets = self._bar_sets(occ, cells)
@@ -144,7 +146,7 @@ class GridDetector:
         self._set_bar_stats(sets)
 
         intr = top.frame.intrinsics
-        integral = cv2.integral(occ)
+        integral = np.asarray(cv2.integral(occ), dtype=np.int32)  # int32 for uint8 input
         dets: list[Detection] = []
         accepted: list[tuple[npt.NDArray[np.float64], float, float | None]] = []
         for oa in a_set.offsets_m:

@@ -201,6 +201,17 @@ def _plane_in_band(
     return plane
 
 
+def _plane_in_first_band(
+    cloud: Cloud, normal: npt.NDArray[np.float64], params: LayerParams, rng: np.random.Generator
+) -> Plane | None:
+    """The plane in the nearest histogram band along `normal`; None when there is no band or
+    no plane in it."""
+    peaks = histogram_peaks(cloud.sub_points, normal, params)
+    if not peaks:
+        return None
+    return _plane_in_band(cloud, normal, peaks[0][0], params, rng)
+
+
 def segment_histogram(
     frame: RGBDFrame,
     rng: np.random.Generator,
@@ -217,16 +228,13 @@ def segment_histogram(
     normal = dominant_normal(
         sequential_planes(cloud.sub_points, replace(params, max_planes=3), rng)
     )
-    plane: Plane | None = None
-    for _ in range(2):  # re-take the bands along the refined normal once
-        peaks = histogram_peaks(cloud.sub_points, normal, params)
-        if not peaks:
-            return None
-        plane = _plane_in_band(cloud, normal, peaks[0][0], params, rng)
-        if plane is None:
-            return None
-        normal = plane.n
-    assert plane is not None
+    plane = _plane_in_first_band(cloud, normal, params, rng)
+    if plane is None:
+        return None
+    # Re-take the bands along the refined normal once.
+    plane = _plane_in_first_band(cloud, plane.n, params, rng)
+    if plane is None:
+        return None
     top = cloud.layer(plane, params.band_m, "histogram")
     if search is not None:
         search.candidates.append({"d": plane.d, "points": float(len(top.points_cam))})

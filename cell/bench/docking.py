@@ -18,6 +18,7 @@ import math
 import statistics
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -26,11 +27,12 @@ import numpy.typing as npt
 import typer
 
 from perception.detection_types import Detection
-from perception.docking import (
+from perception.docking.errors import DockingError
+from perception.docking.keypoints import keypoints
+from perception.docking.sc_ransac import (
     DEFAULT_THRESHOLD_M,
-    DockingError,
+    SCRansacParams,
     SCRansacResult,
-    keypoints,
     sc_ransac,
     sc_ransac_reference,
 )
@@ -109,7 +111,7 @@ def run_docking_methods(
     max_depth_m: float | None = None,
     run_reference: bool = True,
     methods: Sequence[str] = METHODS,
-    sc_params: dict[str, Any] | None = None,
+    sc_params: SCRansacParams | None = None,
 ) -> dict[str, Any]:
     """Every method on one frame, scored against `gt_plane` (camera frame).
 
@@ -119,13 +121,15 @@ def run_docking_methods(
     (optionally cut at `max_depth_m`), downsampled once with `voxel_m` and `max_points`
     (`perception.plane_fitting.downsample`), all with the same threshold delta. Each method
     gets its own generator spawned from `rng`, so adding or dropping a method leaves the
-    others' draws alone.
+    others' draws alone. `sc_params`: SC-RANSAC's other tunables (default: the paper's);
+    its delta is replaced by `threshold_m`, the one threshold of every method.
 
     Returns {"n_detections", "n_keypoints", "keypoints_ms", "cloud": {...},
     "methods": {name: {"ok", "success", "angle_err_deg", "dist_err_mm", "ms", ...}},
     "sc_ransac_reference": {... "same_selection"} or None, "speedup_vs_reference"}.
     """
     gt = as_plane(gt_plane)
+    params = replace(sc_params or SCRansacParams(), threshold_m=threshold_m)
     unknown = [m for m in methods if m != "sc_ransac" and m not in BASELINES]
     if unknown:
         raise ValueError(f"unknown methods {unknown}: expected some of {list(METHODS)}")
@@ -148,13 +152,7 @@ def run_docking_methods(
         ref_rng = copy.deepcopy(streams["sc_ransac"])
         t0 = time.perf_counter()
         try:
-            fast = sc_ransac(
-                kps.points,
-                frame.intrinsics,
-                threshold_m=threshold_m,
-                rng=streams["sc_ransac"],
-                **(sc_params or {}),
-            )
+            fast = sc_ransac(kps.points, frame.intrinsics, params, rng=streams["sc_ransac"])
             ms = (time.perf_counter() - t0) * 1e3
             results["sc_ransac"] = {
                 "ok": True,
@@ -171,13 +169,7 @@ def run_docking_methods(
         if run_reference:
             t0 = time.perf_counter()
             try:
-                ref = sc_ransac_reference(
-                    kps.points,
-                    frame.intrinsics,
-                    threshold_m=threshold_m,
-                    rng=ref_rng,
-                    **(sc_params or {}),
-                )
+                ref = sc_ransac_reference(kps.points, frame.intrinsics, params, rng=ref_rng)
                 ms_ref = (time.perf_counter() - t0) * 1e3
                 same = fast is not None and bool(
                     fast.hypothesis_index == ref.hypothesis_index
@@ -294,7 +286,7 @@ def sc_ransac_timing(
     reference_repeats: int = 1,
     seed: int = 0,
     camera: str = "d435",
-    sc_params: dict[str, Any] | None = None,
+    sc_params: SCRansacParams | None = None,
 ) -> dict[str, Any]:
     """Median wall time of `sc_ransac` and `sc_ransac_reference` on synthetic keypoint sets
     of each size (the speed target of issue 4), and whether they selected the same plane."""
@@ -306,14 +298,14 @@ def sc_ransac_timing(
     for n in ns:
         pts = synthetic_keypoints(rng, n)
         fast_ms, ref_ms = [], []
-        kw = dict(sc_params or {})
+        params = sc_params or SCRansacParams()
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fast = sc_ransac(pts, intr, rng=np.random.default_rng(seed), **kw)
+            fast = sc_ransac(pts, intr, params, rng=np.random.default_rng(seed))
             fast_ms.append((time.perf_counter() - t0) * 1e3)
         for _ in range(reference_repeats):
             t0 = time.perf_counter()
-            ref = sc_ransac_reference(pts, intr, rng=np.random.default_rng(seed), **kw)
+            ref = sc_ransac_reference(pts, intr, params, rng=np.random.default_rng(seed))
             ref_ms.append((time.perf_counter() - t0) * 1e3)
         f, r = statistics.median(fast_ms), statistics.median(ref_ms)
         out["sizes"][str(n)] = {
@@ -337,7 +329,7 @@ def sc_ransac_timing(
 #: that 3000 distinct triples drawn from the generator. Exhaustive C(60, 3) = 34220 triples
 #: cost ~65 ms here; the sampled mode picked the exhaustive inlier set in 30 of 30 seeded
 #: trials and meets the 10 ms budget.
-PRODUCTION_SC_PARAMS: dict[str, Any] = {"max_exhaustive_n": 30, "max_hypotheses": 3000}
+PRODUCTION_SC_PARAMS = SCRansacParams(max_exhaustive_n=30, max_hypotheses=3000)
 PRESET_GROUPS = {
     "viewpoint": ("viewpoint",),
     "diameter": ("diameter",),
@@ -367,7 +359,7 @@ def run_docking_bench(
         raise ValueError(f"--preset {preset!r}: expected one of {', '.join(PRESET_GROUPS)}")
     rng = np.random.default_rng(seed)
     pipe = Perception()
-    sc_params = {} if exhaustive else dict(PRODUCTION_SC_PARAMS)
+    sc_params = SCRansacParams() if exhaustive else PRODUCTION_SC_PARAMS
     per_group: dict[str, list[dict[str, Any]]] = {}
     all_frames: list[dict[str, Any]] = []
     k = 0
@@ -410,7 +402,10 @@ def run_docking_bench(
         "presets": presets,
         "sc_ransac_speedup_vs_reference": overall["sc_ransac_speedup_vs_reference"],
         "sc_ransac_same_selection_rate": overall["sc_ransac_same_selection_rate"],
-        "sc_ransac_settings": sc_params or {"max_exhaustive_n": 60, "max_hypotheses": 20000},
+        "sc_ransac_settings": {
+            "max_exhaustive_n": sc_params.max_exhaustive_n,
+            "max_hypotheses": sc_params.max_hypotheses,
+        },
         "keypoints_per_frame": {"median": float(np.median(n_kp)), "max": int(max(n_kp))},
         "baseline_cloud": {
             "max_depth_m": baseline_max_depth_m,

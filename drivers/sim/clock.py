@@ -14,17 +14,30 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 
 from rebar_common.errors import ConfigError
 
 
 class SimClock:
-    def __init__(self, time_scale: float = 0.0, start_s: float = 0.0) -> None:
+    """`wall_clock` and `wall_sleep` (monotonic seconds; the `time` module's by default) are
+    what a scaled clock follows; a test passes fakes to check the scaling without waiting."""
+
+    def __init__(
+        self,
+        time_scale: float = 0.0,
+        start_s: float = 0.0,
+        *,
+        wall_clock: Callable[[], float] = time.monotonic,
+        wall_sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         if not math.isfinite(time_scale) or time_scale < 0.0:
             raise ConfigError(f"time_scale={time_scale!r}: expected >= 0 (0 = as fast as possible)")
         self.time_scale = float(time_scale)
         self._start_s = float(start_s)
-        self._wall0 = time.monotonic()
+        self._wall_clock = wall_clock
+        self._wall_sleep = wall_sleep
+        self._wall0 = wall_clock()
         self._virtual_s = float(start_s)
         self._lock = threading.Lock()
 
@@ -36,7 +49,7 @@ class SimClock:
         if self.is_virtual:
             with self._lock:
                 return self._virtual_s
-        return self._start_s + (time.monotonic() - self._wall0) * self.time_scale
+        return self._start_s + (self._wall_clock() - self._wall0) * self.time_scale
 
     def sleep_s(self, duration_s: float) -> None:
         if not duration_s > 0.0:
@@ -44,7 +57,7 @@ class SimClock:
         if self.is_virtual:
             self.advance_s(duration_s)
         else:
-            time.sleep(duration_s / self.time_scale)
+            self._wall_sleep(duration_s / self.time_scale)
 
     def sleep_until_s(self, t_s: float) -> None:
         self.sleep_s(t_s - self.now_s())

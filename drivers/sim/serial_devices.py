@@ -4,9 +4,16 @@ Each emulator opens a pty pair, keeps the master end and runs the device firmwar
 behaviour in a thread; the driver opens `emulator.port` (the slave's path, /dev/pts/N)
 exactly as it would open /dev/ttyUSB0, so the real pyserial driver code is exercised.
 
+Lifecycle (`drivers.sim.twins.lifecycle.SimLink`, shared with the twins): `start()` (or
+`connect()`) powers the device up and runs its firmware thread, `stop()` (or `close()`)
+powers it down; `with emulator:` does both.
+
 Faults to inject (`emulator.faults`, or the helper methods): corrupt the next N replies,
 drop the next N replies, delay replies, write garbage bytes, stay silent, and `disconnect()`
-(closes the master: the driver's next read or write fails like a pulled USB cable).
+(closes the master: the driver's next read or write fails like a pulled USB cable), now or
+in place of the Nth reply from now (`disconnect_after`), so a test pulls the cable at a
+known point of an exchange without racing a timer. `wait_replies_written()` waits until
+every queued reply, delayed ones included, is on the line.
 The emulators run on the wall clock, because the driver's timeouts do.
 """
 
@@ -20,6 +27,7 @@ import threading
 import time
 import tty
 from dataclasses import dataclass
+from typing import Self
 
 from drivers.interfaces import BaseLimits
 from drivers.protocol import base_protocol as bp
@@ -38,7 +46,8 @@ from drivers.protocol.messages import (
     UnknownMessage,
     decode_message,
 )
-from drivers.sim.twins import UnicycleModel, UnicycleNoise
+from drivers.sim.twins.base_model import UnicycleModel, UnicycleNoise
+from drivers.sim.twins.lifecycle import SimLink
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +63,14 @@ class FaultPlan:
     reply_delay_s: float = 0.0
     #: Drop every reply (the device is powered but its firmware hangs).
     silent: bool = False
+    #: Pull the cable in place of the reply after this many more replies (0: the next one).
+    disconnect_after_replies: int | None = None
 
 
-class PtyDevice:
+class PtyDevice(SimLink):
     """A device on the master end of a pty pair; subclasses implement `handle` and `tick`."""
+
+    link_name = "pty emulator"
 
     def __init__(self, table: MessageTable, name: str) -> None:
         self.name = name
@@ -71,36 +84,56 @@ class PtyDevice:
         self.received: list[Message] = []
         self._outbox: list[tuple[float, bytes]] = []
         self._lock = threading.RLock()
+        # Notified whenever queued replies went out (see `wait_replies_written`).
+        self._written = threading.Condition(self._lock)
+        self._writing = 0
         self._running = False
         self._thread: threading.Thread | None = None
-        self._connected = True
 
     # -- lifecycle -----------------------------------------------------------------------
 
-    def start(self) -> PtyDevice:
+    def connect(self) -> None:
+        """Power up: run the firmware thread."""
+        super().connect()
         self._running = True
         self._thread = threading.Thread(target=self._run, name=f"{self.name}-emulator", daemon=True)
         self._thread.start()
-        return self
 
-    def stop(self) -> None:
+    def close(self) -> None:
+        """Power down: stop the firmware thread and close both ends of the pty."""
         self._running = False
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         self._close_fds()
+        super().close()
 
-    def __enter__(self) -> PtyDevice:
+    def start(self) -> Self:
+        self.connect()
+        return self
+
+    def stop(self) -> None:
+        self.close()
+
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def disconnect(self) -> None:
+    def inject_disconnect(self) -> None:
         """Pull the cable: close the master end (the driver's port then fails with EIO)."""
         with self._lock:
-            self._connected = False
+            super().inject_disconnect()
             self._close_fds()
+
+    def disconnect(self) -> None:
+        """Pull the cable now (the same as `inject_disconnect`)."""
+        self.inject_disconnect()
+
+    def disconnect_after(self, n_replies: int = 0) -> None:
+        """Pull the cable in place of the reply after the next `n_replies` replies."""
+        self.faults.disconnect_after_replies = n_replies
 
     def _close_fds(self) -> None:
         with self._lock:
@@ -121,6 +154,13 @@ class PtyDevice:
     def drop_next(self, n: int = 1) -> None:
         self.faults.drop_replies += n
 
+    def wait_replies_written(self, timeout_s: float) -> bool:
+        """Wait until every queued reply (delayed ones too) is written; False on timeout."""
+        with self._written:
+            return self._written.wait_for(
+                lambda: not self._outbox and self._writing == 0, timeout=timeout_s
+            )
+
     def inject_garbage(self, data: bytes) -> None:
         """Write raw bytes to the host, as line noise would."""
         with self._lock:
@@ -137,6 +177,13 @@ class PtyDevice:
     def reply(self, message: Message, seq: int) -> None:
         """Queue a reply, applying the fault plan."""
         f = self.faults
+        if f.disconnect_after_replies is not None:
+            if f.disconnect_after_replies <= 0:
+                f.disconnect_after_replies = None
+                log.debug("%s: cable pulled in place of reply %s", self.name, message)
+                self.inject_disconnect()
+                return
+            f.disconnect_after_replies -= 1
         if f.silent:
             return
         if f.drop_replies > 0:
@@ -188,13 +235,19 @@ class PtyDevice:
             due = [item for item in self._outbox if item[0] <= now_s]
             self._outbox = [item for item in self._outbox if item[0] > now_s]
             fd = self._master_fd
-        for _, data in due:
-            if fd < 0:
-                return
-            try:
-                os.write(fd, data)
-            except OSError:
-                return
+            self._writing = len(due)
+        try:
+            for _, data in due:
+                if fd < 0:
+                    return
+                try:
+                    os.write(fd, data)
+                except OSError:
+                    return
+        finally:
+            with self._written:
+                self._writing = 0
+                self._written.notify_all()
 
 
 class BaseControllerEmulator(PtyDevice):
@@ -297,6 +350,8 @@ class ToolEmulator(PtyDevice):
         self.drop_tie_done = 0
         #: Cycles stopped by an `Abort`.
         self.aborts = 0
+        #: Set while a tie cycle runs (tests wait on it rather than polling the status).
+        self.cycle_running = threading.Event()
 
     def inject_jam(self) -> None:
         self._jam_next = True
@@ -352,7 +407,7 @@ class ToolEmulator(PtyDevice):
         if isinstance(message, tp.ClearFault):
             if self.fault == tp.FAULT_JAM or self._hang_next or self._tying_seq is not None:
                 if self._tying_seq is not None:
-                    self._finish(tp.RESULT_FAULT, now_s, send=False)
+                    self._finish(self._tying_seq, tp.RESULT_FAULT, now_s, send=False)
                 if self.fault == tp.FAULT_JAM:
                     self.fault = tp.FAULT_NONE
             return [(tp.ClearFaultAck(self.fault), seq)]
@@ -361,12 +416,14 @@ class ToolEmulator(PtyDevice):
                 return [(tp.AbortAck(0), seq)]
             self.aborts += 1
             # Ack first, then the pending TieDone: the waiting host learns the outcome.
-            return [(tp.AbortAck(1), seq), *self._finish(tp.RESULT_ABORTED, now_s, send=True)]
+            outcome = self._finish(self._tying_seq, tp.RESULT_ABORTED, now_s, send=True)
+            return [(tp.AbortAck(1), seq), *outcome]
         return [(Nack(NACK_UNKNOWN_TYPE, message.TYPE), seq)]
 
     def _start_tie(self, seq: int, now_s: float) -> None:
         self.ties_started += 1
         self._tying_seq = seq
+        self.cycle_running.set()
         self._cycle_start_s = now_s
         if self._hang_next:
             self._hang_next = False
@@ -383,10 +440,10 @@ class ToolEmulator(PtyDevice):
             self._cycle_end_s = now_s + self.cycle_time_s
             self._cycle_result = tp.RESULT_OK
 
-    def _finish(self, result: int, now_s: float, send: bool) -> list[tuple[Message, int]]:
-        seq = self._tying_seq
-        assert seq is not None
+    def _finish(self, seq: int, result: int, now_s: float, send: bool) -> list[tuple[Message, int]]:
+        """End the cycle of tie `seq` (the one running) with `result`."""
         self._tying_seq = None
+        self.cycle_running.clear()
         self.last_tie_seq = seq
         self.last_result = result
         self.last_cycle_ms = round((now_s - self._cycle_start_s) * 1000)
@@ -407,5 +464,5 @@ class ToolEmulator(PtyDevice):
 
     def tick(self, now_s: float) -> list[tuple[Message, int]]:
         if self._tying_seq is not None and now_s >= self._cycle_end_s:
-            return self._finish(self._cycle_result, now_s, send=True)
+            return self._finish(self._tying_seq, self._cycle_result, now_s, send=True)
         return []

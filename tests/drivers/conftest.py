@@ -95,6 +95,8 @@ def tool(request: pytest.FixtureRequest) -> Iterator[ToolHarness]:
             sim.inject_hang,
             sim.inject_disconnect,
             "sim",
+            sim.cycle_running,
+            lambda: sim.aborted_ties,
         )
         sim.connect()
         yield h
@@ -112,6 +114,8 @@ def tool(request: pytest.FixtureRequest) -> Iterator[ToolHarness]:
         emu.inject_hang,
         emu.disconnect,
         "serial",
+        emu.cycle_running,
+        lambda: emu.aborts,
     )
     drv.connect()
     yield h

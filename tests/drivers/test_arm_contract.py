@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -128,15 +127,42 @@ def test_latency_and_tracking_error(world: SimWorld) -> None:
     np.testing.assert_allclose(arm.joint_state().q_rad, traj.q_rad[-1], atol=6e-3)
 
 
+class _HandOverClock(SimClock):
+    """A virtual clock that, once sim time reaches `at_s`, hands over to another thread and
+    waits (bounded) until that thread has done its part: events ordered without sleeps."""
+
+    def __init__(self, at_s: float) -> None:
+        super().__init__(time_scale=0.0)
+        self.at_s = at_s
+        self.reached = threading.Event()
+        self.resume = threading.Event()
+
+    def sleep_s(self, duration_s: float) -> None:
+        super().sleep_s(duration_s)
+        if self.now_s() >= self.at_s and not self.reached.is_set():
+            self.reached.set()
+            self.resume.wait(5.0)
+
+
+@pytest.mark.timeout(30)
 def test_stop_from_another_thread_ends_the_motion() -> None:
-    world = SimWorld(clock=SimClock(time_scale=4.0))
+    clock = _HandOverClock(at_s=1.0)
+    world = SimWorld(clock=clock)
     arm = SimArm(SimArmConfig(), world)
     arm.connect()
     q0 = arm.joint_state().q_rad
-    timer = threading.Timer(0.05, arm.stop)
-    timer.start()
-    t0 = time.monotonic()
-    res = arm.execute(ramp(q0, np.full(6, 0.5), 501))  # 4 s of sim time = 1 s wall
-    timer.join()
+
+    def stop_at_one_second() -> None:
+        if clock.reached.wait(5.0):
+            arm.stop()
+        clock.resume.set()
+
+    stopper = threading.Thread(target=stop_at_one_second)
+    stopper.start()
+    res = arm.execute(ramp(q0, np.full(6, 0.5), 501))  # 4 s of sim time
+    stopper.join(5.0)
     assert not res.completed and res.reason == "stopped"
-    assert time.monotonic() - t0 < 1.0
+    # Stopped 1 s (125 periods) into the motion, and the arm stands still.
+    assert abs(res.n_sent - 125) <= 1
+    assert res.stamps_s[-1] <= 1.0
+    np.testing.assert_array_equal(arm.joint_state().qd_rad_s, np.zeros(6))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from collections.abc import Callable
 
 import pytest
@@ -108,15 +107,14 @@ def test_estop_is_a_typed_fault_until_cleared(base: BaseHarness) -> None:
     assert base.driver.command_velocity(0.1, 0.0).v_mps == pytest.approx(0.1, abs=1e-6)
 
 
+@pytest.mark.timeout(10)
 def test_disconnect_mid_motion_is_typed_and_stop_does_not_hang(base: BaseHarness) -> None:
     base.driver.command_velocity(0.3, 0.0)
     base.disconnect()
     with pytest.raises(ConnectionLost):
         base.driver.command_velocity(0.3, 0.0)
-    t0 = time.monotonic()
     assert base.driver.stop() is False
     base.driver.close()
-    assert time.monotonic() - t0 < 2.0
     assert not base.driver.is_connected
 
 

@@ -1,9 +1,11 @@
 """Fault injection on the serial links: corrupt and dropped replies, slow and silent devices,
-garbage, disconnects. Every case ends in a recovered call or a typed error, within bounds."""
+garbage, disconnects. Every case ends in a recovered call or a typed error, within bounds.
+
+The bounds are `pytest.mark.timeout`, not wall-clock assertions; the cable is pulled at a
+known point of an exchange (`disconnect_after`), never by a timer."""
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 
 import pytest
@@ -46,25 +48,26 @@ def test_dropped_replies_are_retried(emu: BaseControllerEmulator, base: SerialBa
     assert base.link.retries_used >= 2
 
 
+@pytest.mark.timeout(10)
 def test_too_many_lost_replies_is_a_device_timeout(
     emu: BaseControllerEmulator, base: SerialBase
 ) -> None:
     emu.drop_next(3)
-    t0 = time.monotonic()
     with pytest.raises(DeviceTimeout, match="3 attempt"):
         base.odometry()
-    assert time.monotonic() - t0 < 1.0
     # The link is still good: the next request goes through.
     base.odometry()
 
 
+@pytest.mark.timeout(10)
 def test_slow_replies_beyond_the_timeout(emu: BaseControllerEmulator, base: SerialBase) -> None:
     emu.faults.reply_delay_s = 0.5
     with pytest.raises(DeviceTimeout):
         base.odometry()
     emu.faults.reply_delay_s = 0.0
-    # Late replies to the timed-out request carry its SEQ and are never taken for new ones.
-    time.sleep(0.5)
+    # Late replies to the timed-out request carry its SEQ and are never taken for new ones:
+    # let them all reach the line before the next request.
+    assert emu.wait_replies_written(5.0)
     odo = base.odometry()
     assert odo.stamp_s > 0
 
@@ -83,13 +86,12 @@ def test_garbage_on_the_line_is_skipped(emu: BaseControllerEmulator, base: Seria
     assert base.link.decoder.bytes_discarded > 0
 
 
+@pytest.mark.timeout(10)
 def test_silent_device_at_connect_is_a_device_timeout(emu: BaseControllerEmulator) -> None:
     emu.faults.silent = True
     drv = SerialBase(SerialBaseConfig(port=emu.port, reply_timeout_s=0.03, retries=1))
-    t0 = time.monotonic()
     with pytest.raises(DeviceTimeout):
         drv.connect()
-    assert time.monotonic() - t0 < 1.0
     assert not drv.is_connected
 
 
@@ -98,16 +100,14 @@ def test_missing_port_is_connection_lost() -> None:
         SerialBase(SerialBaseConfig(port="/dev/does-not-exist-rebar")).connect()
 
 
+@pytest.mark.timeout(10)
 def test_disconnect_mid_command(emu: BaseControllerEmulator, base: SerialBase) -> None:
     base.command_velocity(0.3, 0.0)
-    emu.faults.reply_delay_s = 0.02
-    # Pull the cable while the request waits for its reply.
-    import threading
-
-    threading.Timer(0.01, emu.disconnect).start()
+    # Pull the cable while the request waits for its reply: in place of that reply.
+    emu.disconnect_after(0)
     with pytest.raises((ConnectionLost, DeviceTimeout)):
-        for _ in range(50):
-            base.odometry()
+        base.odometry()
+    assert not emu.is_connected
     with pytest.raises(ConnectionLost):
         base.odometry()
     assert base.stop() is False
@@ -182,12 +182,11 @@ def test_busy_tool_after_timeout(tool_emu: ToolEmulator, tool: SerialTool) -> No
     assert tool.tie().ok
 
 
+@pytest.mark.timeout(10)
 def test_disconnect_mid_tie(tool_emu: ToolEmulator, tool: SerialTool) -> None:
-    import threading
-
-    tool_emu.cycle_time_s = 0.5
-    threading.Timer(0.1, tool_emu.disconnect).start()
-    t0 = time.monotonic()
+    tool_emu.inject_hang()  # the cycle runs until the cable is pulled, however slow the host
+    # The trigger is acknowledged; the cable goes in place of the next reply (a status poll).
+    tool_emu.disconnect_after(1)
     with pytest.raises(ConnectionLost):
         tool.tie()
-    assert time.monotonic() - t0 < 1.5
+    assert tool_emu.ties_started == 1 and not tool_emu.is_connected

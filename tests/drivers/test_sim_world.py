@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -26,23 +25,45 @@ from rebar_common.errors import ConfigError
 from rebar_common.se3 import planar_T
 
 
+class _FakeWall:
+    """A wall clock that only moves when slept on, recording each sleep."""
+
+    def __init__(self) -> None:
+        self.t_s = 1000.0
+        self.sleeps: list[float] = []
+
+    def now(self) -> float:
+        return self.t_s
+
+    def sleep(self, duration_s: float) -> None:
+        self.sleeps.append(duration_s)
+        self.t_s += duration_s
+
+
+@pytest.mark.timeout(5)  # a virtual sleep of 100 s returns at once
 def test_virtual_clock_advances_only_on_sleep() -> None:
-    clock = SimClock(time_scale=0.0)
-    t0 = time.monotonic()
+    wall = _FakeWall()
+    clock = SimClock(time_scale=0.0, wall_clock=wall.now, wall_sleep=wall.sleep)
     clock.sleep_s(100.0)
     assert clock.now_s() == 100.0
-    assert time.monotonic() - t0 < 0.5
+    assert wall.sleeps == []  # never waits on the wall clock
     clock.sleep_until_s(50.0)  # in the past: no-op
     assert clock.now_s() == 100.0
+    assert clock.wall_timeout_s(100.0) == 0.0
 
 
 def test_scaled_clock_runs_faster_than_real_time() -> None:
-    clock = SimClock(time_scale=50.0)
-    t0 = time.monotonic()
+    wall = _FakeWall()
+    clock = SimClock(time_scale=50.0, start_s=2.0, wall_clock=wall.now, wall_sleep=wall.sleep)
+    assert clock.now_s() == 2.0
     clock.sleep_s(1.0)
-    wall = time.monotonic() - t0
-    assert wall < 0.5
-    assert clock.now_s() >= 1.0
+    assert wall.sleeps == [pytest.approx(0.02)]  # 1 s of sim time is 1/50 s of wall time
+    assert clock.now_s() == pytest.approx(3.0)
+    clock.sleep_until_s(4.0)
+    assert wall.sleeps[-1] == pytest.approx(0.02)
+    assert clock.wall_timeout_s(5.0) == pytest.approx(0.1)
+    clock.advance_s(10.0)  # a no-op for a wall-clock-driven clock
+    assert clock.now_s() == pytest.approx(4.0)
 
 
 def test_bad_time_scale() -> None:

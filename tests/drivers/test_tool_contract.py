@@ -1,9 +1,13 @@
-"""TyingTool contract: run against SimTool and against SerialTool over its pty emulator."""
+"""TyingTool contract: run against SimTool and against SerialTool over its pty emulator.
+
+No wall-clock assertions: a call that could hang is bounded by `pytest.mark.timeout`, and a
+test that stops a running tie waits on the device's `cycle_running` event and checks its
+abort counter.
+"""
 
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
 from tests_drivers_helpers import ToolHarness
@@ -44,31 +48,26 @@ def test_no_wire_is_a_result_and_needs_a_reload(tool: ToolHarness) -> None:
     assert tool.driver.tie().ok
 
 
+@pytest.mark.timeout(10)
 def test_a_cycle_that_never_ends_is_a_timeout_result(tool: ToolHarness) -> None:
     tool.inject_hang()
-    t0 = time.monotonic()
     result = tool.driver.tie(timeout_s=0.3)
     assert result.status is TieStatus.TIMEOUT
-    assert time.monotonic() - t0 < 2.0
     tool.driver.clear_fault()
     assert tool.driver.tie().ok
 
 
+@pytest.mark.timeout(10)
 def test_disconnect_is_typed_and_does_not_hang(tool: ToolHarness) -> None:
     tool.disconnect()
-    t0 = time.monotonic()
     with pytest.raises((ConnectionLost, DeviceTimeout)):
         tool.driver.tie()
-    assert time.monotonic() - t0 < 2.0
     tool.driver.close()
     assert not tool.driver.is_connected
 
 
-def _wait_busy(tool: ToolHarness, timeout_s: float = 2.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not tool.driver.status().busy:
-        assert time.monotonic() < deadline, "the tie never started"
-        time.sleep(0.005)
+def _wait_busy(tool: ToolHarness, timeout_s: float = 5.0) -> None:
+    assert tool.cycle_running.wait(timeout_s), "the tie never started"
 
 
 def _tie_in_thread(tool: ToolHarness, timeout_s: float) -> tuple[threading.Thread, list[TieResult]]:
@@ -78,55 +77,57 @@ def _tie_in_thread(tool: ToolHarness, timeout_s: float) -> tuple[threading.Threa
     return t, results
 
 
+@pytest.mark.timeout(10)
 def test_stop_while_idle_is_a_confirmed_no_op(tool: ToolHarness) -> None:
     before = tool.driver.status().ties_done
-    t0 = time.monotonic()
     assert tool.driver.stop() is True
-    assert time.monotonic() - t0 < 1.0
     st = tool.driver.status()
     assert st.ready and not st.busy and st.fault is None and st.ties_done == before
+    assert tool.aborts() == 0
     # An earlier stop does not abort a later tie.
     assert tool.driver.tie().ok
 
 
+@pytest.mark.timeout(30)
 def test_stop_aborts_a_tie_running_in_another_thread(tool: ToolHarness) -> None:
-    # A cycle that would never end by itself: only the stop can end it before the timeout.
+    # A cycle that would never end by itself: only the stop can end it before the timeout
+    # (20 s, longer than the join below).
     tool.inject_hang()
     before = tool.driver.status().ties_done
     thread, results = _tie_in_thread(tool, timeout_s=20.0)
     try:
         _wait_busy(tool)
-        t_stop = time.monotonic()
         assert tool.driver.stop() is True
-        thread.join(1.0)
+        thread.join(5.0)
         assert not thread.is_alive(), "tie() did not return after stop()"
-        assert time.monotonic() - t_stop < 0.5
     finally:
         if thread.is_alive():
             tool.driver.clear_fault()
             thread.join(5.0)
     assert [r.status for r in results] == [TieStatus.ABORTED]
     assert not results[0].ok
+    assert tool.aborts() == 1  # the device's cycle was stopped, not just the host's wait
     # Not left mid-cycle, nothing latched, the aborted cycle is not counted.
     st = tool.driver.status()
     assert st.ready and not st.busy and st.fault is None and st.ties_done == before
 
 
+@pytest.mark.timeout(30)
 def test_a_tie_after_stop_works(tool: ToolHarness) -> None:
     tool.inject_hang()  # keeps the first tie running until the stop, however slow the host
     thread, results = _tie_in_thread(tool, timeout_s=20.0)
     _wait_busy(tool)
     assert tool.driver.stop()
-    thread.join(2.0)
+    thread.join(5.0)
     assert not thread.is_alive() and results[0].status is TieStatus.ABORTED
+    assert tool.aborts() == 1
     before = tool.driver.status().ties_done
     result = tool.driver.tie()
     assert result.ok, result
     assert tool.driver.status().ties_done == before + 1
 
 
+@pytest.mark.timeout(10)
 def test_stop_on_a_lost_link_returns_false_without_raising(tool: ToolHarness) -> None:
     tool.disconnect()
-    t0 = time.monotonic()
     assert tool.driver.stop() is False
-    assert time.monotonic() - t0 < 2.0

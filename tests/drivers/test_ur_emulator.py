@@ -1,8 +1,8 @@
-"""The real ur_rtde library against the UR controller emulator (drivers/sim/ursim.py).
+"""The real ur_rtde library against the UR controller emulator (drivers/sim/ursim/).
 
 These use rtde_control / rtde_receive directly, in this process: that is safe only because
 the emulator is a healthy separate process here (the driver itself isolates ur_rtde in a
-worker process, see drivers/ur.py).
+worker process, see drivers/ur/).
 """
 
 from __future__ import annotations
@@ -13,14 +13,17 @@ from typing import Any
 import numpy as np
 import pytest
 from tests_drivers_helpers import wait_until
-from tests_drivers_ur import HAVE_UR_RTDE, ursim
+from tests_drivers_ur import HANG_S, HAVE_UR_RTDE, TEST_TIMEOUT_S, ursim
 
 from drivers import registry
 from drivers.errors import DriverConfigError
 from drivers.sim.ursim import JointSim, URSimConfig, URSimProcess, variable_type
 from drivers.ur import URArm, URArmConfig
 
-pytestmark = pytest.mark.skipif(not HAVE_UR_RTDE, reason="ur_rtde is not installed")
+pytestmark = [
+    pytest.mark.skipif(not HAVE_UR_RTDE, reason="ur_rtde is not installed"),
+    pytest.mark.timeout(TEST_TIMEOUT_S),
+]
 
 
 @pytest.fixture
@@ -53,7 +56,7 @@ def test_library_connects_and_uploads_its_control_script(
     assert state["program_running"] and state["scripts_received"] == 1
     assert recv.getRobotMode() == 7 and recv.getSafetyMode() == 1
     t0 = recv.getTimestamp()
-    assert wait_until(lambda: recv.getTimestamp() > t0 + 0.05, 1.0)
+    assert wait_until(lambda: recv.getTimestamp() > t0 + 0.05, HANG_S)
 
 
 def test_movej_ends_at_the_target(rtde: tuple[Any, Any]) -> None:
@@ -67,7 +70,7 @@ def test_movej_ends_at_the_target(rtde: tuple[Any, Any]) -> None:
             np.allclose(recv.getActualQ(), target, atol=1e-9)
             and max(abs(v) for v in recv.getActualQd()) == 0.0
         ),
-        0.5,
+        HANG_S,
     )
     np.testing.assert_allclose(recv.getActualQ(), target, atol=1e-9)
 
@@ -83,7 +86,7 @@ def test_streamed_servoj_setpoints_are_recorded_and_followed(
         t_cycle = ctrl.initPeriod()
         assert ctrl.servoJ(q.tolist(), 0.5, 0.5, 0.002, 0.1, 300)
         ctrl.waitPeriod(t_cycle)
-    assert wait_until(lambda: np.allclose(recv.getActualQ(), sent[-1], atol=1e-12), 1.0)
+    assert wait_until(lambda: np.allclose(recv.getActualQ(), sent[-1], atol=1e-12), HANG_S)
     ctrl.servoStop(4.0)
     recorded = np.asarray(sim.control.call("setpoints")["setpoints"])
     np.testing.assert_array_equal(recorded, np.asarray(sent))
@@ -93,9 +96,9 @@ def test_speedj_moves_and_speed_stop_halts(rtde: tuple[Any, Any]) -> None:
     ctrl, recv = rtde
     q0 = np.asarray(recv.getActualQ())
     assert ctrl.speedJ([0.2, 0.0, 0.0, 0.0, 0.0, -0.2], 2.0, 0.0)
-    assert wait_until(lambda: recv.getActualQd()[0] > 0.19, 1.0)
+    assert wait_until(lambda: recv.getActualQd()[0] > 0.19, HANG_S)
     ctrl.speedStop(4.0)
-    assert wait_until(lambda: max(abs(v) for v in recv.getActualQd()) == 0.0, 1.0)
+    assert wait_until(lambda: max(abs(v) for v in recv.getActualQd()) == 0.0, HANG_S)
     q1 = np.asarray(recv.getActualQ())
     assert q1[0] > q0[0] and q1[5] < q0[5] and q1[1] == q0[1]
 
@@ -107,19 +110,19 @@ def test_protective_stop_is_reported_and_unlocked_over_the_dashboard(
 
     ctrl, recv = rtde
     sim.control.call("pstop")
-    assert wait_until(lambda: bool(recv.isProtectiveStopped()), 1.0)
+    assert wait_until(lambda: bool(recv.isProtectiveStopped()), HANG_S)
     assert recv.getSafetyMode() == 3
-    assert wait_until(lambda: not ctrl.isProgramRunning(), 1.0)
+    assert wait_until(lambda: not ctrl.isProgramRunning(), HANG_S)
     dash = dashboard_client.DashboardClient(sim.host)
     dash.connect()
     assert "PROTECTIVE_STOP" in dash.safetystatus()
     dash.closeSafetyPopup()
     dash.unlockProtectiveStop()
-    assert wait_until(lambda: recv.getSafetyMode() == 1, 1.0)
+    assert wait_until(lambda: recv.getSafetyMode() == 1, HANG_S)
     assert dash.polyscopeVersion().startswith("5.11")
     dash.disconnect()
     ctrl.reuploadScript()
-    assert wait_until(lambda: bool(ctrl.isProgramRunning()), 2.0)
+    assert wait_until(lambda: bool(ctrl.isProgramRunning()), HANG_S)
 
 
 def test_driver_move_to_and_modes(sim: URSimProcess) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -14,7 +15,11 @@ from perception.frames import CameraIntrinsics, RGBDFrame
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.005) -> bool:
-    """Poll `predicate` until it holds or `timeout_s` passes; every test wait is bounded."""
+    """Poll `predicate` until it holds or `timeout_s` passes; every test wait is bounded.
+
+    For state that only a foreign thread changes and that has no event to wait on (frames
+    arriving over zenoh); the sleep paces the poll, it orders nothing.
+    """
     deadline = time.monotonic() + timeout_s
     while True:
         if predicate():
@@ -46,6 +51,10 @@ class ToolHarness:
     inject_hang: Callable[[], None]
     disconnect: Callable[[], None]
     kind: str
+    #: Set on the device side while a tie cycle runs.
+    cycle_running: threading.Event
+    #: Tie cycles a stop interrupted, counted on the device side.
+    aborts: Callable[[], int]
 
 
 def free_tcp_endpoint() -> str:

@@ -21,6 +21,10 @@ from drivers.sim.ursim import URSimProcess
 from drivers.ur import URArm, URArmConfig
 
 UR_PORTS = (30004, 29999, 30003)
+#: Bound on waits that only catch a hang (an event that never comes); never a timing check.
+HANG_S = 10.0
+#: pytest-timeout bound for a test that drives an emulator: a hang fails, a slow run does not.
+TEST_TIMEOUT_S = 120
 HAVE_UR_RTDE = all(
     importlib.util.find_spec(m) is not None for m in ("rtde_control", "rtde_receive")
 )

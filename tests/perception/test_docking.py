@@ -10,15 +10,13 @@ import pytest
 
 from perception.camera_presets import camera_preset
 from perception.detection_types import Detection
-from perception.docking import (
-    DockingError,
-    DockingInputError,
-    _batched_hull_areas,
-    docking_estimate,
-    estimate_docking,
-    geometric_median,
-    keypoints,
-    orthogonality_score,
+from perception.docking.errors import DockingError, DockingInputError, SCRansacParamsError
+from perception.docking.estimate import docking_estimate, estimate_docking
+from perception.docking.geometry import batched_hull_areas, orthogonality_score
+from perception.docking.keypoints import geometric_median, keypoints
+from perception.docking.sc_ransac import (
+    SCRansacParams,
+    SCRansacResult,
     sc_ransac,
     sc_ransac_reference,
 )
@@ -79,7 +77,7 @@ def make_scene(rng: np.random.Generator, kind: str) -> tuple[np.ndarray, Plane]:
     return pts[rng.permutation(len(pts))], plane
 
 
-def assert_same_selection(fast, ref) -> None:
+def assert_same_selection(fast: SCRansacResult, ref: SCRansacResult) -> None:
     assert fast.hypothesis_index == ref.hypothesis_index
     assert fast.triple == ref.triple
     assert np.array_equal(fast.inliers, ref.inliers)
@@ -127,7 +125,7 @@ def test_geometric_median_bad_input() -> None:
     with pytest.raises(DockingInputError):
         geometric_median(np.zeros((0, 3)))
     with pytest.raises(DockingInputError):
-        geometric_median([[np.nan, 0, 0], [1, 1, 1]])
+        geometric_median([[np.nan, 0.0, 0.0], [1.0, 1.0, 1.0]])
 
 
 # --- building blocks ----------------------------------------------------------------------
@@ -139,13 +137,13 @@ def test_batched_hull_areas_match_scipy(rng: np.random.Generator) -> None:
     q = rng.normal(size=(300, 25, 2))
     member = rng.random((300, 25)) < 0.4
     member[:, :3] = True
-    got = _batched_hull_areas(q, member)
+    got = batched_hull_areas(q, member)
     want = [ConvexHull(q[i][member[i]]).volume for i in range(300)]
     np.testing.assert_allclose(got, want, atol=1e-12)
     # Collinear and tiny sets have no area.
     line = np.zeros((1, 5, 2))
     line[0, :, 0] = np.arange(5)
-    assert _batched_hull_areas(line, np.ones((1, 5), bool))[0] == 0.0
+    assert batched_hull_areas(line, np.ones((1, 5), bool))[0] == 0.0
 
 
 def test_orthogonality_score_grid_vs_skewed(rng: np.random.Generator) -> None:
@@ -179,14 +177,14 @@ def test_sampled_mode_same_selection_and_reproducible() -> None:
     rng = np.random.default_rng(7)
     front, truth = grid_on_plane(rng, 9, 7, 0.12, 1.0, 0.2)
     pts = np.vstack([front, rng.uniform([-0.5, -0.4, 1.2], [0.5, 0.4, 2.0], (8, 3))])
-    kw = {"max_exhaustive_n": 40, "max_hypotheses": 400}
-    fast = sc_ransac(pts, INTR, rng=np.random.default_rng(3), **kw)
-    ref = sc_ransac_reference(pts, INTR, rng=np.random.default_rng(3), **kw)
+    params = SCRansacParams(max_exhaustive_n=40, max_hypotheses=400)
+    fast = sc_ransac(pts, INTR, params, rng=np.random.default_rng(3))
+    ref = sc_ransac_reference(pts, INTR, params, rng=np.random.default_rng(3))
     assert fast.diagnostics["mode"] == "sampled" and fast.diagnostics["n_hypotheses"] == 400
     assert_same_selection(fast, ref)
     assert fast.plane.angle_to(truth) < math.radians(1.0)
-    det1 = sc_ransac(pts, INTR, **kw)
-    det2 = sc_ransac(pts, INTR, **kw)
+    det1 = sc_ransac(pts, INTR, params)
+    det2 = sc_ransac(pts, INTR, params)
     assert det1.hypothesis_index == det2.hypothesis_index
 
 
@@ -248,12 +246,37 @@ def test_sc_ransac_malformed_keypoints(points: object) -> None:
     assert isinstance(info.value, InputError)
 
 
-def test_sc_ransac_bad_parameters(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("threshold_m", 0.0),
+        ("threshold_m", math.nan),
+        ("k_neighbours", 0),
+        ("k_neighbours", 2.5),
+        ("weights", (0.5, -1.0)),
+        ("weights", (0.5,)),
+        ("min_fov_fraction", -0.1),
+        ("collinear_tol_m", math.inf),
+        ("duplicate_tol_m", -1e-3),
+        ("max_exhaustive_n", -1),
+        ("max_hypotheses", 0),
+    ],
+)
+def test_sc_ransac_params_name_the_bad_field(field: str, value: object) -> None:
+    with pytest.raises(SCRansacParamsError, match=field) as info:
+        SCRansacParams(**{field: value})  # type: ignore[arg-type]
+    assert info.value.field == field
+    assert isinstance(info.value, DockingInputError) and isinstance(info.value, InputError)
+
+
+def test_sc_ransac_params_defaults_and_type(rng: np.random.Generator) -> None:
+    params = SCRansacParams()
+    assert params.collinear_tol == params.threshold_m
+    assert SCRansacParams(collinear_tol_m=0.002).collinear_tol == 0.002
+    assert SCRansacParams(weights=[0.3, 0.7]).weights == (0.3, 0.7)  # type: ignore[arg-type]
     pts, _ = grid_on_plane(rng, 4, 4, 0.2, 1.0)
-    with pytest.raises(DockingInputError):
-        sc_ransac(pts, INTR, threshold_m=0.0)
-    with pytest.raises(DockingInputError):
-        sc_ransac(pts, INTR, weights=(0.5, -1.0))
+    with pytest.raises(DockingInputError, match="SCRansacParams"):
+        sc_ransac(pts, INTR, {"threshold_m": 0.01})  # type: ignore[arg-type]
 
 
 # --- keypoints ----------------------------------------------------------------------------

@@ -1,20 +1,4 @@
-"""Universal Robots arm over ur_rtde (RTDEControlInterface + RTDEReceiveInterface).
-
-Connecting safely. ur_rtde's constructors block without limit against a host that accepts
-the TCP connection and then says nothing, and they hold the GIL while they connect, so a
-worker *thread* with a join timeout would not help: the waiting thread could not run either.
-Two layers bound it:
-
-1. `precheck`: with plain Python sockets and one deadline, the dashboard server must send
-   its welcome line and RTDE must answer a protocol-version request, before any ur_rtde
-   object is built. A silent, slow or closed host fails here.
-2. `URArm` keeps the ur_rtde objects (`URLink`) in a spawned worker process and bounds every
-   call from outside: a worker that does not answer in time is killed (`DeviceTimeout`), one
-   that dies raises `ConnectionLost`. This also covers what the pre-check cannot: a host
-   that hangs after passing it, ur_rtde's own silent reconnects (which hold the GIL), and
-   the library crashing the process (SIGSEGV, seen here in its background reconnect after a
-   lost link). The servo loop runs inside the worker, so there is one IPC hop per
-   trajectory, not per 2 ms sample.
+"""`URLink`: the ur_rtde objects driven in this process (what `URArm`'s worker process runs).
 
 Inside the worker the same care applies to every blocking library call (servoStop, stopJ,
 stopScript): ur_rtde's `sendCommand` reconnects silently when it finds the link down and
@@ -28,24 +12,18 @@ whole multiple of it). Before each sample the driver checks the stop request, th
 data freshness and the safety mode, so a protective stop or a lost link ends the stream
 within a sample and is raised as a typed error carrying what ran.
 
-The dashboard (recovery from a protective stop) is spoken by a small Python line client with
-socket timeouts rather than ur_rtde's DashboardClient, so that it stays bounded too.
+This module stays over 500 lines: it is one class, the only owner of the ur_rtde objects,
+and its lifecycle, link-health checks, streaming loop and recovery all guard the same
+library state (`_lost`, `_io_lock`, the freshness stamp); splitting them would spread that
+invariant over several files.
 """
 
 from __future__ import annotations
 
 import ctypes
 import logging
-import math
-import multiprocessing
-import os
-import socket
-import struct
 import threading
 import time
-from dataclasses import dataclass, field
-from multiprocessing.connection import Connection
-from multiprocessing.process import BaseProcess
 from typing import Any
 
 import numpy as np
@@ -61,7 +39,6 @@ from drivers.errors import (
 )
 from drivers.interfaces import (
     ArmDriver,
-    ArmLimits,
     ArmStatus,
     ExecutionResult,
     FloatArray,
@@ -69,49 +46,22 @@ from drivers.interfaces import (
     check_trajectory,
     require_finite,
 )
+from drivers.ur.config import URArmConfig
+from drivers.ur.constants import (
+    ROBOT_MODE_RUNNING,
+    ROBOT_MODES,
+    SAFETY_MODE_NORMAL,
+    SAFETY_MODE_PROTECTIVE_STOP,
+    SAFETY_MODE_REDUCED,
+    SAFETY_MODES,
+)
+from drivers.ur.dashboard import DashboardLink
+from drivers.ur.precheck import precheck
 from motion.types import JointTrajectory
-from rebar_common.errors import DriverError
 
 log = logging.getLogger("rebar.drivers.ur")
 
-#: ur_rtde 1.6.5 connects RTDE, the dashboard and the script port at these fixed numbers.
-UR_RTDE_PORT = 30004
-UR_DASHBOARD_PORT = 29999
-
-# RTDE safety and robot modes (RTDE guide; ur_rtde's SafetyMode / RobotMode enums).
-SAFETY_MODES = {
-    1: "NORMAL",
-    2: "REDUCED",
-    3: "PROTECTIVE_STOP",
-    4: "RECOVERY",
-    5: "SAFEGUARD_STOP",
-    6: "SYSTEM_EMERGENCY_STOP",
-    7: "ROBOT_EMERGENCY_STOP",
-    8: "VIOLATION",
-    9: "FAULT",
-    10: "VALIDATE_JOINT_ID",
-    11: "UNDEFINED_SAFETY_MODE",
-    12: "AUTOMATIC_MODE_SAFEGUARD_STOP",
-    13: "SYSTEM_THREE_POSITION_ENABLING_STOP",
-}
-ROBOT_MODES = {
-    -1: "NO_CONTROLLER",
-    0: "DISCONNECTED",
-    1: "CONFIRM_SAFETY",
-    2: "BOOTING",
-    3: "POWER_OFF",
-    4: "POWER_ON",
-    5: "IDLE",
-    6: "BACKDRIVE",
-    7: "RUNNING",
-    8: "UPDATING_FIRMWARE",
-}
-SAFETY_MODE_NORMAL = 1
-SAFETY_MODE_REDUCED = 2
-SAFETY_MODE_PROTECTIVE_STOP = 3
-ROBOT_MODE_RUNNING = 7
-
-#: ur_rtde objects of lost links, never destroyed (see `URArm._bury`).
+#: ur_rtde objects of lost links, never destroyed (see `URLink._bury`).
 _BROKEN_LINKS: list[tuple[Any, Any]] = []
 
 #: What the receive interface subscribes to (a short recipe keeps the 500 Hz packets small).
@@ -128,208 +78,6 @@ RECEIVE_VARIABLES = [
     "speed_scaling",
     "target_speed_fraction",
 ]
-
-
-@dataclass(frozen=True)
-class URArmConfig:
-    """Everything the UR driver needs; defaults suit a UR10e on a direct cable."""
-
-    host: str = "127.0.0.1"
-    #: Only the connect pre-check uses the port numbers: ur_rtde 1.6.5 has them built in.
-    rtde_port: int = UR_RTDE_PORT
-    dashboard_port: int = UR_DASHBOARD_PORT
-    #: Bound on the pre-check (both ports must answer within it).
-    connect_timeout_s: float = 2.0
-    limits: ArmLimits = field(default_factory=ArmLimits)
-    #: Multiplies moveJ speed and acceleration (1.0: as configured below).
-    speed_scaling: float = 1.0
-    movej_speed_rad_s: float = 1.05
-    movej_accel_rad_s2: float = 1.4
-    servo_lookahead_time_s: float = 0.1
-    servo_gain: float = 300.0
-    #: The e-Series control cycle; servoJ is paced by it.
-    controller_period_s: float = 0.002
-    #: Deceleration of the leading joint when stopping (stop(), end of a stream).
-    stop_accel_rad_s2: float = 4.0
-    #: After the last sample, the arm must be within this of it and at rest...
-    settle_tolerance_rad: float = 1e-4
-    settle_speed_tolerance_rad_s: float = 1e-3
-    #: ...within this long, or `execute` raises DeviceTimeout.
-    settle_timeout_s: float = 1.0
-    #: Controller data older than this means the controller stopped answering.
-    stale_timeout_s: float = 0.2
-    #: Wall-clock margin on top of a trajectory's duration before `execute` gives up.
-    timeout_margin_s: float = 2.0
-    #: Default bound of the non-streaming calls (joint_state, stop).
-    timeout_s: float = 1.0
-    #: Connect attempts and the backoff between them (doubling each attempt).
-    reconnect_attempts: int = 3
-    reconnect_backoff_s: float = 0.5
-    #: A real controller refuses to unlock a protective stop for 5 s after it happened.
-    clear_fault_timeout_s: float = 8.0
-    #: Bound on the control script starting again after a recovery.
-    program_start_timeout_s: float = 3.0
-    #: How long to wait for ur_rtde's own reconnect attempts to end after a lost link.
-    bury_timeout_s: float = 2.0
-
-    def __post_init__(self) -> None:
-        if self.rtde_port != UR_RTDE_PORT or self.dashboard_port != UR_DASHBOARD_PORT:
-            raise DriverConfigError(
-                f"URArmConfig: rtde_port={self.rtde_port}, dashboard_port="
-                f"{self.dashboard_port}: ur_rtde 1.6.5 only connects to {UR_RTDE_PORT} and "
-                f"{UR_DASHBOARD_PORT}; run an emulator on its own loopback address instead"
-            )
-        for name in (
-            "connect_timeout_s",
-            "controller_period_s",
-            "stale_timeout_s",
-            "settle_timeout_s",
-            "timeout_s",
-            "stop_accel_rad_s2",
-        ):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise DriverConfigError(f"URArmConfig.{name}={value!r}: expected a number > 0")
-        if not 0.0 < self.speed_scaling <= 1.0:
-            raise DriverConfigError(
-                f"URArmConfig.speed_scaling={self.speed_scaling!r}: expected 0 < s <= 1"
-            )
-        if not 0.03 <= self.servo_lookahead_time_s <= 0.2:
-            raise DriverConfigError(
-                f"URArmConfig.servo_lookahead_time_s={self.servo_lookahead_time_s!r}: "
-                "UR accepts [0.03, 0.2] s"
-            )
-        if not 100.0 <= self.servo_gain <= 2000.0:
-            raise DriverConfigError(
-                f"URArmConfig.servo_gain={self.servo_gain!r}: UR accepts [100, 2000]"
-            )
-        if self.reconnect_attempts < 1:
-            raise DriverConfigError("URArmConfig.reconnect_attempts must be >= 1")
-
-
-# --------------------------------------------------------------------------------------------
-# Bounded pre-check and dashboard client (plain sockets, no GIL surprises)
-# --------------------------------------------------------------------------------------------
-
-
-def _remaining(deadline_s: float) -> float:
-    return max(deadline_s - time.monotonic(), 0.001)
-
-
-def _open(host: str, port: int, what: str, deadline_s: float) -> socket.socket:
-    try:
-        return socket.create_connection((host, port), timeout=_remaining(deadline_s))
-    except TimeoutError:
-        raise DeviceTimeout(f"UR {what} at {host}:{port}: no TCP connection in time") from None
-    except ConnectionRefusedError:
-        raise ConnectionLost(f"UR {what} at {host}:{port}: connection refused") from None
-    except OSError as err:
-        raise ConnectionLost(f"UR {what} at {host}:{port}: {err}") from None
-
-
-def _read_line(sock: socket.socket, deadline_s: float, what: str) -> str:
-    buf = b""
-    while b"\n" not in buf:
-        sock.settimeout(_remaining(deadline_s))
-        try:
-            chunk = sock.recv(4096)
-        except TimeoutError:
-            raise DeviceTimeout(f"UR {what}: no answer in time") from None
-        except OSError as err:
-            raise ConnectionLost(f"UR {what}: {err}") from None
-        if not chunk:
-            raise ConnectionLost(f"UR {what}: the controller closed the connection")
-        buf += chunk
-        if time.monotonic() > deadline_s:
-            raise DeviceTimeout(f"UR {what}: no complete answer in time")
-    return buf.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
-
-
-def precheck(host: str, rtde_port: int, dashboard_port: int, timeout_s: float) -> str:
-    """Check that the dashboard greets and RTDE answers a version request, within `timeout_s`.
-
-    Returns the dashboard's welcome line. Raises `DeviceTimeout` for a silent or slow host,
-    `ConnectionLost` for a refused or reset connection, `DeviceFault` for a wrong answer.
-    """
-    deadline = time.monotonic() + timeout_s
-    with _open(host, dashboard_port, "dashboard", deadline) as sock:
-        welcome = _read_line(sock, deadline, f"dashboard at {host}:{dashboard_port}")
-    if "dashboard" not in welcome.lower():
-        raise DeviceFault(f"UR dashboard at {host}:{dashboard_port} greeted with {welcome!r}")
-    with _open(host, rtde_port, "RTDE", deadline) as sock:
-        # RTDE_REQUEST_PROTOCOL_VERSION ('V') for protocol 2; the answer is 'V' + accepted.
-        sock.sendall(struct.pack(">HBH", 5, ord("V"), 2))
-        reply = b""
-        while len(reply) < 4:
-            sock.settimeout(_remaining(deadline))
-            try:
-                chunk = sock.recv(4 - len(reply))
-            except TimeoutError:
-                raise DeviceTimeout(
-                    f"UR RTDE at {host}:{rtde_port}: no protocol-version answer within "
-                    f"{timeout_s} s"
-                ) from None
-            except OSError as err:
-                raise ConnectionLost(f"UR RTDE at {host}:{rtde_port}: {err}") from None
-            if not chunk:
-                raise ConnectionLost(f"UR RTDE at {host}:{rtde_port}: closed the connection")
-            reply += chunk
-        _, kind, accepted = struct.unpack(">HBB", reply)
-        if kind != ord("V") or accepted != 1:
-            raise DeviceFault(f"UR RTDE at {host}:{rtde_port}: protocol 2 refused ({reply!r})")
-    return welcome
-
-
-class DashboardLink:
-    """The dashboard server's line protocol, every exchange bounded by `timeout_s`."""
-
-    def __init__(self, host: str, port: int, timeout_s: float) -> None:
-        self.host, self.port, self.timeout_s = host, port, timeout_s
-        self._sock: socket.socket | None = None
-        self._lock = threading.Lock()
-
-    def _connect(self) -> socket.socket:
-        deadline = time.monotonic() + self.timeout_s
-        sock = _open(self.host, self.port, "dashboard", deadline)
-        _read_line(sock, deadline, "dashboard welcome")
-        return sock
-
-    def command(self, line: str) -> str:
-        with self._lock:
-            for attempt in (0, 1):
-                if self._sock is None:
-                    self._sock = self._connect()
-                try:
-                    self._sock.sendall(line.encode() + b"\n")
-                    return _read_line(
-                        self._sock, time.monotonic() + self.timeout_s, f"dashboard {line!r}"
-                    )
-                except (ConnectionLost, OSError):
-                    # The dashboard drops idle clients; one fresh connection is worth a try.
-                    self.close_locked()
-                    if attempt == 1:
-                        raise
-                except DeviceTimeout:
-                    self.close_locked()
-                    raise
-        raise ConnectionLost(f"dashboard {line!r}: no answer")  # pragma: no cover
-
-    def close_locked(self) -> None:
-        if self._sock is not None:
-            try:
-                self._sock.close()
-            except OSError:
-                pass
-            self._sock = None
-
-    def close(self) -> None:
-        with self._lock:
-            self.close_locked()
-
-
-# --------------------------------------------------------------------------------------------
-# The driver
-# --------------------------------------------------------------------------------------------
 
 
 def _connected(obj: Any) -> bool:
@@ -390,7 +138,10 @@ class URLink(ArmDriver):
             except (DeviceTimeout, ConnectionLost) as err:
                 last = err
                 log.error("UR %s: connect attempt %d failed: %s", c.host, attempt + 1, err)
-        assert last is not None
+        if last is None:  # URArmConfig refuses reconnect_attempts < 1
+            raise DriverConfigError(
+                f"URArmConfig.reconnect_attempts={c.reconnect_attempts!r}: expected >= 1"
+            )
         raise last
 
     def reconnect(self) -> None:
@@ -912,12 +663,14 @@ class URLink(ArmDriver):
         """Unlock a protective stop through the dashboard and restart the control script."""
         self._check_link()
         c = self.config
-        assert self._dash is not None
+        dash = self._dash
+        if dash is None:  # set together with the ur_rtde objects that _check_link found
+            raise NotConnected(f"UR {c.host}: not connected (call connect() first)")
         deadline = time.monotonic() + c.clear_fault_timeout_s
         if self._protective_stopped():
-            self._dash.command("close safety popup")
+            dash.command("close safety popup")
             while True:
-                reply = self._dash.command("unlock protective stop")
+                reply = dash.command("unlock protective stop")
                 if reply.lower().startswith("protective stop releasing"):
                     break
                 if time.monotonic() > deadline:
@@ -947,284 +700,3 @@ class URLink(ArmDriver):
                             f"{c.program_start_timeout_s} s"
                         )
                     time.sleep(c.controller_period_s)
-
-
-# --------------------------------------------------------------------------------------------
-# Process isolation
-# --------------------------------------------------------------------------------------------
-
-_ERRORS: dict[str, type[DriverError]] = {
-    cls.__name__: cls
-    for cls in (
-        ConnectionLost,
-        DeviceFault,
-        DeviceTimeout,
-        DriverConfigError,
-        LimitExceeded,
-        NotConnected,
-        ProtectiveStop,
-    )
-}
-
-
-#: Read-only calls, answered on the worker's second pipe even while a trajectory streams.
-_STATE_METHODS = frozenset({"joint_state", "safety_mode", "robot_mode", "status"})
-
-
-def _serve_calls(conn: Connection, link: URLink, allowed: frozenset[str] | None) -> None:
-    """Answer `(method, args)` requests on `conn` until it closes or `close` is asked."""
-    while True:
-        try:
-            method, args = conn.recv()
-        except (EOFError, OSError):
-            return
-        if method == "close":
-            method = "close_for_exit"  # the worker exits right after: see close_for_exit
-        try:
-            if allowed is not None and method not in allowed:
-                raise DriverConfigError(f"{method} is not a state query")
-            value = getattr(link, method)(*args)
-            reply: tuple[Any, ...] = ("ok", value, link.is_connected)
-        except DriverError as err:
-            executed = getattr(err, "executed", None)
-            reply = ("err", type(err).__name__, str(err), executed, link.is_connected)
-        except Exception as err:  # a library error must reach the parent, typed
-            reply = ("err", "DeviceFault", f"{type(err).__name__}: {err}", None, False)
-        try:
-            conn.send(reply)
-        except (OSError, ValueError):
-            return
-        if method == "close_for_exit":
-            return
-
-
-def _worker_main(
-    conn: Connection, state_conn: Connection, config: URArmConfig, stop_event: Any
-) -> None:
-    """The worker process: commands on `conn`, state queries on `state_conn` (a thread)."""
-    logging.basicConfig(level=logging.WARNING, format="ur-worker %(levelname)s %(message)s")
-    link = URLink(config, stop_event=stop_event)
-    threading.Thread(
-        target=_serve_calls, args=(state_conn, link, _STATE_METHODS), daemon=True
-    ).start()
-    _serve_calls(conn, link, None)
-    # os._exit: the ur_rtde destructors of a lost link can crash (see URLink._bury); the
-    # kernel closes the sockets just as well.
-    os._exit(0)
-
-
-class URArm(ArmDriver):
-    """A UR e-Series arm whose ur_rtde objects live in a worker process.
-
-    Why a process: ur_rtde 1.6.5 holds the GIL in calls that can block without limit
-    (constructors against a silent host, its own reconnects), and crashed the process here
-    (SIGSEGV) in its background reconnect after a lost link. In a worker, every call is
-    bounded from outside: a call that does not answer in time kills the worker and raises
-    `DeviceTimeout`; a worker that dies raises `ConnectionLost`. The servo loop itself runs in
-    the worker (one IPC hop per trajectory, not per 2 ms sample). `stop()` reaches a running
-    stream through a shared event, without waiting for the pipe.
-    """
-
-    def __init__(self, config: URArmConfig) -> None:
-        self.config = config
-        self._ctx = multiprocessing.get_context("spawn")
-        self._proc: BaseProcess | None = None
-        self._conn: Connection | None = None
-        self._state_conn: Connection | None = None
-        self._stop_event = self._ctx.Event()
-        self._call_lock = threading.Lock()
-        self._state_lock = threading.Lock()
-        self._idle = threading.Event()
-        self._idle.set()
-        self._executing = False
-        self._connected = False
-        self._lost_reason = ""
-
-    # -- worker plumbing -------------------------------------------------------------------
-
-    def _spawn(self) -> None:
-        self._kill()
-        parent, child = self._ctx.Pipe()
-        state_parent, state_child = self._ctx.Pipe()
-        proc = self._ctx.Process(
-            target=_worker_main,
-            args=(child, state_child, self.config, self._stop_event),
-            name=f"ur-worker-{self.config.host}",
-            daemon=True,
-        )
-        proc.start()
-        child.close()
-        state_child.close()
-        self._proc, self._conn, self._state_conn = proc, parent, state_parent
-
-    def _kill(self) -> None:
-        proc, conn, state_conn = self._proc, self._conn, self._state_conn
-        self._proc = self._conn = self._state_conn = None
-        self._connected = False
-        for c in (conn, state_conn):
-            if c is not None:
-                c.close()
-        if proc is not None:
-            if proc.is_alive():
-                proc.kill()
-            proc.join(timeout=2.0)
-
-    def _call(self, method: str, *args: Any, timeout_s: float) -> Any:
-        state = method in _STATE_METHODS
-        with self._state_lock if state else self._call_lock:
-            conn, proc = (self._state_conn if state else self._conn), self._proc
-            if conn is None or proc is None:
-                if self._lost_reason:
-                    raise ConnectionLost(f"UR {self.config.host}: link lost ({self._lost_reason})")
-                raise NotConnected(f"UR {self.config.host}: not connected (call connect() first)")
-            try:
-                conn.send((method, args))
-                if not conn.poll(timeout_s):
-                    self._lost_reason = f"{method} did not return within {timeout_s:.3g} s"
-                    self._kill()
-                    raise DeviceTimeout(
-                        f"UR {self.config.host}: {method} did not return within "
-                        f"{timeout_s:.3g} s; the ur_rtde worker was killed"
-                    )
-                reply = conn.recv()
-            except (EOFError, OSError, BrokenPipeError):
-                code = proc.exitcode
-                self._lost_reason = f"ur_rtde worker died (exit code {code})"
-                self._kill()
-                raise ConnectionLost(
-                    f"UR {self.config.host}: the ur_rtde worker died during {method} "
-                    f"(exit code {code})"
-                ) from None
-        if reply[0] == "ok":
-            self._connected = bool(reply[2])
-            return reply[1]
-        _, name, message, executed, connected = reply
-        self._connected = bool(connected)
-        if not connected and name in ("ConnectionLost", "DeviceTimeout"):
-            self._lost_reason = message
-        cls = _ERRORS.get(name, DeviceFault)
-        if cls in (ConnectionLost, DeviceTimeout, DeviceFault, ProtectiveStop):
-            raise cls(message, executed=executed)
-        raise cls(message)
-
-    def _budget_connect_s(self) -> float:
-        c = self.config
-        backoff = sum(c.reconnect_backoff_s * 2.0**i for i in range(c.reconnect_attempts - 1))
-        # ur_rtde itself waits up to 5 s for its script to start, per attempt.
-        return c.reconnect_attempts * (c.connect_timeout_s + 6.0) + backoff + 5.0
-
-    # -- lifecycle -------------------------------------------------------------------------
-
-    def connect(self) -> None:
-        self._lost_reason = ""
-        self._spawn()
-        try:
-            self._call("connect", timeout_s=self._budget_connect_s())
-        except Exception:
-            self._kill()
-            self._lost_reason = ""  # never connected: later calls raise NotConnected
-            raise
-
-    def reconnect(self) -> None:
-        """A fresh worker and a fresh link (bounded by the connect attempts)."""
-        self._kill()
-        self.connect()
-
-    def close(self) -> None:
-        try:
-            if self._conn is not None and self._connected:
-                self._call("close", timeout_s=3.0)
-                if self._proc is not None:
-                    self._proc.join(timeout=2.0)
-        except Exception as err:  # close() never raises
-            log.warning("UR %s: error while closing: %s", self.config.host, err)
-        finally:
-            self._kill()
-            self._lost_reason = ""
-
-    @property
-    def is_connected(self) -> bool:
-        return self._proc is not None and self._proc.is_alive() and self._connected
-
-    @property
-    def n_joints(self) -> int:
-        return 6
-
-    # -- commands --------------------------------------------------------------------------
-
-    def joint_state(self, timeout_s: float | None = None) -> JointState:
-        budget = self.config.timeout_s if timeout_s is None else timeout_s
-        state: JointState = self._call("joint_state", budget, timeout_s=budget + 1.0)
-        return state
-
-    def safety_mode(self) -> str:
-        mode: str = self._call("safety_mode", timeout_s=self.config.timeout_s + 1.0)
-        return mode
-
-    def robot_mode(self) -> str:
-        mode: str = self._call("robot_mode", timeout_s=self.config.timeout_s + 1.0)
-        return mode
-
-    def execute(
-        self, trajectory: JointTrajectory, timeout_s: float | None = None
-    ) -> ExecutionResult:
-        c = self.config
-        budget = (
-            trajectory.duration_s + c.settle_timeout_s + c.timeout_margin_s
-            if timeout_s is None
-            else timeout_s
-        )
-        result: ExecutionResult = self._run("execute", trajectory, timeout_s, budget=budget)
-        return result
-
-    def move_to(self, q_rad: FloatArray, timeout_s: float | None = None) -> JointState:
-        """Point-to-point moveJ (see `URLink.move_to`)."""
-        budget = 60.0 if timeout_s is None else timeout_s
-        state: JointState = self._run("move_to", np.asarray(q_rad), timeout_s, budget=budget)
-        return state
-
-    def _run(self, method: str, *args: Any, budget: float) -> Any:
-        self._idle.clear()
-        self._executing = True
-        try:
-            # The worker bounds the motion itself; the extra seconds only catch a hung worker.
-            return self._call(method, *args, timeout_s=budget + self.config.timeout_s + 2.0)
-        finally:
-            self._executing = False
-            self._idle.set()
-
-    def stop(self) -> bool:
-        try:
-            if not self.is_connected:
-                return False
-            if self._executing:
-                self._stop_event.set()
-                if not self._idle.wait(self.config.timeout_s + 1.0):
-                    return False
-            confirmed: bool = self._call("stop", timeout_s=self.config.timeout_s + 2.0)
-            return confirmed
-        except Exception as err:  # stop() never raises
-            log.warning("UR %s: stop failed: %s", self.config.host, err)
-            return False
-
-    def status(self) -> ArmStatus:
-        if not self.is_connected:
-            return ArmStatus(
-                connected=False,
-                protective_stop=False,
-                executing=False,
-                message=self._lost_reason or "not connected",
-            )
-        try:
-            st: ArmStatus = self._call("status", timeout_s=self.config.timeout_s + 1.0)
-            return st
-        except DriverError as err:
-            return ArmStatus(
-                connected=False, protective_stop=False, executing=False, message=str(err)
-            )
-
-    def clear_fault(self) -> None:
-        c = self.config
-        self._call(
-            "clear_fault", timeout_s=c.clear_fault_timeout_s + c.program_start_timeout_s + 3.0
-        )
