@@ -19,6 +19,7 @@ from drivers.interfaces import (
     BaseLimits,
     BaseStatus,
     Odometry,
+    StopCounter,
     VelocityCommand,
     clamp_symmetric,
 )
@@ -52,6 +53,7 @@ class SerialBase(BaseDriver):
         self.link = SerialLink(config.port, config.baudrate, bp.BASE_MESSAGES, "base")
         self._watchdog_timeout_s = 0.0
         self._connected = False
+        self._stops = StopCounter()
 
     @property
     def limits(self) -> BaseLimits:
@@ -95,12 +97,26 @@ class SerialBase(BaseDriver):
         if not self._connected:
             raise NotConnected("base: not connected (call connect() first)")
 
-    def command_velocity(self, v_mps: float, omega_radps: float) -> VelocityCommand:
+    @property
+    def stop_generation(self) -> int:
+        return self._stops.value
+
+    def command_velocity(
+        self, v_mps: float, omega_radps: float, *, stop_generation: int | None = None
+    ) -> VelocityCommand:
+        generation = self._stops.resolve(stop_generation)
         self._check()
         lim = self.config.limits
         v, cv = clamp_symmetric("v_mps", v_mps, lim.v_max_mps, lim.strict, log)
         w, cw = clamp_symmetric("omega_radps", omega_radps, lim.omega_max_radps, lim.strict, log)
+        if self._stops.stopped_since(generation):
+            log.warning("base: velocity command after a stop sent as zero")
+            v, w, cv, cw = 0.0, 0.0, True, True
         ack = self._request(bp.SetVelocity(v, w), bp.VelocityAck)
+        if (v != 0.0 or w != 0.0) and self._stops.stopped_since(generation):
+            # A stop landed while this command was on the wire and may have reached the
+            # controller first: stop again so the base does not drive on until the watchdog.
+            ack = self._request(bp.Stop(), bp.VelocityAck)
         if ack.faults & bp.LATCHING_FAULTS:
             raise DeviceFault(
                 f"base refused motion: faults {', '.join(bp.fault_names(ack.faults))} "
@@ -130,6 +146,7 @@ class SerialBase(BaseDriver):
         )
 
     def stop(self) -> bool:
+        self._stops.bump()
         if not self.link.is_open:
             log.error("base stop: link is down; the controller's watchdog stops the base")
             return False

@@ -11,6 +11,13 @@ Rules every implementation follows (the contract suites in `tests/drivers/` chec
   and logged when they clamp. Non-finite commands are always refused with `LimitExceeded`.
 - `stop()` never raises: it is called from error handlers, so it makes a bounded attempt and
   returns whether the device confirmed the stop.
+- A stop is never lost in the window between a caller's last safety check and the command.
+  Every `stop()` bumps the device's `stop_generation`; a caller reads it *before* its own
+  last check (e-stop flag, cancel) and passes it to `execute()` / `move_to()` / `tie()` /
+  `command_velocity()`. The driver compares it with its own counter atomically at the point
+  of command and sends nothing when a stop came in between (a trajectory ends `stopped`
+  with no sample sent, a tie `ABORTED` before the trigger, a velocity command goes out as
+  zero). Without the argument the call takes the generation at its own entry.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -63,6 +71,37 @@ class Device(ABC):
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+class StopCounter:
+    """The stop generation of one device: bumped by every `stop()`, read by its callers.
+
+    `claim(generation)` is the atomic point-of-command check: under the counter's lock it
+    says whether no stop came since `generation`, and while the caller holds `lock` (the
+    `with counter.lock:` block around check and send) no `bump()` can slip in between.
+    """
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self._value = 0
+
+    @property
+    def value(self) -> int:
+        with self.lock:
+            return self._value
+
+    def bump(self) -> int:
+        with self.lock:
+            self._value += 1
+            return self._value
+
+    def resolve(self, generation: int | None) -> int:
+        """The generation a command runs under: the caller's, or now's when it gave none."""
+        return self.value if generation is None else int(generation)
+
+    def stopped_since(self, generation: int) -> bool:
+        with self.lock:
+            return self._value != generation
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,11 +266,23 @@ class ArmDriver(Device):
     def joint_state(self, timeout_s: float | None = None) -> JointState:
         """The newest measured joint state."""
 
+    @property
+    @abstractmethod
+    def stop_generation(self) -> int:
+        """How many `stop()` calls so far; pass it to `execute()` (see the module rules)."""
+
     @abstractmethod
     def execute(
-        self, trajectory: JointTrajectory, timeout_s: float | None = None
+        self,
+        trajectory: JointTrajectory,
+        timeout_s: float | None = None,
+        *,
+        stop_generation: int | None = None,
     ) -> ExecutionResult:
         """Stream `trajectory` sample by sample at its period; block until done.
+
+        A `stop()` after `stop_generation` (read by the caller before its last check) ends
+        the call with `reason="stopped"`, before the first sample when it came first.
 
         Raises `LimitExceeded` before moving for a trajectory outside the limits, and
         `ProtectiveStop` / `ConnectionLost` / `DeviceTimeout` with `.executed` holding the
@@ -316,9 +367,20 @@ class BaseDriver(Device):
     def watchdog_timeout_s(self) -> float:
         """The base stops by itself when no velocity command arrives for this long."""
 
+    @property
     @abstractmethod
-    def command_velocity(self, v_mps: float, omega_radps: float) -> VelocityCommand:
-        """Send one twist command; it holds only until the watchdog expires."""
+    def stop_generation(self) -> int:
+        """How many `stop()` calls so far; pass it to `command_velocity()`."""
+
+    @abstractmethod
+    def command_velocity(
+        self, v_mps: float, omega_radps: float, *, stop_generation: int | None = None
+    ) -> VelocityCommand:
+        """Send one twist command; it holds only until the watchdog expires.
+
+        After a `stop()` since `stop_generation` the base is sent zero instead, and the
+        returned command says so (`clamped`, zero twist).
+        """
 
     @abstractmethod
     def odometry(self, timeout_s: float | None = None) -> Odometry: ...
@@ -376,9 +438,19 @@ class ToolStatus:
 class TyingTool(Device):
     role: ClassVar[str] = "tool"
 
+    @property
     @abstractmethod
-    def tie(self, timeout_s: float | None = None) -> TieResult:
+    def stop_generation(self) -> int:
+        """How many `stop()` calls so far; pass it to `tie()` (see the module rules)."""
+
+    @abstractmethod
+    def tie(
+        self, timeout_s: float | None = None, *, stop_generation: int | None = None
+    ) -> TieResult:
         """Trigger one tie and wait for its outcome.
+
+        After a `stop()` since `stop_generation` the tool is not triggered: the result is
+        `ABORTED` with no cycle run.
 
         Jams, missing wire and a cycle that does not finish in time are results (the tool
         answered); a link that does not answer raises `DeviceTimeout` / `ConnectionLost`.

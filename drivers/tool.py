@@ -93,11 +93,25 @@ class SerialTool(TyingTool):
             seq=seq,
         )
 
-    def tie(self, timeout_s: float | None = None) -> TieResult:
+    @property
+    def stop_generation(self) -> int:
+        with self._stop_lock:
+            return self._stop_generation
+
+    def tie(
+        self, timeout_s: float | None = None, *, stop_generation: int | None = None
+    ) -> TieResult:
+        with self._stop_lock:
+            generation = self._stop_generation if stop_generation is None else stop_generation
         self._check()
         timeout = self.config.tie_timeout_s if timeout_s is None else timeout_s
         with self._stop_lock:
-            generation = self._stop_generation
+            stopped = self._stop_generation != generation
+        if stopped:
+            # A stop since the caller's last check: never send the trigger. One that lands
+            # after this check is caught below, once the trigger is acknowledged.
+            log.warning("tool: tie refused, a stop came before the trigger")
+            return TieResult(TieStatus.ABORTED, 0.0, "stopped before the trigger")
         seq = self.link.next_seq()
         t0 = time.monotonic()
         try:

@@ -45,7 +45,9 @@ class URArm(ArmDriver):
         self._proc: BaseProcess | None = None
         self._conn: Connection | None = None
         self._state_conn: Connection | None = None
-        self._stop_event = self._ctx.Event()
+        #: The stop generation, shared with the worker: stop() bumps it here, so a stream
+        #: or move in the worker sees it without waiting for the pipe.
+        self._stop_counter = self._ctx.Value("q", 0)
         self._call_lock = threading.Lock()
         self._state_lock = threading.Lock()
         self._idle = threading.Event()
@@ -62,7 +64,7 @@ class URArm(ArmDriver):
         state_parent, state_child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=worker_main,
-            args=(child, state_child, self.config, self._stop_event),
+            args=(child, state_child, self.config, self._stop_counter),
             name=f"ur-worker-{self.config.host}",
             daemon=True,
         )
@@ -83,7 +85,7 @@ class URArm(ArmDriver):
                 proc.kill()
             proc.join(timeout=2.0)
 
-    def _call(self, method: str, *args: Any, timeout_s: float) -> Any:
+    def _call(self, method: str, *args: Any, timeout_s: float, **kwargs: Any) -> Any:
         state = method in STATE_METHODS
         with self._state_lock if state else self._call_lock:
             conn, proc = (self._state_conn if state else self._conn), self._proc
@@ -92,7 +94,7 @@ class URArm(ArmDriver):
                     raise ConnectionLost(f"UR {self.config.host}: link lost ({self._lost_reason})")
                 raise NotConnected(f"UR {self.config.host}: not connected (call connect() first)")
             try:
-                conn.send((method, args))
+                conn.send((method, args, kwargs))
                 if not conn.poll(timeout_s):
                     self._lost_reason = f"{method} did not return within {timeout_s:.3g} s"
                     self._kill()
@@ -179,40 +181,64 @@ class URArm(ArmDriver):
         mode: str = self._call("robot_mode", timeout_s=self.config.timeout_s + 1.0)
         return mode
 
+    @property
+    def stop_generation(self) -> int:
+        with self._stop_counter.get_lock():
+            return int(self._stop_counter.value)
+
     def execute(
-        self, trajectory: JointTrajectory, timeout_s: float | None = None
+        self,
+        trajectory: JointTrajectory,
+        timeout_s: float | None = None,
+        *,
+        stop_generation: int | None = None,
     ) -> ExecutionResult:
+        generation = self.stop_generation if stop_generation is None else int(stop_generation)
         c = self.config
         budget = (
             trajectory.duration_s + c.settle_timeout_s + c.timeout_margin_s
             if timeout_s is None
             else timeout_s
         )
-        result: ExecutionResult = self._run("execute", trajectory, timeout_s, budget=budget)
+        result: ExecutionResult = self._run(
+            "execute", trajectory, timeout_s, budget=budget, stop_generation=generation
+        )
         return result
 
-    def move_to(self, q_rad: FloatArray, timeout_s: float | None = None) -> JointState:
+    def move_to(
+        self,
+        q_rad: FloatArray,
+        timeout_s: float | None = None,
+        *,
+        stop_generation: int | None = None,
+    ) -> JointState:
         """Point-to-point moveJ (see `URLink.move_to`)."""
+        generation = self.stop_generation if stop_generation is None else int(stop_generation)
         budget = 60.0 if timeout_s is None else timeout_s
-        state: JointState = self._run("move_to", np.asarray(q_rad), timeout_s, budget=budget)
+        state: JointState = self._run(
+            "move_to", np.asarray(q_rad), timeout_s, budget=budget, stop_generation=generation
+        )
         return state
 
-    def _run(self, method: str, *args: Any, budget: float) -> Any:
+    def _run(self, method: str, *args: Any, budget: float, **kwargs: Any) -> Any:
         self._idle.clear()
         self._executing = True
         try:
             # The worker bounds the motion itself; the extra seconds only catch a hung worker.
-            return self._call(method, *args, timeout_s=budget + self.config.timeout_s + 2.0)
+            return self._call(
+                method, *args, timeout_s=budget + self.config.timeout_s + 2.0, **kwargs
+            )
         finally:
             self._executing = False
             self._idle.set()
 
     def stop(self) -> bool:
         try:
+            with self._stop_counter.get_lock():
+                self._stop_counter.value += 1
             if not self.is_connected:
                 return False
             if self._executing:
-                self._stop_event.set()
                 if not self._idle.wait(self.config.timeout_s + 1.0):
                     return False
             confirmed: bool = self._call("stop", timeout_s=self.config.timeout_s + 2.0)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import multiprocessing
 import threading
 import time
 from typing import Any
@@ -106,7 +107,7 @@ class URLink(ArmDriver):
     debugging); the service uses `URArm`.
     """
 
-    def __init__(self, config: URArmConfig, stop_event: Any = None) -> None:
+    def __init__(self, config: URArmConfig, stop_counter: Any = None) -> None:
         self.config = config
         self._ctrl: Any = None
         self._recv: Any = None
@@ -114,8 +115,13 @@ class URLink(ArmDriver):
         self._lost = False
         self._lost_reason = ""
         self._executing = False
-        #: Set by stop(); a multiprocessing Event when the parent process owns the stop.
-        self._stop_requested: Any = stop_event if stop_event is not None else threading.Event()
+        #: The stop generation, bumped by every stop(): a multiprocessing Value shared with
+        #: the parent when the parent process owns the stop (URArm), else a local one.
+        self._stop_counter: Any = (
+            stop_counter if stop_counter is not None else multiprocessing.Value("q", 0)
+        )
+        # The parent bumps a shared counter itself before it asks the worker to stop.
+        self._owns_stop_counter = stop_counter is None
         self._stopped_ok = threading.Event()
         self._io_lock = threading.RLock()
         self._last_stamp = -1.0
@@ -391,9 +397,27 @@ class URLink(ArmDriver):
                 f"restarts it"
             )
 
+    @property
+    def stop_generation(self) -> int:
+        with self._stop_counter.get_lock():
+            return int(self._stop_counter.value)
+
+    def _stopped_since(self, generation: int) -> bool:
+        with self._stop_counter.get_lock():
+            return int(self._stop_counter.value) != generation
+
+    def _bump_stop(self) -> None:
+        with self._stop_counter.get_lock():
+            self._stop_counter.value += 1
+
     def execute(
-        self, trajectory: JointTrajectory, timeout_s: float | None = None
+        self,
+        trajectory: JointTrajectory,
+        timeout_s: float | None = None,
+        *,
+        stop_generation: int | None = None,
     ) -> ExecutionResult:
+        generation = self.stop_generation if stop_generation is None else int(stop_generation)
         self._check_link()
         self._ready_to_move(f"executing {trajectory.label!r}")
         q_now = np.asarray(self._recv.getActualQ(), dtype=np.float64)
@@ -472,12 +496,11 @@ class URLink(ArmDriver):
                     "budget",
                     executed=result(False, "timeout"),
                 )
-            if self._stop_requested.is_set():
+            if self._stopped_since(generation):
                 self._stop_servo()
                 return result(False, "stopped")
             return None
 
-        self._stop_requested.clear()
         self._stopped_ok.clear()
         self._executing = True
         try:
@@ -577,12 +600,20 @@ class URLink(ArmDriver):
             log.warning("UR %s: servoStop failed: %s", self.config.host, err)
             return False
 
-    def move_to(self, q_rad: FloatArray, timeout_s: float | None = None) -> JointState:
+    def move_to(
+        self,
+        q_rad: FloatArray,
+        timeout_s: float | None = None,
+        *,
+        stop_generation: int | None = None,
+    ) -> JointState:
         """Point-to-point moveJ to `q_rad` at the configured speed times `speed_scaling`.
 
         Runs the move asynchronously on the controller and watches it from here, so a
-        protective stop, a lost link, `stop()` and the timeout all end it.
+        protective stop, a lost link, `stop()` and the timeout all end it. A stop since
+        `stop_generation` ends it before the moveJ is sent.
         """
+        generation = self.stop_generation if stop_generation is None else int(stop_generation)
         self._check_link()
         self._ready_to_move("moveJ")
         c = self.config
@@ -601,10 +632,12 @@ class URLink(ArmDriver):
         expected_s = dist / speed + speed / accel
         budget = expected_s + c.timeout_margin_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + budget
-        self._stop_requested.clear()
         self._executing = True
         try:
             with self._io_lock:
+                if self._stopped_since(generation):
+                    log.warning("UR %s: moveJ refused, a stop came first", c.host)
+                    return self.joint_state()
                 if not self._ctrl.moveJ([float(v) for v in target], speed, accel, True):
                     raise DeviceFault(f"UR {c.host}: moveJ refused by the controller")
                 while True:
@@ -612,7 +645,7 @@ class URLink(ArmDriver):
                     self._check_alive()
                     if self._protective_stopped():
                         raise ProtectiveStop(f"UR {c.host}: protective stop during moveJ")
-                    if self._stop_requested.is_set():
+                    if self._stopped_since(generation):
                         self._stop_j()
                         break
                     if self._settled_on(target)[0]:
@@ -640,7 +673,8 @@ class URLink(ArmDriver):
         try:
             if self._ctrl is None or self._lost or not self._link_ok():
                 return False
-            self._stop_requested.set()
+            if self._owns_stop_counter:
+                self._bump_stop()
             if self._executing:
                 # The streaming thread owns the library objects; it stops and reports back
                 # (execute() clears the event when it starts and sets it when it ends).

@@ -44,7 +44,7 @@ def serve_calls(conn: Connection, link: URLink, allowed: frozenset[str] | None) 
     """Answer `(method, args)` requests on `conn` until it closes or `close` is asked."""
     while True:
         try:
-            method, args = conn.recv()
+            method, args, kwargs = conn.recv()
         except (EOFError, OSError):
             return
         if method == "close":
@@ -52,7 +52,7 @@ def serve_calls(conn: Connection, link: URLink, allowed: frozenset[str] | None) 
         try:
             if allowed is not None and method not in allowed:
                 raise DriverConfigError(f"{method} is not a state query")
-            value = getattr(link, method)(*args)
+            value = getattr(link, method)(*args, **kwargs)
             reply: tuple[Any, ...] = ("ok", value, link.is_connected)
         except DriverError as err:
             executed = getattr(err, "executed", None)
@@ -68,11 +68,11 @@ def serve_calls(conn: Connection, link: URLink, allowed: frozenset[str] | None) 
 
 
 def worker_main(
-    conn: Connection, state_conn: Connection, config: URArmConfig, stop_event: Any
+    conn: Connection, state_conn: Connection, config: URArmConfig, stop_counter: Any
 ) -> None:
     """The worker process: commands on `conn`, state queries on `state_conn` (a thread)."""
     logging.basicConfig(level=logging.WARNING, format="ur-worker %(levelname)s %(message)s")
-    link = URLink(config, stop_event=stop_event)
+    link = URLink(config, stop_counter=stop_counter)
     threading.Thread(
         target=serve_calls, args=(state_conn, link, STATE_METHODS), daemon=True
     ).start()

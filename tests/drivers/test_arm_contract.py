@@ -166,3 +166,26 @@ def test_stop_from_another_thread_ends_the_motion() -> None:
     assert abs(res.n_sent - 125) <= 1
     assert res.stamps_s[-1] <= 1.0
     np.testing.assert_array_equal(arm.joint_state().qd_rad_s, np.zeros(6))
+
+
+def test_a_stop_between_the_callers_check_and_execute_is_never_lost(arm: ArmDriver) -> None:
+    """The e-stop window: the caller reads the generation, checks its own flags, and a stop
+    lands before `execute()` is called. The arm must not move at all (issue 18 item 4)."""
+    q0 = arm.joint_state().q_rad
+    traj = ramp(q0, np.full(6, 0.2), 101)
+    generation = arm.stop_generation
+    arm.stop()  # lands after the caller's last check, before the command
+    res = arm.execute(traj, stop_generation=generation)
+    assert not res.completed and res.reason == "stopped"
+    assert res.n_sent == 0
+    np.testing.assert_allclose(arm.joint_state().q_rad, q0, atol=1e-9)
+    # A later call that read the generation after the stop runs normally.
+    res = arm.execute(traj, stop_generation=arm.stop_generation)
+    assert res.completed and res.n_sent == traj.n_samples
+
+
+def test_stop_generation_counts_every_stop(arm: ArmDriver) -> None:
+    g0 = arm.stop_generation
+    arm.stop()
+    arm.stop()
+    assert arm.stop_generation == g0 + 2

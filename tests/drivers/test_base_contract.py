@@ -121,3 +121,18 @@ def test_disconnect_mid_motion_is_typed_and_stop_does_not_hang(base: BaseHarness
 def test_helpers_wait_until_is_bounded() -> None:
     assert wait_until(lambda: True, 0.1)
     assert not wait_until(lambda: False, 0.05)
+
+
+def test_a_stop_between_the_callers_check_and_a_velocity_command_wins(base: BaseHarness) -> None:
+    """The servo loop reads the generation, an e-stop stops the base, then the loop's next
+    command goes out: it must go out as zero, and say so (issue 18 item 4)."""
+    generation = base.driver.stop_generation
+    assert base.driver.stop()
+    cmd = base.driver.command_velocity(0.3, 0.2, stop_generation=generation)
+    assert cmd.v_mps == 0.0 and cmd.omega_radps == 0.0 and cmd.clamped
+    assert cmd.requested_v_mps == pytest.approx(0.3)
+    base.advance(0.2)
+    odo = base.driver.odometry()
+    assert abs(odo.v_mps) < 1e-6 and abs(odo.omega_radps) < 1e-6
+    cmd = base.driver.command_velocity(0.2, 0.0, stop_generation=base.driver.stop_generation)
+    assert cmd.v_mps == pytest.approx(0.2, abs=1e-6)

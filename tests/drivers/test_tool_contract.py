@@ -131,3 +131,20 @@ def test_a_tie_after_stop_works(tool: ToolHarness) -> None:
 def test_stop_on_a_lost_link_returns_false_without_raising(tool: ToolHarness) -> None:
     tool.disconnect()
     assert tool.driver.stop() is False
+
+
+@pytest.mark.timeout(10)
+def test_a_stop_between_the_callers_check_and_tie_never_triggers(tool: ToolHarness) -> None:
+    """A stop after the caller read the generation (e.g. during the journal write before the
+    trigger) wins: the tool is never triggered and nothing is tied (issue 18 item 4)."""
+    before = tool.driver.status().ties_done
+    generation = tool.driver.stop_generation
+    assert tool.driver.stop()
+    result = tool.driver.tie(stop_generation=generation)
+    assert result.status is TieStatus.ABORTED
+    assert result.cycle_time_s == 0.0
+    st = tool.driver.status()
+    assert st.ties_done == before and st.ready and not st.busy
+    # Read afresh, the next tie works.
+    assert tool.driver.tie(stop_generation=tool.driver.stop_generation).ok
+    assert tool.driver.status().ties_done == before + 1

@@ -4,7 +4,6 @@ protective stops and link drops to inject."""
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from dataclasses import dataclass, field
 
@@ -24,6 +23,7 @@ from drivers.interfaces import (
     ArmStatus,
     ExecutionResult,
     JointState,
+    StopCounter,
     check_trajectory,
 )
 from drivers.sim.twins.lifecycle import SimLink
@@ -67,7 +67,7 @@ class SimArm(SimLink, ArmDriver):
         self._rng = rng if rng is not None else world.spawn_rng()
         self._pstop = False
         self._pstop_at_s = config.protective_stop_at_s
-        self._stop_requested = threading.Event()
+        self._stops = StopCounter()
         self._executing = False
         self._disconnect_at_sample: int | None = None
 
@@ -101,9 +101,18 @@ class SimArm(SimLink, ArmDriver):
         noise = self._rng.normal(0.0, self.config.tracking_error_rad, q_rad.shape)
         return np.asarray(q_rad + noise, dtype=np.float64)
 
+    @property
+    def stop_generation(self) -> int:
+        return self._stops.value
+
     def execute(
-        self, trajectory: JointTrajectory, timeout_s: float | None = None
+        self,
+        trajectory: JointTrajectory,
+        timeout_s: float | None = None,
+        *,
+        stop_generation: int | None = None,
     ) -> ExecutionResult:
+        generation = self._stops.resolve(stop_generation)
         self._check_link()
         if self._pstop:
             raise ProtectiveStop("sim arm is in a protective stop: clear_fault() first")
@@ -140,7 +149,6 @@ class SimArm(SimLink, ArmDriver):
                 reason=reason,
             )
 
-        self._stop_requested.clear()
         self._executing = True
         try:
             t0_s = clock.now_s()
@@ -170,7 +178,7 @@ class SimArm(SimLink, ArmDriver):
                         f"sim arm: link lost after {len(sent)} of {n} samples",
                         executed=result(False, "connection_lost"),
                     )
-                if self._stop_requested.is_set():
+                if self._stops.stopped_since(generation):
                     s = self.world.arm_state
                     self.world.set_arm_state(s.q_rad, np.zeros_like(s.q_rad), now_s)
                     return result(False, "stopped")
@@ -198,7 +206,7 @@ class SimArm(SimLink, ArmDriver):
             self._executing = False
 
     def stop(self) -> bool:
-        self._stop_requested.set()
+        self._stops.bump()
         if not self._executing:
             s = self.world.arm_state
             self.world.set_arm_state(s.q_rad, np.zeros_like(s.q_rad), self.world.clock.now_s())

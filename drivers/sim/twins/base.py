@@ -13,6 +13,7 @@ from drivers.interfaces import (
     BaseLimits,
     BaseStatus,
     Odometry,
+    StopCounter,
     VelocityCommand,
     clamp_symmetric,
 )
@@ -42,6 +43,7 @@ class SimBase(SimLink, BaseDriver):
     ) -> None:
         self.config = config
         self.world = world
+        self._stops = StopCounter()
         x, y, yaw = planar_from_T(world.world_T_base)
         self._z_m = float(world.world_T_base[2, 3])
         self.model = UnicycleModel(
@@ -83,15 +85,26 @@ class SimBase(SimLink, BaseDriver):
             self.stop()
         super().close()
 
-    def command_velocity(self, v_mps: float, omega_radps: float) -> VelocityCommand:
+    @property
+    def stop_generation(self) -> int:
+        return self._stops.value
+
+    def command_velocity(
+        self, v_mps: float, omega_radps: float, *, stop_generation: int | None = None
+    ) -> VelocityCommand:
+        generation = self._stops.resolve(stop_generation)
         self._check_link()
         lim = self.config.limits
         v, cv = clamp_symmetric("v_mps", v_mps, lim.v_max_mps, lim.strict, log)
         w, cw = clamp_symmetric("omega_radps", omega_radps, lim.omega_max_radps, lim.strict, log)
         if self._estop:
             raise DeviceFault("sim base: e-stop engaged: clear_faults() first")
-        now_s = self.world.sync()
-        self.model.command(v, w, now_s)
+        with self._stops.lock:  # check and command as one step: a stop cannot slip between
+            now_s = self.world.sync()
+            if self._stops.stopped_since(generation):
+                log.warning("sim base: velocity command after a stop sent as zero")
+                v, w, cv, cw = 0.0, 0.0, True, True
+            self.model.command(v, w, now_s)
         self._step(now_s)
         return VelocityCommand(v, w, float(v_mps), float(omega_radps), cv or cw, now_s)
 
@@ -105,8 +118,10 @@ class SimBase(SimLink, BaseDriver):
             )
 
     def stop(self) -> bool:
-        now_s = self.world.sync()
-        self.model.stop(now_s)
+        with self._stops.lock:
+            self._stops.bump()
+            now_s = self.world.sync()
+            self.model.stop(now_s)
         return self.is_connected
 
     def status(self, timeout_s: float | None = None) -> BaseStatus:

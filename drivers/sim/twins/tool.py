@@ -110,14 +110,27 @@ class SimTool(SimLink, TyingTool):
             else:
                 self._stop_wake.wait(clock.wall_timeout_s(step_s))
 
-    def tie(self, timeout_s: float | None = None) -> TieResult:
+    @property
+    def stop_generation(self) -> int:
+        with self._stop_lock:
+            return self._stop_generation
+
+    def tie(
+        self, timeout_s: float | None = None, *, stop_generation: int | None = None
+    ) -> TieResult:
+        with self._stop_lock:
+            generation = self._stop_generation if stop_generation is None else stop_generation
         self._check_link()
         timeout = self.config.tie_timeout_s if timeout_s is None else timeout_s
         if self._fault is not None:
             status = TieStatus.NO_WIRE if self._fault == "no_wire" else TieStatus.JAM
             return TieResult(status, 0.0, f"tool faulted ({self._fault}) before the tie")
         with self._stop_lock:
-            generation = self._stop_generation
+            if self._stop_generation != generation:
+                # The point of command: a stop since the caller's last check wins.
+                log.warning("sim tool: tie refused, a stop came before the trigger")
+                self._last_status = TieStatus.ABORTED
+                return TieResult(TieStatus.ABORTED, 0.0, "stopped before the trigger")
             self._stop_wake.clear()
         self._busy = True
         self.cycle_running.set()
