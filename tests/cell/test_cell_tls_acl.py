@@ -1,51 +1,60 @@
 """deploy/zenoh/cell-tls-acl.json5 on loopback: only the fleet's certificate may submit.
 
-Certificates come from deploy/tls/make-certs.sh (openssl); skipped cleanly without openssl.
+The site's certificates come from deploy/tls/make-certs.sh (a per-cell bundle for the cell
+`tls`, CN cell-tls); the rogue ones from tests/cell/tls_helpers.py. Skipped cleanly
+without openssl. tests/cell/test_site_security.py checks the rest of the ACL.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
-import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tls_helpers import (
+    HAVE_OPENSSL,
+    ZENOH_DIR,
+    client_config,
+    deployed_config,
+    make_rogue,
+    make_site,
+    wait_for,
+)
 
 from cell.config import config_from_dict
 from cell.service import CellClient, CellService, ServiceError, free_tcp_endpoint
 
-REPO = Path(__file__).resolve().parents[2]
 HALF = {"fx": 455.0, "fy": 455.0, "cx": 320.0, "cy": 180.0, "width": 640, "height": 360}
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not installed")
+pytestmark = [
+    pytest.mark.skipif(not HAVE_OPENSSL, reason="openssl not installed"),
+    pytest.mark.timeout(60),
+]
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """SITE_DIR as the admin machine has it, plus OUT/rogue (tests only)."""
     out = tmp_path_factory.mktemp("certs")
-    subprocess.run(
-        ["bash", str(REPO / "deploy" / "tls" / "make-certs.sh"), str(out), "localhost"],
-        check=True,
-        capture_output=True,
-        timeout=60,
-    )
+    make_site(out / "site")
+    make_rogue(out / "rogue", cn="fleet-manager")
     return out
 
 
 @pytest.fixture
 def tls_service(certs: Path, tmp_path: Path) -> Iterator[tuple[CellService, str]]:
     ep = free_tcp_endpoint().replace("tcp/", "tls/")
-    text = (REPO / "deploy" / "zenoh" / "cell-tls-acl.json5").read_text()
-    text = text.replace("/etc/rebar-cell/tls", str(certs))
-    (tmp_path / "zenoh.json5").write_text(text)
+    zconf = deployed_config(
+        "cell-tls-acl.json5", certs / "site" / "cell-tls", "tls", tmp_path / "zenoh.json5"
+    )
     cfg = config_from_dict(
         {
             "cell_id": "tls",
             "camera": {"intrinsics": HALF},
-            "zenoh": {"config_file": str(tmp_path / "zenoh.json5"), "listen": [ep]},
+            "zenoh": {"config_file": str(zconf), "listen": [ep]},
             "journal_path": str(tmp_path / "journal.sqlite"),
         }
     )
@@ -56,25 +65,14 @@ def tls_service(certs: Path, tmp_path: Path) -> Iterator[tuple[CellService, str]
         svc.close()
 
 
-def _client(certs: Path, ep: str, name: str, ca: str = "ca") -> CellClient:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    c.insert_json5("listen/endpoints", "[]")
-    c.insert_json5("connect/endpoints", json.dumps([ep]))
-    c.insert_json5(
-        "transport/link/tls",
-        json.dumps(
-            {
-                "root_ca_certificate": str(certs / f"{ca}.pem"),
-                "connect_certificate": str(certs / f"{name}.pem"),
-                "connect_private_key": str(certs / f"{name}-key.pem"),
-                "enable_mtls": True,
-            }
-        ),
-    )
-    return CellClient("tls", [ep], timeout_s=3.0, zenoh_config=c)
+def _client(certs: Path, ep: str, who: str) -> CellClient:
+    if who.startswith("rogue"):  # a rogue leaf with the fleet's CN; trusting which CA
+        rogue = certs / "rogue"
+        ca = rogue / "rogue-ca.pem" if who == "rogue" else certs / "site" / "ca.pem"
+        conf = client_config(rogue, "fleet-manager", [ep], ca=ca)
+    else:
+        conf = client_config(certs / "site" / who, who, [ep])
+    return CellClient("tls", [ep], timeout_s=3.0, zenoh_config=conf)
 
 
 def test_fleet_certificate_may_submit(certs: Path, tls_service: tuple[CellService, str]) -> None:
@@ -88,31 +86,27 @@ def test_fleet_certificate_may_submit(certs: Path, tls_service: tuple[CellServic
 
 
 @pytest.mark.parametrize(
-    "name, ca",
-    [("rogue", "rogue-ca"), ("rogue", "ca"), ("observer", "ca")],
+    "who",
+    ["rogue", "rogue-trusting-site", "observer"],
     ids=["other-ca", "other-ca-trusting-site", "site-not-fleet"],
 )
 def test_other_certificates_cannot_submit(
-    certs: Path, tls_service: tuple[CellService, str], name: str, ca: str
+    certs: Path, tls_service: tuple[CellService, str], who: str
 ) -> None:
     svc, ep = tls_service
-    with _client(certs, ep, name, ca) as c:
+    with _client(certs, ep, who) as c:
         with pytest.raises(ServiceError):
             c.submit({"kind": "tie"})
         with pytest.raises(ServiceError):
             c.estop(False)
+        if who != "observer":  # another CA's certificate, even with a fleet CN: no link
+            assert not c.alive(1.0)
     assert svc.runner.list() == []
-    if name == "observer":  # a site identity still sees the service and may engage the e-stop
-        with _client(certs, ep, name, ca) as c:
+    if who == "observer":  # a site identity still sees the service and may engage the e-stop
+        with _client(certs, ep, who) as c:
             assert c.alive(3.0)
             c.session.put("rebar/tls/estop", b"")
-            for _ in range(100):
-                if svc.runner.estop_engaged:
-                    break
-                import time
-
-                time.sleep(0.02)
-            assert svc.runner.estop_engaged
+            assert wait_for(lambda: svc.runner.estop_engaged, 5.0)
 
 
 def test_cli_with_the_fleet_zenoh_file(
@@ -124,8 +118,9 @@ def test_cli_with_the_fleet_zenoh_file(
 
     _svc, ep = tls_service
     for who in ("fleet-manager", "observer"):
-        text = (REPO / "deploy" / "zenoh" / "fleet-tls.json5").read_text()
-        text = text.replace("/etc/rebar-cell/tls", str(certs)).replace("fleet-manager", who)
+        text = (ZENOH_DIR / "fleet-tls.json5").read_text()
+        text = text.replace("/etc/rebar-fleet/tls", str(certs / "site" / who))
+        text = text.replace("fleet-manager", who)
         (tmp_path / f"{who}.json5").write_text(text)
         (tmp_path / f"{who}.toml").write_text(
             f'cell_id = "tls"\n[zenoh]\nconfig_file = "{tmp_path / (who + ".json5")}"\n'
