@@ -7,6 +7,7 @@ the key, the value and what was expected.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -126,6 +127,42 @@ class RobotConfig(_Strict):
         return _check_rigid("base_T_arm", v)
 
 
+class SurveyConfig(_Strict):
+    """Where the arm perceives from (the survey pose), in the base frame when docked.
+
+    Without `q_rad` the pose is solved by IK: the TCP level at `height_m` above the base
+    frame's origin, `tcp_distance_m` in front of the cage's front layer (so at x =
+    `docking.standoff_m - tcp_distance_m`), the tool pointing +x and the camera upright."""
+
+    tcp_distance_m: float = Field(
+        default=0.40, gt=0.0, le=3.0, description="TCP to the front layer when docked (m)"
+    )
+    height_m: float = Field(
+        default=0.72, ge=-1.0, le=3.0, description="TCP height above the base frame (m)"
+    )
+    q_rad: list[float] | None = Field(
+        default=None, description="explicit survey joints (rad); overrides the IK target"
+    )
+
+    @field_validator("q_rad")
+    @classmethod
+    def _six_finite(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and (len(v) != 6 or not all(math.isfinite(x) for x in v)):
+            raise ValueError(f"expected 6 finite joint angles in rad, got {v!r}")
+        return v
+
+
+class DockingConfig(_Strict):
+    """The docking target of `dock` and `cage` jobs whose spec has no `standoff_m`."""
+
+    standoff_m: float = Field(
+        default=1.00,
+        gt=0.2,
+        le=3.0,
+        description="base origin to the cage's front layer when docked (m)",
+    )
+
+
 class DriverSpec(_Strict):
     """Which driver runs a device role (`sim` or a real one) and its parameters."""
 
@@ -197,6 +234,8 @@ class CellConfig(_Strict):
     drivers: DriversConfig = Field(default_factory=DriversConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    docking: DockingConfig = Field(default_factory=DockingConfig)
+    survey: SurveyConfig = Field(default_factory=SurveyConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
     journal_path: Path = Path("runs/journal.sqlite")
 

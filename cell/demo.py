@@ -42,10 +42,10 @@ def run_demo(
     timeout_s: float = 240.0,
     show_progress: bool = True,
 ) -> tuple[Path, dict[str, Any]]:
+    from cell.cli.service import follow_with_progress
     from cell.config import config_from_dict
     from cell.report import JobRecorder
     from cell.service import CellClient, CellService, free_tcp_endpoint
-    from cell.service_cli import follow_with_progress
 
     t_start = time.perf_counter()
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
@@ -69,7 +69,7 @@ def run_demo(
         intr = intr.scaled(0.5)
     service = CellService(cfg, intrinsics=intr)
     recorder = JobRecorder(out, service.cell)
-    service.runner._on_zone = recorder.on_zone
+    service.runner.on_zone = recorder.on_zone
     service.runner.on_base_motion = recorder.on_base_motion
     world = service.cell.world
     start_T = world.world_T_base.copy()

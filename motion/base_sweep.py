@@ -269,3 +269,15 @@ def check_base_sweep(
             f"at least {clearance_m:.3f} m is required"
         )
     return res
+
+
+def cage_after(cage: CagePlane, legs: Sequence[BaseLeg]) -> CagePlane:
+    """The cage surface `cage` (in the base frame the legs start in) carried into the base
+    frame they end in; `cage` itself when there are no legs."""
+    if not legs:
+        return cage
+    x, y, yaw = end_pose(legs)
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    p = cage.point_m - np.array([x, y, 0.0])
+    return CagePlane(R.T @ p, R.T @ cage.normal)

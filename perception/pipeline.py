@@ -3,7 +3,8 @@
 `Perception.run(frame)`: tying layer (histogram or semantic) -> detections -> S-order ->
 masks, with per-stage timings and diagnostics. A frame with no cage in view gives an empty
 result with a diagnostic, not an exception. 6-DoF poses (`cam_T_obj`) are filled in by the
-pose stage when one is attached.
+pose stage when one is attached (`perception.pose.stages`); it gets the bar measurement of
+the frame's tying layer (`BarMeasurement`) as an argument.
 """
 
 from __future__ import annotations
@@ -86,7 +87,18 @@ class PerceptionResult:
         }
 
 
-PoseStage = Callable[[RGBDFrame, TopLayer, list[PerceivedIntersection]], None]
+@dataclass(frozen=True)
+class BarMeasurement:
+    """The bars of a frame's tying layer as the pipeline measured them (m): diameter (the
+    mean of the two directions) and the smallest spacing; None where not measured."""
+
+    diameter_m: float | None = None
+    spacing_m: float | None = None
+
+
+#: A pose stage fills `cam_T_obj` and `pose_info` of the items, given the frame, the tying
+#: layer and the bar measurement of that layer.
+PoseStage = Callable[[RGBDFrame, TopLayer, list[PerceivedIntersection], BarMeasurement], None]
 
 
 class Perception:
@@ -103,7 +115,8 @@ class Perception:
         self.pose_stage = pose_stage
         # Measures the bars for detectors that do not (see `run`).
         self._bar_probe = GridDetector()
-        #: The bar diameter of the last frame's tying layer (m), for the pose stage.
+        #: The bar diameter of the last frame's tying layer (m); the pose stage gets it
+        #: (with the spacing) as its `BarMeasurement` argument.
         self.last_bar_diameter_m: float | None = None
 
     @classmethod
@@ -114,14 +127,9 @@ class Perception:
         bar_diameter_m: float | None = None,
     ) -> Perception:
         """The front end plus the fuzzy-oriented pose stage (paper 000 §3.3)."""
-        from perception.pose_stage import IntersectionPoseStage
+        from perception.pose.stages import IntersectionPoseStage
 
-        pipe = cls(params, detector)
-        pipe.pose_stage = IntersectionPoseStage(
-            bar_diameter_m,
-            diameter_source=lambda: pipe.last_bar_diameter_m,
-        )
-        return pipe
+        return cls(params, detector, IntersectionPoseStage(bar_diameter_m))
 
     def run(self, frame: RGBDFrame, rng: np.random.Generator | None = None) -> PerceptionResult:
         p = self.params
@@ -160,9 +168,10 @@ class Perception:
             top = top_or_none
             dets = self.detector.detect(top)
             lap("detect")
-        if hasattr(self.detector, "last_bar_diameter_m"):
+        if isinstance(self.detector, GridDetector):
+            # The grid detector measured the bars while it found the crossings.
             bar_d = self.detector.last_bar_diameter_m
-            spacing = getattr(self.detector, "last_spacing_m", None)
+            spacing = self.detector.last_spacing_m
         else:
             # A detector that reports boxes only (a YOLO model): docking keypoints, the
             # plane S-order and the pose model still need the bars' diameter and spacing.
@@ -195,7 +204,7 @@ class Perception:
             for k, (d, m) in enumerate(zip(ordered, masks, strict=True))
         ]
         if self.pose_stage is not None:
-            self.pose_stage(frame, top, items)
+            self.pose_stage(frame, top, items, BarMeasurement(bar_d, spacing))
             lap("pose")
         return PerceptionResult(
             top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing

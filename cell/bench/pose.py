@@ -29,14 +29,20 @@ the ground truth's grid angle in one frame and to the other in the next has not 
 a cylinder turned end for end has. For models with discrete symmetries only (the
 intersection, cube, pyramid) every change of label is a flip.
 
+An estimate without a pose (`cam_T_obj` None: too few depth points, a refinement that
+diverged) counts as an error of infinity: a miss in every recall, left out of the ADD and
+ADD-S means, no symmetry label. An estimate below the score threshold keeps its pose and is
+scored as it comes.
+
 Times are per object and estimate: `--clock wall` (default) is `PoseEstimate.ms`; `--clock
 cpu` is this process's CPU time over the call, steadier on a machine shared with other
 work. BLAS is held to one thread during the run (threadpoolctl, when installed), see
 `_one_blas_thread`.
 
 **`--mode reference`** (paper 003 Tables 1-2): the CAD-model fuzzy estimator beside the
-model-free reference-model estimator (`perception.reference`) built from k posed reference
-views, for every k of `--refs` (default 1,2,4,8), on the same query frames and masks.
+model-free reference-model estimator (`perception.pose.reference_estimator`) built from k
+posed reference views, for every k of `--refs` (default 1,2,4,8), on the same query frames
+and masks.
 The reference views are never query frames: they are rendered from their own stream,
 `np.random.default_rng([seed, 3])`, of the same object and scene, with the camera on the
 orbit's mean elevation (52.5 deg) at 0.40-0.50 m and azimuths phase + 360 deg * f_i, f_i the
@@ -148,6 +154,12 @@ def count_flips(labels: list[int | None], model: Any) -> int:
     return flips
 
 
+def _finite_mean(errors: npt.NDArray[np.float64]) -> float:
+    """Mean of the finite errors (those of estimates with a pose); NaN when there are none."""
+    e = errors[np.isfinite(errors)]
+    return float(e.mean()) if len(e) else float("nan")
+
+
 def _check_args(preset: str, clock: str) -> None:
     if preset not in ("turntable", "shapes"):
         raise typer.BadParameter(f"preset {preset!r}: expected turntable or shapes")
@@ -183,11 +195,12 @@ def _score_frame(
         cpu0 = time.process_time()
         est = estimators[m].estimate(sim.rgbd, mask, plane)
         cpu_ms = (time.process_time() - cpu0) * 1e3
-        r["add"].append(add(est.cam_T_obj, gt, pts))
-        r["adds"].append(adds(est.cam_T_obj, gt, pts))
+        T = est.cam_T_obj
+        r["add"].append(np.inf if T is None else add(T, gt, pts))
+        r["adds"].append(np.inf if T is None else adds(T, gt, pts))
         r["ms"].append(est.ms if clock == "wall" else cpu_ms)
         r["hyp"].append(est.n_hypotheses)
-        r["labels"].append(_label(est.cam_T_obj, gt, model.symmetries, pts, limit))
+        r["labels"].append(None if T is None else _label(T, gt, model.symmetries, pts, limit))
 
 
 def run_pose_bench(
@@ -257,8 +270,8 @@ def run_pose_bench(
             r = rows[m]
             a, s = np.asarray(r["add"]), np.asarray(r["adds"])
             entry[m] = {
-                "add_mean_m": float(a.mean()),
-                "adds_mean_m": float(s.mean()),
+                "add_mean_m": _finite_mean(a),
+                "adds_mean_m": _finite_mean(s),
                 "add_01d_pct": float(100.0 * np.mean(a <= limit)),
                 "adds_01d_pct": float(100.0 * np.mean(s <= limit)),
                 "ms_median": float(statistics.median(r["ms"])),
@@ -322,8 +335,12 @@ def run_reference_bench(
     from drivers.sim.presets import GroupScenes, preset_groups
     from drivers.sim.render import render
     from perception.camera_presets import camera_preset
-    from perception.pose import FuzzyOrientedEstimator
-    from perception.reference import ReferenceEstimator, ReferenceModel, ReferenceView
+    from perception.pose import (
+        FuzzyOrientedEstimator,
+        ReferenceEstimator,
+        ReferenceModel,
+        ReferenceView,
+    )
 
     _check_args(preset, clock)
     ks = tuple(sorted(set(int(k) for k in refs)))
@@ -388,8 +405,8 @@ def run_reference_bench(
             a, s = np.asarray(r["add"]), np.asarray(r["adds"])
             e = s if symmetric else a  # ADD(-S), paper 003 §4.2
             stats = {
-                "add_mean_m": float(a.mean()),
-                "adds_mean_m": float(s.mean()),
+                "add_mean_m": _finite_mean(a),
+                "adds_mean_m": _finite_mean(s),
                 "add_01d_pct": float(100.0 * np.mean(a <= limit)),
                 "adds_01d_pct": float(100.0 * np.mean(e <= limit)),
                 "auc_adds": auc_percent(e, model.diameter_m),

@@ -1,13 +1,13 @@
 """Cancel, e-stop and driver faults in the middle of a job, over zenoh on loopback.
 
 The sim clock runs at 10x real time here, so a zone takes a few seconds of wall time and a
-request can land mid-job; every wait is bounded.
+request can land mid-job. Tests wait on the runner's events (`JobWatch`), not on sleeps;
+stillness is checked over sim time; every wait is bounded.
 """
 
 from __future__ import annotations
 
 import json
-import time
 from typing import Any
 
 import numpy as np
@@ -17,29 +17,33 @@ from cell.service import RemoteError
 from drivers.interfaces import TieStatus
 
 SCALE = 10.0
+#: Sim time over which "nothing moves" is checked (0.3 s of wall time at SCALE).
+STILL_SIM_S = 3.0
+
+pytestmark = pytest.mark.timeout(180)
 
 
-def _wait_for_ties(svc: Any, job_id: str, n: int, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if sum(1 for r in svc.journal.ties(job_id) if r.status == "ok") >= n:
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"job {job_id} did not tie {n} intersection(s) in {timeout_s} s")
+def sim_sleep(svc: Any, sim_s: float) -> None:
+    svc.cell.world.clock.sleep_s(sim_s)
 
 
-def _arm_is_still(svc: Any, wall_s: float = 0.3) -> bool:
+def _arm_is_still(svc: Any, sim_s: float = STILL_SIM_S) -> bool:
     q0 = svc.cell.arm.joint_state().q_rad.copy()
-    time.sleep(wall_s)
+    sim_sleep(svc, sim_s)
     q1 = svc.cell.arm.joint_state().q_rad
     return bool(np.allclose(q0, q1, atol=1e-9)) and not svc.cell.arm.status().executing
 
 
-def test_cancel_mid_job(make_service: Any) -> None:
+def _service(make_service: Any, job_watch: Any) -> tuple[Any, Any, Any]:
     svc, client = make_service(time_scale=SCALE)
+    return svc, client, job_watch(svc.runner)
+
+
+def test_cancel_mid_job(make_service: Any, job_watch: Any) -> None:
+    svc, client, watch = _service(make_service, job_watch)
     job = client.submit({"kind": "tie"})
     queued = client.submit({"kind": "tie"})
-    _wait_for_ties(svc, job["job_id"], 1)
+    watch.wait_ties(job["job_id"], 1)
     # A queued job is cancelled at once.
     q = client.cancel(queued["job_id"])
     assert q["state"] == "cancelled" and q["reason"]
@@ -49,16 +53,16 @@ def test_cancel_mid_job(make_service: Any) -> None:
     assert 1 <= n_ok < rec["progress"]["total"]
     assert _arm_is_still(svc)
     ties_after = svc.cell.tool.ties_done
-    time.sleep(0.3)
+    sim_sleep(svc, STILL_SIM_S)
     assert svc.cell.tool.ties_done == ties_after
 
 
 @pytest.mark.parametrize("path", ["queryable", "subscriber"])
-def test_estop_mid_job(make_service: Any, path: str) -> None:
-    svc, client = make_service(time_scale=SCALE)
+def test_estop_mid_job(make_service: Any, job_watch: Any, path: str) -> None:
+    svc, client, watch = _service(make_service, job_watch)
     job = client.submit({"kind": "tie"})
     waiting = client.submit({"kind": "dock"})
-    _wait_for_ties(svc, job["job_id"], 1)
+    watch.wait_ties(job["job_id"], 1)
     if path == "queryable":
         state = client.estop(True)
         assert state["estop"] and state["mode"] == "estop"
@@ -84,51 +88,47 @@ def test_estop_mid_job(make_service: Any, path: str) -> None:
     assert svc.cell.tool.ties_done == ties + 1
 
 
-def test_estop_during_a_tie_aborts_the_tool(make_service: Any) -> None:
-    svc, client = make_service(time_scale=SCALE)
+def test_estop_during_a_tie_aborts_the_tool(make_service: Any, job_watch: Any) -> None:
+    svc, client, watch = _service(make_service, job_watch)
     tool = svc.cell.tool
     job = client.submit({"kind": "tie"})
-    _wait_for_ties(svc, job["job_id"], 1)
-    # The next cycle runs until its timeout (0.5 s wall at 10x) unless the e-stop stops it,
+    watch.wait_ties(job["job_id"], 1)
+    # The next cycle runs until its timeout (5 s of sim time) unless the e-stop stops it,
     # so the e-stop surely lands mid-tie and a missed stop shows up as a `timeout`.
     tool.inject_hang()
-    deadline = time.monotonic() + 30.0
-    while not tool.busy:
-        assert time.monotonic() < deadline, "the next tie never started"
-        time.sleep(0.002)
-    t0 = time.monotonic()
+    assert tool.cycle_running.wait(30.0), "the next tie never started"
     assert client.estop(True)["estop"]
-    # Stopped within a few control periods of the request, not at the cycle's end.
-    while tool.busy:
-        assert time.monotonic() - t0 < 0.3, "the tool was not stopped"
-        time.sleep(0.002)
-    assert tool.stop_count >= 1 and tool.aborted_ties == 1
-    assert tool.last_tie_status is TieStatus.ABORTED
     rec = client.follow(job["job_id"], 10.0)
     assert rec["state"] == "failed" and rec["reason"] == "estop"
-    assert [i["tie"] for i in rec["results"]["intersections"]][-1] == "aborted"
+    assert tool.stop_count >= 1 and tool.aborted_ties == 1
+    assert tool.last_tie_status is TieStatus.ABORTED
+    last = rec["results"]["intersections"][-1]
+    assert last["tie"] == "aborted"
+    # Stopped within a few control periods of the request, not at the cycle's end: the
+    # aborted cycle ran well under the tool's timeout, in sim time.
+    assert last["timings_s"]["tool_cycle_s"] < 0.6 * tool.config.tie_timeout_s, last
     assert _arm_is_still(svc)
     # Released: the tool is idle and ties again. The tool was among the bars when the
     # e-stop hit, so the next job first backs it out along its own axis, in a straight line.
-    runner = svc.runner
-    q_stopped = np.asarray(svc.cell.arm.joint_state().q_rad, dtype=np.float64)
+    arm = svc.cell.arm
+    q_stopped = np.asarray(arm.joint_state().q_rad, dtype=np.float64)
     base_T_tcp0 = svc.cell.robot.base_T_tcp(q_stopped)
     labels: list[str] = []
     ends: list[np.ndarray] = []
-    execute = runner._execute
+    execute = arm.execute
 
-    def recording(rec: Any, traj: Any) -> None:
+    def recording(traj: Any, *args: Any, **kw: Any) -> Any:
         labels.append(traj.label)
         ends.append(np.asarray(traj.q_rad[-1]))
-        execute(rec, traj)
+        return execute(traj, *args, **kw)
 
-    runner._execute = recording  # type: ignore[method-assign]
+    arm.execute = recording
     ties = tool.ties_done
     client.estop(False)
     again = client.follow(client.submit({"kind": "tie", "max_count": 1})["job_id"], 60.0)
     assert again["state"] == "done", again["reason"]
     assert tool.ties_done == ties + 1
-    runner._execute = execute  # type: ignore[method-assign]
+    arm.execute = execute
     assert labels[0] == "recover-retract", labels[:3]
     # Where the retract ended: 0.10 m back along the tool z axis, same orientation.
     base_T_tcp1 = svc.cell.robot.base_T_tcp(ends[0])
@@ -137,10 +137,10 @@ def test_estop_during_a_tie_aborts_the_tool(make_service: Any) -> None:
     np.testing.assert_allclose(base_T_tcp1, base_T_tcp0 @ back, atol=1e-4)
 
 
-def test_protective_stop_mid_job_fails_with_reason(make_service: Any) -> None:
-    svc, client = make_service(time_scale=SCALE)
+def test_protective_stop_mid_job_fails_with_reason(make_service: Any, job_watch: Any) -> None:
+    svc, client, watch = _service(make_service, job_watch)
     job = client.submit({"kind": "tie"})
-    _wait_for_ties(svc, job["job_id"], 1)
+    watch.wait_ties(job["job_id"], 1)
     svc.cell.arm.inject_protective_stop(svc.cell.world.clock.now_s() + 0.5)
     rec = client.follow(job["job_id"], 30.0)
     assert rec["state"] == "failed"
@@ -159,10 +159,10 @@ def test_protective_stop_mid_job_fails_with_reason(make_service: Any) -> None:
     assert ok["state"] == "done", ok["reason"]
 
 
-def test_tool_jam_mid_job_fails_with_reason(make_service: Any) -> None:
-    svc, client = make_service(time_scale=SCALE)
+def test_tool_jam_mid_job_fails_with_reason(make_service: Any, job_watch: Any) -> None:
+    svc, client, watch = _service(make_service, job_watch)
     job = client.submit({"kind": "tie"})
-    _wait_for_ties(svc, job["job_id"], 1)
+    watch.wait_ties(job["job_id"], 1)
     svc.cell.tool.inject_jam()
     rec = client.follow(job["job_id"], 30.0)
     assert rec["state"] == "failed" and rec["reason"].startswith("tool jam")
@@ -175,10 +175,10 @@ def test_tool_jam_mid_job_fails_with_reason(make_service: Any) -> None:
     assert client.state()["faults"] == []
 
 
-def test_arm_link_lost_mid_job(make_service: Any) -> None:
-    svc, client = make_service(time_scale=SCALE)
+def test_arm_link_lost_mid_job(make_service: Any, job_watch: Any) -> None:
+    svc, client, watch = _service(make_service, job_watch)
     job = client.submit({"kind": "tie"})
-    _wait_for_ties(svc, job["job_id"], 1)
+    watch.wait_ties(job["job_id"], 1)
     svc.cell.arm.inject_disconnect(after_samples=10)
     rec = client.follow(job["job_id"], 30.0)
     assert rec["state"] == "failed" and rec["reason"].startswith("connection_lost")

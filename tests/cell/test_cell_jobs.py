@@ -1,7 +1,11 @@
-"""The job runner in-process: docking residuals, camera mounts, failures with reasons."""
+"""The job runner in-process: docking residuals, camera mounts, failures with reasons; the
+state machine's table, the docking sub-states, per-job perception parameters, and the
+pure zone registration and journal records."""
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -9,11 +13,13 @@ from typing import Any
 
 import pytest
 
+from cell.assembly import CAGE_DISTANCE_M, DEFAULT_STANDOFF_M, build_cell
 from cell.config import config_from_dict
 from cell.jobs import JobRunner
 from cell.journal import Journal
 from cell.schemas import JobState
-from cell.sim_cell import CAGE_DISTANCE_M, DEFAULT_STANDOFF_M, build_cell
+
+pytestmark = pytest.mark.timeout(300)
 
 HALF = {"fx": 455.0, "fy": 455.0, "cx": 320.0, "cy": 180.0, "width": 640, "height": 360}
 BASE_CAMERA = [[0, 0, 1, 0.05], [-1, 0, 0, 0], [0, -1, 0, 0.75], [0, 0, 0, 1]]
@@ -178,7 +184,7 @@ def test_cage_seam_under_odometry_slip_ties_every_crossing_once(
 ) -> None:
     import numpy as np
 
-    from cell.sim_cell import START_OFFSET
+    from cell.assembly import START_OFFSET
 
     dx, _, yaw = START_OFFSET
     r = runner_factory(
@@ -214,3 +220,177 @@ def test_cage_job_with_the_shipped_onnx_detector(runner_factory: Any) -> None:
     assert rec.state == JobState.DONE, rec.reason
     assert rec.progress.done == 4 and all(d.ok for d in rec.results.docking)
     assert r.cell.perception.last_bar_diameter_m is not None
+
+
+# -- the state machine ---------------------------------------------------------------------
+
+
+def _machine(state: JobState, resumed: bool = False) -> tuple[Any, list[str]]:
+    import threading
+
+    from cell.jobs.states import JobMachine
+    from cell.schemas import JobRecord
+
+    log: list[str] = []
+    rec = JobRecord(
+        job_id="m", kind="cage", spec={"kind": "cage"}, state=state, created_s=0.0, updated_s=0.0
+    )
+    m = JobMachine(
+        rec,
+        threading.RLock(),
+        lambda r: log.append(f"save {r.state}"),
+        lambda r: log.append(f"emit {r.state}"),
+        resumed=resumed,
+    )
+    return m, log
+
+
+def test_transition_table_covers_every_state_and_ends_only_in_terminal_ones() -> None:
+    from cell.jobs.states import TRANSITIONS
+    from cell.schemas import TERMINAL_STATES
+
+    assert set(TRANSITIONS) == set(JobState)
+    for src, dsts in TRANSITIONS.items():
+        if src in TERMINAL_STATES:
+            assert not dsts
+        else:
+            assert {JobState.FAILED, JobState.CANCELLED} <= dsts
+    # A cage job's path through two zones is allowed step by step.
+    path = [
+        "queued",
+        "docking",
+        "perceiving",
+        "planning",
+        "tying",
+        "moving",
+        "docking",
+        "perceiving",
+        "planning",
+        "tying",
+        "done",
+    ]
+    for a, b in itertools.pairwise(path):
+        assert JobState(b) in TRANSITIONS[JobState(a)], (a, b)
+
+
+def test_a_transition_saves_then_emits_and_an_illegal_one_raises() -> None:
+    from cell.jobs.states import IllegalTransition
+
+    m, log = _machine(JobState.QUEUED)
+    m.transition(JobState.PERCEIVING)
+    m.transition(JobState.PERCEIVING)  # no-op: nothing saved or emitted
+    assert log == ["save perceiving", "emit perceiving"]
+    with pytest.raises(IllegalTransition, match="perceiving -> moving"):
+        m.transition(JobState.MOVING)
+    assert m.state == JobState.PERCEIVING and len(log) == 2
+    with pytest.raises(IllegalTransition):
+        m.finish(JobState.DONE, None)  # a job does not end done while perceiving
+    m.finish(JobState.CANCELLED, "cancelled by request")
+    assert m.rec.reason == "cancelled by request"
+    with pytest.raises(IllegalTransition):
+        m.transition(JobState.DOCKING)  # nothing follows a terminal state
+
+
+def test_a_resumed_job_re_enters_where_its_steps_pick_it_up() -> None:
+    from cell.jobs.states import IllegalTransition
+
+    m, _ = _machine(JobState.PLANNING, resumed=True)
+    m.transition(JobState.DOCKING)  # a cage job re-docks, from whatever state
+    m2, _ = _machine(JobState.TYING, resumed=True)
+    m2.transition(JobState.MOVING)  # ... or finishes its move
+    m3, _ = _machine(JobState.PERCEIVING, resumed=True)
+    m3.transition(JobState.PERCEIVING)  # re-entered where it was
+    m3.transition(JobState.PLANNING)  # then the table applies
+    m4, _ = _machine(JobState.TYING, resumed=True)
+    with pytest.raises(IllegalTransition):
+        m4.transition(JobState.PLANNING)
+
+
+def test_checkpoint_raises_on_estop_and_cancel_only() -> None:
+    from cell.jobs.states import Aborted, AbortFlags, checkpoint
+
+    flags = AbortFlags()
+    checkpoint(flags, "a")
+    flags.cancel.add("a")
+    checkpoint(flags, "b")
+    with pytest.raises(Aborted) as ab:
+        checkpoint(flags, "a")
+    assert ab.value.state == JobState.CANCELLED
+    flags.estop.set()
+    with pytest.raises(Aborted) as ab:
+        checkpoint(flags, "b")
+    assert ab.value.state == JobState.FAILED and ab.value.reason == "estop"
+
+
+def test_dock_job_goes_through_the_docking_phases(runner_factory: Any) -> None:
+    r = runner_factory()
+    phases: list[str] = []
+    r.on_phase = lambda job_id, phase: phases.append(phase)
+    rec = r.wait(r.submit({"kind": "dock"}).job_id, 60)
+    assert rec.state == JobState.DONE, rec.reason
+    assert phases[:3] == ["docking", "docking/perceiving", "docking/estimating"]
+    assert phases[-2:] == ["docking/estimating", "done"]
+    corrections = [k for k, p in enumerate(phases) if p == "docking/correcting"]
+    assert all(phases[k + 1] == "docking/perceiving" for k in corrections)
+    assert len(corrections) == rec.results.docking[0].iterations - 1
+
+
+def test_a_jobs_perception_parameters_never_change_the_shared_front_end(
+    runner_factory: Any,
+) -> None:
+    r = runner_factory()
+    shared = r.cell.perception.params
+    rec = r.wait(r.submit({"kind": "tie", "max_count": 1, "order_method": "pixel"}).job_id, 60)
+    assert rec.state == JobState.DONE, rec.reason
+    assert r.cell.perception.params is shared and shared.order_method == "plane"
+    job_pipe = r.cell.perception_for(dataclasses.replace(shared, order_method="pixel"))
+    assert job_pipe is not r.cell.perception and job_pipe.params.order_method == "pixel"
+    assert r.cell.perception_for(shared) is r.cell.perception
+
+
+# -- registration and journal records (pure) -----------------------------------------------
+
+
+def test_zone_band_with_seam_margin() -> None:
+    from cell.jobs.registration import SEAM_MARGIN_M, in_zone
+
+    assert in_zone(0.2, 0.45, 0.0) and not in_zone(0.24, 0.45, 0.0)
+    assert in_zone(0.225 + SEAM_MARGIN_M - 1e-6, 0.45, 1.0)  # toward the zone before
+    assert not in_zone(-0.24, 0.45, 1.0)  # not on the other side
+
+
+def test_register_is_the_median_offset_of_pairs_and_zero_without_overlap() -> None:
+    import numpy as np
+
+    from cell.jobs.registration import register
+
+    before = np.array([[1.0, y, 0.5] for y in (0.0, 0.15, 0.3, 0.45)])
+    now = before + np.array([0.0, 0.03, 0.0])
+    np.testing.assert_allclose(register(now, before), [0.0, 0.03, 0.0], atol=1e-12)
+    np.testing.assert_allclose(register(now[:2], before[:2]), np.zeros(3))
+    np.testing.assert_allclose(register(now + 1.0, before), np.zeros(3))
+
+
+def test_journal_orders_never_reuse_a_journalled_key() -> None:
+    from cell.jobs.registration import journal_orders
+
+    assert journal_orders([0, 1, 2], {0, 5}) == {0: 10000}
+    assert journal_orders([0, 1], {0, 1, 10000}) == {0: 10001, 1: 10002}
+
+
+def test_move_record_is_the_journal_format_and_a_bad_one_raises() -> None:
+    from cell.jobs.records import JournalRecordError, MoveRecord, ZoneCapture
+
+    old = {"zone": 0, "leg": 1, "done": 0.25, "cage": [[1.0, 0.0, 0.5], [-1.0, 0.0, 0.0]]}
+    rec = MoveRecord.from_json(old)
+    assert rec is not None and rec.to_json() == old
+    assert rec.cage_plane() is not None
+    assert MoveRecord.from_json(None) is None
+    with pytest.raises(JournalRecordError):
+        MoveRecord.from_json({"zone": 0, "done": 0.1})
+    assert ZoneCapture.from_json({"odom": [0.0, 1.0]}) is None
+    cap = ZoneCapture.from_json({"odom": [0.0, 1.0, 0.1], "seen_m": [[1.0, 0.0, 0.5]]})
+    assert cap is not None and cap.to_json() == {
+        "odom": [0.0, 1.0, 0.1],
+        "seen_m": [[1.0, 0.0, 0.5]],
+    }

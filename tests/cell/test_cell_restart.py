@@ -1,4 +1,9 @@
-"""The service SIGKILLed mid-job and restarted resumes the job without tying twice."""
+"""The service SIGKILLed mid-job and restarted resumes the job without tying twice.
+
+The service runs in another process, so the tests wait on its journal (`poll_until`):
+for ties journalled `ok`, and for the move between zones to have journalled progress
+within its first leg, never on sleeps.
+"""
 
 from __future__ import annotations
 
@@ -8,15 +13,18 @@ import signal
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
+from cell.schemas import TERMINAL_STATES
 from cell.service import CellClient, free_tcp_endpoint
 
 REPO = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.timeout(300)
 
 
 def _write_config(tmp: Path, endpoint: str) -> Path:
@@ -53,6 +61,15 @@ def _start(cfg: Path, log: Path) -> subprocess.Popen[bytes]:
     )
 
 
+def _kv(db: Path, key: str) -> Any:
+    conn = sqlite3.connect(db)
+    try:
+        row = conn.execute("SELECT value FROM kv WHERE key=?", (key,)).fetchone()
+    finally:
+        conn.close()
+    return None if row is None else json.loads(row[0])
+
+
 def _ties(db: Path, job_id: str) -> list[tuple[int, int, float, float, float, str, str]]:
     conn = sqlite3.connect(db)
     try:
@@ -64,7 +81,9 @@ def _ties(db: Path, job_id: str) -> list[tuple[int, int, float, float, float, st
         conn.close()
 
 
-def test_sigkill_mid_job_then_restart_resumes_without_tying_twice(tmp_path: Path) -> None:
+def test_sigkill_mid_job_then_restart_resumes_without_tying_twice(
+    tmp_path: Path, cell_helpers: Any
+) -> None:
     endpoint = free_tcp_endpoint()
     cfg = _write_config(tmp_path, endpoint)
     log = tmp_path / "serve.log"
@@ -75,13 +94,13 @@ def test_sigkill_mid_job_then_restart_resumes_without_tying_twice(tmp_path: Path
         assert client.wait_alive(60.0), log.read_text()
         job = client.submit({"kind": "tie"})
         job_id = job["job_id"]
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline:
+
+        def two_tied() -> bool:
             rec = client.job(job_id)
-            if rec["progress"]["done"] >= 2:
-                break
-            assert rec["state"] not in ("done", "failed", "cancelled"), rec
-            time.sleep(0.02)
+            assert rec["state"] not in TERMINAL_STATES, rec
+            return bool(rec["progress"]["done"] >= 2)
+
+        cell_helpers.poll_until(two_tied, "two ties")
         proc.send_signal(signal.SIGKILL)
         proc.wait(10.0)
         before = _ties(tmp_path / "journal.sqlite", job_id)
@@ -121,7 +140,9 @@ def test_sigkill_mid_job_then_restart_resumes_without_tying_twice(tmp_path: Path
                     p.kill()
 
 
-def test_sigkill_while_moving_between_zones_finishes_the_same_move(tmp_path: Path) -> None:
+def test_sigkill_while_moving_between_zones_finishes_the_same_move(
+    tmp_path: Path, cell_helpers: Any
+) -> None:
     endpoint = free_tcp_endpoint()
     cfg = _write_config(tmp_path, endpoint)
     log = tmp_path / "serve.log"
@@ -131,10 +152,15 @@ def test_sigkill_while_moving_between_zones_finishes_the_same_move(tmp_path: Pat
     try:
         assert client.wait_alive(60.0), log.read_text()
         job_id = client.submit({"kind": "cage", "zones": 2, "max_count": 2})["job_id"]
-        deadline = time.monotonic() + 60.0
-        while time.monotonic() < deadline and client.job(job_id)["state"] != "moving":
-            time.sleep(0.01)
-        time.sleep(0.15)  # into the move (it takes about a second of wall time)
+        db = tmp_path / "journal.sqlite"
+
+        def into_the_move() -> bool:
+            # The move journals its progress every control period: kill it once the
+            # base is under way (part of the first quarter turn done, or further).
+            move = _kv(db, f"move/{job_id}")
+            return isinstance(move, dict) and (move["leg"] >= 1 or abs(move["done"]) > 0.05)
+
+        cell_helpers.poll_until(into_the_move, "the base to be turning toward zone 1")
         proc.send_signal(signal.SIGKILL)
         proc.wait(10.0)
         conn = sqlite3.connect(tmp_path / "journal.sqlite")

@@ -80,3 +80,34 @@ def test_bad_files(tmp_path):
     p.write_bytes(b"\xff\xfe\x00")
     with pytest.raises(ConfigError, match="UTF-8"):
         load_config(p)
+
+
+def test_survey_pose_and_standoff_come_from_the_config_with_todays_defaults():
+    from cell.assembly import DEFAULT_STANDOFF_M, survey_q
+
+    cfg = CellConfig()
+    assert cfg.docking.standoff_m == DEFAULT_STANDOFF_M == 1.0
+    assert cfg.survey.tcp_distance_m == 0.40 and cfg.survey.height_m == 0.72
+    assert cfg.survey.q_rad is None
+    from motion.ik import IKSolver
+    from motion.model import RobotModel
+
+    robot = RobotModel.ur("ur10e", tcp_offset_m=0.25)
+    ik = IKSolver(robot)
+    q = survey_q(robot, ik, 1.0, 0.72)
+    # The TCP 0.40 m in front of a layer 1.0 m ahead, 0.72 m up.
+    np.testing.assert_allclose(robot.base_T_tcp(q)[:3, 3], [0.60, 0.0, 0.72], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("data", "needle"),
+    [
+        ({"docking": {"standoff_m": 0.1}}, "docking.standoff_m = 0.1"),
+        ({"survey": {"q_rad": [0.0, 1.0]}}, "expected 6 finite joint angles"),
+        ({"survey": {"tcp_distance_m": 0}}, "survey.tcp_distance_m = 0"),
+    ],
+)
+def test_bad_survey_and_docking_values(data, needle):
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(data)
+    assert needle in str(err.value)

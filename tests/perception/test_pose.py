@@ -17,10 +17,12 @@ from perception.pose import (
     FullSearchEstimator,
     FuzzyOrientedEstimator,
     ModelIndex,
+    ObservationError,
     PoseConfig,
     PoseError,
     PoseEstimate,
     PoseInputError,
+    observe,
 )
 from perception.symmetry import canonical_pose
 from rebar_common.errors import InputError, PerceptionError
@@ -209,11 +211,15 @@ def test_too_few_valid_depth_points_gives_not_ok(turntable, intersection_index):
     frame = RGBDFrame(case.sim.rgbd.color, depth, case.sim.rgbd.intrinsics)
     for cls in (FuzzyOrientedEstimator, FullSearchEstimator):
         out = cls(case.model, index=intersection_index).estimate(frame, case.mask, case.plane)
-        assert not out.ok
+        assert not out.ok and out.cam_T_obj is None  # no pose at all, not an identity
         assert "valid depth points" in out.reason
         with pytest.raises(PoseError, match="valid depth"):
             out.require()
     assert issubclass(PoseError, PerceptionError)
+    # `observe` itself raises the typed error the estimators turn into ok=False.
+    with pytest.raises(ObservationError, match="valid depth points"):
+        observe(frame, case.mask, PoseConfig(), case.model.diameter_m)
+    assert issubclass(ObservationError, PoseError)
 
 
 def test_plane_facing_away_or_missing_is_an_input_error(turntable, intersection_index):
@@ -248,6 +254,8 @@ def test_config_and_index_are_checked():
         FullSearchEstimator(cube, index=ModelIndex(cube_model()))
     with pytest.raises(PoseError):
         PoseEstimate(np.eye(4), 0.0, 0, 0, 0.0, ok=False, reason="x").require()
+    with pytest.raises(PoseInputError, match="needs a pose"):
+        PoseEstimate(None, 1.0, 1, 8, 0.0)
 
 
 # --- the benchmark ---------------------------------------------------------------------

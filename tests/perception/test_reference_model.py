@@ -11,14 +11,17 @@ from perception.camera_presets import camera_preset
 from perception.frames import RGBDFrame
 from perception.metrics import adds
 from perception.planes import Plane
-from perception.pose import ModelIndex, PoseEstimate, PoseInputError, _o3d
-from perception.reference import (
+from perception.pose import (
     FusionConfig,
+    ModelIndex,
+    PoseEstimate,
+    PoseInputError,
     ReferenceEstimator,
     ReferenceInputError,
     ReferenceModel,
     ReferenceModelError,
     ReferenceView,
+    o3d_tensor,
 )
 from rebar_common.errors import DatasetError, InputError
 from rebar_common.se3 import look_at
@@ -65,7 +68,7 @@ def ref4(scene_data) -> ReferenceModel:
 def test_from_views_points_lie_on_the_model_surface(scene_data, ref4):
     model, _, _ = scene_data
     index = ModelIndex(model)
-    q = _o3d(ref4.points_m.astype(np.float32))
+    q = o3d_tensor(ref4.points_m.astype(np.float32))
     dist = index.scene.compute_distance(q).numpy()
     # The sensor's noise is ~1.3 mm on steel (raw points: p95 ~2.6 mm); the fused,
     # smoothed surface is much thinner even at this half resolution.
@@ -150,7 +153,7 @@ def test_bad_views_are_typed_input_errors(scene_data):
     bad_pose[:3, :3] *= 2.0
     with pytest.raises(ReferenceInputError, match=r"cam_T_obj.*rotation"):
         ReferenceModel.from_views([replace(v, cam_T_obj=bad_pose)])
-    with pytest.raises(ReferenceInputError, match="4x4"):
+    with pytest.raises(ReferenceInputError, match=r"cam_T_obj: shape \(3, 3\)"):
         ReferenceModel.from_views([replace(v, cam_T_obj=np.eye(3))])
     with pytest.raises(ReferenceInputError, match="RGBDFrame"):
         ReferenceModel.from_views([replace(v, frame=v.frame.depth_m)])
@@ -211,7 +214,7 @@ def test_bad_estimation_input(scene_data, ref4):
         frame.color, np.where(mask, 0.0, frame.depth_m).astype(np.float32), frame.intrinsics
     )
     e = est.estimate(sparse, mask, plane)
-    assert not e.ok and "valid depth points" in (e.reason or "")
+    assert not e.ok and "valid depth points" in (e.reason or "") and e.cam_T_obj is None
 
 
 def test_reference_views_from_a_different_camera_still_fuse(scene_data):
@@ -228,7 +231,7 @@ def test_reference_views_from_a_different_camera_still_fuse(scene_data):
     ref = ReferenceModel.from_views(
         [*views[:2], ReferenceView(sim.rgbd, tg.mask_visib, tg.cam_T_obj, "top")]
     )
-    dist = ModelIndex(model).scene.compute_distance(_o3d(ref.points_m.astype(np.float32)))
+    dist = ModelIndex(model).scene.compute_distance(o3d_tensor(ref.points_m.astype(np.float32)))
     assert float(np.mean(dist.numpy())) < 0.6e-3
 
 
@@ -236,13 +239,14 @@ def test_reference_pose_stage_fills_the_pipeline_items(scene_data, ref4):
     """`ReferencePoseStage` plugs into `Perception(pose_stage=...)` like the CAD stage."""
     from types import SimpleNamespace
 
-    from perception.reference import ReferencePoseStage
+    from perception.pipeline import BarMeasurement
+    from perception.pose import ReferencePoseStage
 
     _, _, queries = scene_data
     frame, mask, _, plane = queries[0]
     full = SimpleNamespace(full=lambda h, w: mask)
     empty = SimpleNamespace(full=lambda h, w: np.zeros_like(mask))
     items = [SimpleNamespace(mask=full), SimpleNamespace(mask=empty)]
-    ReferencePoseStage(ref4)(frame, SimpleNamespace(plane=plane), items)
+    ReferencePoseStage(ref4)(frame, SimpleNamespace(plane=plane), items, BarMeasurement())
     assert items[0].pose_info["ok"] and items[0].cam_T_obj.shape == (4, 4)
     assert items[1].pose_info == {"ok": False, "reason": "empty mask"}

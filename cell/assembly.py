@@ -2,56 +2,65 @@
 
 `build_cell(config)` returns a `Cell`: the four drivers (each `sim` or real, chosen per role
 through `drivers.registry`), the UR model with its TCP, the camera extrinsic, the survey
-pose the arm takes to perceive, and the perception front end. When any role is simulated a
+pose the arm takes to perceive and the docking stand-off (both from the config's `survey`
+and `docking` sections, so a real cell sets its own), and the perception front end. When any role is simulated a
 `SimWorld` holds the truth: a synthetic cage (drivers.sim.scene) in front of the robot, the
 true base pose (offset and turned from the docking pose, so docking has work to do), the
 arm's joints and a clock that runs faster than real time.
 
 Geometry of the default simulated cell (world: z up, robot at the origin facing +x):
-the cage's front layer stands `CAGE_DISTANCE_M` ahead; the docking pose is `stand-off`
-in front of it; the robot starts `START_OFFSET` away from that pose but within reach of
-its first zone, so a bare `tie` job succeeds without docking.
+the cage's front layer stands `CAGE_DISTANCE_M` ahead; the docking pose is
+`docking.standoff_m` in front of it; the robot starts `START_OFFSET` away from that pose
+but within reach of its first zone, so a bare `tie` job succeeds without docking. These
+constants describe the simulated scene only: a real cell takes its stand-off and survey
+pose from the config.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from cell.config import CellConfig
-from cell.pose_stage import FuzzyPoseStage
+from cell.config import CellConfig, DockingConfig, SurveyConfig
 from drivers import registry
 from drivers.interfaces import ArmDriver, BaseDriver, RGBDCamera, TyingTool
 from motion.ik import IKSolver
 from motion.model import RobotModel
 from perception.frames import CameraIntrinsics, RGBDFrame
 from perception.pipeline import Perception, PerceptionParams, PoseStage
+from perception.pose.stages import FuzzyPoseStage
 from rebar_common.se3 import make_T, planar_T
 
 F64 = npt.NDArray[np.float64]
 
-#: World x of the cage's front layer (drivers.sim.scene.world_T_cage_for's default).
+#: World x of the cage's front layer in the simulated scene
+#: (drivers.sim.scene.world_T_cage_for's default).
 CAGE_DISTANCE_M = 1.5
-#: Base origin to the front layer when docked (the `dock` job's default stand-off).
-DEFAULT_STANDOFF_M = 1.00
+#: The config's default stand-off (`docking.standoff_m`), kept for the sim's geometry.
+DEFAULT_STANDOFF_M = DockingConfig().standoff_m
 #: Height of the cage centre above the floor in the simulated scene.
 CAGE_CENTRE_HEIGHT_M = 0.70
 #: The simulated robot starts this far from the docking pose: (dx toward the cage, dy, yaw).
 START_OFFSET = (-0.035, 0.02, math.radians(2.5))
-#: The survey pose: TCP this far in front of the layer, this high, tool pointing at the cage.
-SURVEY_TCP_DISTANCE_M = 0.40
-SURVEY_HEIGHT_M = 0.72
 
 
-def survey_q(robot: RobotModel, ik: IKSolver, standoff_m: float, height_m: float) -> F64:
+def survey_q(
+    robot: RobotModel,
+    ik: IKSolver,
+    standoff_m: float,
+    height_m: float,
+    tcp_distance_m: float = SurveyConfig().tcp_distance_m,
+) -> F64:
     """Arm pose to perceive from: tool (and camera) level, pointing +x of the base, the
-    flange (and the camera on it) upright: x = base -y (image right), y = base -z (down)."""
+    flange (and the camera on it) upright: x = base -y (image right), y = base -z (down);
+    the TCP `tcp_distance_m` in front of a layer `standoff_m` ahead, `height_m` up."""
     R = np.stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], axis=1)
-    target = make_T(R, (standoff_m - SURVEY_TCP_DISTANCE_M, 0.0, height_m))
+    target = make_T(R, (standoff_m - tcp_distance_m, 0.0, height_m))
     seed = np.array([np.pi, -2.0, -1.9, -2.4, -np.pi / 2, 0.0])
     sol = ik.solve_or_raise(target, seed, np.random.default_rng(0), name="survey")
     return np.asarray(sol.q_rad, dtype=np.float64)
@@ -80,7 +89,7 @@ def make_perception(config: CellConfig, pose_stage: PoseStage | None = None) -> 
 
         detector = default_detector()
     pipe = Perception(params, detector)
-    pipe.pose_stage = pose_stage if pose_stage is not None else FuzzyPoseStage(pipe)
+    pipe.pose_stage = pose_stage if pose_stage is not None else FuzzyPoseStage()
     return pipe
 
 
@@ -100,7 +109,23 @@ class Cell:
     q_survey: F64
     standoff_m: float
     world: Any = None  # drivers.sim.world.SimWorld when any device is simulated
-    extras: dict[str, Any] = field(default_factory=dict)
+    #: The pose stage given to `build_cell` (None: the fuzzy stage of `make_perception`).
+    pose_stage: PoseStage | None = None
+    _perceptions: list[Perception] = field(default_factory=list, repr=False)
+
+    def perception_for(self, params: PerceptionParams) -> Perception:
+        """The perception front end with a job's own `params`: the shared one when they
+        are its own, else one built for them (same detector, its own pose stage), kept
+        for the next job. The shared front end's parameters are never changed."""
+        if params == self.perception.params:
+            return self.perception
+        for pipe in self._perceptions:
+            if pipe.params == params:
+                return pipe
+        pipe = Perception(params, self.perception.detector)
+        pipe.pose_stage = self.pose_stage if self.pose_stage is not None else FuzzyPoseStage()
+        self._perceptions.append(pipe)
+        return pipe
 
     def base_T_cam(self, q_rad: F64) -> F64:
         if self.mount == "base":
@@ -114,10 +139,6 @@ class Cell:
     def close(self) -> None:
         for dev in (self.arm, self.base, self.tool, self.camera):
             dev.close()
-
-    @property
-    def is_sim_clock(self) -> bool:
-        return self.world is not None
 
     def sleep_s(self, duration_s: float) -> None:
         """Sleep on the cell's clock (the sim clock when there is one)."""
@@ -156,8 +177,12 @@ def build_cell(
         config.robot.model, tcp_offset_m=config.robot.tcp_offset_m, base_T_arm=base_T_arm
     )
     ik = IKSolver(robot)
-    standoff = DEFAULT_STANDOFF_M
-    q_survey = survey_q(robot, ik, standoff, SURVEY_HEIGHT_M)
+    standoff = config.docking.standoff_m
+    sv = config.survey
+    if sv.q_rad is not None:
+        q_survey = np.asarray(sv.q_rad, dtype=np.float64)
+    else:
+        q_survey = survey_q(robot, ik, standoff, sv.height_m, sv.tcp_distance_m)
     mount_T_cam = np.asarray(config.camera.mount_T_cam, dtype=np.float64)
     d = config.drivers
     world = None
@@ -202,6 +227,7 @@ def build_cell(
         return p
 
     arm = registry.create("arm", d.arm.type, params("arm"), **deps("arm"))
+    flange_fn: Callable[[F64], F64]
     if d.camera.type == "sim" and d.arm.type != "sim":
         # A simulated camera on a real arm renders from the real arm's measured joints.
         def real_flange(_q: F64) -> F64:
@@ -231,6 +257,7 @@ def build_cell(
         q_survey=q_survey,
         standoff_m=standoff,
         world=world,
+        pose_stage=pose_stage,
     )
 
 

@@ -1,5 +1,5 @@
-"""The cell's pose stage: the fuzzy estimate where it is plausible, the plane pose where it
-is missing or tilted off its layer."""
+"""Pose stages: the cell's fuzzy stage (the fuzzy estimate where it is plausible, the plane
+pose where it is missing or tilted off its layer) and the bar measurement they are given."""
 
 from __future__ import annotations
 
@@ -8,17 +8,23 @@ from typing import Any
 
 import numpy as np
 
-from cell.pose_stage import MAX_TILT_DEG, FuzzyPoseStage
-from perception.pipeline import PerceivedIntersection
+from perception.pipeline import BarMeasurement, PerceivedIntersection
 from perception.planes import Plane
+from perception.pose.stages import (
+    DEFAULT_DIAMETER_M,
+    MAX_TILT_DEG,
+    FuzzyPoseStage,
+    IntersectionPoseStage,
+    snap_diameter,
+)
 
 
 def _item(k: int, x_m: float) -> PerceivedIntersection:
     return PerceivedIntersection(
         order=k,
-        detection=None,
-        mask=None,
-        point_cam=np.array([x_m, 0.0, 0.8]),  # type: ignore[arg-type]
+        detection=None,  # type: ignore[arg-type]
+        mask=None,  # type: ignore[arg-type]
+        point_cam=np.array([x_m, 0.0, 0.8]),
     )
 
 
@@ -32,7 +38,9 @@ def test_tilted_or_missing_estimates_fall_back_on_the_plane_pose() -> None:
     top: Any = SimpleNamespace(plane=Plane.make([0.0, 0.0, -1.0], 0.8))
     flip = np.diag([1.0, -1.0, -1.0])  # object z = -camera z: along the layer normal
 
-    def fake_fuzzy(_frame: Any, _top: Any, items: list[PerceivedIntersection]) -> None:
+    def fake_fuzzy(
+        _frame: Any, _top: Any, items: list[PerceivedIntersection], _bars: BarMeasurement
+    ) -> None:
         tilts = [2.0, MAX_TILT_DEG + 5.0, None, 180.0]
         for it, tilt in zip(items, tilts, strict=True):
             if tilt is None:
@@ -44,9 +52,9 @@ def test_tilted_or_missing_estimates_fall_back_on_the_plane_pose() -> None:
             it.pose_info = {"method": "fuzzy"}
 
     stage = FuzzyPoseStage.__new__(FuzzyPoseStage)
-    stage.fuzzy = fake_fuzzy  # type: ignore[assignment]
+    stage.fuzzy = fake_fuzzy
     items = [_item(k, 0.15 * k) for k in range(4)]
-    stage(None, top, items)  # type: ignore[arg-type]
+    stage(None, top, items, BarMeasurement())  # type: ignore[arg-type]
     n = top.plane.n
     assert items[0].pose_info == {"method": "fuzzy"}
     assert np.degrees(np.arccos(items[0].cam_T_obj[:3, 2] @ n)) < 2.5  # type: ignore[index]
@@ -56,3 +64,10 @@ def test_tilted_or_missing_estimates_fall_back_on_the_plane_pose() -> None:
     assert items[1].pose_info["rejected_tilt_deg"] == MAX_TILT_DEG + 5.0
     assert items[3].pose_info["rejected_tilt_deg"] == 180.0  # z pointing into the cage
     assert "rejected_tilt_deg" not in items[2].pose_info  # no estimate at all
+
+
+def test_the_bar_diameter_comes_from_the_caller_or_the_measurement_passed_in() -> None:
+    stage = IntersectionPoseStage()
+    assert stage.diameter(BarMeasurement(0.014, 0.15)) == snap_diameter(0.014) == 0.012
+    assert stage.diameter(BarMeasurement()) == DEFAULT_DIAMETER_M
+    assert IntersectionPoseStage(0.016).diameter(BarMeasurement(0.010, None)) == 0.016

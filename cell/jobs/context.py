@@ -1,0 +1,296 @@
+"""What every step of a job works with: the cell, the journal, the job's state machine,
+and the robot moves the steps share (arm to a joint pose, tool retract, one servoed base
+leg, perceiving from the survey pose) with their clearance checks.
+
+`RobotState` is what the runner remembers about the robot from one job to the next (the
+tool may be among the bars; the collision checker); `JobContext` lives for one job.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from cell.assembly import Cell
+from cell.jobs.records import SimState
+from cell.jobs.states import AbortFlags, JobMachine, checkpoint
+from cell.journal import Journal
+from cell.schemas import JobRecord
+from motion.base_servo import LegServo, Pose2D
+from motion.base_sweep import BaseLeg, Footprint, cage_after, check_base_sweep, robot_parts
+from motion.collision import CagePlane, CollisionChecker, sample_indices
+from motion.trajectory import cartesian_line, joint_motion
+from perception.frames import RGBDFrame
+from perception.pipeline import PerceptionParams, PerceptionResult
+from rebar_common.errors import JobError, MotionError
+
+log = logging.getLogger(__name__)
+
+F64 = npt.NDArray[np.float64]
+
+#: How far the tool backs out along its axis before a recovery move (the approach
+#: stand-off of the tying plan).
+RETRACT_M = 0.10
+#: The bars' front surface lies this far in front of the crossing centres (a bar radius
+#: and some), toward the robot.
+CAGE_FRONT_M = 0.02
+CONTROL_PERIOD_S = 0.02
+FRAME_MAX_AGE_S = 0.2
+#: The arm settles this long in the survey pose before the exposure (s, cell clock).
+SETTLE_S = 0.05
+
+Emit = Callable[..., None]
+
+
+@dataclass
+class RobotState:
+    """What the runner knows about the robot across jobs."""
+
+    #: The tool may be among the bars: set when an approach starts, cleared when its
+    #: retract completes. Start-up assumes the worst (a restart may find the arm
+    #: anywhere), so the first move to the survey pose backs the tool out first.
+    tool_in_cage: bool = True
+    #: The cage's front surface in the base frame as last perceived (None until a
+    #: perception has seen it; the base moves keep it in step), for the clearance checks
+    #: of arm and base moves. Every job starts without one (the base may have been moved).
+    cage_front: CagePlane | None = None
+    checker: CollisionChecker | None = field(default=None, repr=False)
+
+
+@dataclass
+class Perceived:
+    """One frame from the survey pose and what perception made of it."""
+
+    frame: RGBDFrame
+    result: PerceptionResult
+    q_rad: F64
+    base_T_cam: F64
+
+
+@dataclass
+class JobContext:
+    cell: Cell
+    journal: Journal
+    machine: JobMachine
+    flags: AbortFlags
+    robot: RobotState
+    #: Saves the record (journal), under the runner's lock.
+    save_record: Callable[[JobRecord], None]
+    #: Publishes an event of the record: `emit(rec, kind, **extra)`.
+    emit_event: Emit
+    #: This job's perception parameters (the shared front end's are never changed).
+    params: PerceptionParams
+    on_base_motion: Callable[[float], None] | None = None
+    on_zone: Callable[[str, Any], None] | None = None
+
+    @property
+    def rec(self) -> JobRecord:
+        return self.machine.rec
+
+    @property
+    def job_id(self) -> str:
+        return self.machine.rec.job_id
+
+    def check(self) -> None:
+        """The abort checkpoint (e-stop, cancel)."""
+        checkpoint(self.flags, self.job_id)
+
+    def save(self) -> None:
+        self.save_record(self.rec)
+
+    def emit(self, kind: str, **extra: Any) -> None:
+        self.emit_event(self.rec, kind, **extra)
+
+    def save_sim_state(self) -> None:
+        save_sim_state(self.cell, self.journal)
+
+    # -- arm -----------------------------------------------------------------------------
+
+    def execute(self, traj: Any) -> None:
+        self.check()
+        res = self.cell.arm.execute(traj)
+        if not res.completed:
+            self.check()
+            raise JobError(f"trajectory {traj.label!r} did not complete: {res.reason}")
+
+    def move_arm_to(self, q_target: F64, label: str) -> None:
+        q_now = self.cell.arm.joint_state().q_rad
+        if float(np.max(np.abs(q_now - q_target))) < 1e-4:
+            self.robot.tool_in_cage = False
+            return
+        if self.robot.tool_in_cage:
+            self.retract_tool()
+            q_now = self.cell.arm.joint_state().q_rad
+        lim = self.cell.robot.limits.scaled(0.5, 0.5, 0.5)
+        traj = joint_motion(
+            q_now, q_target, lim, joint_names=self.cell.robot.joint_names, label=label
+        )
+        self.check_arm_path(traj.q_rad, label)
+        self.execute(traj)
+
+    def check_arm_path(self, q_rad: F64, label: str) -> None:
+        """Refuse a joint move that would sweep an arm link into the cage as last seen.
+
+        The start state is not checked: a move that begins too close is the way out."""
+        if self.robot.cage_front is None:
+            return
+        checker = self.collision_checker()
+        checker.set_cage(self.robot.cage_front)
+        for i in sample_indices(q_rad, 0.02)[1:]:
+            hit = checker.first_collision(q_rad[i])
+            if hit is not None:
+                raise JobError(
+                    f"joint move {label!r} would bring {hit[0]} into {hit[1]} "
+                    f"(sample {int(i)} of {q_rad.shape[0]})"
+                )
+
+    def collision_checker(self) -> CollisionChecker:
+        """The cell's one collision checker (building it loads the robot's geometry)."""
+        if self.robot.checker is None:
+            self.robot.checker = CollisionChecker(self.cell.robot)
+        return self.robot.checker
+
+    def retract_tool(self) -> None:
+        """Back the tool out along its own axis before a joint-space move.
+
+        After an e-stop, a cancel or a fault the tool may still straddle a crossing; a
+        joint move from there would drag it through the bars. If the straight retract is
+        not reachable (the tool was already clear, near a joint limit), the joint move
+        goes ahead and the reason is logged.
+        """
+        cell = self.cell
+        q_now = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
+        base_T_tcp = cell.robot.base_T_tcp(q_now)
+        back = np.eye(4)
+        back[2, 3] = -RETRACT_M  # tool z points into the cage
+        try:
+            line = cartesian_line(
+                cell.ik,
+                base_T_tcp,
+                base_T_tcp @ back,
+                q_now,
+                cell.robot.limits.scaled(0.5, 0.5, 0.5),
+                label="recover-retract",
+            )
+        except MotionError as err:
+            log.warning(
+                "job %s: no straight retract from the current pose (%s): moving in joint space",
+                self.job_id,
+                err,
+            )
+            self.robot.tool_in_cage = False
+            return
+        self.execute(line.trajectory)
+        self.robot.tool_in_cage = False
+
+    # -- base ----------------------------------------------------------------------------
+
+    def check_base_move(
+        self,
+        legs: list[BaseLeg],
+        cage: CagePlane | None,
+        start_xy_yaw: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        """Refuse a base move that would bring the arm, the tool or the chassis nearer the
+        cage than `robot.base_clearance_m`, before anything moves."""
+        if cage is None:
+            log.warning(
+                "job %s: no cage surface known: base move not clearance-checked", self.job_id
+            )
+            return
+        cfg = self.cell.config.robot
+        q = np.asarray(self.cell.arm.joint_state().q_rad, dtype=np.float64)
+        parts = robot_parts(
+            self.cell.robot,
+            q,
+            tool_radius_m=cfg.tool_radius_m,
+            footprint=Footprint(**cfg.footprint.model_dump()),
+        )
+        res = check_base_sweep(parts, cage, legs, cfg.base_clearance_m, start_xy_yaw=start_xy_yaw)
+        log.info(
+            "job %s: base move clear of the cage by %.3f m at least (%s, leg %d)",
+            self.job_id,
+            res.min_clearance_m,
+            res.part,
+            res.leg,
+        )
+
+    def carry_cage(self, legs: list[BaseLeg]) -> None:
+        """Carry the known cage surface into the base frame the legs end in."""
+        if self.robot.cage_front is not None:
+            self.robot.cage_front = cage_after(self.robot.cage_front, legs)
+
+    def servo(
+        self, target: float, angular: bool, progress: Callable[[float], None] | None = None
+    ) -> None:
+        """Turn (angular) or drive straight by `target` on odometry (`motion.base_servo`);
+        `progress(done)` is called every control period (the move is journalled with it)."""
+        base, cell = self.cell.base, self.cell
+        lim = base.limits
+        odo0 = base.odometry()
+        leg = LegServo.for_leg(
+            target,
+            angular,
+            Pose2D(odo0.x_m, odo0.y_m, odo0.yaw_rad),
+            v_max_mps=lim.v_max_mps,
+            omega_max_radps=lim.omega_max_radps,
+            accel_max_mps2=lim.accel_max_mps2,
+            alpha_max_radps2=lim.alpha_max_radps2,
+        )
+        t_end = cell.now_s() + leg.budget_s
+        try:
+            while True:
+                self.check()
+                odo = base.odometry()
+                step = leg.step(
+                    Pose2D(odo.x_m, odo.y_m, odo.yaw_rad),
+                    odo.omega_radps if angular else odo.v_mps,
+                )
+                if progress is not None:
+                    progress(step.done)
+                if self.on_base_motion is not None:
+                    self.on_base_motion(cell.now_s())
+                if step.settled:
+                    break
+                if cell.now_s() > t_end:
+                    raise JobError(
+                        f"base {'turn' if angular else 'drive'} of {target:.4f} did not settle "
+                        f"within {leg.budget_s:.1f} s (error {step.error:.4f})"
+                    )
+                base.command_velocity(*step.twist)
+                cell.sleep_s(CONTROL_PERIOD_S)
+        finally:
+            base.stop()
+
+    # -- perception ----------------------------------------------------------------------
+
+    def perceive(self) -> Perceived:
+        """The arm to the survey pose, settle, one frame through this job's perception."""
+        cell = self.cell
+        self.move_arm_to(cell.q_survey, "survey")
+        self.check()
+        cell.sleep_s(SETTLE_S)  # let the arm settle before the exposure
+        frame = cell.camera.read(max_age_s=FRAME_MAX_AGE_S)
+        q = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
+        result = cell.perception_for(self.params).run(frame)
+        return Perceived(frame, result, q, cell.base_T_cam(q))
+
+
+def save_sim_state(cell: Cell, journal: Journal) -> None:
+    """Journal the simulated robot's pose and joints (nothing without a sim world)."""
+    w = cell.world
+    if w is None:
+        return
+    T = w.world_T_base
+    SimState(
+        x_m=float(T[0, 3]),
+        y_m=float(T[1, 3]),
+        yaw_rad=math.atan2(float(T[1, 0]), float(T[0, 0])),
+        q_rad=[float(v) for v in w.arm_state.q_rad],
+    ).write(journal)

@@ -1,0 +1,243 @@
+"""Pose stages of the pipeline: a 6-DoF `cam_T_obj` for every perceived intersection.
+
+A pose stage is a `perception.pipeline.PoseStage`: called with the frame, the tying layer,
+the ordered intersections and the pipeline's `BarMeasurement` of that layer (bar diameter
+and spacing, None where not measured), it fills each item's `cam_T_obj` and `pose_info`.
+
+- `IntersectionPoseStage`: each intersection's adaptive-threshold mask, the frame and the
+  tying-layer plane go to the fuzzy-oriented estimator (paper 000 §3.3) with a procedural
+  intersection model. The bar diameter comes from the job or the cell config when known;
+  otherwise from the measurement passed in, snapped to the standard rebar sizes.
+- `plane_pose_stage`: a pose from what the front end already knows: the origin is
+  `point_cam` (the crossing on the layer plane), z is the plane normal toward the camera,
+  and x is the grid's row direction (the in-plane direction of the rows found by the
+  S-order, falling back on the camera x axis projected on the plane), turned to point
+  along +x of the image (DESIGN §3).
+- `FuzzyPoseStage`: the cell's stage (`cell.assembly.make_perception`): the fuzzy
+  estimate where it is plausible, the plane pose where it is missing or tilted off its
+  layer.
+- `ReferencePoseStage`: a taught `ReferenceModel` instead of the procedural model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from perception.frames import RGBDFrame
+from perception.layers import TopLayer
+from perception.models import intersection_model
+from perception.pipeline import BarMeasurement, PerceivedIntersection, PoseStage
+from perception.planes import Plane
+from perception.pose.core import PoseConfig
+from perception.pose.fuzzy import FuzzyOrientedEstimator
+from perception.pose.reference_estimator import ReferenceConfig, ReferenceEstimator
+from perception.pose.reference_model import ReferenceModel
+
+F64 = npt.NDArray[np.float64]
+
+#: Nominal rebar diameters (m) that estimates are snapped to.
+STANDARD_DIAMETERS_M = (0.006, 0.008, 0.010, 0.012, 0.014, 0.016, 0.020, 0.025)
+#: The grid detector's bar width comes from profile peaks on a 2 mm occupancy grid closed by
+#: one cell, which widens bars by about 2 mm (measured on the simulator presets).
+WIDTH_ESTIMATE_BIAS_M = 0.002
+#: The bar diameter used when neither the caller nor the pipeline's measurement gives one.
+DEFAULT_DIAMETER_M = 0.010
+#: Largest angle between an estimated intersection z axis and the layer normal that the
+#: cell accepts; beyond it the plane pose stands in. Real layers bend and tilt a few
+#: degrees between crossings, not tens.
+MAX_TILT_DEG = 15.0
+#: Neighbour distance hint (m) of the plane pose's row search (a fixed 0.15 m).
+ROW_SPACING_HINT_M = 0.15
+
+
+def snap_diameter(estimate_m: float) -> float:
+    """The standard diameter nearest to a bar-width estimate corrected for its bias."""
+    d = estimate_m - WIDTH_ESTIMATE_BIAS_M
+    return min(STANDARD_DIAMETERS_M, key=lambda s: abs(s - d))
+
+
+def _estimate_items(
+    estimator: FuzzyOrientedEstimator | ReferenceEstimator,
+    frame: RGBDFrame,
+    plane: Plane | None,
+    items: Sequence[PerceivedIntersection],
+) -> None:
+    """Estimate every item's pose from its mask; `cam_T_obj` only where the estimate is ok."""
+    h, w = frame.shape
+    for item in items:
+        mask = item.mask.full(h, w)
+        if not mask.any():
+            item.pose_info = {"ok": False, "reason": "empty mask"}
+            continue
+        pose = estimator.estimate(frame, mask, plane)
+        item.pose_info = {
+            "ok": pose.ok,
+            "reason": pose.reason,
+            "score": pose.score,
+            "n_hypotheses": pose.n_hypotheses,
+            "ms": pose.ms,
+        }
+        item.cam_T_obj = pose.cam_T_obj if pose.ok else None
+
+
+class IntersectionPoseStage:
+    """Pose stage with paper 000's fuzzy-oriented estimator and a procedural intersection
+    model per bar diameter.
+
+    bar_diameter_m: the cage's bar diameter when known (equal in both directions: the
+    model is then symmetric under the swap of front and back bar, so which bar lies in
+    front does not change the canonical pose); None uses the `BarMeasurement` each call
+    gets, snapped to `STANDARD_DIAMETERS_M` (`DEFAULT_DIAMETER_M` when not measured).
+    """
+
+    def __init__(self, bar_diameter_m: float | None = None, config: PoseConfig | None = None):
+        self.bar_diameter_m = bar_diameter_m
+        self.config = config or PoseConfig()
+        self._estimators: dict[float, FuzzyOrientedEstimator] = {}
+
+    def estimator(self, diameter_m: float) -> FuzzyOrientedEstimator:
+        """The (cached) estimator of a crossing of two bars of `diameter_m`."""
+        key = round(diameter_m, 4)
+        if key not in self._estimators:
+            model = intersection_model(key, key, x_front=True)
+            self._estimators[key] = FuzzyOrientedEstimator(model, self.config)
+        return self._estimators[key]
+
+    def diameter(self, bars: BarMeasurement) -> float:
+        """The bar diameter of the model: the given one, else the measured one snapped."""
+        if self.bar_diameter_m is not None:
+            return self.bar_diameter_m
+        est = bars.diameter_m
+        return snap_diameter(est) if est is not None else DEFAULT_DIAMETER_M
+
+    def __call__(
+        self,
+        frame: RGBDFrame,
+        top: TopLayer,
+        items: list[PerceivedIntersection],
+        bars: BarMeasurement,
+    ) -> None:
+        _estimate_items(self.estimator(self.diameter(bars)), frame, top.plane, items)
+
+
+def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
+    """Median in-plane direction between neighbours that lie along image x (same row)."""
+    if len(points) < 2:
+        return None
+    dirs: list[F64] = []
+    for i, p in enumerate(points):
+        d = points - p
+        dist = np.linalg.norm(d, axis=1)
+        dist[i] = np.inf
+        j = int(np.argmin(dist))
+        if not np.isfinite(dist[j]) or dist[j] > 3.0 * spacing_hint_m:
+            continue
+        v = d[j] - (d[j] @ normal) * normal
+        v /= max(float(np.linalg.norm(v)), 1e-12)
+        if abs(v[0]) < abs(v[1]):  # closer to the image y axis: a column neighbour
+            v = np.cross(normal, v)
+        if v[0] < 0:
+            v = -v
+        dirs.append(v)
+    if not dirs:
+        return None
+    m = np.median(np.asarray(dirs), axis=0)
+    m -= (m @ normal) * normal
+    n = float(np.linalg.norm(m))
+    return None if n < 1e-9 else m / n
+
+
+def plane_pose_stage(
+    frame: RGBDFrame,
+    top: TopLayer,
+    items: list[PerceivedIntersection],
+    bars: BarMeasurement | None = None,
+) -> None:
+    """Fill `cam_T_obj` of every intersection from the plane, the crossing and the rows
+    (module docstring). `bars` is accepted for the `PoseStage` signature: the row search
+    uses the fixed `ROW_SPACING_HINT_M`, not the measured spacing."""
+    if not items:
+        return
+    n = np.asarray(top.plane.n, dtype=np.float64)  # toward the camera
+    pts = np.asarray([it.point_cam for it in items], dtype=np.float64)
+    x = _row_direction(pts, n, ROW_SPACING_HINT_M)
+    if x is None:
+        cam_x = np.array([1.0, 0.0, 0.0])
+        x = cam_x - (cam_x @ n) * n
+        x /= np.linalg.norm(x)
+    y = np.cross(n, x)
+    R = np.stack([x, y, n], axis=1)
+    for it in items:
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = it.point_cam
+        it.cam_T_obj = T
+        it.pose_info = {"method": "plane"}
+
+
+class FuzzyPoseStage:
+    """The cell's pose stage: paper 000's fuzzy-oriented estimator (`IntersectionPoseStage`)
+    for every intersection, and `plane_pose_stage` for those it cannot estimate (too few
+    depth points on a thin bar, a score below its threshold) or whose z axis it tilts more
+    than `MAX_TILT_DEG` off the layer normal, marked in `pose_info` so a report shows which.
+
+    `bar_diameter_m`: as `IntersectionPoseStage` (None: the pipeline's measurement).
+    The bar measurement comes with every call: the pipeline hands its `BarMeasurement`
+    over, so the stage never reads it off a shared object.
+    """
+
+    fuzzy: PoseStage
+
+    def __init__(
+        self,
+        bar_diameter_m: float | None = None,
+        config: PoseConfig | None = None,
+    ) -> None:
+        self.fuzzy = IntersectionPoseStage(bar_diameter_m, config)
+
+    def __call__(
+        self,
+        frame: RGBDFrame,
+        top: TopLayer,
+        items: list[PerceivedIntersection],
+        bars: BarMeasurement,
+    ) -> None:
+        self.fuzzy(frame, top, items, bars)
+        n = np.asarray(top.plane.n, dtype=np.float64)
+        for item in items:
+            if item.cam_T_obj is None:
+                continue
+            # A crossing lies in its layer: a z axis far off the layer normal (fitted to
+            # thousands of points) is a refinement that slid on a few noisy bar pixels,
+            # and would send the tool in from the side.
+            tilt = float(np.degrees(np.arccos(np.clip(item.cam_T_obj[:3, 2] @ n, -1.0, 1.0))))
+            if tilt > MAX_TILT_DEG:
+                item.cam_T_obj = None
+                item.pose_info = {**item.pose_info, "rejected_tilt_deg": round(tilt, 1)}
+        missing = [i for i in items if i.cam_T_obj is None]
+        if missing:
+            before = [dict(i.pose_info) for i in missing]
+            plane_pose_stage(frame, top, missing, bars)
+            for item, info in zip(missing, before, strict=True):
+                item.pose_info = {**info, **item.pose_info, "fallback": "plane"}
+
+
+class ReferencePoseStage:
+    """Pose stage with a taught reference model instead of the procedural intersection
+    model; the layer plane is its support prior. The bar measurement is not used: the
+    reference model carries its own size."""
+
+    def __init__(self, model: ReferenceModel, config: ReferenceConfig | None = None) -> None:
+        self.estimator = ReferenceEstimator(model, config)
+
+    def __call__(
+        self,
+        frame: RGBDFrame,
+        top: TopLayer,
+        items: list[PerceivedIntersection],
+        bars: BarMeasurement | None = None,
+    ) -> None:
+        _estimate_items(self.estimator, frame, top.plane, items)
