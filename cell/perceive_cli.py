@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 from typing import Annotated, Any
 
-import numpy as np
 import typer
 from rich.console import Console
 
@@ -17,36 +16,12 @@ def register(app: typer.Typer) -> None:
     app.command("perceive")(perceive)
 
 
-def _camera_from_json(path: Path, shape: Any) -> tuple[Any, float]:
-    from perception.bop import read_json
-    from perception.frames import CameraIntrinsics
-    from rebar_common.errors import InputError
+def load_single_frame(rgb: Path, depth: Path, camera: Path, max_pixels: int | None = None) -> Any:
+    """`perception.bop.load_frame_files`: a `LoadedFrame` (frame, depth scale, warnings);
+    every bad file or field is a typed error naming it."""
+    from perception.bop import MAX_IMAGE_PIXELS, load_frame_files
 
-    data = read_json(path)
-    if isinstance(data, dict) and "cam_K" not in data and data:
-        data = data[sorted(data, key=lambda k: int(k) if str(k).isdigit() else 0)[0]]
-    if not isinstance(data, dict) or "cam_K" not in data:
-        raise InputError(
-            f"camera file {str(path)!r}: expected a BOP scene_camera record with cam_K and depth_scale"
-        )
-    return CameraIntrinsics.from_K(data["cam_K"], shape), float(data.get("depth_scale", 1.0))
-
-
-def load_single_frame(rgb: Path, depth: Path, camera: Path) -> Any:
-    from perception.bop import read_png
-    from perception.frames import ImageShape, RGBDFrame, depth_from_mm
-    from rebar_common.errors import InputError
-
-    color = read_png(rgb, 1)  # cv2.IMREAD_COLOR
-    raw = read_png(depth)
-    if raw.ndim != 2 or raw.dtype != np.uint16:
-        raise InputError(
-            f"depth image {str(depth)!r} is {raw.dtype} with shape {raw.shape}: expected 16-bit single channel"
-        )
-    intr, scale = _camera_from_json(camera, ImageShape(*raw.shape))
-    return RGBDFrame(
-        color=color, depth_m=depth_from_mm(raw, scale), intrinsics=intr, frame_id=rgb.stem
-    )
+    return load_frame_files(rgb, depth, camera, max_pixels=max_pixels or MAX_IMAGE_PIXELS)
 
 
 def make_detector(detector: str, model: Path | None) -> Any:
@@ -86,6 +61,10 @@ def perceive(
     bar_diameter_mm: Annotated[
         float | None, typer.Option(help="bar diameter (default: estimated)")
     ] = None,
+    max_image_pixels: Annotated[
+        int | None,
+        typer.Option(help="refuse larger images, from the file header (default 16 MP)"),
+    ] = None,
 ) -> None:
     """Tying layer, intersections, S-order and masks per frame, as JSON (and overlays)."""
     from cell.overlays import perception_overlay
@@ -106,17 +85,22 @@ def perceive(
     pipe = Perception.with_poses(params, det, bar_d) if pose else Perception(params, det)
     frames: list[tuple[int, int, Any]] = []
     if dataset is not None:
-        ds = BopDataset(dataset)
+        ds = BopDataset(dataset, **({"max_pixels": max_image_pixels} if max_image_pixels else {}))
         ids = ds.scene_ids() if scene is None else [scene]
         frames = [(sid, iid, None) for sid in ids for iid in ds.image_ids(sid)]
     else:
-        frames = [(0, 0, load_single_frame(rgb, depth, camera))]  # type: ignore[arg-type]
+        frames = [(0, 0, load_single_frame(rgb, depth, camera, max_image_pixels))]  # type: ignore[arg-type]
     records = []
-    for sid, iid, frame in frames:
-        if frame is None:
-            frame = ds.image(sid, iid).frame
+    for sid, iid, loaded in frames:
+        if loaded is None:
+            loaded = ds.image(sid, iid)  # a BopImage: .frame and .warnings, as a LoadedFrame
+        frame = loaded.frame
+        for w in loaded.warnings:
+            console.print(f"warning: {w}", style="yellow", markup=False)
         result = pipe.run(frame)
-        records.append({"scene_id": sid, "im_id": iid, **result.to_json()})
+        records.append(
+            {"scene_id": sid, "im_id": iid, **result.to_json(), "warnings": list(loaded.warnings)}
+        )
         if overlay is not None:
             write_png(overlay / f"{sid:06d}_{iid:06d}.png", perception_overlay(frame, result))
         console.print(

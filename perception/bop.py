@@ -8,6 +8,9 @@ Layout (https://bop.felk.cvut.cz format, one split `test`):
     DIR/test/000000/scene_camera.json   per im_id: cam_K, depth_scale, cam_R_w2c, cam_t_w2c
     DIR/test/000000/scene_gt.json       per im_id: [{obj_id, cam_R_m2c, cam_t_m2c (mm)}]
     DIR/test/000000/scene_gt_info.json  per im_id: [{bbox_obj, bbox_visib, px_count_*, visib_fract, ...}]
+                                        (as bop_toolkit's calc_gt_info: px_count_all and
+                                        bbox_obj include the part outside the image;
+                                        visib_fract = px_count_visib / px_count_all)
     DIR/test/000000/scene_planes.json   per im_id: {"front": {"n", "d"}, "back": {...}} (metres)
     DIR/test/000000/rgb/000000.png      colour
     DIR/test/000000/depth/000000.png    uint16, depth_mm = value * depth_scale
@@ -20,20 +23,238 @@ Millimetres exist only in these files; everything returned is in metres (DESIGN 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+import logging
+import struct
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
-from perception.frames import CameraIntrinsics, ImageShape, RGBDFrame, depth_from_mm
+from perception.frames import (
+    CameraIntrinsics,
+    DepthPlausibility,
+    ImageShape,
+    RGBDFrame,
+    depth_from_mm,
+    depth_plausibility_warnings,
+    parse_cam_k,
+    parse_depth_scale,
+)
 from perception.models import ObjectModel
 from perception.planes import Plane
-from rebar_common.errors import DatasetError
+from rebar_common.errors import DatasetError, FrameError
 
 SPLIT = "test"
+
+log = logging.getLogger(__name__)
+
+#: Largest image (pixels) the frame loaders decode: 16 MP, i.e. 4096 x 4096. The largest
+#: RGB-D streams in use are well below it (D435 1280x720 = 0.9 MP; Zivid 2+ 2448x2048 = 5 MP;
+#: Azure Kinect colour 4096x3072 = 12.6 MP), and perception's per-pixel arrays (rays, points,
+#: masks) cost ~35 bytes a pixel, so 16 MP bounds one frame at ~0.6 GB where the 64 MP
+#: frame that prompted the limit took 2.3 GB. Counted in pixels, not per side, because memory
+#: scales with the pixel count.
+MAX_IMAGE_PIXELS = 4096 * 4096
+
+
+class FrameFileError(FrameError, DatasetError):
+    """A frame's file (colour or depth image, camera record) is missing, unreadable, too
+    large or inconsistent; the message names the file and the field. Both an `InputError`
+    (single-frame input) and a `DatasetError` (a frame of a dataset)."""
+
+    code = "bad_frame"
+
+
+def image_header_shape(path: Path) -> ImageShape | None:
+    """(height, width) from a PNG's IHDR or a JPEG's SOF header, without decoding; None
+    for another format (or a header too short to tell)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                w, h = struct.unpack(">II", head[16:24])
+                return ImageShape(height=int(h), width=int(w))
+            if head[:2] != b"\xff\xd8":
+                return None
+            f.seek(2)
+            while True:  # JPEG markers up to the first start-of-frame
+                b = f.read(1)
+                while b == b"\xff":
+                    b = f.read(1)
+                if not b:
+                    return None
+                marker = b[0]
+                if marker in (0x01, *range(0xD0, 0xD8)):  # stand-alone markers
+                    continue
+                seg = f.read(2)
+                if len(seg) < 2:
+                    return None
+                (length,) = struct.unpack(">H", seg)
+                if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                    sof = f.read(5)
+                    if len(sof) < 5:
+                        return None
+                    h, w = struct.unpack(">HH", sof[1:5])
+                    return ImageShape(height=int(h), width=int(w))
+                f.seek(length - 2, 1)
+    except OSError as err:
+        raise FrameFileError(f"image {str(path)!r} could not be read: {err}") from None
+
+
+def read_image(
+    path: Path, kind: Literal["colour", "depth"], max_pixels: int = MAX_IMAGE_PIXELS
+) -> npt.NDArray[Any]:
+    """A colour image (HxWx3 uint8 RGB) or a raw depth image (HxW uint16), with its size
+    checked against `max_pixels` from the file header before the whole image is decoded."""
+    if not path.is_file():
+        raise FrameFileError(f"missing image {str(path)!r} (the {kind} image: no such file)")
+    shape = image_header_shape(path)
+    if shape is not None:
+        _check_size(path, kind, shape, max_pixels)
+    flags = cv2.IMREAD_COLOR if kind == "colour" else cv2.IMREAD_UNCHANGED
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise FrameFileError(f"{kind} image {str(path)!r} could not be decoded")
+    _check_size(path, kind, ImageShape(*img.shape[:2]), max_pixels)
+    if kind == "depth":
+        channels = 1 if img.ndim == 2 else img.shape[2]
+        if img.dtype != np.uint16 or channels != 1:
+            raise FrameFileError(
+                f"depth image {str(path)!r} is {img.dtype} with {channels} "
+                f"channel{'s' if channels != 1 else ''} (shape {img.shape}): expected 16-bit "
+                "single-channel (uint16) depth"
+            )
+        return img
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def _check_size(path: Path, kind: str, shape: ImageShape, max_pixels: int) -> None:
+    if shape.height * shape.width > max_pixels:
+        raise FrameFileError(
+            f"{kind} image {str(path)!r} is {shape.width}x{shape.height} "
+            f"({shape.width * shape.height / 1e6:.1f} MP): over the limit of {max_pixels} "
+            f"pixels ({max_pixels / 1e6:.1f} MP; max_pixels / --max-image-pixels)"
+        )
+
+
+def camera_from_record(
+    record: object, shape: ImageShape, source: str
+) -> tuple[CameraIntrinsics, float]:
+    """Intrinsics and depth_scale (mm per unit) of one BOP scene_camera record, validated;
+    errors name `source` (the file and record) and the field."""
+    if not isinstance(record, dict):
+        raise FrameFileError(
+            f"camera record {source}: expected an object with cam_K and depth_scale, got "
+            f"{type(record).__name__}"
+        )
+    if "cam_K" not in record:
+        raise FrameFileError(f"camera record {source}: cam_K is missing")
+    try:
+        k = parse_cam_k(record["cam_K"])
+        intr = CameraIntrinsics.from_K(k, shape)
+    except FrameError as err:
+        raise FrameFileError(f"camera record {source}: cam_K: {err}") from None
+    try:
+        scale = parse_depth_scale(record)
+    except FrameError as err:
+        raise FrameFileError(f"camera record {source}: {err}") from None
+    return intr, scale
+
+
+def read_camera_file(path: Path) -> tuple[dict[str, Any], str]:
+    """The camera record of a single-frame camera JSON: one record (cam_K, depth_scale), or
+    a BOP scene_camera.json (its lowest image id is used). Returns it and its source name."""
+    try:
+        data = read_json(path)
+    except FrameFileError:
+        raise
+    except DatasetError as err:
+        raise FrameFileError(f"camera file: {err}") from None
+    if isinstance(data, dict) and "cam_K" not in data and data:
+        keys = sorted(data, key=lambda k: (0, int(k)) if str(k).isdigit() else (1, 0))
+        return data[keys[0]], f"{str(path)!r} (image {keys[0]})"
+    if not isinstance(data, dict):
+        raise FrameFileError(
+            f"camera file {str(path)!r}: expected a BOP scene_camera record with cam_K and "
+            f"depth_scale, got {type(data).__name__}"
+        )
+    return data, repr(str(path))
+
+
+@dataclass(frozen=True)
+class LoadedFrame:
+    """A frame read from files, its depth scale and the plausibility warnings."""
+
+    frame: RGBDFrame
+    depth_scale_mm: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def load_frame(
+    rgb_path: Path,
+    depth_path: Path,
+    camera: object,
+    camera_source: str,
+    frame_id: str = "camera",
+    stamp_s: float = 0.0,
+    max_pixels: int = MAX_IMAGE_PIXELS,
+    plausibility: DepthPlausibility | None = None,
+) -> LoadedFrame:
+    """One RGB-D frame from a colour image, a 16-bit depth image and a camera record.
+
+    Every problem is a `FrameFileError` naming the file and the field; a depth scale that
+    looks off by a power of ten is a warning (logged and returned), not an error.
+    """
+    color = read_image(rgb_path, "colour", max_pixels)
+    raw = read_image(depth_path, "depth", max_pixels)
+    if color.shape[:2] != raw.shape:
+        raise FrameFileError(
+            f"colour image {str(rgb_path)!r} is {color.shape[1]}x{color.shape[0]} but depth "
+            f"image {str(depth_path)!r} is {raw.shape[1]}x{raw.shape[0]} (width x height): "
+            "depth must be aligned to colour"
+        )
+    intr, scale = camera_from_record(camera, ImageShape(*raw.shape), camera_source)
+    warnings = depth_plausibility_warnings(raw, scale, str(depth_path), plausibility)
+    try:
+        frame = RGBDFrame(
+            color=color,
+            depth_m=depth_from_mm(raw, scale),
+            intrinsics=intr,
+            stamp_s=stamp_s,
+            frame_id=frame_id,
+        )
+    except FrameError as err:
+        hint = f"; {warnings[-1]}" if warnings else ""
+        raise FrameFileError(
+            f"depth image {str(depth_path)!r} with depth_scale {scale:g} from camera record "
+            f"{camera_source}: {err}{hint}"
+        ) from None
+    for w in warnings:
+        log.warning("%s", w)
+    return LoadedFrame(frame, scale, warnings)
+
+
+def load_frame_files(
+    rgb: Path,
+    depth: Path,
+    camera: Path,
+    max_pixels: int = MAX_IMAGE_PIXELS,
+    plausibility: DepthPlausibility | None = None,
+) -> LoadedFrame:
+    """`rebar-cell perceive --rgb --depth --camera`: one frame from three files."""
+    record, source = read_camera_file(camera)
+    return load_frame(
+        rgb,
+        depth,
+        record,
+        source,
+        frame_id=rgb.stem,
+        max_pixels=max_pixels,
+        plausibility=plausibility,
+    )
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -175,13 +396,15 @@ class BopImage:
     gt: list[GTInstance]
     planes: dict[str, Plane]
     depth_scale_mm: float
+    warnings: list[str] = field(default_factory=list)  # depth plausibility (load_frame)
 
 
 class BopDataset:
     """Reader of a BOP-layout dataset (ours or any other with the same files)."""
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, max_pixels: int = MAX_IMAGE_PIXELS) -> None:
         self.root = Path(root)
+        self.max_pixels = max_pixels
         if not self.root.is_dir():
             raise DatasetError(f"dataset directory {str(self.root)!r} does not exist")
         self.split_dir = self.root / SPLIT
@@ -233,22 +456,16 @@ class BopDataset:
         rgb_path = d / "rgb" / f"{im_id:06d}.png"
         if not rgb_path.is_file():
             rgb_path = d / "rgb" / f"{im_id:06d}.jpg"
-        color = read_png(rgb_path, cv2.IMREAD_COLOR)
-        depth_raw = read_png(d / "depth" / f"{im_id:06d}.png")
-        if depth_raw.dtype != np.uint16 or depth_raw.ndim != 2:
-            raise DatasetError(
-                f"depth image of scene {scene_id} image {im_id} is not 16-bit single channel"
-            )
-        c = cam[key]
-        scale = float(c.get("depth_scale", 1.0))
-        intr = CameraIntrinsics.from_K(c["cam_K"], ImageShape(*depth_raw.shape))
-        frame = RGBDFrame(
-            color=color,
-            depth_m=depth_from_mm(depth_raw, scale),
-            intrinsics=intr,
-            stamp_s=float(im_id),
+        loaded = load_frame(
+            rgb_path,
+            d / "depth" / f"{im_id:06d}.png",
+            cam[key],
+            f"{str(d / 'scene_camera.json')!r} (scene {scene_id} image {im_id})",
             frame_id=f"{scene_id:06d}/{im_id:06d}",
+            stamp_s=float(im_id),
+            max_pixels=self.max_pixels,
         )
+        frame, scale = loaded.frame, loaded.depth_scale_mm
         infos = gti.get(key, [])
         insts = [
             GTInstance(
@@ -257,7 +474,7 @@ class BopDataset:
             for i, rec in enumerate(gt.get(key, []))
         ]
         pl = {name: Plane.make(p["n"], float(p["d"])) for name, p in planes.get(key, {}).items()}
-        return BopImage(scene_id, im_id, frame, insts, pl, scale)
+        return BopImage(scene_id, im_id, frame, insts, pl, scale, loaded.warnings)
 
     def mask_visib(self, scene_id: int, im_id: int, gt_index: int) -> npt.NDArray[np.bool_]:
         p = self.split_dir / f"{scene_id:06d}" / "mask_visib" / f"{im_id:06d}_{gt_index:06d}.png"

@@ -90,10 +90,41 @@ def letterbox(
 
 @dataclass(frozen=True)
 class OnnxParams:
+    """`classes`: the class ids to keep (None: all). As ultralytics does, each box takes its
+    best class, then boxes of other classes are dropped; NMS is per class."""
+
     conf_threshold: float = 0.25
     iou_threshold: float = 0.45
     default_input: ImageShape = ImageShape(640, 640)  # noqa: RUF009 (immutable)  used when the input is dynamic
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    classes: tuple[int, ...] | None = None
+
+
+def _output_layout_problem(shape: list[Any]) -> str | None:
+    """Why an output shape is not the raw YOLO layout 1 x (4 + nc) x N, or None when it is
+    (or may be: symbolic dimensions are checked again on the first run)."""
+    if len(shape) != 3:
+        return f"has shape {shape}, expected [1, 4 + classes, boxes]"
+    b, a, n = (d if isinstance(d, int) else None for d in shape)
+    layout = "x".join(str(d) for d in shape)
+    if b is not None and b != 1:
+        return f"has shape {shape} ({layout}): expected batch 1, [1, 4 + classes, boxes]"
+    if a is not None and n is not None and a > n:
+        if n in (6, 7):
+            return (
+                f"is {layout}, which looks like an ultralytics export with nms=True (boxes "
+                "already suppressed, one row per box: x1, y1, x2, y2, score, class); export "
+                "with nms=False so the output is 1 x (4 + classes) x boxes"
+            )
+        if n >= 5:
+            return (
+                f"is {layout}, which looks transposed (one row per box: 1 x boxes x (4 + "
+                "classes), or YOLOv5's 1 x boxes x (5 + classes) with objectness); expected "
+                "1 x (4 + classes) x boxes as ultralytics YOLOv8/11 exports"
+            )
+    if a is not None and a < 5:
+        return f"has shape {shape} ({layout}), expected [1, 4 + classes, boxes]"
+    return None
 
 
 class OnnxDetector:
@@ -139,11 +170,28 @@ class OnnxDetector:
         w = shape[3] if isinstance(shape[3], int) else self.params.default_input.width
         self.input_name = inputs[0].name
         self.input_shape = ImageShape(height=int(h), width=int(w))
+        self.output_name = outputs[0].name
         out_shape = list(outputs[0].shape)
-        if len(out_shape) != 3 or (isinstance(out_shape[1], int) and out_shape[1] < 5):
+        #: Number of classes: from the output shape, or from the first run if it is dynamic.
+        self.num_classes: int | None = None
+        self._check_output(out_shape)
+
+    def _check_output(self, shape: list[Any]) -> None:
+        problem = _output_layout_problem(shape)
+        if problem is not None:
             raise OnnxModelError(
-                f"ONNX model {self.model_path.name}: output {outputs[0].name!r} has shape {out_shape}, expected [1, 4 + classes, boxes]"
+                f"ONNX model {self.model_path.name}: output {self.output_name!r} {problem}"
             )
+        if isinstance(shape[1], int):
+            self.num_classes = shape[1] - 4
+            wanted = self.params.classes
+            if wanted is not None:
+                bad = [c for c in wanted if not 0 <= c < self.num_classes]
+                if bad or not wanted:
+                    raise OnnxModelError(
+                        f"OnnxParams.classes={wanted!r}: ONNX model {self.model_path.name} "
+                        f"has {self.num_classes} classes (ids 0-{self.num_classes - 1})"
+                    )
 
     def detect(self, top: TopLayer) -> list[Detection]:
         return self.detect_image(top.image)
@@ -161,15 +209,23 @@ class OnnxDetector:
         return self.decode(np.asarray(out), lb)
 
     def decode(self, output: npt.NDArray[np.floating[Any]], lb: Letterbox) -> list[Detection]:
-        """Boxes from a 1x(4+nc)xN output, NMS, mapped back through the letterbox."""
-        if output.ndim != 3 or output.shape[0] != 1 or output.shape[1] < 5:
+        """Boxes from a 1x(4+nc)xN output, per-class NMS, mapped back through the letterbox.
+
+        Each box takes its best class (its score is that class's); `OnnxParams.classes`
+        then keeps only the wanted classes."""
+        if output.ndim != 3:
             raise PerceptionError(
                 f"ONNX model {self.model_path.name} produced output of shape {list(output.shape)}, expected [1, 4 + classes, boxes]"
             )
+        if self.num_classes != output.shape[1] - 4:
+            self._check_output([int(d) for d in output.shape])
         pred = output[0].T  # (N, 4 + nc)
-        scores = pred[:, 4:].max(axis=1)
+        class_ids = pred[:, 4:].argmax(axis=1)
+        scores = pred[np.arange(len(pred)), 4 + class_ids]
         keep = scores >= self.params.conf_threshold
-        pred, scores = pred[keep], scores[keep]
+        if self.params.classes is not None:
+            keep &= np.isin(class_ids, self.params.classes)
+        pred, scores, class_ids = pred[keep], scores[keep], class_ids[keep]
         if len(pred) == 0:
             return []
         cx = (pred[:, 0] - lb.pad_left) / lb.scale
@@ -184,8 +240,12 @@ class OnnxDetector:
             [float(a), float(b), float(c - a), float(d - b)]
             for a, b, c, d in zip(x0, y0, x1, y1, strict=True)
         ]
-        idx = cv2.dnn.NMSBoxes(
-            boxes, [float(s) for s in scores], self.params.conf_threshold, self.params.iou_threshold
+        idx = cv2.dnn.NMSBoxesBatched(
+            boxes,
+            [float(s) for s in scores],
+            [int(c) for c in class_ids],
+            self.params.conf_threshold,
+            self.params.iou_threshold,
         )
         out = []
         for i in np.asarray(idx, dtype=int).reshape(-1):
@@ -195,6 +255,7 @@ class OnnxDetector:
                     box_xywh=(bx, by, bw, bh),
                     score=float(scores[i]),
                     center_px=(bx + bw / 2, by + bh / 2),
+                    class_id=int(class_ids[i]),
                 )
             )
         return out

@@ -12,15 +12,18 @@ class Detection:
     box_xywh: top-left x, y and width, height in pixels of the original image.
     center_px: (u, v) of the crossing (not necessarily the box centre for a grid detector).
     score: confidence in [0, 1].
+    class_id: the model's class index (0 for a single-class model and `GridDetector`).
     """
 
     box_xywh: tuple[float, float, float, float]
     score: float
     center_px: tuple[float, float]
+    class_id: int = 0
 
     def to_json(self) -> dict[str, object]:
         return {
             "box_xywh": list(self.box_xywh),
             "score": self.score,
             "center_px": list(self.center_px),
+            "class_id": self.class_id,
         }

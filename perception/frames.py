@@ -253,3 +253,140 @@ def backproject(
     x = (u - intrinsics.cx) / intrinsics.fx * z
     y = (v - intrinsics.cy) / intrinsics.fy * z
     return np.stack([x, y, z], axis=1), idx
+
+
+# --- Depth-scale plausibility (a warning, not an error) -------------------------------------
+
+
+@dataclass(frozen=True)
+class DepthPlausibility:
+    """What a correctly scaled depth image of the cell looks like.
+
+    `sensor_min_m`..`sensor_max_m`: the range consumer RGB-D sensors report (D435, Azure
+    Kinect, Zivid report 0 outside theirs), so at most 5 % of the valid pixels may be
+    nearer than `sensor_min_m` and at most `max_outside_fraction` outside the range;
+    `near_max_m`: the nearest content of a cell frame (its 5th-percentile depth) is never
+    farther than this, since the cell perceives the cage from at most ~2 m (survey) and
+    ties at ~0.5 m. `saturated_fraction`: more raw
+    pixels than this at the 16-bit maximum means the scale overflows.
+    """
+
+    sensor_min_m: float = 0.15
+    sensor_max_m: float = 8.0
+    near_max_m: float = 3.0
+    max_outside_fraction: float = 0.2
+    saturated_fraction: float = 0.9
+
+    def plausible(self, p5_m: float, median_m: float, outside: float) -> bool:
+        return (
+            self.sensor_min_m <= median_m <= self.sensor_max_m
+            and self.sensor_min_m <= p5_m <= self.near_max_m
+            and outside <= self.max_outside_fraction
+        )
+
+
+_FACTORS = (10.0, 0.1, 100.0, 0.01, 1000.0, 0.001)
+
+
+def _depth_stats(
+    d: npt.NDArray[np.float64], check: DepthPlausibility
+) -> tuple[float, float, float]:
+    p5, median = (float(x) for x in np.percentile(d, [5.0, 50.0]))
+    outside = float(np.mean((d < check.sensor_min_m) | (d > check.sensor_max_m)))
+    return p5, median, outside
+
+
+def depth_plausibility_warnings(
+    depth_raw: npt.NDArray[np.integer],
+    depth_scale_mm: float,
+    source: str = "depth",
+    check: DepthPlausibility | None = None,
+) -> list[str]:
+    """Warnings (not errors) when a raw depth image read with `depth_scale_mm` does not look
+    like a cell frame: saturated, or off by a power of ten (the likely factor is named).
+
+    A frame with no valid depth gives none: the pipeline reports that as a diagnostic.
+    """
+    check = check or DepthPlausibility()
+    raw = np.asarray(depth_raw)
+    out: list[str] = []
+    if raw.size == 0:
+        return out
+    top = np.iinfo(raw.dtype).max if np.issubdtype(raw.dtype, np.integer) else None
+    if top is not None:
+        sat = float(np.mean(raw == top))
+        if sat > check.saturated_fraction:
+            out.append(
+                f"{source}: {100 * sat:.0f}% of the depth pixels are saturated ({top}): "
+                "the sensor's depth unit is too fine for 16 bits at this range, or the image "
+                "is not a depth image"
+            )
+    flat = raw.reshape(-1)
+    valid = flat[(flat > 0) & (flat != top)] if top is not None else flat[flat > 0]
+    if valid.size == 0:
+        return out
+    sample = valid[:: max(1, valid.size // 100_000)].astype(np.float64) * (depth_scale_mm / 1000.0)
+    p5, median, outside = _depth_stats(sample, check)
+    if check.plausible(p5, median, outside):
+        return out
+    where = (
+        f"{source}: depth read with depth_scale={depth_scale_mm:g} mm/unit has median "
+        f"{median:.3g} m, nearest content {p5:.3g} m, {100 * outside:.0f}% of valid pixels "
+        f"outside the sensor range {check.sensor_min_m:g}-{check.sensor_max_m:g} m"
+    )
+    for f in _FACTORS:
+        if check.plausible(*_depth_stats(sample * f, check)):
+            big = f < 1.0
+            n = round(1.0 / f) if big else round(f)
+            out.append(
+                f"{where}: depth_scale looks {n}x too {'large' if big else 'small'} "
+                f"(depth_scale={depth_scale_mm * f:g} would fit)"
+            )
+            return out
+    out.append(f"{where}: no power-of-ten factor explains it; check depth_scale and the image")
+    return out
+
+
+# --- Camera records (BOP scene_camera style) -----------------------------------------------
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def parse_cam_k(value: object) -> npt.NDArray[np.float64]:
+    """A BOP `cam_K` (9 row-major numbers, or a 3x3 nested list) as a 3x3 array.
+
+    Raises FrameError saying what is wrong (the caller adds the file and record)."""
+    if isinstance(value, list) and len(value) == 3 and all(isinstance(r, list) for r in value):
+        flat: list[object] = [x for r in value for x in r]
+        if any(len(r) != 3 for r in value):
+            raise FrameError(f"cam_K={value!r}: expected 9 numbers or a 3x3 list")
+    elif isinstance(value, list):
+        flat = list(value)
+    else:
+        raise FrameError(
+            f"cam_K is {type(value).__name__} {value!r}: expected a list of 9 numbers "
+            "(row-major 3x3)"
+        )
+    if len(flat) != 9:
+        raise FrameError(f"cam_K has {len(flat)} values: expected 9 (3x3, row-major)")
+    bad = [x for x in flat if not _is_number(x)]
+    if bad:
+        raise FrameError(f"cam_K holds {bad[0]!r}: expected 9 finite numbers")
+    return np.asarray(flat, dtype=np.float64).reshape(3, 3)
+
+
+def parse_depth_scale(record: dict[str, object]) -> float:
+    """A BOP `depth_scale` (mm per raw unit): required, a finite positive number."""
+    if "depth_scale" not in record:
+        raise FrameError(
+            "depth_scale is missing: a BOP camera record must give it (mm per depth unit; "
+            "e.g. 1.0 for millimetre PNGs, 0.1 for this project's simulator)"
+        )
+    value = record["depth_scale"]
+    if not _is_number(value):
+        raise FrameError(f"depth_scale={value!r}: expected a finite number (mm per depth unit)")
+    if float(value) <= 0.0:  # type: ignore[arg-type]
+        raise FrameError(f"depth_scale={value!r}: expected a positive number (mm per depth unit)")
+    return float(value)  # type: ignore[arg-type]

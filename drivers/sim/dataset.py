@@ -110,10 +110,13 @@ def generate_dataset(
                     {
                         "bbox_obj": list(tg.bbox_obj_xywh),
                         "bbox_visib": list(tg.bbox_visib_xywh),
+                        # BOP: the whole silhouette, the part outside the image too
+                        # (bbox_obj likewise); px_count_in_image is ours.
                         "px_count_all": tg.px_count_all,
+                        "px_count_in_image": tg.px_count_in_image,
                         "px_count_valid": tg.px_count_valid,
                         "px_count_visib": tg.px_count_visib,
-                        "visib_fract": tg.visib_fract,
+                        "visib_fract": tg.bop_visib_fract,
                         "center_px": [tg.center_px[0], tg.center_px[1]],
                         "row": tg.row,
                         "col": tg.col,

@@ -58,11 +58,14 @@ class TargetGT:
     center_px: tuple[float, float]  # projection of the object origin
     visib_pixels: npt.NDArray[np.intp]  # flat indices of the visible target pixels
     shape: ImageShape
-    px_count_all: int  # target pixels if nothing occluded it
+    # As BOP's calc_gt_info: the whole silhouette if nothing occluded it, including the part
+    # outside the image (cast on an enlarged canvas), and its unclipped box.
+    px_count_all: int
+    px_count_in_image: int  # the part of that silhouette inside the image
     px_count_visib: int
     px_count_valid: int  # visible pixels with valid (noisy) depth
-    bbox_visib_xywh: tuple[int, int, int, int]
-    bbox_obj_xywh: tuple[int, int, int, int]
+    bbox_visib_xywh: tuple[int, int, int, int]  # inside the image
+    bbox_obj_xywh: tuple[int, int, int, int]  # may extend past the image border
     row: int
     col: int
 
@@ -75,6 +78,14 @@ class TargetGT:
 
     @property
     def visib_fract(self) -> float:
+        """Visible share of the target's unoccluded pixels *inside the image* (what the
+        benches and training labels count with; the border is handled by their own margins)."""
+        return self.px_count_visib / self.px_count_in_image if self.px_count_in_image else 0.0
+
+    @property
+    def bop_visib_fract(self) -> float:
+        """BOP's visib_fract: visible pixels over the whole silhouette, the part cut off by
+        the image border included (what scene_gt_info.json holds)."""
         return self.px_count_visib / self.px_count_all if self.px_count_all else 0.0
 
 
@@ -221,6 +232,78 @@ class _HitsByMesh:
             )
             sel = sel[inside]
         return np.sort(self.pixel_idx[sel])
+
+
+class _OutsideCanvas:
+    """Target pixels outside the image, on a canvas enlarged by the largest candidate
+    margin (bop_toolkit's calc_gt_info renders on a 3x canvas for the same purpose): rays
+    through the out-of-image pixels of each candidate's box, cast against the target-only
+    scene, so px_count_all and bbox_obj count the part of the object the border cuts off."""
+
+    def __init__(
+        self,
+        scene: SimScene,
+        cam_T_world: Mat4,
+        intr: CameraIntrinsics,
+        cands: list[tuple[int, Target, tuple[float, float], float]],
+        origin_w: npt.NDArray[np.float32],
+        is_target_mesh: npt.NDArray[np.bool_],
+    ) -> None:
+        self.w, self.h = intr.width, intr.height
+        self.pad = int(np.ceil(max(m for *_, m in cands))) + 3
+        self.cw = self.w + 2 * self.pad
+        ch = self.h + 2 * self.pad
+        mark = np.zeros((ch, self.cw), dtype=bool)
+        for _, _, (u, v), m in cands:
+            x0, y0, x1, y1 = self._box(u, v, m)
+            mark[y0:y1, x0:x1] = True
+        mark[self.pad : self.pad + self.h, self.pad : self.pad + self.w] = False
+        idx = np.flatnonzero(mark)
+        if len(idx):
+            ys, xs = np.divmod(idx, self.cw)
+            d_c = np.stack(
+                [
+                    (xs - self.pad - intr.cx) / intr.fx,
+                    (ys - self.pad - intr.cy) / intr.fy,
+                    np.ones(len(idx)),
+                ],
+                axis=1,
+            ).astype(np.float32)
+            rays = np.empty((len(idx), 6), dtype=np.float32)
+            rays[:, :3] = origin_w
+            rays[:, 3:] = d_c @ inv(cam_T_world)[:3, :3].T.astype(np.float32)
+            fh = scene.front_raycaster.cast_rays(o3d_tensor(rays), nthreads=0)
+            ft = fh["t_hit"].numpy()
+            fg = fh["geometry_ids"].numpy()
+            fhit = np.isfinite(ft) & (fg < len(scene.meshes))
+            pts = rays[fhit, :3] + ft[fhit, None] * rays[fhit, 3:]
+            idx, mesh = idx[fhit], fg[fhit].astype(np.int32)
+        else:
+            pts, mesh = np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
+        self.hits = _HitsByMesh(idx, mesh, pts, is_target_mesh, self.cw)
+
+    def _box(self, u: float, v: float, m: float) -> tuple[int, int, int, int]:
+        """The candidate's box (x0, y0, x1, y1) in canvas pixels, as the in-image box."""
+        p = self.pad
+        return (
+            max(0, int(np.floor(u - m - 2)) + p),
+            max(0, int(np.floor(v - m - 2)) + p),
+            min(self.cw, int(u + m + 3) + p),
+            min(self.h + 2 * p, int(v + m + 3) + p),
+        )
+
+    def target_pixels(self, target: Target, u: float, v: float, m: float) -> npt.NDArray[np.intp]:
+        """Canvas flat indices of the target's pixels outside the image."""
+        return self.hits.target_pixels(target, self._box(u, v, m))
+
+    def bbox(
+        self, in_image: npt.NDArray[np.intp], outside: npt.NDArray[np.intp]
+    ) -> tuple[int, int, int, int]:
+        """Unclipped box (image pixel coordinates) of the in-image and outside pixels."""
+        ys, xs = np.divmod(in_image, self.w)
+        flat = np.concatenate([(ys + self.pad) * self.cw + xs + self.pad, outside])
+        x, y, w, h = _bbox(flat, self.cw)
+        return (x - self.pad, y - self.pad, w, h) if w > 0 else (x, y, w, h)
 
 
 def render(
@@ -420,14 +503,16 @@ def _ground_truth(
         r_pts = np.zeros((0, 3), dtype=np.float32)
     visible = _HitsByMesh(hit_idx, mesh_idx[hit_idx], pts_w, target_meshes[:-1], shape.width)
     hidden = _HitsByMesh(r_idx, r_mesh, r_pts, target_meshes[:-1], shape.width)
+    canvas = _OutsideCanvas(scene, cam_T_world, intr, cands, rays[0, :3], target_meshes[:-1])
     out = []
     valid_flat = depth.reshape(-1) > 0
-    for (i, tg, (u, v), _), box in zip(cands, boxes, strict=True):
+    for (i, tg, (u, v), margin), box in zip(cands, boxes, strict=True):
         vis = visible.target_pixels(tg, box)
         occluded = hidden.target_pixels(tg, box)  # disjoint from vis: recast rays hit no target
         if len(vis) + len(occluded) == 0:
             continue
         full = np.concatenate([vis, occluded])
+        outside = canvas.target_pixels(tg, u, v, margin)
         cam_T_obj, _ = canonical_pose(cam_T_world @ tg.world_T_obj, tg.model.symmetries)
         out.append(
             TargetGT(
@@ -437,11 +522,12 @@ def _ground_truth(
                 center_px=(u, v),
                 visib_pixels=vis,
                 shape=shape,
-                px_count_all=len(full),
+                px_count_all=len(full) + len(outside),
+                px_count_in_image=len(full),
                 px_count_visib=len(vis),
                 px_count_valid=int(valid_flat[vis].sum()),
                 bbox_visib_xywh=_bbox(vis, shape.width),
-                bbox_obj_xywh=_bbox(full, shape.width),
+                bbox_obj_xywh=canvas.bbox(full, outside),
                 row=tg.row,
                 col=tg.col,
             )

@@ -107,3 +107,61 @@ def test_bad_models_name_the_model_and_shape(tmp_path):
     det = OnnxDetector(_model(tmp_path / "ok.onnx", np.zeros((1, 5, 2))))
     with pytest.raises(ValueError, match="uint8"):
         det.detect_image(np.zeros((10, 10, 3), np.float32))
+
+
+@pytest.mark.parametrize(
+    "shape, says",
+    [
+        ((1, 300, 6), r"1x300x6.*nms=True.*nms=False"),  # ultralytics end-to-end / nms=True
+        ((1, 100, 7), r"1x100x7.*nms=True"),
+        ((1, 8400, 5), r"1x8400x5.*transposed"),  # 1xNx(4+nc) (or YOLOv5's 1xNx(5+nc))
+    ],
+)
+def test_other_output_layouts_are_refused_by_name(tmp_path, shape, says):
+    with pytest.raises(OnnxModelError, match=says) as info:
+        OnnxDetector(_model(tmp_path / "x.onnx", np.zeros(shape)))
+    assert "x.onnx" in str(info.value)
+
+
+def test_dynamic_output_layout_is_checked_on_the_first_run(tmp_path):
+    # Declared symbolic; onnxruntime may infer the static shape (refused at load) or not
+    # (refused on the first run): either way the layout is named.
+    path = _model(tmp_path / "dyn.onnx", np.zeros((1, 300, 6)), output_shape=("b", "r", "c"))
+    with pytest.raises(OnnxModelError, match=r"dyn.onnx.*1x300x6.*nms=True"):
+        OnnxDetector(path).detect_image(np.zeros((64, 64, 3), np.uint8))
+    from perception.detect import Letterbox
+
+    ok = OnnxDetector(_model(tmp_path / "ok.onnx", np.zeros((1, 5, 2))))
+    lb = Letterbox(1.0, 0, 0, ImageShape(640, 640), ImageShape(640, 640))
+    with pytest.raises(OnnxModelError, match=r"ok.onnx.*1x300x6.*nms=True"):
+        ok.decode(np.zeros((1, 300, 6), np.float32), lb)  # what a dynamic model may return
+
+
+def _three_class_model(tmp_path: Path) -> Path:
+    cols = np.array(
+        [
+            # cx, cy, w, h, class 0, class 1, class 2
+            [100.0, 100.0, 40.0, 40.0, 0.9, 0.1, 0.0],  # class 0
+            [102.0, 101.0, 40.0, 40.0, 0.1, 0.8, 0.0],  # class 1 on top of it: kept
+            [103.0, 102.0, 40.0, 40.0, 0.7, 0.0, 0.0],  # class 0 duplicate: suppressed
+            [400.0, 400.0, 40.0, 40.0, 0.0, 0.2, 0.6],  # class 2
+        ]
+    ).T[None]
+    return _model(tmp_path / "three.onnx", cols, n_classes=3)
+
+
+def test_class_id_is_kept_and_nms_is_per_class(tmp_path):
+    from perception.detect import OnnxParams
+
+    img = np.zeros((640, 640, 3), np.uint8)
+    det = OnnxDetector(_three_class_model(tmp_path))
+    assert det.num_classes == 3
+    out = sorted(det.detect_image(img), key=lambda d: -d.score)
+    assert [(d.class_id, round(d.score, 3)) for d in out] == [(0, 0.9), (1, 0.8), (2, 0.6)]
+    assert out[1].to_json()["class_id"] == 1
+    only1 = OnnxDetector(_three_class_model(tmp_path), OnnxParams(classes=(1,)))
+    assert [(d.class_id, round(d.score, 3)) for d in only1.detect_image(img)] == [(1, 0.8)]
+    some = OnnxDetector(_three_class_model(tmp_path), OnnxParams(classes=(0, 2)))
+    assert sorted(d.class_id for d in some.detect_image(img)) == [0, 2]
+    with pytest.raises(OnnxModelError, match=r"classes.*5.*3 classes"):
+        OnnxDetector(_three_class_model(tmp_path), OnnxParams(classes=(5,)))

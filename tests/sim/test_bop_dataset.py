@@ -163,3 +163,31 @@ def test_cli_rejects_unknown_preset(tmp_path):
     assert res.returncode == 2
     assert "--preset 'nope'" in res.stderr
     assert main is not None
+
+
+def test_gt_info_counts_the_part_cut_off_by_the_border_as_bop_does(tmp_path):
+    """BOP (bop_toolkit calc_gt_info): px_count_all counts the whole silhouette, rendered in
+    an enlarged canvas, and bbox_obj is its unclipped box; visib_fract = visib / all.
+    bbox_visib and mask_visib stay inside the image."""
+    out = tmp_path / "vp"
+    generate_dataset("viewpoint", 1, 1, out)
+    ds = BopDataset(out)
+    im = next(iter(ds))
+    H, W = im.frame.shape
+    straddling = 0
+    for g in im.gt:
+        info = g.info
+        x, y, w, h = info["bbox_obj"]
+        xv, yv, wv, hv = info["bbox_visib"]
+        assert 0 <= xv and 0 <= yv and xv + wv <= W and yv + hv <= H
+        assert ds.mask_visib(im.scene_id, im.im_id, g.gt_index).sum() == info["px_count_visib"]
+        assert info["visib_fract"] == pytest.approx(info["px_count_visib"] / info["px_count_all"])
+        assert x <= xv and y <= yv and x + w >= xv + wv and y + h >= yv + hv
+        if x < 0 or y < 0 or x + w > W or y + h > H:
+            straddling += 1
+            # Cut off by the border: more pixels in all than the image holds of it.
+            assert info["px_count_all"] > info["px_count_in_image"]
+            assert info["visib_fract"] < info["px_count_visib"] / info["px_count_in_image"]
+        else:
+            assert info["px_count_all"] == info.get("px_count_in_image", info["px_count_all"])
+    assert straddling >= 2, "no object's bbox_obj extends past the image border"
