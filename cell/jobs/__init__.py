@@ -13,7 +13,7 @@
 
 from cell.jobs.context import CAGE_FRONT_M, CONTROL_PERIOD_S, FRAME_MAX_AGE_S, RETRACT_M
 from cell.jobs.registration import MATCH_TOL_M, REGISTER_TOL_M, SEAM_MARGIN_M
-from cell.jobs.runner import EstopEngaged, JobRunner, Publisher
+from cell.jobs.runner import EstopEngaged, EstopReleaseRefused, JobRunner, Publisher
 from cell.jobs.states import TRANSITIONS, Aborted, DockPhase, IllegalTransition
 from cell.jobs.tie import ZoneOutcome
 
@@ -29,6 +29,7 @@ __all__ = [
     "Aborted",
     "DockPhase",
     "EstopEngaged",
+    "EstopReleaseRefused",
     "IllegalTransition",
     "JobRunner",
     "Publisher",

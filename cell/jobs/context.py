@@ -22,6 +22,7 @@ from cell.jobs.records import SimState
 from cell.jobs.states import AbortFlags, JobMachine, checkpoint
 from cell.journal import Journal
 from cell.schemas import JobRecord
+from drivers.interfaces import Odometry
 from motion.base_servo import LegServo, Pose2D
 from motion.base_sweep import BaseLeg, Footprint, cage_after, check_base_sweep, robot_parts
 from motion.collision import CagePlane, CollisionChecker, sample_indices
@@ -88,6 +89,8 @@ class JobContext:
     params: PerceptionParams
     on_base_motion: Callable[[float], None] | None = None
     on_zone: Callable[[str, Any], None] | None = None
+    #: Odometry resets the base servo saw in this job (`odometry_jump`).
+    odometry_resets: int = 0
 
     @property
     def rec(self) -> JobRecord:
@@ -113,8 +116,11 @@ class JobContext:
     # -- arm -----------------------------------------------------------------------------
 
     def execute(self, traj: Any) -> None:
+        # The generation is read before the last check: a stop after it, however late,
+        # reaches the driver's own point-of-command check (drivers/interfaces.py rules).
+        generation = self.cell.arm.stop_generation
         self.check()
-        res = self.cell.arm.execute(traj)
+        res = self.cell.arm.execute(traj, stop_generation=generation)
         if not res.completed:
             self.check()
             raise JobError(f"trajectory {traj.label!r} did not complete: {res.reason}")
@@ -233,27 +239,50 @@ class JobContext:
         `progress(done)` is called every control period (the move is journalled with it)."""
         base, cell = self.cell.base, self.cell
         lim = base.limits
+
+        def leg_from(amount: float, odo: Odometry) -> LegServo:
+            return LegServo.for_leg(
+                amount,
+                angular,
+                Pose2D(odo.x_m, odo.y_m, odo.yaw_rad),
+                v_max_mps=lim.v_max_mps,
+                omega_max_radps=lim.omega_max_radps,
+                accel_max_mps2=lim.accel_max_mps2,
+                alpha_max_radps2=lim.alpha_max_radps2,
+            )
+
         odo0 = base.odometry()
-        leg = LegServo.for_leg(
-            target,
-            angular,
-            Pose2D(odo0.x_m, odo0.y_m, odo0.yaw_rad),
-            v_max_mps=lim.v_max_mps,
-            omega_max_radps=lim.omega_max_radps,
-            accel_max_mps2=lim.accel_max_mps2,
-            alpha_max_radps2=lim.alpha_max_radps2,
-        )
+        leg = leg_from(target, odo0)
+        # Progress made before an odometry reset (a rebooted base controller starts its
+        # odometry at 0 again): the leg goes on from the new origin for the rest.
+        before_reset, last_done, prev = 0.0, 0.0, odo0
         t_end = cell.now_s() + leg.budget_s
         try:
             while True:
+                generation = base.stop_generation
                 self.check()
                 odo = base.odometry()
+                jump = odometry_jump(prev, odo, lim.v_max_mps, lim.omega_max_radps)
+                if jump is not None:
+                    before_reset += last_done
+                    log.warning(
+                        "job %s: base odometry jumped (%s): reset? the %s goes on for the "
+                        "remaining %.4f from the new origin",
+                        self.job_id,
+                        jump,
+                        "turn" if angular else "drive",
+                        target - before_reset,
+                    )
+                    leg = leg_from(target - before_reset, odo)
+                    self.odometry_resets += 1
+                prev = odo
                 step = leg.step(
                     Pose2D(odo.x_m, odo.y_m, odo.yaw_rad),
                     odo.omega_radps if angular else odo.v_mps,
                 )
+                last_done = step.done
                 if progress is not None:
-                    progress(step.done)
+                    progress(before_reset + step.done)
                 if self.on_base_motion is not None:
                     self.on_base_motion(cell.now_s())
                 if step.settled:
@@ -263,7 +292,7 @@ class JobContext:
                         f"base {'turn' if angular else 'drive'} of {target:.4f} did not settle "
                         f"within {leg.budget_s:.1f} s (error {step.error:.4f})"
                     )
-                base.command_velocity(*step.twist)
+                base.command_velocity(*step.twist, stop_generation=generation)
                 cell.sleep_s(CONTROL_PERIOD_S)
         finally:
             base.stop()
@@ -280,6 +309,30 @@ class JobContext:
         q = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
         result = cell.perception_for(self.params).run(frame)
         return Perceived(frame, result, q, cell.base_T_cam(q))
+
+
+#: An odometry step is a jump (a reset) beyond this many times what the base's speed
+#: limits allow over the time between the two readings, plus a floor for noise.
+JUMP_FACTOR = 3.0
+JUMP_FLOOR_M = 0.01
+JUMP_FLOOR_RAD = 0.02
+
+
+def odometry_jump(
+    prev: Odometry, now: Odometry, v_max_mps: float, omega_max_radps: float
+) -> str | None:
+    """Why `now` cannot follow `prev` by motion (a controller reboot or restarted driver
+    resets the odometry to 0), or None."""
+    dt = max(now.stamp_s - prev.stamp_s, CONTROL_PERIOD_S)
+    moved = math.hypot(now.x_m - prev.x_m, now.y_m - prev.y_m)
+    turned = abs(math.remainder(now.yaw_rad - prev.yaw_rad, 2 * math.pi))
+    if now.stamp_s < prev.stamp_s:
+        return f"stamp went back {prev.stamp_s - now.stamp_s:.3f} s"
+    if moved > JUMP_FACTOR * v_max_mps * dt + JUMP_FLOOR_M:
+        return f"{moved:.3f} m in {dt:.3f} s"
+    if turned > JUMP_FACTOR * omega_max_radps * dt + JUMP_FLOOR_RAD:
+        return f"{turned:.3f} rad in {dt:.3f} s"
+    return None
 
 
 def save_sim_state(cell: Cell, journal: Journal) -> None:

@@ -6,8 +6,12 @@ The runner used to write and read bare dicts; these dataclasses are the same JSO
 - `MoveRecord` (`move/<job_id>`): the move between two zones as it goes (leg and progress
   within it, and the cage surface in the move's start frame), so a restarted service
   finishes the same move instead of starting it again.
-- `ZoneCapture` (`zone/<job_id>/<zone>`): the odometry and every crossing a zone perceived,
-  for the next zone's registration (`cell.jobs.registration`).
+- `ZonePose` (`cage/<job_id>/<zone>`): a zone's last capture registered against the cage:
+  the base pose in the job's cage frame and every crossing it perceived, in that frame
+  (`cell.jobs.registration`); what a restarted service places the next zone by.
+- `ZoneCapture` (`zone/<job_id>/<zone>`): the odometry and crossings of a zone's capture, as
+  journals before the cage frame held them; read by nothing now (the odometry frame of a
+  process does not survive it).
 - `SimState` (`sim_state`): the simulated robot's pose and joints, so a restarted sim
   stands where the old one stopped (read back by `cell.service`).
 - `TieOutcome`: the `result` of a tie row (`Journal.tie_finished`).
@@ -39,6 +43,10 @@ def move_key(job_id: str) -> str:
 
 def zone_key(job_id: str, zone: int) -> str:
     return f"zone/{job_id}/{zone}"
+
+
+def zone_pose_key(job_id: str, zone: int) -> str:
+    return f"cage/{job_id}/{zone}"
 
 
 def _floats(value: Any, n: int | None, what: str) -> list[float]:
@@ -144,6 +152,69 @@ class ZoneCapture:
 
     def write(self, journal: Journal, job_id: str, zone: int) -> None:
         journal.set_value(zone_key(job_id, zone), self.to_json())
+
+
+@dataclass(frozen=True)
+class ZonePose:
+    """A zone's capture in the job's cage frame: `pose` the base (x_m, y_m, yaw_rad),
+    `seen_m` every crossing it perceived (m), `plane_x_m` where the front layer lies along
+    x, and the registration: `shift_m` the correction applied to the prediction and
+    `shared` how many crossings it was measured on (0 for the capture that defined the
+    frame)."""
+
+    pose: tuple[float, float, float]
+    plane_x_m: float
+    seen_m: list[list[float]] = field(default_factory=list)
+    shift_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    shared: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "pose": list(self.pose),
+            "plane_x_m": self.plane_x_m,
+            "seen_m": self.seen_m,
+            "shift_m": list(self.shift_m),
+            "shared": self.shared,
+        }
+
+    @classmethod
+    def from_json(cls, value: Any) -> ZonePose | None:
+        """None when there is none; one that is there but malformed raises (placing a zone
+        by a wrong pose would tie twice)."""
+        if value is None:
+            return None
+        if not isinstance(value, dict):
+            raise JournalRecordError(f"journal: unreadable zone pose {value!r}")
+        try:
+            x, y, yaw = _floats(value.get("pose"), 3, "zone pose")
+            sx, sy, sz = _floats(value.get("shift_m", [0.0, 0.0, 0.0]), 3, "zone shift")
+            seen = [_floats(p, 3, "seen crossing") for p in value.get("seen_m", [])]
+            return cls(
+                (x, y, yaw),
+                float(value["plane_x_m"]),
+                seen,
+                (sx, sy, sz),
+                int(value.get("shared", 0)),
+            )
+        except (KeyError, TypeError, ValueError) as err:
+            raise JournalRecordError(f"journal: unreadable zone pose {value!r}: {err}") from None
+
+    @classmethod
+    def read(cls, journal: Journal, job_id: str, zone: int) -> ZonePose | None:
+        return cls.from_json(journal.get_value(zone_pose_key(job_id, zone)))
+
+    @classmethod
+    def read_all(cls, journal: Journal, job_id: str, zones: int) -> dict[int, ZonePose]:
+        """The registered zones of a job among zones 0 .. zones-1."""
+        out: dict[int, ZonePose] = {}
+        for k in range(zones):
+            p = cls.read(journal, job_id, k)
+            if p is not None:
+                out[k] = p
+        return out
+
+    def write(self, journal: Journal, job_id: str, zone: int) -> None:
+        journal.set_value(zone_pose_key(job_id, zone), self.to_json())
 
 
 @dataclass(frozen=True)

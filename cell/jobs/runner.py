@@ -37,7 +37,7 @@ from cell.jobs.dock import dock
 from cell.jobs.move import move_along
 from cell.jobs.records import MoveRecord
 from cell.jobs.states import Aborted, AbortFlags, IllegalTransition, JobMachine
-from cell.jobs.tie import ZoneOutcome, recount, result_from_row, tie_zone
+from cell.jobs.tie import ZoneOutcome, check_cage_tied, recount, results_from_rows, tie_zone
 from cell.journal import Journal
 from cell.schemas import (
     TERMINAL_STATES,
@@ -66,6 +66,13 @@ class EstopEngaged(JobError):
     """A job was submitted while the e-stop is engaged."""
 
     code = "estop_engaged"
+
+
+class EstopReleaseRefused(JobError):
+    """An e-stop release that would not be safe now: a job is still stopping, or it was
+    sent against an earlier engagement than the one in force."""
+
+    code = "estop_release_refused"
 
 
 class JobRunner:
@@ -186,26 +193,70 @@ class JobRunner:
         self._wait_for(lambda: self._jobs[job_id].state in TERMINAL_STATES)
         return self.get(job_id)
 
-    def set_estop(self, engage: bool) -> CellState:
+    def engage_estop(self) -> int:
+        """Set the e-stop flag at once (the job aborts at its next check); returns the epoch.
+
+        Every press is a new engagement (a release sent before it is stale). The service
+        calls this first, on the thread the request arrived on, then `stop_for_estop` on
+        its e-stop thread to stop the devices.
+        """
+        epoch = self._flags.engage()
+        log.error("e-stop engaged (epoch %d)", epoch)
+        return epoch
+
+    def stop_for_estop(self) -> CellState:
+        """Stop arm, base and tool, cancel the queued jobs (the e-stop is engaged)."""
+        # Stop first, bookkeeping after: these calls are bounded and never raise.
+        self.cell.arm.stop()
+        self.cell.base.stop()
+        self.cell.tool.stop()
+        with self._wake:
+            for jid in list(self._queue):
+                if jid != self._current:
+                    self._queue.remove(jid)
+                    self._machine(self._jobs[jid]).finish(JobState.CANCELLED, "estop")
+            self._wake.notify_all()
+        return self.cell_state()
+
+    def set_estop(self, engage: bool, epoch: int | None = None) -> CellState:
+        """Engage (stop everything, cancel the queue) or release the e-stop.
+
+        Engage always wins. A release never waits on a job and applies only to the
+        engagement it was sent against: `epoch` (the `estop_epoch` of the state the operator
+        saw; None: the one in force when the release arrives). It is refused with
+        `EstopReleaseRefused` while a job is still winding down, when the e-stop was engaged
+        again since `epoch`, or when an engagement lands while the release resets the
+        devices' faults.
+        """
         if engage:
-            self._flags.estop.set()
-            # Stop first, bookkeeping after: these calls are bounded and never raise.
-            self.cell.arm.stop()
-            self.cell.base.stop()
-            self.cell.tool.stop()
-            with self._wake:
-                for jid in list(self._queue):
-                    if jid != self._current:
-                        self._queue.remove(jid)
-                        self._machine(self._jobs[jid]).finish(JobState.CANCELLED, "estop")
-                self._wake.notify_all()
-            log.error("e-stop engaged")
-        else:
-            # The running job is still winding down: release after it has ended.
-            self._wait_for(lambda: self._current is None)
-            self._reset_faults()
-            self._flags.estop.clear()
-            log.warning("e-stop released")
+            self.engage_estop()
+            return self.stop_for_estop()
+        flags = self._flags
+        with flags.estop_lock:
+            if not flags.estop.is_set():
+                return self.cell_state()
+            current = flags.estop_epoch
+        if epoch is not None and epoch != current:
+            raise EstopReleaseRefused(
+                f"release for e-stop epoch {epoch}, but the e-stop was engaged again "
+                f"(epoch {current}): look at the cell and release that one"
+            )
+        with self._lock:
+            busy = self._current
+        if busy is not None:
+            raise EstopReleaseRefused(
+                f"job {busy} is still stopping: release once it has ended (cell state "
+                f"job_id is null)"
+            )
+        self._reset_faults()
+        with flags.estop_lock:
+            if flags.estop_epoch != current:
+                raise EstopReleaseRefused(
+                    f"the e-stop was engaged again (epoch {flags.estop_epoch}) while epoch "
+                    f"{current} was being released: it stays engaged"
+                )
+            flags.estop.clear()
+        log.warning("e-stop released (epoch %d)", current)
         return self.cell_state()
 
     def _wait_for(self, done: Callable[[], bool]) -> None:
@@ -232,6 +283,8 @@ class JobRunner:
             except CellError as err:
                 log.warning("reset: %s fault not cleared: %s", name, err)
         self._faults.clear()
+        # The journal's faults were logged and the bad rows kept aside: acknowledged here.
+        self.journal.clear_faults()
 
     @property
     def estop_engaged(self) -> bool:
@@ -241,9 +294,12 @@ class JobRunner:
         cell = self.cell
         faults: list[str] = []
         q: list[float] = []
+        qd: list[float] = []
         pose = None
         try:
-            q = [float(v) for v in cell.arm.joint_state().q_rad]
+            js = cell.arm.joint_state()
+            q = [float(v) for v in js.q_rad]
+            qd = [float(v) for v in js.qd_rad_s]
             if cell.arm.status().protective_stop:
                 faults.append("arm: protective stop")
         except CellError as err:
@@ -259,6 +315,7 @@ class JobRunner:
                 faults.append(f"tool: {ts.fault}")
         except CellError as err:
             faults.append(f"tool: {err}")
+        faults.extend(self.journal.journal_faults)
         with self._lock:
             cur = self._jobs.get(self._current) if self._current else None
             queued = sum(1 for j in self._queue if j != self._current)
@@ -274,10 +331,12 @@ class JobRunner:
             cell_id=cell.config.cell_id,
             mode=mode,
             estop=self._flags.estop.is_set(),
+            estop_epoch=self._flags.estop_epoch,
             job_id=cur.job_id if cur else None,
             job_state=cur.state if cur else None,
             queued=queued,
             joint_positions_rad=q,
+            joint_velocities_rad_s=qd,
             base_pose=pose,
             faults=faults,
             stamp_s=time.time(),
@@ -436,7 +495,7 @@ class JobRunner:
         with self._lock:
             rec.results.intersections = [
                 r for r in rec.results.intersections if r.zone not in finished
-            ] + [result_from_row(r) for r in rows]
+            ] + results_from_rows(self.journal, rec.job_id, rows)
             recount(rec)
             self._save(rec)
 
@@ -458,6 +517,8 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
                 band_m=spec.zone_width_m,
                 # The zone tied before lies on the side the base came from.
                 seam_side=0.0 if zone == 0 else -sign,
+                # Zone k's band lies k shifts along the cage frame (anchored on zone 0).
+                lateral_m=sign * spec.zone_width_m,
             )
             with lock:
                 rec.results.zones_done = zone + 1
@@ -470,3 +531,5 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
                 rec.zone = zone + 1
                 ctx.save()
             MoveRecord.clear(ctx.journal, ctx.job_id)
+    # Never silently done: every crossing seen in a zone's band is tied or reported.
+    check_cage_tied(ctx, spec)

@@ -110,11 +110,24 @@ def check_dock_phase(src: DockPhase | None, dst: DockPhase) -> None:
 
 
 class AbortFlags:
-    """What `checkpoint` looks at: the cell's e-stop and the jobs asked to cancel."""
+    """What `checkpoint` looks at: the cell's e-stop and the jobs asked to cancel.
+
+    `estop_epoch` counts engagements; it changes only under `estop_lock`, together with the
+    flag, so a release can say which engagement it means and never clears a later one.
+    """
 
     def __init__(self) -> None:
         self.estop = threading.Event()
+        self.estop_lock = threading.Lock()
+        self.estop_epoch = 0
         self.cancel: set[str] = set()
+
+    def engage(self) -> int:
+        """Engage the e-stop (again); returns the new epoch. Never blocks on a job."""
+        with self.estop_lock:
+            self.estop_epoch += 1
+            self.estop.set()
+            return self.estop_epoch
 
 
 def checkpoint(flags: AbortFlags, job_id: str) -> None:

@@ -21,11 +21,23 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.jobs.context import CAGE_FRONT_M, JobContext, Perceived
-from cell.jobs.records import TieOutcome, ZoneCapture
-from cell.jobs.registration import journal_orders, match_prior, select_zone, tied_in_other_zones
+from cell.jobs.records import TieOutcome, ZonePose
+from cell.jobs.registration import (
+    REGISTER_TOL_M,
+    SeamUnregistered,
+    cage_heading,
+    cage_T,
+    carry,
+    journal_orders,
+    match_prior,
+    predicted_pose,
+    register_seam,
+    select_in_cage,
+    untied_in_bands,
+)
 from cell.jobs.states import Aborted
-from cell.journal import TieRow
-from cell.schemas import IntersectionResult, JobRecord, JobState, Progress
+from cell.journal import Journal, TieRow
+from cell.schemas import CageJobSpec, IntersectionResult, JobRecord, JobState, Progress
 from drivers.interfaces import TieStatus
 from motion.collision import CagePlane
 from motion.plan import PlanOptions, TyingPlan, plan_tying
@@ -62,6 +74,12 @@ class _Zone:
     todo: list[int] = field(default_factory=list)
     #: perception order -> journal key, where they differ (see `journal_orders`).
     jord: dict[int, int] = field(default_factory=dict)
+    #: This capture's base pose in the job's cage frame (`registration`): tie rows are
+    #: journalled in the cage frame.
+    cage_T_base: F64 = field(default_factory=lambda: np.eye(4))
+
+    def in_cage(self, p_base: F64) -> F64:
+        return np.asarray(self.cage_T_base[:3, :3] @ p_base + self.cage_T_base[:3, 3])
 
 
 def tie_zone(
@@ -70,9 +88,12 @@ def tie_zone(
     max_count: int | None,
     band_m: float | None,
     seam_side: float = 0.0,
+    lateral_m: float = 0.0,
 ) -> None:
-    """Tie one zone (`band_m` None: everything in view, a `tie` job)."""
-    z = _perceive(ctx, zone, band_m, seam_side)
+    """Tie one zone (`band_m` None: everything in view, a `tie` job); `lateral_m` is the
+    shift along the cage from one zone to the next (zone k's band is centred k times it
+    along the cage frame's y)."""
+    z = _perceive(ctx, zone, band_m, seam_side, lateral_m)
     _match_journal(ctx, z, max_count)
     plan, order_of, pos_of = _plan(ctx, z)
     _tie_all(ctx, z, plan, order_of, pos_of)
@@ -82,7 +103,9 @@ def tie_zone(
 # -- perceiving ------------------------------------------------------------------------
 
 
-def _perceive(ctx: JobContext, zone: int, band_m: float | None, seam_side: float) -> _Zone:
+def _perceive(
+    ctx: JobContext, zone: int, band_m: float | None, seam_side: float, lateral_m: float
+) -> _Zone:
     ctx.check()
     ctx.machine.transition(JobState.PERCEIVING)
     seen = ctx.perceive()
@@ -95,9 +118,21 @@ def _perceive(ctx: JobContext, zone: int, band_m: float | None, seam_side: float
         )
     b_T_c = seen.base_T_cam
     poses: list[F64] = [b_T_c @ i.cam_T_obj for i in items if i.cam_T_obj is not None]
-    if band_m is not None:  # a cage zone: only the band in front of the base
-        elsewhere = _tied_in_other_zones(ctx, zone, [T[:3, 3] for T in poses])
-        keep, dropped = select_zone([T[:3, 3] for T in poses], band_m, seam_side, elsewhere)
+    n_b = (
+        b_T_c[:3, :3] @ np.asarray(seen.result.plane.n, dtype=np.float64)
+        if seen.result.plane is not None
+        else None
+    )
+    c_T_b = _register(ctx, zone, [T[:3, 3] for T in poses], n_b, lateral_m)
+    if band_m is not None:  # a cage zone: only its band along the cage
+        others = [row for row in ctx.journal.ties(ctx.job_id) if row.zone != zone]
+        keep, dropped = select_in_cage(
+            list(carry([T[:3, 3] for T in poses], c_T_b)),
+            zone * lateral_m,
+            band_m,
+            seam_side,
+            others,
+        )
         items = [items[k] for k in keep]
         poses = [poses[k] for k in keep]
         if dropped:
@@ -110,41 +145,63 @@ def _perceive(ctx: JobContext, zone: int, band_m: float | None, seam_side: float
             with ctx.machine.lock:
                 ctx.rec.results.tied_in_other_zone += dropped
                 ctx.save()
-    return _Zone(zone, seen, items, poses)
+    return _Zone(zone, seen, items, poses, cage_T_base=c_T_b)
 
 
-def _tied_in_other_zones(ctx: JobContext, zone: int, seen_m: list[F64]) -> list[F64]:
-    """Journal this zone's capture, then carry the other zones' ties into its frame."""
-    odo = ctx.cell.base.odometry()
-    ZoneCapture((odo.x_m, odo.y_m, odo.yaw_rad), [p.tolist() for p in seen_m]).write(
-        ctx.journal, ctx.job_id, zone
+def _register(
+    ctx: JobContext, zone: int, seen_b: list[F64], normal_b: F64 | None, lateral_m: float
+) -> F64:
+    """Place this capture in the job's cage frame and journal it (`ZonePose`); returns
+    cage_T_base. The first capture of a job defines the frame; every later one is
+    predicted from the journalled zones and registered on the crossings it shares with
+    them (`registration.register_seam`), never carried over by odometry (its origin is
+    that of one process, or of one boot of the base controller)."""
+    job_id = ctx.job_id
+    pts = np.asarray(seen_b, dtype=np.float64).reshape(-1, 3)
+    yaw, depth = cage_heading(normal_b, pts)
+    try:
+        poses = ZonePose.read_all(ctx.journal, job_id, zone + 1)
+        if not poses and any(row.zone > 0 for row in ctx.journal.ties(job_id)):
+            raise SeamUnregistered(
+                "the journal has ties of this job's later zones but no registered zone "
+                "poses (journalled before the cage frame): not resumed, inspect the cage"
+            )
+        pred, plane_x = predicted_pose(zone, poses, lateral_m, yaw, depth)
+        if pred is None:  # the job's first capture: it defines the cage frame
+            pose, shift, shared = (0.0, 0.0, yaw), np.zeros(3), 0
+        else:
+            before = np.array([q for p in poses.values() for q in p.seen_m]).reshape(-1, 3)
+            now = carry(pts, cage_T(pred))
+            shift = register_seam(now, before)
+            gaps = np.linalg.norm((now + shift)[:, None] - before[None], axis=2)
+            shared = int(np.sum(gaps.min(axis=1) <= REGISTER_TOL_M))
+            pose = (pred[0] + float(shift[0]), pred[1] + float(shift[1]), pred[2])
+    except SeamUnregistered as err:
+        raise Aborted(JobState.FAILED, f"{err.code}: zone {zone}: {err}") from None
+    c_T_b = cage_T(pose)
+    ZonePose(
+        pose,
+        plane_x,
+        [[float(v) for v in q] for q in carry(pts, c_T_b)],
+        (float(shift[0]), float(shift[1]), float(shift[2])),
+        shared,
+    ).write(ctx.journal, job_id, zone)
+    log.info(
+        "job %s zone %d: at %s in the cage frame (registration shift %s m on %d crossings)",
+        job_id,
+        zone,
+        np.round(pose, 4).tolist(),
+        np.round(shift, 4).tolist(),
+        shared,
     )
-    by_zone: dict[int, list[TieRow]] = {}
-    for row in ctx.journal.ties(ctx.job_id):
-        if row.zone != zone:
-            by_zone.setdefault(row.zone, []).append(row)
-    captures = {j: ZoneCapture.read(ctx.journal, ctx.job_id, j) for j in by_zone}
-    carried, missing = tied_in_other_zones(odo.odom_T_base, seen_m, by_zone, captures)
-    for j in missing:
-        log.warning("job %s: zone %d has no journalled odometry: not matched", ctx.job_id, j)
-    out: list[F64] = []
-    for c in carried:
-        log.info(
-            "job %s zone %d: zone %d carried over by odometry, corrected by %s m",
-            ctx.job_id,
-            zone,
-            c.zone,
-            np.round(c.shift_m, 4).tolist(),
-        )
-        out.extend(c.ties_m)
-    return out
+    return c_T_b
 
 
 def _match_journal(ctx: JobContext, z: _Zone, max_count: int | None) -> None:
     """Resume: intersections already tied (or started: the tool may have fired) are
     matched by position and never tied again."""
     z.prior = ctx.journal.ties(ctx.job_id, z.zone)
-    z.done_idx = match_prior([T[:3, 3] for T in z.poses], z.prior)
+    z.done_idx = match_prior([z.in_cage(T[:3, 3]) for T in z.poses], z.prior)
     z.todo = [k for k in range(len(z.poses)) if k not in z.done_idx]
     if max_count is not None:
         n_before = sum(1 for row in z.prior if row.status in ("ok", "started"))
@@ -153,8 +210,9 @@ def _match_journal(ctx: JobContext, z: _Zone, max_count: int | None) -> None:
     with ctx.machine.lock:
         # This zone's results are rebuilt from the journal (a resumed job re-perceives).
         rec.results.intersections = [r for r in rec.results.intersections if r.zone != z.zone]
+        b_T_c = np.asarray(np.linalg.inv(z.cage_T_base), dtype=np.float64)
         for row in z.done_idx.values():
-            rec.results.intersections.append(result_from_row(row))
+            rec.results.intersections.append(result_from_row(row, b_T_c))
         recount(rec)
         ctx.save()
 
@@ -263,13 +321,18 @@ def _tie_all(
 
 def _tie_one(ctx: JobContext, z: _Zone, order: int, pos: F64, timings: dict[str, float]) -> None:
     cell, rec, zone = ctx.cell, ctx.rec, z.zone
+    # Read before the last check: an e-stop during the journal write below still stops the
+    # trigger (the tool refuses a tie after a stop since this generation).
+    generation = cell.tool.stop_generation
     ctx.check()
     q = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
     base_T_tcp = cell.robot.base_T_tcp(q)
     jord = z.jord.get(order, order)
-    ctx.journal.tie_started(ctx.job_id, zone, jord, (pos[0], pos[1], pos[2]))
+    # Journalled in the cage frame: what every zone, after any restart, matches against.
+    pc = z.in_cage(pos)
+    ctx.journal.tie_started(ctx.job_id, zone, jord, (pc[0], pc[1], pc[2]))
     t0 = cell.now_s()
-    result = cell.tool.tie()
+    result = cell.tool.tie(stop_generation=generation)
     timings["tie_s"] = cell.now_s() - t0
     timings["tool_cycle_s"] = result.cycle_time_s
     ir = IntersectionResult(
@@ -314,18 +377,69 @@ def recount(rec: JobRecord) -> None:
     rec.progress = Progress(done=done, total=max(rec.progress.total, done))
 
 
-def result_from_row(row: TieRow) -> IntersectionResult:
-    """A per-intersection result from its journal row ("started": the tool may have fired)."""
+def result_from_row(row: TieRow, base_T_cage: F64 | None = None) -> IntersectionResult:
+    """A per-intersection result from its journal row ("started": the tool may have fired);
+    the row's position (cage frame) is given in the base frame `base_T_cage`."""
     res = TieOutcome.from_json(row.result)
+    p = np.asarray(row.position_base_m, dtype=np.float64)
+    if base_T_cage is not None:
+        p = base_T_cage[:3, :3] @ p + base_T_cage[:3, 3]
     started = row.status == "started"
     return IntersectionResult(
         zone=row.zone,
         order=row.order,
         base_T_tcp=res.base_T_tcp,
-        position_base_m=[float(v) for v in row.position_base_m],
+        position_base_m=[float(v) for v in p],
         tie="unknown" if started else row.status,  # type: ignore[arg-type]
         message="the service stopped during this tie: not tied again, inspect it"
         if started
         else res.message,
         timings_s=res.timings_s,
     )
+
+
+def results_from_rows(
+    journal: Journal, job_id: str, rows: list[TieRow]
+) -> list[IntersectionResult]:
+    """Results of journalled tie rows, their positions in the base frame of their zone's
+    last registered capture (`ZonePose`; the cage frame where a zone has none)."""
+    out: list[IntersectionResult] = []
+    poses: dict[int, ZonePose | None] = {}
+    for row in rows:
+        if row.zone not in poses:
+            poses[row.zone] = ZonePose.read(journal, job_id, row.zone)
+        pose = poses[row.zone]
+        b_T_c = None if pose is None else np.asarray(np.linalg.inv(cage_T(pose.pose)), np.float64)
+        out.append(result_from_row(row, b_T_c))
+    return out
+
+
+def check_cage_tied(ctx: JobContext, spec: CageJobSpec) -> None:
+    """After the last zone: fail the job when a crossing some capture saw inside a zone's
+    band was neither tied (or started) by any zone nor reported skipped, so a seam that
+    went wrong is never silently `done`. Jobs capped by `max_count` leave crossings out on
+    purpose and are not checked."""
+    if spec.max_count is not None:
+        return
+    sign = -1.0 if spec.direction == "right" else 1.0
+    poses = ZonePose.read_all(ctx.journal, ctx.job_id, spec.zones)
+    skipped: list[F64] = []
+    with ctx.machine.lock:
+        for r in ctx.rec.results.intersections:
+            if r.tie == "skipped" and r.zone in poses:
+                p = np.asarray(r.position_base_m, dtype=np.float64)
+                skipped.append(carry(p, cage_T(poses[r.zone].pose))[0])
+    centres = [sign * spec.zone_width_m * k for k in range(spec.zones)]
+    untied = untied_in_bands(
+        poses, centres, spec.zone_width_m, ctx.journal.ties(ctx.job_id), skipped
+    )
+    if untied:
+        what = "; ".join(
+            f"zone {k}: {len(ps)} at y " + ", ".join(f"{float(p[1]):+.3f}" for p in ps) + " m"
+            for k, ps in sorted(untied.items())
+        )
+        raise Aborted(
+            JobState.FAILED,
+            f"zone_untied: crossings seen in a zone's band were neither tied nor skipped "
+            f"(cage frame): {what}",
+        )

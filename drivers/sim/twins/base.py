@@ -69,6 +69,14 @@ class SimBase(SimLink, BaseDriver):
         self._estop = True
         self.model.stop(self.world.clock.now_s())
 
+    def inject_odometry_reset(self) -> None:
+        """A base-controller reboot (or a restarted driver): the command in flight is
+        dropped and the odometry starts again at (0, 0, 0) where the base stands; the base
+        itself stays where it is. The cell never sees the reboot except through the jump."""
+        with self._stops.lock:
+            self.model.reset_odometry(self.world.sync())
+        log.warning("sim base: odometry reset (controller reboot)")
+
     @property
     def limits(self) -> BaseLimits:
         return self.config.limits

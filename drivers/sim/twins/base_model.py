@@ -73,6 +73,15 @@ class UnicycleModel:
     def stop(self, t_s: float) -> None:
         self.command(0.0, 0.0, t_s)
 
+    def reset_odometry(self, t_s: float) -> None:
+        """A controller reboot: the twist command is dropped (the base decelerates at its
+        limits) and the odometry integrators restart at (0, 0, 0); the true pose is kept."""
+        with self.lock:
+            self.advance_to(t_s)
+            self.target_v_mps = self.target_omega_radps = 0.0
+            self.odom_x_m = self.odom_y_m = self.odom_yaw_rad = 0.0
+            self.odom_v_mps = self.odom_omega_radps = 0.0
+
     def advance_to(self, t_s: float) -> None:
         with self.lock:
             if t_s <= self.t_s:
