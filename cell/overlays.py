@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
 from perception.bop import BopDataset, read_png
-from perception.frames import CameraIntrinsics
+from perception.frames import CameraIntrinsics, RGBDFrame
+
+if TYPE_CHECKING:  # the pipeline is not needed to draw
+    from perception.pipeline import PerceptionResult
 
 
 def depth_colormap(
@@ -61,7 +64,7 @@ def contact_sheet(
 ) -> int:
     """A sheet with one row per image: colour + GT, depth, instance ids. Returns rows drawn."""
     ds = BopDataset(dataset)
-    rows = []
+    rows: list[npt.NDArray[np.uint8]] = []
     for sid in ds.scene_ids():
         for iid in ds.image_ids(sid):
             if len(rows) >= max_images:
@@ -115,7 +118,7 @@ def contact_sheet(
     return len(rows)
 
 
-def perception_overlay(frame: Any, result: Any) -> npt.NDArray[np.uint8]:
+def perception_overlay(frame: RGBDFrame, result: PerceptionResult) -> npt.NDArray[np.uint8]:
     """Colour frame with the tying-layer inliers tinted, boxes, order numbers, the S-path
     and, where estimated, each intersection's pose axes."""
     img = frame.color.copy()

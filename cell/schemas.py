@@ -1,9 +1,15 @@
 """Every message of the cell's zenoh API as a pydantic model (DESIGN §5).
 
-Job specs (`DockSpec`, `TieSpec`, `CageSpec`, discriminated by `kind`; every field but
-`kind` has a default), job records, job events, the cell state, the e-stop request and the
-error payload. `export_schemas(dir)` writes them as JSON Schema to `docs/schemas/`;
-`tests/cell/test_schemas.py` checks that the committed files match these models.
+Job specs (`DockSpec`, `TieSpec`, `CageJobSpec`, discriminated by `kind`; every field but
+`kind` has a default; `parse_job_spec` validates one), job records (`JobRecord`, `JobList`),
+job events (`JobEvent`), the cell state (`CellState`), the e-stop request (`EstopRequest`)
+and the error payload (`ErrorReply`). `TERMINAL_STATES` are the job states a job never
+leaves.
+
+`EXPORTED` names the JSON Schema files: `docs/schemas/<name>.schema.json` (`job_spec` is
+the union of the three specs, through `JobSpecDoc`). `python -m cell.schemas` regenerates
+them with `export_schemas`; `tests/cell/test_cell_schemas.py` checks that the committed
+files match these models.
 """
 
 from __future__ import annotations
@@ -204,10 +210,14 @@ class CellState(_Msg):
     cell_id: str
     mode: CellMode
     estop: bool
+    #: Counts e-stop engagements; a release may name the one it means (`EstopRequest.epoch`).
+    estop_epoch: int = 0
     job_id: str | None = None
     job_state: JobState | None = None
     queued: int = 0
     joint_positions_rad: list[float] = Field(default_factory=list)
+    #: Measured joint velocities: whether the arm is really at rest after a stop.
+    joint_velocities_rad_s: list[float] = Field(default_factory=list)
     base_pose: BasePose | None = None
     faults: list[str] = Field(default_factory=list)
     stamp_s: float
@@ -215,6 +225,9 @@ class CellState(_Msg):
 
 class EstopRequest(_Msg):
     engage: bool
+    #: For a release: the `estop_epoch` of the cell state the operator acted on. The release
+    #: is refused when the e-stop was engaged again since (engage always wins).
+    epoch: int | None = None
 
 
 class ErrorBody(_Msg):

@@ -5,16 +5,20 @@
 | `api/jobs`                   | queryable         | job spec JSON -> job record; none -> list     |
 | `api/jobs/<job_id>`          | queryable         | -> job record                                |
 | `api/jobs/<job_id>/cancel`   | queryable         | -> job record after cancel                   |
-| `api/estop`                  | queryable         | `{"engage": bool}` -> cell state             |
+| `api/estop`                  | queryable         | `{"engage": bool}` -> cell state; none: read |
+| `api/state`                  | queryable         | -> cell state                                |
 | `estop`                      | subscriber        | any put engages the e-stop                   |
 | `events/jobs/<job_id>`       | publisher         | `JobEvent`                                   |
 | `state`                      | publisher (10 Hz) | `CellState`                                  |
 | `alive`                      | liveliness token  | present while the service runs               |
 
-Every request is validated (size cap, UTF-8, JSON, pydantic); a bad one gets `reply_err`
-with `{"error": {"code", "message"}}` and the service keeps running. Handlers run on a small
-thread pool, never on zenoh's own threads, so a slow request cannot stall the session.
-`CellClient` is the matching client (CLI, demo, tests).
+Queries on `api/**` are dispatched by the route table `CellService._routes` (key pattern ->
+handler; a `<name>` chunk matches one key chunk and is passed to the handler as `name`); a
+key that matches no route is `not_found`. Every request is validated (size cap, UTF-8,
+JSON, pydantic); a bad one gets `reply_err` with `{"error": {"code", "message"}}` and the
+service keeps running. Handlers run on a small thread pool, never on zenoh's own threads,
+so a slow request cannot stall the session. `CellClient` is the matching client (CLI, demo,
+tests).
 """
 
 from __future__ import annotations
@@ -24,20 +28,21 @@ import logging
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
+from cell.assembly import Cell, build_cell
 from cell.config import CellConfig
 from cell.jobs import JobRunner, ZoneOutcome
 from cell.journal import Journal
-from cell.schemas import CellState, ErrorReply, EstopRequest, JobList, JobRecord
-from cell.sim_cell import Cell, build_cell
+from cell.schemas import TERMINAL_STATES, ErrorReply, EstopRequest, JobList, JobRecord
 from perception.frames import CameraIntrinsics
 from rebar_common.errors import CellError, InputError, JobError
 
@@ -60,6 +65,44 @@ class BadPayload(InputError):
 
 class NotFound(JobError):
     code = "not_found"
+
+
+#: An API handler: the parsed query payload (None when there is none) and the key's
+#: `<name>` chunks as keyword arguments -> the reply body.
+Handler = Callable[..., dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class Route:
+    """One API key pattern under `rebar/<cell_id>/`, chunks separated by `/`; a chunk
+    `<name>` matches any one chunk of the key and is handed to the handler as `name`."""
+
+    pattern: str
+    handler: Handler
+
+    def match(self, parts: Sequence[str]) -> dict[str, str] | None:
+        """The `<name>` values when the key's chunks `parts` match, else None."""
+        chunks = self.pattern.split("/")
+        if len(chunks) != len(parts):
+            return None
+        params: dict[str, str] = {}
+        for chunk, part in zip(chunks, parts, strict=True):
+            if chunk.startswith("<") and chunk.endswith(">"):
+                params[chunk[1:-1]] = part
+            elif chunk != part:
+                return None
+        return params
+
+
+def match_route(routes: Sequence[Route], rel_key: str) -> tuple[Handler, dict[str, str]] | None:
+    """The handler of the first route that matches `rel_key` (the key below the cell's
+    prefix) and its `<name>` values, or None."""
+    parts = rel_key.split("/")
+    for route in routes:
+        params = route.match(parts)
+        if params is not None:
+            return route.handler, params
+    return None
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -95,9 +138,7 @@ def session_config(
 
 def _restore_sim_state(journal: Journal) -> tuple[tuple[float, float, float], Any] | None:
     """Where the simulated robot stood when the service stopped, if a job was running."""
-    unfinished = [
-        j for j in journal.jobs() if j.get("state") not in ("done", "failed", "cancelled")
-    ]
+    unfinished = [j for j in journal.jobs() if j.get("state") not in TERMINAL_STATES]
     st = journal.get_value("sim_state")
     if not unfinished or not isinstance(st, dict):
         return None
@@ -143,6 +184,14 @@ class CellService:
         self._stop = threading.Event()
         self._state_thread: threading.Thread | None = None
         self.runner = JobRunner(cell, self.journal, publish=self._put, on_zone=on_zone)
+        #: The API (DESIGN §5): key pattern below the cell's prefix -> handler.
+        self._routes: tuple[Route, ...] = (
+            Route("api/jobs", self._jobs),
+            Route("api/jobs/<job_id>", self._job_record),
+            Route("api/jobs/<job_id>/cancel", self._job_cancel),
+            Route("api/estop", self._estop),
+            Route("api/state", self._state),
+        )
 
     # -- lifecycle -----------------------------------------------------------------------
 
@@ -189,7 +238,7 @@ class CellService:
                     pass
             self._publishers.clear()
         if self._session is not None:
-            self._session.close()
+            self._session.close()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
             self._session = None
         self.cell.close()
         self.journal.close()
@@ -218,11 +267,7 @@ class CellService:
                 self._publishers[key] = pub
             pub.put(json.dumps(payload))
             # A job's last event: its publisher is not needed any more.
-            if suffix.startswith("events/jobs/") and payload.get("state") in (
-                "done",
-                "failed",
-                "cancelled",
-            ):
+            if suffix.startswith("events/jobs/") and payload.get("state") in TERMINAL_STATES:
                 self._publishers.pop(key).undeclare()
 
     def _state_loop(self) -> None:
@@ -258,7 +303,7 @@ class CellService:
             log.exception("query %s failed", key)
             self._reply_err(query, "internal_error", f"{type(err).__name__}: {err}")
         finally:
-            query.drop()
+            query.drop()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
 
     @staticmethod
     def _reply_err(query: zenoh.Query, code: str, message: str) -> None:
@@ -290,32 +335,40 @@ class CellService:
         if any(c in key for c in "*$?"):
             raise BadPayload(f"wildcard queries are not served: {key!r}")
         rel = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else ""
-        parts = rel.split("/")
         data = self._payload(payload)
-        if parts == ["api", "jobs"]:
-            if data is None:
-                return JobList(jobs=self.runner.list()).model_dump(mode="json")
-            if not isinstance(data, dict):
-                raise JobError(f"a job spec is a JSON object, got {type(data).__name__}")
-            return self.runner.submit(data).model_dump(mode="json")
-        if len(parts) == 3 and parts[:2] == ["api", "jobs"]:
-            return self._job(parts[2]).model_dump(mode="json")
-        if len(parts) == 4 and parts[:2] == ["api", "jobs"] and parts[3] == "cancel":
-            self._job(parts[2])
-            return self.runner.cancel(parts[2]).model_dump(mode="json")
-        if parts == ["api", "estop"]:
-            if data is None:
-                return self.runner.cell_state().model_dump(mode="json")
-            try:
-                req = EstopRequest.model_validate(data)
-            except Exception as err:
-                raise BadPayload(
-                    f'e-stop request: expected {{"engage": true|false}}: {err}'
-                ) from None
-            return self.runner.set_estop(req.engage).model_dump(mode="json")
-        if parts == ["api", "state"]:
+        found = match_route(self._routes, rel)
+        if found is None:
+            raise NotFound(f"no such API key {key!r}")
+        handler, params = found
+        return handler(data, **params)
+
+    # -- the API handlers: (the parsed payload, the key's `<params>`) -> the reply ----------
+
+    def _jobs(self, data: Any) -> dict[str, Any]:
+        if data is None:
+            return JobList(jobs=self.runner.list()).model_dump(mode="json")
+        if not isinstance(data, dict):
+            raise JobError(f"a job spec is a JSON object, got {type(data).__name__}")
+        return self.runner.submit(data).model_dump(mode="json")
+
+    def _job_record(self, data: Any, job_id: str) -> dict[str, Any]:
+        return self._job(job_id).model_dump(mode="json")
+
+    def _job_cancel(self, data: Any, job_id: str) -> dict[str, Any]:
+        self._job(job_id)
+        return self.runner.cancel(job_id).model_dump(mode="json")
+
+    def _estop(self, data: Any) -> dict[str, Any]:
+        if data is None:
             return self.runner.cell_state().model_dump(mode="json")
-        raise NotFound(f"no such API key {key!r}")
+        try:
+            req = EstopRequest.model_validate(data)
+        except Exception as err:
+            raise BadPayload(f'e-stop request: expected {{"engage": true|false}}: {err}') from None
+        return self.runner.set_estop(req.engage).model_dump(mode="json")
+
+    def _state(self, data: Any) -> dict[str, Any]:
+        return self.runner.cell_state().model_dump(mode="json")
 
     def _job(self, job_id: str) -> JobRecord:
         try:
@@ -355,7 +408,7 @@ class CellClient:
         self.session = zenoh.open(conf)
 
     def close(self) -> None:
-        self.session.close()
+        self.session.close()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
 
     def __enter__(self) -> CellClient:
         return self
@@ -374,7 +427,8 @@ class CellClient:
             if reply.ok is not None:
                 return dict(json.loads(reply.ok.payload.to_bytes()))
             err = reply.err
-            assert err is not None
+            if err is None:  # a reply is either ok or an error; never both missing
+                raise ServiceError(f"an empty reply from {self.prefix}/{suffix}")
             raw = err.payload.to_bytes()
             try:
                 body = json.loads(raw)["error"]
@@ -425,7 +479,7 @@ class CellClient:
         try:
             yield sub
         finally:
-            sub.undeclare()
+            sub.undeclare()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
 
     def follow(
         self,
@@ -444,17 +498,13 @@ class CellClient:
                     ev = json.loads(sample.payload.to_bytes())
                     if on_event is not None:
                         on_event(ev)
-                    if ev.get("state") in ("done", "failed", "cancelled") and ev["type"] == "state":
+                    if ev.get("state") in TERMINAL_STATES and ev["type"] == "state":
                         return self.job(job_id)
                     continue
                 if time.monotonic() - last_poll > poll_s:
                     last_poll = time.monotonic()
                     rec = self.job(job_id)
-                    if rec["state"] in ("done", "failed", "cancelled"):
+                    if rec["state"] in TERMINAL_STATES:
                         return rec
                 time.sleep(0.02)
         raise ServiceError(f"job {job_id} did not end within {timeout_s} s")
-
-
-def cell_state_from(data: dict[str, Any]) -> CellState:
-    return CellState.model_validate(data)

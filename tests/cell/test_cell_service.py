@@ -9,7 +9,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from cell.service import RemoteError
+from cell.service import RemoteError, Route, match_route
 
 
 def _collect_state(client: Any, n: int, timeout_s: float) -> list[dict[str, Any]]:
@@ -108,10 +108,11 @@ def test_raw_error_reply_has_the_error_payload(make_service: Any) -> None:
 
 def test_unknown_job_and_key(make_service: Any) -> None:
     _svc, client = make_service()
-    for key in ("api/jobs/nope", "api/jobs/nope/cancel", "api/whatever"):
+    for key in ("api/jobs/nope", "api/jobs/nope/cancel", "api/jobs/nope/other", "api/whatever"):
         with pytest.raises(RemoteError) as ei:
             client.request(key)
         assert ei.value.code == "not_found"
+    assert client.request("api/state")["cell_id"] == client.prefix.split("/")[1]
     with pytest.raises(RemoteError) as ei:
         client.request("api/estop", json.dumps({"engage": "yes please"}))
     assert ei.value.code == "bad_payload"
@@ -131,3 +132,26 @@ def test_service_listens_only_on_loopback(make_service: Any) -> None:
         assert replies == []
     finally:
         s.close()
+
+
+def test_route_table_matches_whole_keys_and_names_the_chunks() -> None:
+    def jobs(data: Any) -> dict[str, Any]:
+        return {"route": "jobs"}
+
+    def job(data: Any, job_id: str) -> dict[str, Any]:
+        return {"route": "job", "job_id": job_id}
+
+    def cancel(data: Any, job_id: str) -> dict[str, Any]:
+        return {"route": "cancel", "job_id": job_id}
+
+    routes = (
+        Route("api/jobs", jobs),
+        Route("api/jobs/<job_id>", job),
+        Route("api/jobs/<job_id>/cancel", cancel),
+    )
+    assert match_route(routes, "api/jobs") == (jobs, {})
+    assert match_route(routes, "api/jobs/abc") == (job, {"job_id": "abc"})
+    assert match_route(routes, "api/jobs/cancel") == (job, {"job_id": "cancel"})
+    assert match_route(routes, "api/jobs/abc/cancel") == (cancel, {"job_id": "abc"})
+    for key in ("", "api", "api/job", "api/jobs/abc/stop", "api/jobs/abc/cancel/x", "x/jobs"):
+        assert match_route(routes, key) is None

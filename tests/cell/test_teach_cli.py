@@ -7,7 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cell.cli import app
-from perception.reference import ReferenceModel
+from perception.pose import ReferenceModel
 from rebar_common.errors import DatasetError, InputError
 
 

@@ -60,7 +60,7 @@ def test_one_iteration_trains_exports_and_runs_in_onnxruntime(tmp_path: Path) ->
 def test_train_detector_without_torch_is_a_config_error(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    from cell import train_cli
+    from cell.cli import train as train_cli
 
     real_import = builtins.__import__
 

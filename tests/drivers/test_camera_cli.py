@@ -9,7 +9,7 @@ import typer
 from tests_drivers_helpers import free_tcp_endpoint, wait_until
 from typer.testing import CliRunner
 
-from cell import camera_cli
+from cell.cli import camera as camera_cli
 from drivers.zenoh_camera import ZenohCamera, ZenohCameraConfig
 
 

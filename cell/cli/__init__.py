@@ -1,7 +1,21 @@
 """The `rebar-cell` command line.
 
-Sub-command groups live in their own modules and register themselves here: simulator
-commands (`sim ...`) in `cell.sim_cli`, benchmarks (`bench ...`) in `cell.bench.*`.
+One module per command group, each exposing `register(app)` for its group:
+
+| module              | commands                                         |
+|---------------------|--------------------------------------------------|
+| `cell.demo`         | `demo`                                           |
+| `cell.cli.camera`   | `camera publish`                                 |
+| `cell.cli.perceive` | `perceive`                                       |
+| `cell.cli.service`  | `serve`, `submit`, `status`, `estop`             |
+| `cell.cli.train`    | `train-detector`, `detector-card`                |
+| `cell.cli.teach`    | `teach`                                          |
+| `cell.cli.sim`      | `sim generate`, `sim view`                       |
+| `cell.cli.ursim`    | `sim ursim`                                      |
+| `cell.bench.*`      | `bench sim`, `plan`, `detect`, `docking`, `pose` |
+
+`main` is the console script (`rebar-cell = "cell.cli:main"`); `python -m cell.cli` runs
+the same.
 """
 
 from __future__ import annotations
@@ -36,7 +50,7 @@ app.add_typer(bench_app, name="bench")
 err_console = Console(stderr=True)
 
 # Modules that add commands; each exposes `register(app)` for its group.
-SIM_MODULES = ["cell.sim_cli", "cell.ursim_cli"]
+SIM_MODULES = ["cell.cli.sim", "cell.cli.ursim"]
 BENCH_MODULES: list[str] = [
     "cell.bench.sim",
     "cell.bench.plan",
@@ -46,16 +60,21 @@ BENCH_MODULES: list[str] = [
 ]
 TOP_MODULES = [
     "cell.demo",
-    "cell.camera_cli",
-    "cell.perceive_cli",
-    "cell.service_cli",
-    "cell.train_cli",
-    "cell.teach_cli",
+    "cell.cli.camera",
+    "cell.cli.perceive",
+    "cell.cli.service",
+    "cell.cli.train",
+    "cell.cli.teach",
 ]
 
 
 def _register() -> None:
-    for group, names in ((sim_app, SIM_MODULES), (bench_app, BENCH_MODULES), (app, TOP_MODULES)):
+    groups: tuple[tuple[typer.Typer, list[str]], ...] = (
+        (sim_app, SIM_MODULES),
+        (bench_app, BENCH_MODULES),
+        (app, TOP_MODULES),
+    )
+    for group, names in groups:
         for name in names:
             importlib.import_module(name).register(group)
 
@@ -84,7 +103,3 @@ def main() -> None:
             sys.exit(130)
         raise
     sys.exit(rc if isinstance(rc, int) else 0)
-
-
-if __name__ == "__main__":
-    main()

@@ -91,7 +91,7 @@ def teach(
 ) -> None:
     """Build a reference model (PLY + card) from K posed views of a BOP dataset."""
     from perception.bop import BopDataset
-    from perception.reference import FusionConfig, ReferenceModel, ReferenceView
+    from perception.pose import FusionConfig, ReferenceModel, ReferenceView
     from rebar_common.errors import DatasetError, InputError
 
     if out.suffix.lower() != ".ply":
