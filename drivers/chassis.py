@@ -102,13 +102,13 @@ class SerialBase(BaseDriver):
         return self._stops.value
 
     def command_velocity(
-        self, v_mps: float, omega_radps: float, *, stop_generation: int | None = None
+        self, v_mps: float, omega_rad_s: float, *, stop_generation: int | None = None
     ) -> VelocityCommand:
         generation = self._stops.resolve(stop_generation)
         self._check()
         lim = self.config.limits
         v, cv = clamp_symmetric("v_mps", v_mps, lim.v_max_mps, lim.strict, log)
-        w, cw = clamp_symmetric("omega_radps", omega_radps, lim.omega_max_radps, lim.strict, log)
+        w, cw = clamp_symmetric("omega_rad_s", omega_rad_s, lim.omega_max_rad_s, lim.strict, log)
         if self._stops.stopped_since(generation):
             log.warning("base: velocity command after a stop sent as zero")
             v, w, cv, cw = 0.0, 0.0, True, True
@@ -124,10 +124,10 @@ class SerialBase(BaseDriver):
             )
         return VelocityCommand(
             v_mps=ack.v_mps,
-            omega_radps=ack.omega_radps,
+            omega_rad_s=ack.omega_rad_s,
             requested_v_mps=float(v_mps),
-            requested_omega_radps=float(omega_radps),
-            clamped=cv or cw or abs(ack.v_mps - v) > 1e-4 or abs(ack.omega_radps - w) > 1e-4,
+            requested_omega_rad_s=float(omega_rad_s),
+            clamped=cv or cw or abs(ack.v_mps - v) > 1e-4 or abs(ack.omega_rad_s - w) > 1e-4,
             stamp_s=time.monotonic(),
         )
 
@@ -139,7 +139,7 @@ class SerialBase(BaseDriver):
             y_m=rep.y_m,
             yaw_rad=rep.yaw_rad,
             v_mps=rep.v_mps,
-            omega_radps=rep.omega_radps,
+            omega_rad_s=rep.omega_rad_s,
             # Host time on arrival, like every other stamp the host sees; the controller's
             # own clock (rep.stamp_ms) runs from its power-up.
             stamp_s=time.monotonic(),
@@ -167,7 +167,7 @@ class SerialBase(BaseDriver):
             estop=bool(hb.faults & bp.FAULT_ESTOP),
             faults=bp.fault_names(hb.faults),
             v_mps=odo.v_mps,
-            omega_radps=odo.omega_radps,
+            omega_rad_s=odo.omega_rad_s,
         )
 
     def clear_faults(self) -> None:

@@ -309,9 +309,9 @@ class ArmDriver(Device):
 @dataclass(frozen=True)
 class BaseLimits:
     v_max_mps: float = 0.5
-    omega_max_radps: float = 1.0
+    omega_max_rad_s: float = 1.0
     accel_max_mps2: float = 0.5
-    alpha_max_radps2: float = 1.5
+    alpha_max_rad_s2: float = 1.5
     #: Raise `LimitExceeded` instead of clamping a command outside the limits.
     strict: bool = False
 
@@ -321,9 +321,9 @@ class VelocityCommand:
     """The twist that was actually sent (after clamping), and what had been requested."""
 
     v_mps: float
-    omega_radps: float
+    omega_rad_s: float
     requested_v_mps: float
-    requested_omega_radps: float
+    requested_omega_rad_s: float
     clamped: bool
     stamp_s: float
 
@@ -336,7 +336,7 @@ class Odometry:
     y_m: float
     yaw_rad: float
     v_mps: float
-    omega_radps: float
+    omega_rad_s: float
     stamp_s: float
 
     @property
@@ -352,7 +352,7 @@ class BaseStatus:
     estop: bool
     faults: tuple[str, ...] = ()
     v_mps: float = 0.0
-    omega_radps: float = 0.0
+    omega_rad_s: float = 0.0
 
 
 class BaseDriver(Device):
@@ -374,7 +374,7 @@ class BaseDriver(Device):
 
     @abstractmethod
     def command_velocity(
-        self, v_mps: float, omega_radps: float, *, stop_generation: int | None = None
+        self, v_mps: float, omega_rad_s: float, *, stop_generation: int | None = None
     ) -> VelocityCommand:
         """Send one twist command; it holds only until the watchdog expires.
 

@@ -55,7 +55,7 @@ class ServoStep:
 
     @property
     def twist(self) -> tuple[float, float]:
-        """The command as (v_mps, omega_radps)."""
+        """The command as (v_mps, omega_rad_s)."""
         return (0.0, self.command) if self.angular else (self.command, 0.0)
 
 
@@ -77,14 +77,14 @@ class LegServo:
         start: Pose2D,
         *,
         v_max_mps: float,
-        omega_max_radps: float,
+        omega_max_rad_s: float,
         accel_max_mps2: float,
-        alpha_max_radps2: float,
+        alpha_max_rad_s2: float,
     ) -> LegServo:
         """A leg within the base's limits (those of `drivers.interfaces.BaseLimits`)."""
         if angular:
-            speed = min(TURN_SPEED_MAX_RADPS, omega_max_radps)
-            accel = ACCEL_FRACTION * alpha_max_radps2
+            speed = min(TURN_SPEED_MAX_RADPS, omega_max_rad_s)
+            accel = ACCEL_FRACTION * alpha_max_rad_s2
         else:
             speed = min(DRIVE_SPEED_MAX_MPS, v_max_mps)
             accel = ACCEL_FRACTION * accel_max_mps2

@@ -246,9 +246,9 @@ class JobContext:
                 angular,
                 Pose2D(odo.x_m, odo.y_m, odo.yaw_rad),
                 v_max_mps=lim.v_max_mps,
-                omega_max_radps=lim.omega_max_radps,
+                omega_max_rad_s=lim.omega_max_rad_s,
                 accel_max_mps2=lim.accel_max_mps2,
-                alpha_max_radps2=lim.alpha_max_radps2,
+                alpha_max_rad_s2=lim.alpha_max_rad_s2,
             )
 
         odo0 = base.odometry()
@@ -262,7 +262,7 @@ class JobContext:
                 generation = base.stop_generation
                 self.check()
                 odo = base.odometry()
-                jump = odometry_jump(prev, odo, lim.v_max_mps, lim.omega_max_radps)
+                jump = odometry_jump(prev, odo, lim.v_max_mps, lim.omega_max_rad_s)
                 if jump is not None:
                     before_reset += last_done
                     log.warning(
@@ -278,7 +278,7 @@ class JobContext:
                 prev = odo
                 step = leg.step(
                     Pose2D(odo.x_m, odo.y_m, odo.yaw_rad),
-                    odo.omega_radps if angular else odo.v_mps,
+                    odo.omega_rad_s if angular else odo.v_mps,
                 )
                 last_done = step.done
                 if progress is not None:
@@ -319,7 +319,7 @@ JUMP_FLOOR_RAD = 0.02
 
 
 def odometry_jump(
-    prev: Odometry, now: Odometry, v_max_mps: float, omega_max_radps: float
+    prev: Odometry, now: Odometry, v_max_mps: float, omega_max_rad_s: float
 ) -> str | None:
     """Why `now` cannot follow `prev` by motion (a controller reboot or restarted driver
     resets the odometry to 0), or None."""
@@ -330,7 +330,7 @@ def odometry_jump(
         return f"stamp went back {prev.stamp_s - now.stamp_s:.3f} s"
     if moved > JUMP_FACTOR * v_max_mps * dt + JUMP_FLOOR_M:
         return f"{moved:.3f} m in {dt:.3f} s"
-    if turned > JUMP_FACTOR * omega_max_radps * dt + JUMP_FLOOR_RAD:
+    if turned > JUMP_FACTOR * omega_max_rad_s * dt + JUMP_FLOOR_RAD:
         return f"{turned:.3f} rad in {dt:.3f} s"
     return None
 

@@ -39,7 +39,7 @@ class SetVelocity(Message):
     TYPE: ClassVar[int] = 0x01
     FORMAT: ClassVar[str] = "ff"
     v_mps: float
-    omega_radps: float
+    omega_rad_s: float
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class VelocityAck(Message):
     TYPE: ClassVar[int] = 0x81
     FORMAT: ClassVar[str] = "ffH"
     v_mps: float
-    omega_radps: float
+    omega_rad_s: float
     faults: int
 
 
@@ -81,7 +81,7 @@ class OdometryReport(Message):
     y_m: float
     yaw_rad: float
     v_mps: float
-    omega_radps: float
+    omega_rad_s: float
     stamp_ms: int
     faults: int
 

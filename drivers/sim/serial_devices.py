@@ -260,7 +260,7 @@ class BaseControllerEmulator(PtyDevice):
         noise: UnicycleNoise | None = None,
     ) -> None:
         super().__init__(bp.BASE_MESSAGES, "base")
-        self.limits = limits or BaseLimits(v_max_mps=1.0, omega_max_radps=2.0)
+        self.limits = limits or BaseLimits(v_max_mps=1.0, omega_max_rad_s=2.0)
         self.t0_s = time.monotonic()
         self.model = UnicycleModel(
             self.limits, watchdog_timeout_s, self.t0_s, noise=noise or UnicycleNoise()
@@ -283,7 +283,7 @@ class BaseControllerEmulator(PtyDevice):
         m = self.model
         m.advance_to(now_s)
         if isinstance(message, bp.SetVelocity):
-            v, w = message.v_mps, message.omega_radps
+            v, w = message.v_mps, message.omega_rad_s
             if not (math.isfinite(v) and math.isfinite(w)):
                 return [(Nack(NACK_BAD_VALUE, message.TYPE), seq)]
             if self.latched_faults & bp.LATCHING_FAULTS:
@@ -291,7 +291,7 @@ class BaseControllerEmulator(PtyDevice):
                 return [(bp.VelocityAck(0.0, 0.0, self.fault_word()), seq)]
             # Firmware limits: the last line of defence behind the driver's own limits.
             v = max(-self.limits.v_max_mps, min(self.limits.v_max_mps, v))
-            w = max(-self.limits.omega_max_radps, min(self.limits.omega_max_radps, w))
+            w = max(-self.limits.omega_max_rad_s, min(self.limits.omega_max_rad_s, w))
             m.command(v, w, now_s)
             return [(bp.VelocityAck(v, w, self.fault_word()), seq)]
         if isinstance(message, bp.Stop):
@@ -306,7 +306,7 @@ class BaseControllerEmulator(PtyDevice):
                         m.odom_y_m,
                         m.odom_yaw_rad,
                         m.odom_v_mps,
-                        m.odom_omega_radps,
+                        m.odom_omega_rad_s,
                         stamp_ms,
                         self.fault_word(),
                     ),

@@ -35,7 +35,7 @@ def test_context_manager_connects_and_closes(
 def test_command_returns_what_was_sent(base: BaseHarness) -> None:
     cmd = base.driver.command_velocity(0.2, -0.3)
     assert cmd.v_mps == pytest.approx(0.2, abs=1e-6)
-    assert cmd.omega_radps == pytest.approx(-0.3, abs=1e-6)
+    assert cmd.omega_rad_s == pytest.approx(-0.3, abs=1e-6)
     assert not cmd.clamped
 
 
@@ -54,14 +54,14 @@ def test_limits_clamp_and_log(base: BaseHarness, caplog: pytest.LogCaptureFixtur
     with caplog.at_level(logging.WARNING):
         cmd = base.driver.command_velocity(5.0, -9.0)
     assert cmd.v_mps == pytest.approx(LIMITS.v_max_mps, abs=1e-6)
-    assert cmd.omega_radps == pytest.approx(-LIMITS.omega_max_radps, abs=1e-6)
+    assert cmd.omega_rad_s == pytest.approx(-LIMITS.omega_max_rad_s, abs=1e-6)
     assert cmd.clamped
     assert cmd.requested_v_mps == 5.0
     assert any("exceeds the limit" in r.message for r in caplog.records)
 
 
 def test_strict_limits_raise(base_factory: Callable[[BaseLimits], BaseHarness]) -> None:
-    h = base_factory(BaseLimits(v_max_mps=0.5, omega_max_radps=1.0, strict=True))
+    h = base_factory(BaseLimits(v_max_mps=0.5, omega_max_rad_s=1.0, strict=True))
     h.driver.connect()
     with pytest.raises(LimitExceeded):
         h.driver.command_velocity(0.8, 0.0)
@@ -81,7 +81,7 @@ def test_stop_confirms_and_base_comes_to_rest(base: BaseHarness) -> None:
     assert base.driver.stop() is True
     base.advance(0.3)
     st = base.driver.status()
-    assert abs(st.v_mps) < 1e-6 and abs(st.omega_radps) < 1e-6
+    assert abs(st.v_mps) < 1e-6 and abs(st.omega_rad_s) < 1e-6
 
 
 def test_watchdog_stops_the_base_when_commands_stop(base: BaseHarness) -> None:
@@ -129,10 +129,10 @@ def test_a_stop_between_the_callers_check_and_a_velocity_command_wins(base: Base
     generation = base.driver.stop_generation
     assert base.driver.stop()
     cmd = base.driver.command_velocity(0.3, 0.2, stop_generation=generation)
-    assert cmd.v_mps == 0.0 and cmd.omega_radps == 0.0 and cmd.clamped
+    assert cmd.v_mps == 0.0 and cmd.omega_rad_s == 0.0 and cmd.clamped
     assert cmd.requested_v_mps == pytest.approx(0.3)
     base.advance(0.2)
     odo = base.driver.odometry()
-    assert abs(odo.v_mps) < 1e-6 and abs(odo.omega_radps) < 1e-6
+    assert abs(odo.v_mps) < 1e-6 and abs(odo.omega_rad_s) < 1e-6
     cmd = base.driver.command_velocity(0.2, 0.0, stop_generation=base.driver.stop_generation)
     assert cmd.v_mps == pytest.approx(0.2, abs=1e-6)

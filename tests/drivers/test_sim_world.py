@@ -72,7 +72,7 @@ def test_bad_time_scale() -> None:
 
 
 def test_unicycle_respects_acceleration_limits() -> None:
-    lim = BaseLimits(v_max_mps=1.0, omega_max_radps=1.0, accel_max_mps2=0.5, alpha_max_radps2=1.0)
+    lim = BaseLimits(v_max_mps=1.0, omega_max_rad_s=1.0, accel_max_mps2=0.5, alpha_max_rad_s2=1.0)
     m = UnicycleModel(lim, watchdog_timeout_s=10.0, t0_s=0.0)
     m.command(1.0, 0.0, 0.0)
     m.advance_to(1.0)
@@ -83,7 +83,7 @@ def test_unicycle_respects_acceleration_limits() -> None:
 
 
 def test_unicycle_turns_in_a_circle() -> None:
-    lim = BaseLimits(v_max_mps=1.0, omega_max_radps=1.0, accel_max_mps2=1e6, alpha_max_radps2=1e6)
+    lim = BaseLimits(v_max_mps=1.0, omega_max_rad_s=1.0, accel_max_mps2=1e6, alpha_max_rad_s2=1e6)
     m = UnicycleModel(lim, watchdog_timeout_s=100.0, t0_s=0.0, step_s=0.001)
     m.command(0.5, 0.5, 0.0)  # radius 1 m
     m.advance_to(math.pi / 0.5)  # half a turn
@@ -92,7 +92,7 @@ def test_unicycle_turns_in_a_circle() -> None:
 
 
 def test_odometry_drifts_from_the_true_pose(world: SimWorld) -> None:
-    noise = UnicycleNoise(v_scale_error=0.02, yaw_drift_radps=0.01, v_noise_mps=0.01)
+    noise = UnicycleNoise(v_scale_error=0.02, yaw_drift_rad_s=0.01, v_noise_mps=0.01)
     base = SimBase(SimBaseConfig(noise=noise, watchdog_timeout_s=1.0), world)
     with base:
         for _ in range(40):

@@ -29,7 +29,7 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 
         time.sleep(poll_s)
 
 
-LIMITS = BaseLimits(v_max_mps=0.5, omega_max_radps=1.0, accel_max_mps2=2.0, alpha_max_radps2=4.0)
+LIMITS = BaseLimits(v_max_mps=0.5, omega_max_rad_s=1.0, accel_max_mps2=2.0, alpha_max_rad_s2=4.0)
 WATCHDOG_S = 0.2
 
 

@@ -19,9 +19,9 @@ from motion.errors import MotionInputError
 
 LIMITS = {
     "v_max_mps": 0.5,
-    "omega_max_radps": 1.0,
+    "omega_max_rad_s": 1.0,
     "accel_max_mps2": 0.5,
-    "alpha_max_radps2": 1.5,
+    "alpha_max_rad_s2": 1.5,
 }
 
 
@@ -65,7 +65,7 @@ def test_closed_loop_on_an_acceleration_limited_base_settles_within_budget(
 ) -> None:
     leg = LegServo.for_leg(target, angular, Pose2D(0, 0, 0), **LIMITS)
     dt, t, x, yaw, v = 0.02, 0.0, 0.0, 0.0, 0.0
-    a_max = LIMITS["alpha_max_radps2"] if angular else LIMITS["accel_max_mps2"]
+    a_max = LIMITS["alpha_max_rad_s2"] if angular else LIMITS["accel_max_mps2"]
     while True:
         step = leg.step(Pose2D(0.0 if angular else x, 0.0, yaw), v)
         if step.settled:

@@ -98,13 +98,13 @@ class SimBase(SimLink, BaseDriver):
         return self._stops.value
 
     def command_velocity(
-        self, v_mps: float, omega_radps: float, *, stop_generation: int | None = None
+        self, v_mps: float, omega_rad_s: float, *, stop_generation: int | None = None
     ) -> VelocityCommand:
         generation = self._stops.resolve(stop_generation)
         self._check_link()
         lim = self.config.limits
         v, cv = clamp_symmetric("v_mps", v_mps, lim.v_max_mps, lim.strict, log)
-        w, cw = clamp_symmetric("omega_radps", omega_radps, lim.omega_max_radps, lim.strict, log)
+        w, cw = clamp_symmetric("omega_rad_s", omega_rad_s, lim.omega_max_rad_s, lim.strict, log)
         if self._estop:
             raise DeviceFault("sim base: e-stop engaged: clear_faults() first")
         with self._stops.lock:  # check and command as one step: a stop cannot slip between
@@ -114,7 +114,7 @@ class SimBase(SimLink, BaseDriver):
                 v, w, cv, cw = 0.0, 0.0, True, True
             self.model.command(v, w, now_s)
         self._step(now_s)
-        return VelocityCommand(v, w, float(v_mps), float(omega_radps), cv or cw, now_s)
+        return VelocityCommand(v, w, float(v_mps), float(omega_rad_s), cv or cw, now_s)
 
     def odometry(self, timeout_s: float | None = None) -> Odometry:
         self._check_link()
@@ -122,7 +122,7 @@ class SimBase(SimLink, BaseDriver):
         m = self.model
         with m.lock:
             return Odometry(
-                m.odom_x_m, m.odom_y_m, m.odom_yaw_rad, m.odom_v_mps, m.odom_omega_radps, now_s
+                m.odom_x_m, m.odom_y_m, m.odom_yaw_rad, m.odom_v_mps, m.odom_omega_rad_s, now_s
             )
 
     def stop(self) -> bool:
@@ -143,7 +143,7 @@ class SimBase(SimLink, BaseDriver):
             estop=self._estop,
             faults=faults,
             v_mps=m.v_mps,
-            omega_radps=m.omega_radps,
+            omega_rad_s=m.omega_rad_s,
         )
 
     def clear_faults(self) -> None:
