@@ -49,6 +49,8 @@ from rebar_common.errors import CellError, InputError, JobError
 log = logging.getLogger(__name__)
 
 JSON = zenoh.Encoding.APPLICATION_JSON
+#: An e-stop request is a few bytes; a larger one is not looked at on the fast path.
+ESTOP_PAYLOAD_MAX = 4096
 
 
 class ServiceError(CellError):
@@ -177,6 +179,9 @@ class CellService:
         self.state_period_s = state_period_s
         self._zconf = zenoh_config
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="api")
+        # E-stop requests never wait behind the shared workers: releases and state reads
+        # of api/estop have this worker; every engage gets a thread of its own.
+        self._estop_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="estop")
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._publishers: dict[str, Any] = {}
@@ -224,6 +229,7 @@ class CellService:
         if self._state_thread is not None:
             self._state_thread.join(2.0)
         self._pool.shutdown(wait=True, cancel_futures=True)
+        self._estop_pool.shutdown(wait=True, cancel_futures=True)
         for d in reversed(self._decls):
             try:
                 d.undeclare()
@@ -280,13 +286,53 @@ class CellService:
     # -- requests ------------------------------------------------------------------------
 
     def _on_estop_put(self, sample: zenoh.Sample) -> None:
-        # The fast path: no parsing, nothing to validate; any put engages.
+        # The fast path: no parsing, nothing to validate; any put engages. The flag is set
+        # here, on zenoh's thread; stopping the devices runs on a thread of its own.
         log.error("e-stop put on %s", sample.key_expr)
-        self.runner.set_estop(True)
+        self.runner.engage_estop()
+        threading.Thread(target=self._stop_devices, name="estop-engage", daemon=True).start()
+
+    def _stop_devices(self) -> None:
+        try:
+            self.runner.stop_for_estop()
+        except Exception:  # never take the service down; the flag is already set
+            log.exception("e-stop: stopping the devices failed")
+
+    def _engage_and_answer(self, query: zenoh.Query) -> None:
+        try:
+            body = self.runner.stop_for_estop().model_dump(mode="json")
+            query.reply(query.key_expr, json.dumps(body), encoding=JSON)
+        except Exception as err:
+            log.exception("e-stop engage reply failed")
+            self._reply_err(query, "internal_error", f"{type(err).__name__}: {err}")
+        finally:
+            query.drop()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
+
+    def _is_engage(self, query: zenoh.Query) -> bool:
+        """An `api/estop` query whose (small) payload says engage: true."""
+        payload = query.payload
+        if payload is None or len(payload) > ESTOP_PAYLOAD_MAX:
+            return False
+        try:
+            data = json.loads(payload.to_bytes())
+        except (ValueError, RecursionError):
+            return False
+        return isinstance(data, dict) and data.get("engage") is True
 
     def _on_query(self, query: zenoh.Query) -> None:
+        if str(query.key_expr) == f"{self.prefix}/api/estop":
+            if self._is_engage(query):
+                # Engage wins at once: the flag is set before anything can queue.
+                self.runner.engage_estop()
+                threading.Thread(
+                    target=self._engage_and_answer, args=(query,), name="estop-engage", daemon=True
+                ).start()
+                return
+            pool = self._estop_pool
+        else:
+            pool = self._pool
         try:
-            self._pool.submit(self._answer, query)
+            pool.submit(self._answer, query)
         except RuntimeError:  # shutting down
             query.reply_err(
                 json.dumps(ErrorReply.of("shutting_down", "service stopping").model_dump())
@@ -365,7 +411,7 @@ class CellService:
             req = EstopRequest.model_validate(data)
         except Exception as err:
             raise BadPayload(f'e-stop request: expected {{"engage": true|false}}: {err}') from None
-        return self.runner.set_estop(req.engage).model_dump(mode="json")
+        return self.runner.set_estop(req.engage, req.epoch).model_dump(mode="json")
 
     def _state(self, data: Any) -> dict[str, Any]:
         return self.runner.cell_state().model_dump(mode="json")
