@@ -46,7 +46,7 @@ test: venv
 lint: venv
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy drivers motion rebar_common
+	$(BIN)/mypy drivers motion rebar_common perception cell/jobs
 
 format: venv
 	$(BIN)/ruff format .

@@ -178,6 +178,9 @@ class DriversConfig(_Strict):
 
 
 class ZenohConfig(_Strict):
+    """The cell's zenoh session. `listen`, `connect` and `multicast_scouting` always apply,
+    also over a `config_file` (which brings TLS, access control and the rest)."""
+
     mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:0"])
     connect: list[str] = Field(default_factory=list)
@@ -227,6 +230,20 @@ class SimConfig(_Strict):
     )
 
 
+class JobsConfig(_Strict):
+    """Bounds on what the job runner holds."""
+
+    max_queued: int = Field(
+        default=32, ge=1, le=10_000, description="queued jobs (not the running one) at most"
+    )
+    keep_finished: int = Field(
+        default=200,
+        ge=1,
+        le=100_000,
+        description="finished jobs kept (in memory and in the journal); older ones are dropped",
+    )
+
+
 class CellConfig(_Strict):
     cell_id: str = Field(default="sim", pattern=r"^[A-Za-z0-9_\-]+$")
     camera: CameraConfig = Field(default_factory=CameraConfig)
@@ -237,6 +254,7 @@ class CellConfig(_Strict):
     docking: DockingConfig = Field(default_factory=DockingConfig)
     survey: SurveyConfig = Field(default_factory=SurveyConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
+    jobs: JobsConfig = Field(default_factory=JobsConfig)
     journal_path: Path = Path("runs/journal.sqlite")
 
     @model_validator(mode="after")

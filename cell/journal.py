@@ -4,7 +4,8 @@ Write-ahead rule: the service writes the journal before it publishes the matchin
 and marks an intersection `started` before it triggers the tool, so a crash at any point
 leaves the journal at or ahead of what anyone was told. On restart the job that was running
 is resumed (see `cell.jobs`): it re-perceives and matches the intersections already tied (or
-started: the tool may have fired) by position, and never ties them again.
+started: the tool may have fired) by position in the job's cage frame, and never ties
+them again.
 
 Corruption never crashes the service and never gets anything tied twice:
 
@@ -155,7 +156,8 @@ class TieRow:
     job_id: str
     zone: int
     order: int
-    position_base_m: tuple[float, float, float]
+    #: Where the crossing is, in the job's cage frame (`cell.jobs.registration`), metres.
+    position_m: tuple[float, float, float]
     status: str  # "started", then the tie result ("ok", "jam", ...)
     result: dict[str, Any]
 
@@ -767,6 +769,38 @@ class Journal:
                 log.error("journal: job row %s unreadable: %s", jid, err)
         return out
 
+    def prune_finished(self, keep: int) -> list[str]:
+        """Drop all but the `keep` most recently finished jobs (done, failed, cancelled):
+        their job rows, tie rows and per-job key/value rows (`move/`, `zone/`, `cage/`).
+        Unfinished jobs are never touched, nor the job whose row holds the journal's last
+        write (the head the witness file checks). Returns the dropped job ids."""
+        terminal = sorted(s.value for s in TERMINAL_STATES)
+        with self._lock:
+            conn = self._conn
+            rows = conn.execute(
+                f"SELECT job_id, wn FROM jobs WHERE state IN ({', '.join('?' * len(terminal))}) "
+                "ORDER BY updated_s DESC, seq DESC",
+                terminal,
+            ).fetchall()
+            head_wn = self._head[0]
+            at_head = {r[0] for r in conn.execute("SELECT job_id FROM ties WHERE wn=?", (head_wn,))}
+            drop = [
+                str(jid) for jid, wn in rows[max(keep, 0) :] if wn != head_wn and jid not in at_head
+            ]
+            if not drop:
+                return []
+            with conn:
+                for jid in drop:
+                    conn.execute("DELETE FROM jobs WHERE job_id=?", (jid,))
+                    conn.execute("DELETE FROM ties WHERE job_id=?", (jid,))
+                    for prefix in ("move/", "zone/", "cage/"):
+                        conn.execute(
+                            "DELETE FROM kv WHERE key=? OR key LIKE ? ESCAPE '\\'",
+                            (f"{prefix}{jid}", _like_prefix(f"{prefix}{jid}/")),
+                        )
+        log.info("journal: dropped %d finished job(s) beyond the %d kept", len(drop), keep)
+        return drop
+
     # -- ties ----------------------------------------------------------------------------
 
     def _write_tie(
@@ -804,10 +838,10 @@ class Journal:
             self._committed(wn, h)
 
     def tie_started(
-        self, job_id: str, zone: int, order: int, position_base_m: tuple[float, float, float]
+        self, job_id: str, zone: int, order: int, position_m: tuple[float, float, float]
     ) -> None:
         """Before the tool fires: from now on this intersection counts as possibly tied."""
-        x, y, z = (float(v) for v in position_base_m)
+        x, y, z = (float(v) for v in position_m)
         self._write_tie(job_id, int(zone), int(order), (x, y, z), "started", "{}")
 
     def tie_finished(
@@ -867,3 +901,8 @@ def _parse_head(raw: Any) -> tuple[int, str]:
     if not isinstance(data, dict):
         raise ValueError(f"journal head is {data!r}")
     return _int(data.get("n"), "journal head n"), _text(data.get("h"), "journal head h")
+
+
+def _like_prefix(text: str) -> str:
+    """A LIKE pattern (ESCAPE '\\') matching keys that start with `text`."""
+    return text.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"

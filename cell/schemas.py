@@ -6,10 +6,16 @@ job events (`JobEvent`), the cell state (`CellState`), the e-stop request (`Esto
 and the error payload (`ErrorReply`). `TERMINAL_STATES` are the job states a job never
 leaves.
 
+What clients send (`_Request`: the job specs, the e-stop request) is validated in pydantic's
+strict mode, exactly as the published JSON Schemas say: a boolean is a JSON boolean (never
+`"no"`, `0` or `"false"`), an integer a JSON integer (never `"2"`, `2.0` or `true`), a number
+a JSON number (an integer such as `1` is a number). `describe_errors` words pydantic's
+errors as `field: expected ..., got <JSON>` (no library URLs).
+
 `EXPORTED` names the JSON Schema files: `docs/schemas/<name>.schema.json` (`job_spec` is
-the union of the three specs, through `JobSpecDoc`). `python -m cell.schemas` regenerates
-them with `export_schemas`; `tests/cell/test_cell_schemas.py` checks that the committed
-files match these models.
+the `oneOf` of the three specs discriminated by `kind`, what a client validates a spec
+against). `python -m cell.schemas` regenerates them with `export_schemas`;
+`tests/cell/test_cell_schemas.py` checks that the committed files match these models.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from rebar_common.errors import JobError
+from rebar_common.errors import InputError, JobError
 
 Matrix4 = list[list[float]]
 
@@ -30,11 +36,17 @@ class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class _Request(_Msg):
+    """A message a client sends: validated strictly (JSON types as the schema says)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
 # ------------------------------------------------------------------------------------------
 # Job specs
 
 
-class DockSpec(_Msg):
+class DockSpec(_Request):
     """Servo the base to `standoff_m` in front of the cage's front layer, facing it."""
 
     kind: Literal["dock"]
@@ -46,7 +58,7 @@ class DockSpec(_Msg):
     max_iterations: int = Field(default=8, ge=1, le=50)
 
 
-class TieSpec(_Msg):
+class TieSpec(_Request):
     """Tie the intersections of the zone in front of the robot."""
 
     kind: Literal["tie"]
@@ -54,7 +66,7 @@ class TieSpec(_Msg):
     order_method: Literal["plane", "pixel"] = "plane"
 
 
-class CageJobSpec(_Msg):
+class CageJobSpec(_Request):
     """Dock + tie for `zones` work zones, moving the base along the cage between them."""
 
     kind: Literal["cage"]
@@ -73,32 +85,94 @@ JobSpec = Annotated[DockSpec | TieSpec | CageJobSpec, Field(discriminator="kind"
 _SPEC_ADAPTER: TypeAdapter[DockSpec | TieSpec | CageJobSpec] = TypeAdapter(JobSpec)
 
 
-class JobSpecDoc(BaseModel):
-    """Wrapper used only to export the job spec union as one schema."""
-
-    spec: JobSpec
-
-
 def parse_job_spec(data: Any) -> DockSpec | TieSpec | CageJobSpec:
-    """Validate a job spec (a dict or JSON text); a bad one raises `JobError` naming the
-    field and what was wrong."""
+    """Validate a job spec (a dict or JSON text), strictly; a bad one raises `JobError`
+    naming the field and what was wrong."""
     try:
         if isinstance(data, (str, bytes, bytearray)):
             return _SPEC_ADAPTER.validate_json(data)
         return _SPEC_ADAPTER.validate_python(data)
     except ValidationError as err:
-        raise JobError(format_validation_error(err)) from None
+        raise JobError("invalid job spec: " + describe_errors(err, tagged=True)) from None
 
 
-def format_validation_error(err: ValidationError) -> str:
+def parse_estop_request(data: Any) -> EstopRequest:
+    """Validate an e-stop request (a dict), strictly; a bad one raises `InputError`
+    (`bad_payload`) naming the field."""
+    try:
+        return EstopRequest.model_validate(data)
+    except ValidationError as err:
+        raise BadRequest(
+            'e-stop request (expected {"engage": true|false, "epoch": int|null}): '
+            + describe_errors(err)
+        ) from None
+
+
+class BadRequest(InputError):
+    """A request payload that is not what its schema says."""
+
+    code = "bad_payload"
+
+
+#: pydantic error type -> what was expected, in JSON's words.
+_EXPECTED = {
+    "bool_type": "expected a JSON boolean",
+    "bool_parsing": "expected a JSON boolean",
+    "int_type": "expected a JSON integer",
+    "int_parsing": "expected a JSON integer",
+    "int_from_float": "expected a JSON integer",
+    "float_type": "expected a JSON number",
+    "float_parsing": "expected a JSON number",
+    "string_type": "expected a JSON string",
+    "model_type": "expected a JSON object",
+    "model_attributes_type": "expected a JSON object",
+    "dict_type": "expected a JSON object",
+    "list_type": "expected a JSON array",
+    "extra_forbidden": "unknown field",
+    "missing": "required field missing",
+    "union_tag_not_found": "required field missing (one of 'dock', 'tie', 'cage')",
+}
+
+
+def _shown(value: Any) -> str:
+    try:
+        text = json.dumps(value, allow_nan=True)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def describe_errors(err: ValidationError, *, tagged: bool = False, limit: int = 5) -> str:
+    """pydantic's errors as `loc: what was expected, got <the value as JSON>`, joined by
+    `; ` (at most `limit`). `tagged`: the first location element is the union's tag (the
+    spec's `kind`), left out."""
     parts = []
-    for e in err.errors()[:5]:
-        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        shown = repr(e.get("input"))
-        if len(shown) > 60:
-            shown = shown[:57] + "..."
-        parts.append(f"{loc}: {e['msg']} (got {shown})")
-    return "invalid job spec: " + "; ".join(parts)
+    errors = err.errors(include_url=False)
+    for e in errors[:limit]:
+        loc = list(e["loc"])
+        if tagged and loc and e["type"] not in ("union_tag_invalid", "union_tag_not_found"):
+            loc = loc[1:]
+        where = ".".join(str(p) for p in loc) or "<root>"
+        kind = e["type"]
+        if kind == "literal_error":
+            what = f"expected {e.get('ctx', {}).get('expected', 'one of the listed values')}"
+        elif kind == "union_tag_invalid":
+            where = "kind"
+            what = f"expected one of {e.get('ctx', {}).get('expected_tags', 'dock, tie, cage')}"
+        elif kind == "union_tag_not_found":
+            where = "kind"
+            what = _EXPECTED[kind]
+        else:
+            what = _EXPECTED.get(kind) or e["msg"][:1].lower() + e["msg"][1:]
+        if kind in ("missing", "union_tag_not_found"):
+            parts.append(f"{where}: {what}")
+        elif kind == "union_tag_invalid":
+            parts.append(f"{where}: {what}, got {_shown(e.get('ctx', {}).get('tag'))}")
+        else:
+            parts.append(f"{where}: {what}, got {_shown(e.get('input'))}")
+    if len(errors) > limit:
+        parts.append(f"... and {len(errors) - limit} more")
+    return "; ".join(parts)
 
 
 # ------------------------------------------------------------------------------------------
@@ -223,7 +297,7 @@ class CellState(_Msg):
     stamp_s: float
 
 
-class EstopRequest(_Msg):
+class EstopRequest(_Request):
     engage: bool
     #: For a release: the `estop_epoch` of the cell state the operator acted on. The release
     #: is refused when the e-stop was engaged again since (engage always wins).
@@ -243,8 +317,8 @@ class ErrorReply(_Msg):
         return ErrorReply(error=ErrorBody(code=code, message=message))
 
 
-EXPORTED: dict[str, type[BaseModel]] = {
-    "job_spec": JobSpecDoc,
+EXPORTED: dict[str, type[BaseModel] | TypeAdapter[Any]] = {
+    "job_spec": _SPEC_ADAPTER,
     "dock_spec": DockSpec,
     "tie_spec": TieSpec,
     "cage_spec": CageJobSpec,
@@ -257,11 +331,21 @@ EXPORTED: dict[str, type[BaseModel]] = {
 }
 
 
+def _json_schema(model: type[BaseModel] | TypeAdapter[Any]) -> dict[str, Any]:
+    if isinstance(model, TypeAdapter):
+        schema = dict(model.json_schema())
+        schema.update(
+            title="JobSpec",
+            description="A job spec: one of DockSpec, TieSpec, CageJobSpec, chosen by `kind`.",
+        )
+        return schema
+    return model.model_json_schema()
+
+
 def schema_texts() -> dict[str, str]:
     """File name -> JSON Schema text of every exported message."""
     return {
-        f"{name}.schema.json": json.dumps(model.model_json_schema(), indent=2, sort_keys=True)
-        + "\n"
+        f"{name}.schema.json": json.dumps(_json_schema(model), indent=2, sort_keys=True) + "\n"
         for name, model in EXPORTED.items()
     }
 

@@ -5,7 +5,7 @@
 | `api/jobs`                   | queryable         | job spec JSON -> job record; none -> list     |
 | `api/jobs/<job_id>`          | queryable         | -> job record                                |
 | `api/jobs/<job_id>/cancel`   | queryable         | -> job record after cancel                   |
-| `api/estop`                  | queryable         | `{"engage": bool}` -> cell state; none: read |
+| `api/estop`                  | queryable         | `{"engage": bool, "epoch"}` -> cell state    |
 | `api/state`                  | queryable         | -> cell state                                |
 | `estop`                      | subscriber        | any put engages the e-stop                   |
 | `events/jobs/<job_id>`       | publisher         | `JobEvent`                                   |
@@ -15,8 +15,10 @@
 Queries on `api/**` are dispatched by the route table `CellService._routes` (key pattern ->
 handler; a `<name>` chunk matches one key chunk and is passed to the handler as `name`); a
 key that matches no route is `not_found`. Every request is validated (size cap, UTF-8,
-JSON, pydantic); a bad one gets `reply_err` with `{"error": {"code", "message"}}` and the
-service keeps running. Handlers run on a small thread pool, never on zenoh's own threads,
+JSON, nesting depth, pydantic in strict mode); a bad one gets `reply_err` with
+`{"error": {"code", "message"}}` (JSON, encoding application/json) and the service keeps
+running. The size cap is checked on the payload's length before a byte of it is copied or
+decoded. Handlers run on a small thread pool, never on zenoh's own threads,
 so a slow request cannot stall the session. `CellClient` is the matching client (CLI, demo,
 tests).
 """
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import threading
 import time
@@ -39,10 +42,16 @@ import numpy as np
 import zenoh
 
 from cell.assembly import Cell, build_cell
-from cell.config import CellConfig
+from cell.config import CellConfig, ZenohConfig
 from cell.jobs import JobRunner, ZoneOutcome
 from cell.journal import Journal
-from cell.schemas import TERMINAL_STATES, ErrorReply, EstopRequest, JobList, JobRecord
+from cell.schemas import (
+    TERMINAL_STATES,
+    ErrorReply,
+    JobList,
+    JobRecord,
+    parse_estop_request,
+)
 from perception.frames import CameraIntrinsics
 from rebar_common.errors import CellError, InputError, JobError
 
@@ -51,6 +60,8 @@ log = logging.getLogger(__name__)
 JSON = zenoh.Encoding.APPLICATION_JSON
 #: An e-stop request is a few bytes; a larger one is not looked at on the fast path.
 ESTOP_PAYLOAD_MAX = 4096
+#: The deepest nesting of arrays and objects a request may have (a job spec needs 1).
+MAX_JSON_DEPTH = 32
 
 
 class ServiceError(CellError):
@@ -81,6 +92,9 @@ class Route:
 
     pattern: str
     handler: Handler
+    #: Validates a payload (when there is one) before the handler sees it; raises a
+    #: `CellError` naming the field.
+    check: Callable[[Any], object] | None = None
 
     def match(self, parts: Sequence[str]) -> dict[str, str] | None:
         """The `<name>` values when the key's chunks `parts` match, else None."""
@@ -96,15 +110,42 @@ class Route:
         return params
 
 
-def match_route(routes: Sequence[Route], rel_key: str) -> tuple[Handler, dict[str, str]] | None:
-    """The handler of the first route that matches `rel_key` (the key below the cell's
-    prefix) and its `<name>` values, or None."""
+def find_route(routes: Sequence[Route], rel_key: str) -> tuple[Route, dict[str, str]] | None:
+    """The first route that matches `rel_key` (the key below the cell's prefix) and its
+    `<name>` values, or None."""
     parts = rel_key.split("/")
     for route in routes:
         params = route.match(parts)
         if params is not None:
-            return route.handler, params
+            return route, params
     return None
+
+
+def match_route(routes: Sequence[Route], rel_key: str) -> tuple[Handler, dict[str, str]] | None:
+    """The handler of the first route that matches `rel_key` and its `<name>` values."""
+    found = find_route(routes, rel_key)
+    return None if found is None else (found[0].handler, found[1])
+
+
+def json_depth(raw: bytes) -> int:
+    """How deeply arrays and objects nest in the JSON text `raw` (brackets inside strings
+    do not count), without parsing it: no recursion, linear time."""
+    if b"[" not in raw and b"{" not in raw:
+        return 0
+    text = _JSON_STRING.sub(b'""', raw)
+    brackets = np.frombuffer(text.translate(None, _NOT_BRACKETS), dtype=np.uint8)
+    if brackets.size == 0:
+        return 0
+    steps = np.where((brackets == ord("[")) | (brackets == ord("{")), 1, -1)
+    return int(np.cumsum(steps).max())
+
+
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -117,25 +158,51 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 
 def session_config(
     mode: str,
-    listen: list[str],
-    connect: list[str],
+    listen: list[str] | None,
+    connect: list[str] | None,
     multicast_scouting: bool = False,
     config_file: Path | None = None,
 ) -> zenoh.Config:
-    """A zenoh config that listens and connects only where told (gossip and multicast
-    scouting off unless asked); a zenoh config file (TLS, ACL) is the starting point when
-    given, and explicit endpoints override its own."""
+    """A zenoh config that listens and connects only where told, gossip and multicast
+    scouting off unless asked. A zenoh config file (TLS, ACL) is the starting point when
+    given; `mode`, the endpoints and the scouting settings are applied over it (logged
+    where they change the file's). `listen`/`connect` None keeps the file's own (a client
+    with its own file); without a file None is no endpoint."""
     conf = zenoh.Config.from_file(str(config_file)) if config_file is not None else zenoh.Config()
-    if config_file is None or mode:
-        conf.insert_json5("mode", json.dumps(mode))
-    if config_file is None:
-        conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
-        conf.insert_json5("scouting/gossip/enabled", "false")
-    if listen or config_file is None:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    if connect or config_file is None:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    settings: list[tuple[str, Any]] = [
+        ("mode", mode),
+        ("scouting/multicast/enabled", multicast_scouting),
+        ("scouting/gossip/enabled", False),
+    ]
+    if listen is not None or config_file is None:
+        settings.append(("listen/endpoints", list(listen or [])))
+    if connect is not None or config_file is None:
+        settings.append(("connect/endpoints", list(connect or [])))
+    for key, value in settings:
+        if config_file is not None:
+            try:
+                had = json.loads(conf.get_json(key))
+            except Exception:  # not set in the file (zenoh's default)
+                had = None
+            if had != value:
+                log.warning(
+                    "zenoh config %s: %s = %s overridden by the cell config: %s",
+                    config_file,
+                    key,
+                    json.dumps(had),
+                    json.dumps(value),
+                )
+        conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def cell_session_config(z: ZenohConfig) -> zenoh.Config:
+    """The service's zenoh config: cell.toml's `[zenoh]` mode, listen, connect and
+    multicast scouting always win over its `config_file` (defaults included: a cell that
+    does not say where it listens listens on loopback); gossip scouting is off."""
+    return session_config(
+        z.mode, list(z.listen), list(z.connect), z.multicast_scouting, z.config_file
+    )
 
 
 def _restore_sim_state(journal: Journal) -> tuple[tuple[float, float, float], Any] | None:
@@ -167,6 +234,8 @@ class CellService:
         self.prefix = f"rebar/{config.cell_id}"
         self.max_payload = config.zenoh.max_payload_bytes
         self.journal = Journal(config.journal_path)
+        # Finished jobs beyond jobs.keep_finished are not loaded (nor kept in the journal).
+        self.journal.prune_finished(config.jobs.keep_finished)
         if cell is None:
             restored = _restore_sim_state(self.journal)
             cell = build_cell(
@@ -194,21 +263,14 @@ class CellService:
             Route("api/jobs", self._jobs),
             Route("api/jobs/<job_id>", self._job_record),
             Route("api/jobs/<job_id>/cancel", self._job_cancel),
-            Route("api/estop", self._estop),
+            Route("api/estop", self._estop, check=parse_estop_request),
             Route("api/state", self._state),
         )
 
     # -- lifecycle -----------------------------------------------------------------------
 
     def start(self) -> CellService:
-        z = self.config.zenoh
-        # With a zenoh config file its own endpoints hold unless the cell config sets them.
-        explicit = z.config_file is None or "listen" in z.model_fields_set
-        listen = z.listen if explicit else []
-        connect = z.connect if z.config_file is None or "connect" in z.model_fields_set else []
-        conf = self._zconf or session_config(
-            z.mode, listen, connect, z.multicast_scouting, z.config_file
-        )
+        conf = self._zconf or cell_session_config(self.config.zenoh)
         self.cell.connect()
         self._session = zenoh.open(conf)
         s = self._session
@@ -314,10 +376,9 @@ class CellService:
         if payload is None or len(payload) > ESTOP_PAYLOAD_MAX:
             return False
         try:
-            data = json.loads(payload.to_bytes())
-        except (ValueError, RecursionError):
-            return False
-        return isinstance(data, dict) and data.get("engage") is True
+            return parse_estop_request(json.loads(payload.to_bytes())).engage
+        except (ValueError, RecursionError, CellError):
+            return False  # not a valid engage: the normal path answers bad_payload
 
     def _on_query(self, query: zenoh.Query) -> None:
         if str(query.key_expr) == f"{self.prefix}/api/estop":
@@ -333,10 +394,11 @@ class CellService:
             pool = self._pool
         try:
             pool.submit(self._answer, query)
-        except RuntimeError:  # shutting down
-            query.reply_err(
-                json.dumps(ErrorReply.of("shutting_down", "service stopping").model_dump())
-            )
+        except RuntimeError:  # shutting down: the pools are closed, the queryable not yet
+            try:
+                self._reply_err(query, "shutting_down", "the cell service is stopping")
+            finally:
+                query.drop()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -361,20 +423,30 @@ class CellService:
     def _payload(self, payload: zenoh.ZBytes | None) -> Any:
         if payload is None:
             return None
-        raw = payload.to_bytes()
-        if len(raw) > self.max_payload:
+        # The cap first, on the length alone: an oversize payload is never copied out of
+        # zenoh's buffer (`to_bytes`), decoded or parsed.
+        size = len(payload)
+        if size > self.max_payload:
             raise PayloadTooLarge(
-                f"payload of {len(raw)} bytes exceeds the limit of {self.max_payload} bytes"
+                f"payload of {size} bytes exceeds the limit of {self.max_payload} bytes "
+                "(zenoh.max_payload_bytes)"
             )
+        raw = payload.to_bytes()
         if not raw.strip():
             return None
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError as err:
             raise BadPayload(f"payload is not UTF-8 text: {err}") from None
+        depth = json_depth(raw)
+        if depth > MAX_JSON_DEPTH:
+            raise BadPayload(
+                f"payload nests arrays/objects {depth} deep, nested deeper than "
+                f"{MAX_JSON_DEPTH} is refused"
+            )
         try:
-            return json.loads(text)
-        except json.JSONDecodeError as err:
+            return json.loads(text, parse_constant=_no_constant)
+        except (ValueError, RecursionError) as err:  # JSONDecodeError is a ValueError
             raise BadPayload(f"payload is not JSON: {err}") from None
 
     def _handle(self, key: str, payload: zenoh.ZBytes | None) -> dict[str, Any]:
@@ -382,11 +454,13 @@ class CellService:
             raise BadPayload(f"wildcard queries are not served: {key!r}")
         rel = key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else ""
         data = self._payload(payload)
-        found = match_route(self._routes, rel)
+        found = find_route(self._routes, rel)
         if found is None:
             raise NotFound(f"no such API key {key!r}")
-        handler, params = found
-        return handler(data, **params)
+        route, params = found
+        if route.check is not None and data is not None:
+            route.check(data)
+        return route.handler(data, **params)
 
     # -- the API handlers: (the parsed payload, the key's `<params>`) -> the reply ----------
 
@@ -407,10 +481,7 @@ class CellService:
     def _estop(self, data: Any) -> dict[str, Any]:
         if data is None:
             return self.runner.cell_state().model_dump(mode="json")
-        try:
-            req = EstopRequest.model_validate(data)
-        except Exception as err:
-            raise BadPayload(f'e-stop request: expected {{"engage": true|false}}: {err}') from None
+        req = parse_estop_request(data)
         return self.runner.set_estop(req.engage, req.epoch).model_dump(mode="json")
 
     def _state(self, data: Any) -> dict[str, Any]:
@@ -502,7 +573,7 @@ class CellClient:
         return self.request("api/estop", json.dumps({"engage": engage}))
 
     def state(self) -> dict[str, Any]:
-        return self.request("api/estop")
+        return self.request("api/state")
 
     def alive(self, timeout_s: float = 2.0) -> bool:
         replies = self.session.liveliness().get(f"{self.prefix}/alive", timeout=timeout_s)

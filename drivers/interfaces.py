@@ -18,6 +18,9 @@ Rules every implementation follows (the contract suites in `tests/drivers/` chec
   of command and sends nothing when a stop came in between (a trajectory ends `stopped`
   with no sample sent, a tie `ABORTED` before the trigger, a velocity command goes out as
   zero). Without the argument the call takes the generation at its own entry.
+
+Over 500 lines on purpose: the four role interfaces and their shared value types are the
+contract every driver and twin is checked against, read as one page.
 """
 
 from __future__ import annotations

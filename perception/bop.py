@@ -18,6 +18,9 @@ Layout (https://bop.felk.cvut.cz format, one split `test`):
     DIR/test/000000/instance/000000.png uint16 per-pixel mesh id + 1 (0 = nothing), ours
 
 Millimetres exist only in these files; everything returned is in metres (DESIGN §3).
+
+Over 500 lines on purpose: the reader and the writer of the same files stay together, so a
+field's meaning (units, BOP's counts) is defined once for both.
 """
 
 from __future__ import annotations

@@ -45,6 +45,9 @@ probability of having missed a better all-inlier sample drops below 1 - `confide
   inliers of the same structure; score = inlier count, least-squares refit.
 
 `BASELINES` maps the benchmark's method names to the functions.
+
+Over 500 lines on purpose: five baselines around one shared hypothesise-and-verify loop
+(`_search`); split apart they would each need the loop's internals.
 """
 
 from __future__ import annotations

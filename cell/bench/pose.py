@@ -58,6 +58,9 @@ time. Both estimators get the same query inputs: frame, mask and board plane. Pe
 symmetries (all preset objects: the intersection, cube, pyramid, cylinder, cone), ADD for
 one without (`objects.<obj>.adds_metric` says which). `auc_adds` is the area under the
 ADD(-S) recall curve over thresholds [0, 0.1 d] divided by 0.1 d, in percent.
+
+Over 500 lines on purpose: the CAD and reference modes share the frame scoring and the JSON
+layout, which must stay one definition for the figures to be comparable.
 """
 
 from __future__ import annotations

@@ -55,21 +55,13 @@ def effective_config(
     from cell.config import config_from_dict
 
     cfg = load_config(config)
-    # Only what was set (in the file or here) is passed on, so a zenoh config file keeps its
-    # own endpoints unless they are overridden.
+    # The cell config's zenoh endpoints always apply, also over a zenoh config file (the
+    # service logs what they override there); the command line overrides them.
     data = cfg.model_dump(mode="python", exclude_unset=True)
     if cell_id is not None:
         data["cell_id"] = cell_id
     z = data.setdefault("zenoh", {})
-    if cfg.zenoh.config_file is not None:
-        # The zenoh config file is used instead of the endpoint keys of the cell config;
-        # only the command line overrides its endpoints.
-        z.pop("listen", None)
-        z.pop("connect", None)
-    if listen:
-        z["listen"] = resolve_port0(list(listen))
-    elif cfg.zenoh.config_file is None:
-        z["listen"] = resolve_port0(list(cfg.zenoh.listen))
+    z["listen"] = resolve_port0(list(listen) if listen else list(cfg.zenoh.listen))
     if connect:
         z["connect"] = list(connect)
     return config_from_dict(data, source="command line")
@@ -88,12 +80,11 @@ def _client(cfg: CellConfig, connect: list[str] | None, timeout_s: float = 10.0)
     if z.config_file is not None:
         # The client's own zenoh file (its certificate, the cell's endpoint) holds, unless
         # --connect overrides the endpoint.
-        eps = list(connect) if connect else []
-        conf = session_config(
+        eps = list(connect) if connect else None
+        conf = session_config(  # a client listens nowhere
             "client" if z.mode == "client" else "peer", [], eps, False, z.config_file
         )
-        conf.insert_json5("listen/endpoints", "[]")  # a client listens nowhere
-        return CellClient(cfg.cell_id, eps, timeout_s=timeout_s, zenoh_config=conf)
+        return CellClient(cfg.cell_id, eps or [], timeout_s=timeout_s, zenoh_config=conf)
     return CellClient(cfg.cell_id, client_endpoints(cfg, connect), timeout_s=timeout_s)
 
 

@@ -7,7 +7,8 @@
   checks, perceiving from the survey pose);
 - `dock`, `tie`, `move`: the steps (closed docking loop; perceive-plan-tie one zone; the
   shift to the next zone);
-- `registration`: zone bands, seam overlap and odometry registration (pure functions);
+- `registration`: the cage frame, zone bands, seam registration against every earlier zone
+  and the keep-out of tied and started crossings (pure functions);
 - `records`: typed journal records of the runner.
 """
 

@@ -203,7 +203,7 @@ def near_tie(p: F64, row: TieRow) -> bool:
     MATCH_TOL_M, or STARTED_KEEPOUT_M of a tie that was `started` (the tool may have
     fired; nothing is tied near it)."""
     tol = STARTED_KEEPOUT_M if row.status == "started" else MATCH_TOL_M
-    return float(np.linalg.norm(np.asarray(row.position_base_m) - p)) <= tol
+    return float(np.linalg.norm(np.asarray(row.position_m) - p)) <= tol
 
 
 def select_in_cage(
@@ -265,9 +265,7 @@ def match_prior(positions_m: Sequence[F64], prior: Sequence[TieRow]) -> dict[int
     for k, p in enumerate(positions_m):
         hits = [row for row in prior if near_tie(np.asarray(p, dtype=np.float64), row)]
         if hits:
-            done[k] = min(
-                hits, key=lambda r: float(np.linalg.norm(np.asarray(r.position_base_m) - p))
-            )
+            done[k] = min(hits, key=lambda r: float(np.linalg.norm(np.asarray(r.position_m) - p)))
     return done
 
 

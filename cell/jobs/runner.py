@@ -75,6 +75,12 @@ class EstopReleaseRefused(JobError):
     code = "estop_release_refused"
 
 
+class QueueFull(JobError):
+    """A job was submitted while `jobs.max_queued` jobs are waiting."""
+
+    code = "queue_full"
+
+
 class JobRunner:
     def __init__(
         self,
@@ -145,9 +151,22 @@ class JobRunner:
 
     def submit(self, spec_data: Any) -> JobRecord:
         spec = parse_job_spec(spec_data)
+        limits = self.cell.config.jobs
         with self._wake:
             if self._flags.estop.is_set():
                 raise EstopEngaged("the e-stop is engaged: release it before submitting a job")
+            waiting = sum(1 for j in self._queue if j != self._current)
+            if waiting >= limits.max_queued:
+                raise QueueFull(
+                    f"{waiting} jobs are queued, the most the cell takes (jobs.max_queued = "
+                    f"{limits.max_queued}): submit again when one has started or been cancelled"
+                )
+            # Finished jobs beyond jobs.keep_finished go, from memory and the journal.
+            finished = sum(1 for r in self._jobs.values() if r.state in TERMINAL_STATES)
+            if finished > limits.keep_finished:
+                for jid in self.journal.prune_finished(limits.keep_finished):
+                    self._jobs.pop(jid, None)
+                    self._seq.pop(jid, None)
             now = time.time()
             rec = JobRecord(
                 job_id=uuid.uuid4().hex[:12],

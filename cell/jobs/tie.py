@@ -381,7 +381,7 @@ def result_from_row(row: TieRow, base_T_cage: F64 | None = None) -> Intersection
     """A per-intersection result from its journal row ("started": the tool may have fired);
     the row's position (cage frame) is given in the base frame `base_T_cage`."""
     res = TieOutcome.from_json(row.result)
-    p = np.asarray(row.position_base_m, dtype=np.float64)
+    p = np.asarray(row.position_m, dtype=np.float64)
     if base_T_cage is not None:
         p = base_T_cage[:3, :3] @ p + base_T_cage[:3, 3]
     started = row.status == "started"

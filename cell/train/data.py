@@ -22,6 +22,9 @@ Images are cached letterboxed (640 px input space) but only their content rows, 
 compressed `.npz` per rendered frame, so re-training does not re-render. Every random draw
 comes from `np.random.default_rng([seed, STREAM_TAG, index])` (validation: index offset by
 `VAL_INDEX_OFFSET`), disjoint from the bench's `default_rng(seed)` streams.
+
+Over 500 lines on purpose: labels, negatives and augmentation must follow the bench's GT
+conventions exactly, so they live beside each other.
 """
 
 from __future__ import annotations

@@ -6,6 +6,9 @@ camera-side fill; depth noise follows `drivers.sim.noise`. Ground truth is exact
 target's canonical `cam_T_obj` (paper 000 eq. 7 among the model's symmetries), its visible
 mask and fraction, and the front/back layer planes in the camera frame (DESIGN §3:
 n.p + d = 0 with n toward the camera).
+
+Over 500 lines on purpose: one render pass (rays, shading, noise, ground truth) over the
+same per-frame buffers; splitting it would pass those buffers between modules.
 """
 
 from __future__ import annotations

@@ -309,6 +309,19 @@ def _too_few(prep: _Prepared) -> DockingError:
     )
 
 
+def _start(
+    keypoints_cam: npt.ArrayLike, params: SCRansacParams, rng: np.random.Generator | None
+) -> tuple[_Prepared, npt.NDArray[np.intp], str]:
+    """What both SC-RANSACs do first: check the params, clean the keypoints, draw the
+    hypothesis triples (the same draws for the same seed)."""
+    _check_params_type(params)
+    prep = _prepare(keypoints_cam, params.duplicate_tol_m)
+    if len(prep.points) < 3:
+        raise _too_few(prep)
+    tri, mode = _hypotheses(len(prep.points), params.max_exhaustive_n, params.max_hypotheses, rng)
+    return prep, tri, mode
+
+
 def sc_ransac_reference(
     keypoints_cam: npt.ArrayLike,
     intrinsics: CameraIntrinsics | None = None,
@@ -318,16 +331,11 @@ def sc_ransac_reference(
     """SC-RANSAC as the literal per-hypothesis loop (paper 004 §2.2); see the module
     docstring for the choices. Same arguments and result as `sc_ransac`. Slow: use it for
     tests and the speed ratio only."""
-    _check_params_type(params)
+    prep, tri, mode = _start(keypoints_cam, params, rng)
+    p, tol = prep.points, params.collinear_tol
+    n = len(p)
     threshold_m, weights, k_neighbours = params.threshold_m, params.weights, params.k_neighbours
     min_fov_fraction = params.min_fov_fraction
-    prep = _prepare(keypoints_cam, params.duplicate_tol_m)
-    p = prep.points
-    n = len(p)
-    if n < 3:
-        raise _too_few(prep)
-    tol = params.collinear_tol
-    tri, mode = _hypotheses(n, params.max_exhaustive_n, params.max_hypotheses, rng)
     records: list[tuple[int, Mask, float, float, float] | None] = []
     n_collinear = 0
     for h in range(len(tri)):
@@ -394,16 +402,11 @@ def sc_ransac(
     Raises DockingInputError for malformed input and DockingError when no plane can be
     chosen (fewer than 3 usable keypoints, all collinear, everything pruned).
     """
-    _check_params_type(params)
+    prep, tri, mode = _start(keypoints_cam, params, rng)
+    p, tol = prep.points, params.collinear_tol
+    n = len(p)
     threshold_m, weights, k_neighbours = params.threshold_m, params.weights, params.k_neighbours
     min_fov_fraction = params.min_fov_fraction
-    prep = _prepare(keypoints_cam, params.duplicate_tol_m)
-    p = prep.points
-    n = len(p)
-    if n < 3:
-        raise _too_few(prep)
-    tol = params.collinear_tol
-    tri, mode = _hypotheses(n, params.max_exhaustive_n, params.max_hypotheses, rng)
     normals, ds, ok = triple_planes(p, tri, tol)
     n_collinear = int((~ok).sum())
     diag = _base_diag(prep, mode, len(tri), n_collinear)

@@ -134,7 +134,7 @@ def test_resumed_job_never_overwrites_a_journalled_tie(tmp_path: Path) -> None:
         done = r.wait("r1", 60)
         assert done.state == JobState.DONE, done.reason
         rows = j.ties("r1")
-        far = [row for row in rows if row.position_base_m == (5.0, 5.0, 5.0)]
+        far = [row for row in rows if row.position_m == (5.0, 5.0, 5.0)]
         assert len(far) == 1 and far[0].order == 0 and far[0].status == "ok"
         # max_count 3 counts the one tied before: two new ties, under fresh keys.
         assert sum(1 for row in rows if row.status == "ok") == 3

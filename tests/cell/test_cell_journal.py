@@ -46,7 +46,7 @@ def test_jobs_and_ties_round_trip(tmp_path: Path) -> None:
     assert j2.jobs()[0]["state"] == "tying"
     rows = j2.ties("a")
     assert [(r.order, r.status) for r in rows] == [(3, "ok"), (4, "started")]
-    assert rows[1].position_base_m == (0.9, 0.25, 0.5)
+    assert rows[1].position_m == (0.9, 0.25, 0.5)
     assert j2.get_value("sim_state") == {"x_m": 1.0}
     j2.close()
 

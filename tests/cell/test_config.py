@@ -111,3 +111,14 @@ def test_bad_survey_and_docking_values(data, needle):
     with pytest.raises(ConfigError) as err:
         config_from_dict(data)
     assert needle in str(err.value)
+
+
+def test_job_bounds_come_from_the_config():
+    cfg = load_config(None)
+    assert cfg.jobs.max_queued == 32 and cfg.jobs.keep_finished == 200
+    cfg = config_from_dict({"jobs": {"max_queued": 3, "keep_finished": 7}})
+    assert (cfg.jobs.max_queued, cfg.jobs.keep_finished) == (3, 7)
+    for bad in ({"max_queued": 0}, {"keep_finished": 0}, {"max_queued": "many"}, {"max": 1}):
+        with pytest.raises(ConfigError) as ei:
+            config_from_dict({"jobs": bad})
+        assert "jobs." in str(ei.value)
