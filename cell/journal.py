@@ -38,6 +38,9 @@ Corruption never crashes the service and never gets anything tied twice:
 
 Every problem is in `Journal.journal_faults` (the runner adds them to the cell state's
 `faults`) and in `Journal.notes`, and logged.
+
+Over 500 lines on purpose: every check that a row can be trusted (schema, checksums, the
+chain, the head witness, quarantine) sits beside the code that writes it.
 """
 
 from __future__ import annotations

@@ -21,6 +21,9 @@ running. The size cap is checked on the payload's length before a byte of it is 
 decoded. Handlers run on a small thread pool, never on zenoh's own threads,
 so a slow request cannot stall the session. `CellClient` is the matching client (CLI, demo,
 tests).
+
+Over 500 lines on purpose: the service and its client speak the same keys, payload rules and
+error codes; kept together so one cannot drift from the other.
 """
 
 from __future__ import annotations

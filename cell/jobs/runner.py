@@ -17,6 +17,9 @@ Safety and faults:
 
 Every transition and every intersection outcome is journalled before its event is
 published (`cell.journal`); at start-up the job that was running is resumed.
+
+Over 500 lines on purpose: the queue, the worker thread and the e-stop share one lock and
+its invariants (engage wins, a release never waits); the steps live in their own modules.
 """
 
 from __future__ import annotations
