@@ -108,7 +108,8 @@ class IntersectionNet(nn.Module):
         self.head = nn.Sequential(_conv_bn(cn + 2, cn, 3), nn.Conv2d(cn, 4, 1))
         # Focal-loss prior: start at a 1 % crossing probability everywhere.
         head_out = self.head[-1]
-        assert isinstance(head_out, nn.Conv2d) and head_out.bias is not None
+        if not isinstance(head_out, nn.Conv2d) or head_out.bias is None:
+            raise TypeError("the head must end in a biased Conv2d (the focal-loss prior)")
         nn.init.constant_(head_out.bias, 0.0)
         with torch.no_grad():
             head_out.bias[0] = -math.log((1 - 0.01) / 0.01)
@@ -208,7 +209,8 @@ def count_macs(net: nn.Module, input_px: int = 640) -> int:
 
     def hook(m: nn.Module, _inp: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
         nonlocal macs
-        assert isinstance(m, nn.Conv2d)
+        if not isinstance(m, nn.Conv2d):  # hooked on convolutions only
+            return
         k = m.kernel_size[0] * m.kernel_size[1]
         macs += int(out.numel() * k * m.in_channels // m.groups)
 
