@@ -572,8 +572,14 @@ class CellClient:
     def cancel(self, job_id: str) -> dict[str, Any]:
         return self.request(f"api/jobs/{job_id}/cancel", b"")
 
-    def estop(self, engage: bool) -> dict[str, Any]:
-        return self.request("api/estop", json.dumps({"engage": engage}))
+    def estop(self, engage: bool, epoch: int | None = None) -> dict[str, Any]:
+        """Engage, or release the engagement `epoch` (None: the one the cell reports now,
+        read first, so a press that lands after that read is never released by this)."""
+        if engage:
+            return self.request("api/estop", json.dumps({"engage": True}))
+        if epoch is None:
+            epoch = int(self.state()["estop_epoch"])
+        return self.request("api/estop", json.dumps({"engage": False, "epoch": epoch}))
 
     def state(self) -> dict[str, Any]:
         return self.request("api/state")

@@ -94,13 +94,33 @@ def test_a_release_never_waits_on_a_job_and_a_later_estop_stays_engaged(
     make_service: Any, job_watch: Any
 ) -> None:
     """Before: a release sent while a job ran blocked for up to 5 s, and an e-stop arriving
-    meanwhile was cleared when the release woke up."""
-    _svc, client, watch = _service(make_service, job_watch)
+    meanwhile was cleared when the release woke up (22-27 ms after it was engaged)."""
+    svc, client, watch = _service(make_service, job_watch)
     job = client.submit({"kind": "tie"})
     watch.wait_ties(job["job_id"], 1)
-    state = client.estop(False)  # nothing engaged: answered at once, the job still runs
-    assert not state["estop"] and state["job_id"] == job["job_id"]
+    seen = client.state()
+    assert not seen["estop"]
+    # The release is sent against the state seen (no e-stop, epoch N) and the e-stop is
+    # pressed while it is on its way: whichever the cell handles first, the e-stop stays.
+    releaser = CellClient(svc.config.cell_id, list(svc.config.zenoh.listen), timeout_s=30.0)
+    replies: list[Any] = []
+
+    def release() -> None:
+        try:
+            replies.append(releaser.estop(False, epoch=seen["estop_epoch"]))
+        except RemoteError as err:
+            replies.append(err)
+
+    thread = threading.Thread(target=release, daemon=True)
+    thread.start()
     assert client.estop(True)["estop"]
+    thread.join(30.0)
+    releaser.close()
+    assert not thread.is_alive() and replies
+    if isinstance(replies[0], RemoteError):  # it came after the press: refused as stale
+        assert replies[0].code == "estop_release_refused"
+    else:  # it came first: nothing was engaged yet, and it did not wait for the job
+        assert not replies[0]["estop"] and replies[0]["job_id"] == job["job_id"]
     rec = client.follow(job["job_id"], 30.0)
     assert rec["state"] == "failed" and rec["reason"] == "estop"
     assert client.state()["estop"]
