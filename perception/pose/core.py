@@ -410,6 +410,44 @@ def score_rendered(
     return np.asarray(score / n_mask, dtype=np.float64)
 
 
+def score_gate(obs: Observation, z_ren: F64, inlier_tol_m: float, free_space_weight: float) -> F64:
+    """The score an estimate is accepted by (`PoseConfig.min_score`), for hypotheses with
+    rendered depth (h, p) at the scoring grid: like `score_rendered`, but
+
+    - normalised by what the hypothesis can explain: the smaller of the valid masked
+      pixels and the valid pixels it renders, so a mask larger than the model (a front-end
+      mask that follows the bars past the model's cropped arms) does not lower it;
+    - counting free-space violations only where the render is not on its silhouette (a
+      rendered grid cell whose four grid neighbours are rendered too): on bars a grid cell
+      or two wide, a silhouette cell that misses the observed bar by a fraction of a pixel
+      sees the background behind it, which is the pixel grid, not a misfit.
+
+    The ranking of hypotheses keeps `score_rendered` (one denominator for all of them)."""
+    z_obs = obs.pix_depth[None]
+    valid = z_obs > 0.0
+    hit = np.isfinite(z_ren)
+    tol = inlier_tol_m
+    with np.errstate(invalid="ignore"):
+        inlier = obs.pix_mask[None] & valid & hit & (np.abs(z_obs - z_ren) < tol)
+        violation = valid & hit & (z_obs > z_ren + tol)
+    rows, cols = obs.grid_shape
+    if rows * cols == hit.shape[1]:
+        g = hit.reshape(len(hit), rows, cols)
+        core = g.copy()
+        core[:, 1:, :] &= g[:, :-1, :]
+        core[:, :-1, :] &= g[:, 1:, :]
+        core[:, :, 1:] &= g[:, :, :-1]
+        core[:, :, :-1] &= g[:, :, 1:]
+        core[:, 0, :] = core[:, -1, :] = False
+        core[:, :, 0] = core[:, :, -1] = False
+        violation &= core.reshape(hit.shape)
+    n_mask = int((obs.pix_mask & (obs.pix_depth > 0.0)).sum())
+    n_ren = (hit & valid).sum(axis=1)
+    denom = np.maximum(np.minimum(n_mask, n_ren), 1)
+    score = inlier.sum(axis=1) - free_space_weight * violation.sum(axis=1)
+    return np.asarray(score / denom, dtype=np.float64)
+
+
 def visible_centroid_translation(
     samples: F64, sample_normals: F64, obs: Observation, R: F64
 ) -> F64:

@@ -8,6 +8,7 @@ observe -> hypotheses -> initial poses -> refine -> score (and rank) -> polish t
 - `_hypotheses(obs, plane)`: the hypotheses to try (anything with a length);
 - `_initial_poses(obs, hypotheses)`: cam_R_obj (h, 3, 3) and cam_t_obj (h, 3);
 - `_score(obs, R, t)`: render and compare; `_rank(scores, R, plane)`: priors on top;
+- `_gate_score(obs, R, t)`: the winner's score that `min_score` gates;
 - `_polish(obs, plane, R, t)`: the winner's final refinement;
 - `_symmetries()`: the symmetries to resolve the winner among (None: return it as found).
 
@@ -44,6 +45,7 @@ from perception.pose.core import (
     ray_frame,
     raycast_depth,
     refine_point_to_plane,
+    score_gate,
     score_rendered,
     visible_centroid_translation,
 )
@@ -92,7 +94,7 @@ class PoseEstimator(Generic[H]):
         scores = self._rank(self._score(obs, R, t), R, plane)
         best = int(np.argmax(scores))
         Rb, tb = self._polish(obs, plane, R[best : best + 1], t[best : best + 1])
-        score = float(self._score(obs, Rb, tb)[0])
+        score = float(self._gate_score(obs, Rb, tb)[0])
         cam_T_obj = make_T(Rb[0], tb[0])
         symmetries = self._symmetries()
         if symmetries is not None:
@@ -145,6 +147,10 @@ class PoseEstimator(Generic[H]):
     def _score(self, obs: Observation, R: F64, t: F64) -> F64:
         """Render-and-compare score (h,) of every hypothesis."""
         raise NotImplementedError
+
+    def _gate_score(self, obs: Observation, R: F64, t: F64) -> F64:
+        """The winner's score that `min_score` gates (the ranking score by default)."""
+        return self._score(obs, R, t)
 
     def _rank(self, scores: F64, R: F64, plane: Plane | None) -> F64:
         """The scores the winner is picked by (the render-and-compare ones by default)."""
@@ -206,6 +212,12 @@ class CadEstimator(PoseEstimator[F64]):
         z_ren = raycast_depth(self.index.scene, obs, R, t, self.config.raycast_threads)
         cfg = self.config
         return score_rendered(obs, z_ren, cfg.inlier_tol_m, cfg.free_space_weight)
+
+    def _gate_score(self, obs: Observation, R: F64, t: F64) -> F64:
+        """`score_gate`: normalised by what the model can explain, silhouettes forgiven."""
+        z_ren = raycast_depth(self.index.scene, obs, R, t, self.config.raycast_threads)
+        cfg = self.config
+        return score_gate(obs, z_ren, cfg.inlier_tol_m, cfg.free_space_weight)
 
 
 class FullSearchEstimator(CadEstimator):

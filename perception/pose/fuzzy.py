@@ -1,6 +1,8 @@
 """Paper 000's fuzzy-oriented estimator (§3.3): observation-angle-guided icosphere
 viewpoints, the upright in-plane range, a plane-aligned polish and eq. 7 symmetry
-resolution, on the `CadEstimator` template (package docstring, steps 2, 4 and 5)."""
+resolution, on the `CadEstimator` template (package docstring, steps 2, 4 and 5);
+`LayerAlignedEstimator`, its layer-crossing variant with hypotheses in the layer plane
+(any camera roll or cage inclination), and `design_intersection_frame` (DESIGN §3)."""
 
 from __future__ import annotations
 
@@ -17,8 +19,10 @@ from perception.pose.core import (
     PoseInputError,
     check_plane,
     even_subset,
+    visible_centroid_translation,
 )
 from perception.pose.estimator import CadEstimator
+from perception.symmetry import orientation_score
 from rebar_common.se3 import rodrigues_batch
 
 
@@ -99,3 +103,96 @@ class FuzzyOrientedEstimator(CadEstimator):
 
     def _symmetries(self) -> F64:
         return np.asarray(self.model.symmetries, dtype=np.float64)
+
+
+class LayerAlignedEstimator(FuzzyOrientedEstimator):
+    """The fuzzy-oriented estimator for crossings of a layer (the pipeline's pose stage):
+    the hypotheses are the model lying in the layer (z = the layer normal toward the
+    camera) turned about that normal by `layer_inplane_step_deg` steps over [0, 180)
+    (the 180 deg turn about z is a symmetry of every crossing), starting from the image
+    x axis projected into the layer.
+
+    Paper 000's in-plane range is taken from an upright camera looking at an upright
+    object (object +z up in the image). A crossing is seen face-on, where "+z up" says
+    nothing about the turn about z, and a rolled camera or an inclined cage moves the bars
+    in the image by the roll: the range is taken relative to the image x axis projected
+    into the layer instead, which covers any roll and any inclination. Refinement,
+    scoring, the plane-aligned polish and eq. 7 are the fuzzy estimator's.
+    """
+
+    no_hypotheses_reason = "no layer plane to align the hypotheses with"
+
+    def __init__(
+        self,
+        model: ObjectModel,
+        config: PoseConfig | None = None,
+        index: ModelIndex | None = None,
+        layer_inplane_step_deg: float = 30.0,
+    ) -> None:
+        super().__init__(model, config, index)
+        if not 0.0 < layer_inplane_step_deg <= 90.0:
+            raise PoseInputError(f"layer_inplane_step_deg={layer_inplane_step_deg}: need (0, 90]")
+        self.layer_angles = np.deg2rad(np.arange(0.0, 180.0 - 1e-9, layer_inplane_step_deg))
+
+    def _hypotheses(self, obs: Observation, plane: Plane | None) -> F64:
+        """cam_R_obj (h, 3, 3) of the model lying in the layer (class docstring)."""
+        n = np.asarray(check_plane(plane).n, dtype=np.float64)
+        x_ref = layer_image_x(n)
+        y_ref = np.cross(n, x_ref)
+        c, s = np.cos(self.layer_angles), np.sin(self.layer_angles)
+        x = c[:, None] * x_ref[None] + s[:, None] * y_ref[None]
+        y = np.cross(n[None], x)
+        return np.stack([x, y, np.broadcast_to(n, x.shape)], axis=2)
+
+    def _refine(
+        self,
+        R: F64,
+        t: F64,
+        pts: F64,
+        iterations: int,
+        g0: float,
+        g1: float,
+        tilt: bool = True,
+    ) -> tuple[F64, F64]:
+        """4 degrees of freedom (the turn about the layer normal and the translation): a
+        crossing lies in its layer, whose normal is fitted to thousands of points, while
+        a few hundred points on two thin bars let a 6-DoF refinement slide into a tilt."""
+        return super()._refine(R, t, pts, iterations, g0, g1, tilt=False)
+
+    def _initial_poses(self, obs: Observation, hypotheses: F64) -> tuple[F64, F64]:
+        R = np.asarray(hypotheses, dtype=np.float64)
+        t = visible_centroid_translation(self.index.samples, self.index.sample_normals, obs, R)
+        return R, t
+
+
+def layer_image_x(n: F64) -> F64:
+    """The image x axis (camera +x) projected into the plane of unit normal `n`, unit
+    (the camera y axis turned onto the plane when x is along `n`)."""
+    for ref in (np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])):
+        v = ref - (ref @ n) * n
+        norm = float(np.linalg.norm(v))
+        if norm > 1e-6:
+            return v / norm if ref[0] else np.cross(v / norm, n)
+    raise PoseInputError(f"plane normal {n!r} is not a unit vector")
+
+
+def design_intersection_frame(cam_R_obj: F64, n: F64) -> F64:
+    """The DESIGN §3 intersection frame of a crossing whose estimated model axes are the
+    columns of `cam_R_obj`: z the model z turned toward the camera side of the layer
+    (normal `n` toward the camera), x along the bar (model x or y) closer to the image x
+    axis projected into the layer, y = z x x, and of x and -x the one eq. 7 prefers.
+
+    A relabelling of the same crossing (its origin, the midpoint of the bars' common
+    perpendicular, does not move): which bar lies in front does not enter, so the frame is
+    the same whichever of the two bars the model's front bar was fitted to."""
+    R = np.asarray(cam_R_obj, dtype=np.float64)
+    x, y, z = R[:, 0], R[:, 1], R[:, 2]
+    if float(z @ n) < 0.0:
+        y, z = -y, -z  # 180 deg about x: z toward the camera
+    ref = layer_image_x(z)
+    a = x if abs(float(x @ ref)) >= abs(float(y @ ref)) else y
+    cands = []
+    for xx in (a, -a):
+        cands.append(np.stack([xx, np.cross(z, xx), z], axis=1))
+    scores = [float(orientation_score(c)) for c in cands]
+    return cands[int(np.argmax(np.round(scores, 9)))]

@@ -32,7 +32,11 @@ from perception.models import intersection_model
 from perception.pipeline import BarMeasurement, PerceivedIntersection, PoseStage
 from perception.planes import Plane
 from perception.pose.core import PoseConfig
-from perception.pose.fuzzy import FuzzyOrientedEstimator
+from perception.pose.fuzzy import (
+    FuzzyOrientedEstimator,
+    LayerAlignedEstimator,
+    design_intersection_frame,
+)
 from perception.pose.reference_estimator import ReferenceConfig, ReferenceEstimator
 from perception.pose.reference_model import ReferenceModel
 
@@ -64,9 +68,13 @@ def _estimate_items(
     frame: RGBDFrame,
     plane: Plane | None,
     items: Sequence[PerceivedIntersection],
+    design_frame: bool = False,
 ) -> None:
-    """Estimate every item's pose from its mask; `cam_T_obj` only where the estimate is ok."""
+    """Estimate every item's pose from its mask; `cam_T_obj` only where the estimate is ok.
+    `design_frame`: relabel the model frame as the DESIGN §3 intersection frame
+    (`design_intersection_frame`: z toward the camera, x along the bar closer to image x)."""
     h, w = frame.shape
+    n = None if plane is None else np.asarray(plane.n, dtype=np.float64)
     for item in items:
         mask = item.mask.full(h, w)
         if not mask.any():
@@ -79,8 +87,13 @@ def _estimate_items(
             "score": pose.score,
             "n_hypotheses": pose.n_hypotheses,
             "ms": pose.ms,
+            "source": "estimator" if pose.ok else None,
         }
-        item.cam_T_obj = pose.cam_T_obj if pose.ok else None
+        T = pose.cam_T_obj if pose.ok else None
+        if T is not None and design_frame and n is not None:
+            T = T.copy()
+            T[:3, :3] = design_intersection_frame(T[:3, :3], n)
+        item.cam_T_obj = T
 
 
 class IntersectionPoseStage:
@@ -99,11 +112,12 @@ class IntersectionPoseStage:
         self._estimators: dict[float, FuzzyOrientedEstimator] = {}
 
     def estimator(self, diameter_m: float) -> FuzzyOrientedEstimator:
-        """The (cached) estimator of a crossing of two bars of `diameter_m`."""
+        """The (cached) estimator of a crossing of two bars of `diameter_m`: the
+        layer-aligned variant of the fuzzy estimator (`LayerAlignedEstimator`)."""
         key = round(diameter_m, 4)
         if key not in self._estimators:
             model = intersection_model(key, key, x_front=True)
-            self._estimators[key] = FuzzyOrientedEstimator(model, self.config)
+            self._estimators[key] = LayerAlignedEstimator(model, self.config)
         return self._estimators[key]
 
     def diameter(self, bars: BarMeasurement) -> float:
@@ -120,7 +134,9 @@ class IntersectionPoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement,
     ) -> None:
-        _estimate_items(self.estimator(self.diameter(bars)), frame, top.plane, items)
+        _estimate_items(
+            self.estimator(self.diameter(bars)), frame, top.plane, items, design_frame=True
+        )
 
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
@@ -175,7 +191,7 @@ def plane_pose_stage(
         T[:3, :3] = R
         T[:3, 3] = it.point_cam
         it.cam_T_obj = T
-        it.pose_info = {"method": "plane"}
+        it.pose_info = {"method": "plane", "source": "plane"}
 
 
 class FuzzyPoseStage:
@@ -222,7 +238,7 @@ class FuzzyPoseStage:
             before = [dict(i.pose_info) for i in missing]
             plane_pose_stage(frame, top, missing, bars)
             for item, info in zip(missing, before, strict=True):
-                item.pose_info = {**info, **item.pose_info, "fallback": "plane"}
+                item.pose_info = {**info, **item.pose_info, "fallback": "plane", "source": "plane"}
 
 
 class ReferencePoseStage:

@@ -1,0 +1,104 @@
+"""The pose stage on rendered cage frames with front-end masks: the estimator gives a pose
+for (almost) every detected crossing, the pose is right (ADD-S), and the pose follows the
+DESIGN §3 intersection frame (x along the bar closer to the image x axis) on rolled
+cameras and inclined cages."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.sim.cage import CageSpec, LayerSpec
+from drivers.sim.presets import site_camera
+from drivers.sim.render import Lighting, SimFrame, render
+from drivers.sim.scene import SceneSpec, build_scene
+from perception.camera_presets import camera_preset
+from perception.metrics import adds
+from perception.models import intersection_model
+from perception.pipeline import Perception, PerceptionResult
+from perception.pose.fuzzy import design_intersection_frame
+from perception.pose.stages import FuzzyPoseStage
+
+INTR = camera_preset("d435").scaled(0.5)  # 640 x 360
+D = 0.010
+MODEL = intersection_model(D, D)
+PTS = MODEL.vertices[::5]
+
+
+def _frame(orientation: str, incl_deg: float, roll_deg: float, seed: int) -> SimFrame:
+    rng = np.random.default_rng(seed)
+    lay = LayerSpec(D, D, (0.15,), (0.15,))
+    spec = SceneSpec(
+        cage=CageSpec(front=lay, back=lay, layer_gap_m=0.2),
+        orientation=orientation,  # type: ignore[arg-type]
+        inclination_rad=np.deg2rad(incl_deg),
+    )
+    scene = build_scene(spec, np.random.default_rng(seed + 1))
+    pose = site_camera(
+        spec, rng, 0.9, np.deg2rad(10.0), np.deg2rad(5.0), np.deg2rad(roll_deg), (0.02, 0.0)
+    )
+    return render(scene, pose, INTR, rng, lighting=Lighting())
+
+
+def _run(frame: SimFrame) -> tuple[PerceptionResult, list[tuple[int, int]]]:
+    result = Perception(pose_stage=FuzzyPoseStage()).run(frame.rgbd)
+    pairs = []
+    for i, it in enumerate(result.intersections):
+        c = np.asarray(it.detection.center_px)
+        d = [np.hypot(*(c - np.asarray(t.center_px))) for t in frame.targets]
+        j = int(np.argmin(d))
+        if d[j] < 10.0:
+            pairs.append((i, j))
+    return result, pairs
+
+
+def _design_x(frame: SimFrame, j: int, n: np.ndarray) -> np.ndarray:
+    """The DESIGN §3 x bar of target j: of its two bars, the one closer to image x
+    projected into the layer."""
+    R = frame.targets[j].cam_T_obj[:3, :3]
+    ref = np.array([1.0, 0.0, 0.0]) - n[0] * n
+    return max((R[:, 0], R[:, 1]), key=lambda a: abs(float(a @ ref)))
+
+
+@pytest.mark.timeout(60)
+def test_the_estimator_covers_the_detected_crossings_of_a_cage_frame() -> None:
+    frame = _frame("vertical", 0.0, 3.0, 0)
+    result, pairs = _run(frame)
+    items = result.intersections
+    assert len(items) >= 20 and len(pairs) == len(items)
+    from_estimator = [it for it in items if it.pose_info.get("source") == "estimator"]
+    assert len(from_estimator) >= 0.95 * len(items)
+    # Where the estimator gives none, the plane pose stands in, marked as such.
+    for it in items:
+        assert it.cam_T_obj is not None
+        assert it.pose_info["source"] in ("estimator", "plane")
+        assert (it.pose_info["source"] == "plane") == (it.pose_info.get("fallback") == "plane")
+    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
+    good = 0
+    for i, j in pairs:
+        if items[i].pose_info["source"] != "estimator":
+            continue
+        gt = frame.targets[j].cam_T_obj.copy()
+        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
+        good += adds(items[i].cam_T_obj, gt, PTS) <= 0.1 * MODEL.diameter_m  # type: ignore[arg-type]
+    assert good >= 0.9 * len(from_estimator)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("orientation", "incl_deg", "roll_deg"),
+    [("vertical", 0.0, 15.0), ("vertical", 0.0, 90.0), ("inclined", 45.0, 15.0)],
+)
+def test_x_runs_along_the_bar_closer_to_the_image_x_axis(
+    orientation: str, incl_deg: float, roll_deg: float
+) -> None:
+    frame = _frame(orientation, incl_deg, roll_deg, 1)
+    result, pairs = _run(frame)
+    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
+    posed = [(i, j) for i, j in pairs if result.intersections[i].pose_info["source"] == "estimator"]
+    assert len(posed) >= 0.9 * len(result.intersections) and len(posed) >= 10
+    for i, j in posed:
+        R = result.intersections[i].cam_T_obj[:3, :3]  # type: ignore[index]
+        assert abs(float(R[:, 0] @ _design_x(frame, j, n))) > 0.95, (i, R[:, 0])
+        assert float(R[:, 2] @ n) > 0.95  # z toward the camera, along the layer normal
+        np.testing.assert_allclose(np.cross(R[:, 2], R[:, 0]), R[:, 1], atol=1e-6)
