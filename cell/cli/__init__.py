@@ -7,6 +7,7 @@ One module per command group, each exposing `register(app)` for its group:
 | `cell.demo`         | `demo`                                           |
 | `cell.cli.camera`   | `camera publish`                                 |
 | `cell.cli.perceive` | `perceive`                                       |
+| `cell.cli.replay`   | `replay`                                         |
 | `cell.cli.service`  | `serve`, `submit`, `status`, `estop`             |
 | `cell.cli.train`    | `train-detector`, `detector-card`                |
 | `cell.cli.teach`    | `teach`                                          |
@@ -57,11 +58,13 @@ BENCH_MODULES: list[str] = [
     "cell.bench.detect",
     "cell.bench.docking",
     "cell.bench.pose",
+    "cell.bench.robustness",
 ]
 TOP_MODULES = [
     "cell.demo",
     "cell.cli.camera",
     "cell.cli.perceive",
+    "cell.cli.replay",
     "cell.cli.service",
     "cell.cli.train",
     "cell.cli.teach",

@@ -8,6 +8,12 @@ z = -layer_gap_m. Within a layer the `front_bars` set lies on top of the other (
 Imperfections follow site tolerances: spacing jitter (uniform, up to `jitter_m`), bow (a
 half-sine sag of up to `bow_m` along each bar, in a random direction across the bar) and a
 small per-bar tilt in the layer plane.
+
+Options for the robustness conditions (`drivers.sim.conditions`), all off by default so the
+presets' cages are unchanged: `single_layer` (one mesh, both bar directions touching in the
+front layer, no back layer) and ribbed bars (`rib_height_frac` > 0: the tube radius
+modulated by transverse or helical ribs, `drivers.sim.scene.ribbed_tube_mesh`; the bar
+axes and the ground truth stay those of the nominal bar).
 """
 
 from __future__ import annotations
@@ -47,6 +53,10 @@ class CageSpec:
     bow_m: float = 0.005
     tilt_rad: float = np.deg2rad(0.3)
     overhang_m: float = 0.05
+    single_layer: bool = False  # no back layer: one mesh of both bar directions
+    rib_height_frac: float = 0.0  # rib height over the bar diameter (0: smooth bars)
+    rib_pitch_frac: float = 0.65  # rib spacing along the bar over the bar diameter
+    rib_starts: int = 0  # 0: transverse ring ribs; 1 or 2: helical ribs with that many starts
 
 
 @dataclass(frozen=True)
@@ -146,6 +156,8 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
         ("front", spec.front, 0.0),
         ("back", spec.back, -spec.layer_gap_m),
     )
+    if spec.single_layer:
+        layers = layers[:1]
     for layer, lspec, z_mid in layers:
         h_front = lspec.front_bars == "horizontal"
         sep = (lspec.d_horizontal_m + lspec.d_vertical_m) / 2.0  # axis separation within the layer

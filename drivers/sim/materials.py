@@ -33,6 +33,10 @@ MATERIALS: dict[str, Material] = {
     "white_board": Material("white_board", (0.90, 0.90, 0.88), 0.04, 0.02, 0.10, 20.0, False),
     "box": Material("box", (0.55, 0.45, 0.30), 0.15, 0.02, 0.05, 6.0, False),
     "plastic": Material("plastic", (0.20, 0.45, 0.75), 0.05, 0.02, 0.30, 30.0, False),
+    # Occluders of the robustness conditions (appended: the ids above stay as they were).
+    "steel_plate": Material("steel_plate", (0.45, 0.46, 0.47), 0.08, 0.01, 0.55, 35.0, True),
+    "pvc": Material("pvc", (0.62, 0.62, 0.64), 0.03, 0.02, 0.35, 25.0, False),
+    "tool_jaw": Material("tool_jaw", (0.12, 0.12, 0.13), 0.05, 0.005, 0.40, 30.0, False),
 }
 
 MATERIAL_IDS: dict[str, int] = {name: i for i, name in enumerate(MATERIALS)}

@@ -21,6 +21,17 @@ them in this order to the ideal z-depth (see docs/simulator.md for the model and
    nearer pixel takes a depth mixed between the two sides.
 6. Speckle: isolated dropouts with probability `speckle_p` everywhere.
 7. Range: depth outside [min_range_m, max_range_m] is invalid (0).
+
+Time-of-flight sensors (`TOF_NOISE`) add, when their parameters are non-zero (all off by
+default, and then no random draw is taken, so the stereo model's output is unchanged):
+
+1b. Amplitude-dependent noise: z += N(0, amp_sigma_m * sqrt(amp_ref / a)), a the active-IR
+   amplitude of the pixel (albedo * cos i / z^2, `amplitude` argument); pixels with
+   a < amp_min are invalid (too little returned light).
+4b. Multipath at concave corners: every pixel is pushed back by
+   concave_gain * clip(z - mean_w(z), 0, concave_max_m), mean_w the mean ideal depth over a
+   `concave_window_px` Gaussian window of the hit pixels (z above its neighbourhood: an
+   inside corner, where light reaches the pixel over a second bounce).
 """
 
 from __future__ import annotations
@@ -58,6 +69,31 @@ class DepthNoise:
         """Axial standard deviation on a neutral surface at depth `z_m`."""
         return self.sigma0_m + self.k_per_m * z_m * z_m
 
+    # Time-of-flight effects: off here, fields of `ToFDepthNoise` (a subclass, so the
+    # fields a dataset records for the stereo model stay what they were).
+    amp_sigma_m = 0.0
+    amp_ref = 0.5
+    amp_min = 0.0
+    concave_gain = 0.0
+    concave_window_px = 3.0
+    concave_max_m = 0.01
+
+    @property
+    def needs_amplitude(self) -> bool:
+        return self.amp_sigma_m > 0 or self.amp_min > 0
+
+
+@dataclass(frozen=True)
+class ToFDepthNoise(DepthNoise):
+    """`DepthNoise` with the time-of-flight effects (module docstring, 1b and 4b)."""
+
+    amp_sigma_m: float = 0.0
+    amp_ref: float = 0.5
+    amp_min: float = 0.0
+    concave_gain: float = 0.0
+    concave_window_px: float = 3.0
+    concave_max_m: float = 0.01
+
 
 #: An ideal sensor: no noise at all (for geometry tests and GT renders).
 NO_NOISE = DepthNoise(
@@ -71,6 +107,37 @@ NO_NOISE = DepthNoise(
     speckle_p=0.0,
     min_range_m=0.0,
     max_range_m=1e9,
+)
+
+
+#: A continuous-wave time-of-flight camera (Azure Kinect / Kinect v2 class) on steel bars:
+#: low axial noise that grows as the returned amplitude falls, no stereo thin-structure
+#: losses (only mixed pixels on the narrowest bars), frequent flying pixels at depth edges,
+#: multipath at concave corners, a 0.5 m minimum range. Lens distortion is left out (the
+#: frames are as if undistorted).
+TOF_NOISE = ToFDepthNoise(
+    sigma0_m=0.0005,
+    k_per_m=0.0,
+    metal_sigma_scale=1.0,
+    matte_sigma_scale=1.0,
+    thin_width_px=1.2,
+    thin_softness_px=0.4,
+    thin_max_p=0.5,
+    metal_dropout_p=0.02,
+    graze_cos0=0.2,
+    graze_max_p=0.7,
+    multipath_bias_m=0.0,
+    fly_jump_m=0.02,
+    fly_p=0.7,
+    speckle_p=0.001,
+    min_range_m=0.5,
+    max_range_m=4.5,
+    amp_sigma_m=0.0015,
+    amp_ref=0.5,
+    amp_min=0.01,
+    concave_gain=0.5,
+    concave_window_px=4.0,
+    concave_max_m=0.012,
 )
 
 
@@ -95,12 +162,16 @@ def apply_depth_noise(
     cos_incidence: npt.NDArray[np.floating[Any]],
     noise: DepthNoise,
     rng: np.random.Generator,
+    amplitude: npt.NDArray[np.floating[Any]] | None = None,
 ) -> npt.NDArray[np.float32]:
     """Noisy depth (0 = invalid) from the ideal z-depth (0 = no hit).
 
     metal: steel pixels; width_px: projected diameter of the bar under each steel pixel;
-    cos_incidence: |cos| of the angle between surface normal and viewing ray.
+    cos_incidence: |cos| of the angle between surface normal and viewing ray; amplitude:
+    active-IR amplitude per pixel, needed by the time-of-flight effects.
     """
+    if noise.needs_amplitude and amplitude is None:
+        raise ValueError("this DepthNoise has amplitude effects: pass `amplitude`")
     z = depth_true_m.astype(np.float32, copy=True)
     hit = z > 0
     shape = (z.shape[0], z.shape[1])
@@ -122,6 +193,13 @@ def apply_depth_noise(
         zf[hit_idx] = zh + sigma * rng.standard_normal(len(hit_idx), dtype=np.float32)
 
     dropped = np.zeros(n_px, dtype=bool)
+    if noise.needs_amplitude and amplitude is not None:
+        a = np.maximum(amplitude.reshape(-1)[hit_idx].astype(np.float32), np.float32(1e-6))
+        if noise.amp_sigma_m > 0:
+            s_amp = np.float32(noise.amp_sigma_m) * np.sqrt(np.float32(noise.amp_ref) / a)
+            s_amp = np.minimum(s_amp, np.float32(0.05))
+            zf[hit_idx] += s_amp * rng.standard_normal(len(hit_idx), dtype=np.float32)
+        dropped[hit_idx[a < np.float32(noise.amp_min)]] = True
     if noise.thin_max_p > 0 or noise.metal_dropout_p > 0 or noise.graze_max_p > 0:
         p_drop = np.zeros(len(hit_idx), dtype=np.float32)
         if noise.thin_max_p > 0 or noise.metal_dropout_p > 0:
@@ -162,6 +240,18 @@ def apply_depth_noise(
         zf[idx] += rng.uniform(0.3, 1.0, size=len(idx)).astype(np.float32) * np.float32(
             noise.multipath_bias_m
         )
+
+    if noise.concave_gain > 0:
+        zt = np.where(hit, depth_true_m, np.float32(0.0)).astype(np.float32)
+        w = hit.astype(np.float32)
+        sig = noise.concave_window_px
+        mean = cv2.GaussianBlur(zt, (0, 0), sig) / np.maximum(
+            cv2.GaussianBlur(w, (0, 0), sig), np.float32(1e-6)
+        )
+        excess = np.clip(zt - mean, 0.0, noise.concave_max_m) * hit
+        # Not across depth jumps: there the excess is an occlusion edge, not a corner.
+        excess[jump_edge | (np.abs(zt - mean) > noise.fly_jump_m)] = 0.0
+        zf += np.float32(noise.concave_gain) * excess.reshape(-1).astype(np.float32)
 
     if noise.fly_p > 0:
         idx = np.flatnonzero(jump_edge)

@@ -174,6 +174,8 @@ class _BarTable:
         return (nrm @ out_R_cage.T.astype(np.float32)).astype(np.float32)
 
 
+COLOUR_MODES = ("rgb", "amplitude", "none")
+
 _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-render")
 
 _RAY_CACHE: dict[CameraIntrinsics, tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]] = {}
@@ -318,8 +320,16 @@ def render(
     lighting: Lighting | None = None,
     stamp_s: float = 0.0,
     with_gt: bool = True,
+    colour: str = "rgb",
 ) -> SimFrame:
-    """One RGB-D frame of `scene` from an OpenCV camera at `world_T_cam`."""
+    """One RGB-D frame of `scene` from an OpenCV camera at `world_T_cam`.
+
+    `colour`: "rgb" (shaded colour), or for a depth-only (time-of-flight) camera
+    "amplitude" (the active-IR amplitude as a grey image in all three channels) or "none"
+    (zeros). The amplitude is albedo * texture * cos i / z^2 (the camera is the light);
+    it also feeds the amplitude effects of the depth noise when `noise` has them."""
+    if colour not in COLOUR_MODES:
+        raise ValueError(f"colour {colour!r}: expected one of {', '.join(COLOUR_MODES)}")
     noise = noise if noise is not None else DepthNoise()
     lighting = lighting if lighting is not None else Lighting()
     shape = ImageShape(intrinsics.height, intrinsics.width)
@@ -377,6 +387,15 @@ def render(
     depth_true = depth_true.reshape(shape)
     mesh_idx = np.where(hit, mesh, -1).astype(np.int32)
     hit_idx = np.flatnonzero(hit)
+    mats = [MATERIALS[m.material] for m in scene.meshes]
+    amplitude = None
+    if colour != "rgb" or noise.needs_amplitude:
+        grey_t = np.array([*[float(np.mean(m.albedo_rgb)) for m in mats], 0.0], dtype=np.float32)
+        amp_t = np.array([*[m.texture_amplitude for m in mats], 0.0], dtype=np.float32)
+        scale_t = np.array([*[m.texture_scale_m for m in mats], 1.0], dtype=np.float32)
+        tex = 1.0 + amp_t[mesh] * surface_texture(pts_w, scale_t[mesh], scene.spec.texture_seed)
+        z = np.maximum(depth_true.reshape(-1), np.float32(0.05))
+        amplitude = np.where(hit, grey_t[mesh] * tex * cos_inc / (z * z), 0.0).astype(np.float32)
 
     def noise_and_truth() -> tuple[npt.NDArray[np.float32], list[TargetGT]]:
         depth = apply_depth_noise(
@@ -386,6 +405,7 @@ def render(
             cos_inc.reshape(shape),
             noise,
             noise_rng,
+            None if amplitude is None else amplitude.reshape(shape),
         )
         if not with_gt:
             return depth, []
@@ -396,9 +416,30 @@ def render(
     # Depth noise and ground truth run in a worker thread while this thread shades the
     # colour image (numpy, OpenCV and Open3D release the GIL on large arrays).
     depth_job = _POOL.submit(noise_and_truth)
+    if colour != "rgb":
+        if colour == "amplitude" and amplitude is not None:
+            grey = np.float32(255.0) * np.sqrt(np.clip(amplitude, 0.0, 1.0))
+            grey += np.float32(lighting.rgb_noise_sigma) * rng.standard_normal(
+                n_px, dtype=np.float32
+            )
+            g8 = np.clip(grey, 0, 255).astype(np.uint8).reshape(shape.height, shape.width)
+            color_u8 = np.repeat(g8[:, :, None], 3, axis=2)
+        else:
+            color_u8 = np.zeros((shape.height, shape.width, 3), dtype=np.uint8)
+        return _finish(
+            scene,
+            world_T_cam,
+            cam_T_world,
+            intrinsics,
+            stamp_s,
+            color_u8,
+            depth_job,
+            depth_true,
+            mesh_idx,
+            shape,
+        )
 
     # Shading with per-pixel material parameters looked up by mesh.
-    mats = [MATERIALS[m.material] for m in scene.meshes]
 
     def table_of(values: list[float], sky: float) -> npt.NDArray[np.float32]:
         return np.array([*values, sky], dtype=np.float32)
@@ -435,6 +476,32 @@ def render(
         np.multiply(albedo_t[:, ch][mesh], lum, out=color[:, ch])
         color[:, ch] += offset
     color_u8 = np.clip(color, 0, 255).astype(np.uint8).reshape(shape.height, shape.width, 3)
+    return _finish(
+        scene,
+        world_T_cam,
+        cam_T_world,
+        intrinsics,
+        stamp_s,
+        color_u8,
+        depth_job,
+        depth_true,
+        mesh_idx,
+        shape,
+    )
+
+
+def _finish(
+    scene: SimScene,
+    world_T_cam: Mat4,
+    cam_T_world: Mat4,
+    intrinsics: CameraIntrinsics,
+    stamp_s: float,
+    color_u8: npt.NDArray[np.uint8],
+    depth_job: Any,
+    depth_true: npt.NDArray[np.float32],
+    mesh_idx: npt.NDArray[np.int32],
+    shape: ImageShape,
+) -> SimFrame:
     depth, targets = depth_job.result()
     frame = RGBDFrame(color=color_u8, depth_m=depth, intrinsics=intrinsics, stamp_s=stamp_s)
     planes = {

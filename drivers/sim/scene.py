@@ -7,6 +7,11 @@ board with one object on it: a rebar intersection or one of the symmetric shapes
 
 Every mesh is added to one Open3D `RaycastingScene`; its geometry id indexes `meshes`, which
 is how the renderer gets per-pixel instance ids, materials and bar membership.
+
+Occluders (`OccluderSpec`: a plate, a tool-jaw-like box or a pipe) are placed for the
+frame's camera like the board, between the camera and the front layer; they are added
+after every other mesh and draw nothing from the scene's generator, so scenes without them
+are unchanged.
 """
 
 from __future__ import annotations
@@ -51,6 +56,31 @@ class BoardSpec:
     side: Literal["left", "right"] = "left"
 
 
+OccluderKind = Literal["plate", "jaw", "pipe"]
+
+
+@dataclass(frozen=True)
+class OccluderSpec:
+    """An object between the camera and the cage, placed for the frame's camera.
+
+    Its centre is where the ray through the image point (`u_frac` * width, `v_frac` *
+    height) meets the plane `gap_m` in front of the front layer. `plate`: a flat plate
+    parallel to the cage, `size_m` = (width, height, thickness), turned by `angle_rad` in
+    its plane; `jaw`: a box (a tying tool's jaw) of `size_m` = (width, height, length),
+    its length along the viewing ray, reaching toward the cage; `pipe`: a cylinder of
+    diameter `size_m[0]` and length `size_m[1]` parallel to the cage, its axis at
+    `angle_rad` from the cage x axis.
+    """
+
+    kind: OccluderKind
+    u_frac: float = 0.5
+    v_frac: float = 0.5
+    gap_m: float = 0.15
+    size_m: tuple[float, float, float] = (0.2, 0.2, 0.01)
+    angle_rad: float = 0.0
+    material: str = "white_board"
+
+
 @dataclass(frozen=True)
 class SceneSpec:
     kind: SceneKind = "site"
@@ -66,6 +96,7 @@ class SceneSpec:
     tabletop_object: str = "intersection"
     tabletop_bar_d_m: float = 0.012
     texture_seed: int = 0
+    occluders: tuple[OccluderSpec, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -150,6 +181,8 @@ class SimScene:
             return {"front": (n, np.array([0.0, 0.0, TABLE_BOARD_THICKNESS_M]))}
         R, t = self.world_T_cage[:3, :3], self.world_T_cage[:3, 3]
         n = R[:, 2]
+        if self.spec.cage.single_layer:
+            return {"front": (n, t.copy())}
         return {"front": (n, t.copy()), "back": (n, t - self.spec.cage.layer_gap_m * n)}
 
 
@@ -195,6 +228,62 @@ def tube_mesh(
     last = (n - 1) * segments
     cap1 = np.stack([np.full(segments, c1), last + jj, last + (jj + 1) % segments], -1)
     return caps_v, np.concatenate([side, cap0, cap1]).astype(np.int32)
+
+
+def ribbed_tube_mesh(
+    axis_points: npt.NDArray[np.float64],
+    radius_m: float,
+    rib_height_m: float,
+    rib_pitch_m: float,
+    starts: int = 0,
+    phase: float = 0.0,
+    segments: int = 16,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]:
+    """A ribbed bar: `tube_mesh` of the axis resampled every pitch / 6, with the radius
+    r(s, a) = r + h * rib(s, a), rib = ((1 + cos(2 pi (s / pitch + starts * a / 2 pi +
+    phase))) / 2)^3: ring ribs for `starts` = 0, a helix of `starts` starts otherwise, plus
+    two longitudinal ribs (a = 0, pi) of half the height."""
+    seg = np.linalg.norm(np.diff(axis_points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    n = max(int(np.ceil(s[-1] / (rib_pitch_m / 6.0))) + 1, len(axis_points))
+    s_new = np.linspace(0.0, s[-1], n)
+    axis = np.stack([np.interp(s_new, s, axis_points[:, j]) for j in range(3)], axis=1)
+    verts, tris = tube_mesh(axis, radius_m, segments)
+    ring = verts[: n * segments].reshape(n, segments, 3)
+    ang = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    wave = (1.0 + np.cos(2 * np.pi * (s_new[:, None] / rib_pitch_m + phase) + starts * ang)) / 2.0
+    rib = wave**3 + 0.5 * (np.abs(np.cos(ang)) > 0.97)[None, :]
+    scale = (radius_m + rib_height_m * rib) / radius_m
+    ring = axis[:, None, :] + (ring - axis[:, None, :]) * scale[..., None]
+    verts[: n * segments] = ring.reshape(-1, 3)
+    return verts, tris
+
+
+def _occluder_mesh(
+    spec: OccluderSpec,
+    world_T_cage: Mat4,
+    world_T_cam: Mat4,
+    intr: CameraIntrinsics,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]:
+    """An occluder's mesh in W, placed for the camera (see `OccluderSpec`)."""
+    x_c, y_c, n = world_T_cage[:3, 0], world_T_cage[:3, 1], world_T_cage[:3, 2]
+    p0 = world_T_cage[:3, 3] + spec.gap_m * n
+    u, v = spec.u_frac * intr.width, spec.v_frac * intr.height
+    ray = world_T_cam[:3, :3] @ np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0])
+    o = world_T_cam[:3, 3]
+    centre = o + ((p0 - o) @ n) / (ray @ n) * ray
+    c, s = np.cos(spec.angle_rad), np.sin(spec.angle_rad)
+    a, b = c * x_c + s * y_c, -s * x_c + c * y_c
+    if spec.kind == "plate":
+        R = np.stack([a, b, n], axis=1)
+        return box_mesh(centre, spec.size_m, R)
+    if spec.kind == "jaw":
+        z = -normalize(ray)  # the box's length along the ray, from the camera side
+        x = normalize(np.cross(y_c, z))
+        R = np.stack([x, np.cross(z, x), z], axis=1)
+        return box_mesh(centre + 0.5 * spec.size_m[2] * z, spec.size_m, R)
+    half = 0.5 * spec.size_m[1] * a
+    return cylinder_mesh(0.5 * spec.size_m[0], centre - half, centre + half, 24)
 
 
 def box_mesh(
@@ -293,8 +382,19 @@ def build_scene(
     world_T_cage = world_T_cage_for(spec)
     meshes: list[SceneMesh] = []
     bar_mesh_index: dict[int, int] = {}
+    c_spec = spec.cage
     for bar in cage.bars:
-        v, t = tube_mesh(bar.axis_points_c, bar.diameter_m / 2.0)
+        if c_spec.rib_height_frac > 0:
+            v, t = ribbed_tube_mesh(
+                bar.axis_points_c,
+                bar.diameter_m / 2.0,
+                c_spec.rib_height_frac * bar.diameter_m,
+                c_spec.rib_pitch_frac * bar.diameter_m,
+                c_spec.rib_starts,
+                phase=(0.618 * bar.bar_id) % 1.0,
+            )
+        else:
+            v, t = tube_mesh(bar.axis_points_c, bar.diameter_m / 2.0)
         bar_mesh_index[bar.bar_id] = len(meshes)
         meshes.append(
             SceneMesh(
@@ -311,7 +411,8 @@ def build_scene(
     meshes.append(SceneMesh("ground", "ground", "ground", v, t))
     n_front = world_T_cage[:3, 2]
     if spec.orientation != "horizontal":
-        back_p = world_T_cage[:3, 3] - (spec.cage.layer_gap_m + spec.wall_gap_m) * n_front
+        gap = 0.0 if spec.cage.single_layer else spec.cage.layer_gap_m
+        back_p = world_T_cage[:3, 3] - (gap + spec.wall_gap_m) * n_front
         x_c = world_T_cage[:3, 0]
         up = np.cross(n_front, x_c)
         wall_c = back_p + up * (2.5 - back_p[2])
@@ -340,6 +441,15 @@ def build_scene(
         R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         v, t = box_mesh([base_pt[0], base_pt[1], size[2] / 2.0], size, R)
         meshes.append(SceneMesh(f"box{k}", "box", "box", v, t))
+    if spec.occluders:
+        if world_T_cam_hint is None or intrinsics_hint is None:
+            raise ValueError(
+                "a scene with occluders needs the camera pose and intrinsics it is placed for"
+            )
+        for k, occ in enumerate(spec.occluders):
+            v, t = _occluder_mesh(occ, world_T_cage, world_T_cam_hint, intrinsics_hint)
+            kind: MeshKind = "board" if occ.kind == "plate" else "box"
+            meshes.append(SceneMesh(f"{occ.kind}{k}", kind, occ.material, v, t))
 
     targets: list[Target] = []
     models: dict[str, ObjectModel] = {}

@@ -123,3 +123,43 @@ def test_range_limits_and_no_noise_identity(rng):
         ),
         d,
     )
+
+
+def _tof_only(**kw):
+    from dataclasses import asdict
+
+    from drivers.sim.noise import ToFDepthNoise
+
+    return ToFDepthNoise(**{**asdict(NO_NOISE), **kw})
+
+
+def test_tof_amplitude_noise_grows_as_amplitude_falls(rng):
+    noise = _tof_only(amp_sigma_m=0.002, amp_ref=0.5)
+    depth, m, w, c = _flat(1.0)
+    for a, expected in ((0.5, 0.002), (0.125, 0.004)):
+        out = apply_depth_noise(depth, m, w, c, noise, rng, np.full(SHAPE, a, np.float32))
+        assert (out - 1.0).std() == pytest.approx(expected, rel=0.05)
+
+
+def test_tof_low_amplitude_is_invalid(rng):
+    noise = _tof_only(amp_min=0.01)
+    depth, m, w, c = _flat(1.0)
+    amp = np.full(SHAPE, 0.5, np.float32)
+    amp[:, :100] = 0.001
+    out = apply_depth_noise(depth, m, w, c, noise, rng, amp)
+    assert not out[:, :100].any() and out[:, 100:].all()
+    with pytest.raises(ValueError):
+        apply_depth_noise(depth, m, w, c, noise, rng)
+
+
+def test_tof_multipath_pushes_concave_corners_back(rng):
+    # A V-shaped trough (an inside corner) along the image columns: deepest in the middle.
+    noise = _tof_only(concave_gain=0.5, concave_window_px=4.0, concave_max_m=0.012)
+    x = np.arange(SHAPE[1], dtype=np.float32)
+    z = 1.0 + 0.0005 * (200.0 - np.abs(x - 200.0))
+    depth = np.tile(z, (SHAPE[0], 1)).astype(np.float32)
+    _, m, w, c = _flat(1.0)
+    out = apply_depth_noise(depth, m, w, c, noise, rng, np.full(SHAPE, 0.5, np.float32))
+    bias = out - depth
+    assert bias[:, 200].mean() > 0.0005  # the corner line is pushed back
+    assert np.abs(bias[:, 50]).max() < 1e-6  # the flat sides are not
