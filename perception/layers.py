@@ -8,15 +8,22 @@ with everything else blacked out):
   band gives the plane; pixels come back by index. The bands are taken along the dominant
   normal rather than the optical axis, so a camera inclined by up to 30 deg to the cage
   still separates layers 0.1 m apart. The normal is re-estimated from the band once.
-- `semantic` (paper 004 §2.1.1): candidate planes (sequential RANSAC plus the histogram
-  peaks) scanned near to far; the first whose top-layer image holds intersections (the
-  detector in the loop) is the tying layer. Boards, walls and the ground have none.
+- `semantic` (paper 004 §2.1.1, with the semantic check made structural): candidate planes
+  (the histogram peaks along the dominant normal and along the optical axis, and the
+  sequential RANSAC planes) are each scored by how much their band looks like a rebar grid
+  (`perception.layer_evidence`: two bar families at 60-120 deg, periodic bar spacing,
+  crossings with arm support, coverage), not by how near they are. The best-scoring
+  candidate wins whatever is in front of it or behind it (a nearer layer of the same cage
+  that scores at least `front_ratio` of it is preferred: the tying layer is the outer one);
+  the detector then runs on the winner. No candidate above the floor: no cage in view.
+  `segment_near_to_far` is the former rule (the nearest plane with intersections), kept for
+  comparison.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +34,9 @@ from perception.detection_types import Detection
 from perception.frames import RGBDFrame
 from perception.planes import Plane, ransac_plane
 from rebar_common.errors import InputError
+
+if TYPE_CHECKING:
+    from perception.layer_evidence import EvidenceParams, GridEvidence
 
 LayerMethod = Literal["histogram", "semantic"]
 
@@ -44,6 +54,11 @@ class LayerParams:
     max_planes: int = 4  # sequential RANSAC planes tried by the semantic method
     min_detections: int = 4  # semantic acceptance: at least this many intersections
     max_incidence_deg: float = 60.0  # planes seen more obliquely than this are not the cage
+    # A nearer candidate parallel to the best grid (within `front_parallel_deg`) scoring at
+    # least this share of it is the cage's outer layer, the one to tie.
+    front_ratio: float = 0.35
+    front_parallel_deg: float = 10.0
+    axis_peaks: bool = True  # also propose the histogram peaks along the optical axis
 
 
 @dataclass(frozen=True)
@@ -69,12 +84,34 @@ class LayerDetector(Protocol):
     def detect(self, top: TopLayer) -> list[Detection]: ...
 
 
+@dataclass(frozen=True)
+class LayerCandidate:
+    """One candidate plane of the structural layer choice and its grid evidence."""
+
+    plane: Plane
+    distance_m: float  # median distance of its band's points from the sensor
+    points: int  # band points at full resolution (estimated from the subsample)
+    evidence: GridEvidence
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "plane": self.plane.to_json(),
+            "distance_m": round(self.distance_m, 4),
+            "points": self.points,
+            "evidence": self.evidence.to_json(),
+        }
+
+
 @dataclass
 class LayerSearch:
     """What a segmentation tried, for diagnostics."""
 
     candidates: list[dict[str, float]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    #: The structural choice: every candidate scored, and the index of the winner (None
+    #: when no candidate is a grid).
+    scored: list[LayerCandidate] = field(default_factory=list)
+    chosen: int | None = None
 
 
 class Cloud:
@@ -83,12 +120,14 @@ class Cloud:
 
     def __init__(self, frame: RGBDFrame, stride_px: int) -> None:
         self.frame = frame
+        self.stride_px = stride_px
         intr = frame.intrinsics
         depth = frame.depth_m
         sub = depth[::stride_px, ::stride_px]
         vs, us = np.nonzero(np.isfinite(sub) & (sub > 0))
         z = sub[vs, us].astype(np.float64)
         us, vs = us * stride_px, vs * stride_px
+        self.sub_idx = (vs * intr.width + us).astype(np.intp)
         self.sub_points = np.stack(
             [(us - intr.cx) / intr.fx * z, (vs - intr.cy) / intr.fy * z, z], axis=1
         )
@@ -109,6 +148,15 @@ class Cloud:
             mask = self.frame.valid & (np.abs(dist) <= band_m)
         points, idx = self.frame.points(mask)
         return TopLayer(self.frame, plane, mask, points, idx, method)
+
+    def sub_layer(self, plane: Plane, band_m: float) -> TopLayer:
+        """The layer's strided subsample (what the grid evidence is measured on); its mask
+        holds only the sampled pixels."""
+        on = np.abs(plane.distance(self.sub_points)) <= band_m
+        idx = self.sub_idx[on]
+        mask = np.zeros(self.frame.shape, dtype=bool)
+        mask.flat[idx] = True
+        return TopLayer(self.frame, plane, mask, self.sub_points[on], idx, "subsample")
 
 
 def _facing_score(plane: Plane) -> float:
@@ -260,6 +308,23 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
         p = _plane_in_band(cloud, normal, s, params, rng)
         if p is not None:
             layers.append(p)
+    axis_layers: list[Plane] = []
+    if params.axis_peaks:
+        # Layers along the optical axis too (paper 000's z-histogram): when clutter or a
+        # board is the largest plane, the dominant normal may not be the cage's.
+        axis = np.array([0.0, 0.0, -1.0])
+        if np.degrees(np.arccos(min(1.0, abs(float(normal @ axis))))) > 3.0:
+            covered = np.zeros(len(sparse), dtype=bool)
+            for q in layers:
+                covered |= np.abs(q.distance(sparse)) <= params.band_m
+            for s, _ in histogram_peaks(pts, axis, params):
+                # A peak whose points are mostly those of a layer found already is that layer.
+                band = np.abs(sparse[:, 2] - s) <= params.band_m
+                if band.sum() and covered[band].mean() > 0.5:
+                    continue
+                p = _plane_in_band(cloud, axis, s, params, rng)
+                if p is not None:
+                    axis_layers.append(p)
     max_cos = np.cos(np.deg2rad(params.max_incidence_deg))
 
     def usable(p: Plane, kept: list[Plane]) -> bool:
@@ -278,12 +343,68 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
         return float(np.median(np.linalg.norm(sparse[on], axis=1))) if on.any() else float("inf")
 
     out: list[Plane] = []
-    for group in (layers, [p for p, _ in sequential]):
+    for group in (layers, axis_layers, [p for p, _ in sequential]):
         fresh: list[Plane] = []
         for p in group:
             if usable(p, out + fresh):
                 fresh.append(p)
         out += sorted(fresh, key=nearness)
+    return out
+
+
+def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int]:
+    """Indices of the grid candidates in the order to try them: the winner first (the best
+    score, or a nearer parallel layer scoring at least `front_ratio` of it), then the other
+    grids by score."""
+    grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
+    if not grids:
+        return []
+    by_score = sorted(grids, key=lambda i: -scored[i].evidence.score)
+    best = by_score[0]
+    max_angle = np.deg2rad(params.front_parallel_deg)
+    outer = [
+        i
+        for i in grids
+        if scored[i].distance_m < scored[best].distance_m
+        and scored[i].plane.angle_to(scored[best].plane) <= max_angle
+        and scored[i].evidence.score >= params.front_ratio * scored[best].evidence.score
+    ]
+    first = min(outer, key=lambda i: scored[i].distance_m) if outer else best
+    return [first] + [i for i in by_score if i != first]
+
+
+def score_candidates(
+    cloud: Cloud,
+    params: LayerParams,
+    rng: np.random.Generator,
+    evidence_params: EvidenceParams | None = None,
+) -> list[LayerCandidate]:
+    """Every candidate plane with its grid evidence, measured on the strided subsample."""
+    from perception.layer_evidence import EvidenceParams, GridEvidence, grid_evidence, thin
+
+    out: list[LayerCandidate] = []
+    area = params.stride_px * params.stride_px
+    seen = np.zeros(len(cloud.sub_points), dtype=bool)
+    for plane in candidate_planes(cloud, params, rng):
+        on = np.abs(plane.distance(cloud.sub_points)) <= params.band_m
+        # A plane that mostly re-cuts the band of one scored already (a RANSAC plane at a
+        # slight tilt through a histogram layer) is that layer again.
+        if on.any() and (on & seen).sum() > 0.6 * on.sum():
+            continue
+        seen |= on
+        sub = cloud.sub_layer(plane, params.band_m)
+        n_full = len(sub.points_cam) * area
+        dist = (
+            float(np.median(np.linalg.norm(sub.points_cam, axis=1)))
+            if len(sub.points_cam)
+            else float("inf")
+        )
+        if n_full < params.min_layer_points:
+            ev = GridEvidence(reason=f"{n_full} points < {params.min_layer_points}")
+        else:
+            sample, cell_m = thin(sub, params.stride_px, evidence_params or EvidenceParams(), rng)
+            ev = grid_evidence(sample, cell_m, evidence_params)
+        out.append(LayerCandidate(plane, dist, n_full, ev))
     return out
 
 
@@ -293,12 +414,60 @@ def segment_semantic(
     rng: np.random.Generator,
     params: LayerParams | None = None,
     search: LayerSearch | None = None,
+    evidence_params: EvidenceParams | None = None,
 ) -> tuple[TopLayer, list[Detection]] | None:
-    """Paper 004 §2.1.1: the nearest candidate plane whose top-layer image has intersections.
+    """The candidate plane that looks most like a rebar grid, with its detections.
+
+    Candidates are scored by grid evidence (`perception.layer_evidence`); the detector runs
+    on the winner, and on the next grids by score while it finds fewer than
+    `min_detections` there. Returns None when no candidate is a grid (no cage in view);
+    `search.scored` holds every candidate's evidence and `search.chosen` the winner.
+    """
+    from perception.layer_evidence import EvidenceParams
+
+    params = params or LayerParams()
+    evidence_params = evidence_params or EvidenceParams()
+    search = search if search is not None else LayerSearch()
+    cloud = Cloud(frame, params.stride_px)
+    if len(cloud.sub_points) < 50:
+        search.notes.append("too few valid depth points")
+        return None
+    scored = score_candidates(cloud, params, rng, evidence_params)
+    search.scored = scored
+    fallback: tuple[int, TopLayer, list[Detection]] | None = None
+    for i in _choice_order(scored, params):
+        top = cloud.layer(scored[i].plane, params.band_m, "semantic")
+        dets = detector.detect(top)
+        search.candidates.append(
+            {"d": top.plane.d, "points": float(len(top.points_cam)), "detections": float(len(dets))}
+        )
+        if len(dets) >= params.min_detections:
+            search.chosen = i
+            return top, dets
+        if fallback is None:
+            fallback = (i, top, dets)
+    if fallback is None:
+        return None
+    # The grid evidence stands even where the detector finds few crossings (a box-only
+    # detector on an unfamiliar view): the best grid is still the tying layer.
+    search.chosen = fallback[0]
+    return fallback[1], fallback[2]
+
+
+def segment_near_to_far(
+    frame: RGBDFrame,
+    detector: LayerDetector,
+    rng: np.random.Generator,
+    params: LayerParams | None = None,
+    search: LayerSearch | None = None,
+) -> tuple[TopLayer, list[Detection]] | None:
+    """The former rule (paper 004 §2.1.1 as written): the nearest candidate plane whose
+    top-layer image has intersections. Kept for comparison; it takes a nearer plane through
+    clutter with a few false crossings over the grid behind it.
 
     Returns the layer with its detections, or None when no plane has any (no cage in view).
     """
-    params = params or LayerParams()
+    params = replace(params or LayerParams(), axis_peaks=False)
     cloud = Cloud(frame, params.stride_px)
     if len(cloud.sub_points) < 50:
         if search is not None:

@@ -73,6 +73,8 @@ class PerceptionResult:
     ordering: Ordering | None = None
     bar_diameter_m: float | None = None
     bar_spacing_m: float | None = None
+    #: The layer choice: every candidate plane with its grid evidence (semantic method).
+    layer_search: LayerSearch | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -84,7 +86,24 @@ class PerceptionResult:
             if self.ordering is None
             else {"value": self.ordering.path_length, "unit": self.ordering.unit},
             "bar_diameter_m": self.bar_diameter_m,
+            "layer_candidates": None
+            if self.layer_search is None
+            else {
+                "chosen": self.layer_search.chosen,
+                "candidates": [c.to_json() for c in self.layer_search.scored],
+            },
         }
+
+
+def _layer_choice_lines(search: LayerSearch) -> list[str]:
+    """Why the tying layer won: one line per scored candidate, the winner marked."""
+    lines = []
+    for i, c in enumerate(search.scored):
+        mark = "tying layer" if i == search.chosen else "candidate"
+        lines.append(
+            f"{mark} {i} at {c.distance_m:.2f} m ({c.points} points): {c.evidence.summary()}"
+        )
+    return lines
 
 
 @dataclass(frozen=True)
@@ -126,10 +145,12 @@ class Perception:
         detector: Detector | None = None,
         bar_diameter_m: float | None = None,
     ) -> Perception:
-        """The front end plus the fuzzy-oriented pose stage (paper 000 §3.3)."""
-        from perception.pose.stages import IntersectionPoseStage
+        """The front end plus the cell's pose stage (`FuzzyPoseStage`: paper 000 §3.3's
+        fuzzy-oriented estimator, the plane pose where it gives none, marked
+        `pose_info["source"] == "plane"`)."""
+        from perception.pose.stages import FuzzyPoseStage
 
-        return cls(params, detector, IntersectionPoseStage(bar_diameter_m))
+        return cls(params, detector, FuzzyPoseStage(bar_diameter_m))
 
     def run(self, frame: RGBDFrame, rng: np.random.Generator | None = None) -> PerceptionResult:
         p = self.params
@@ -153,10 +174,11 @@ class Perception:
         if p.layer_method == "semantic":
             found = segment_semantic(frame, self.detector, rng, p.layer, search)
             lap("layer+detect")
+            diagnostics += _layer_choice_lines(search)
             if found is None:
-                diagnostics.append("no cage in view: no plane holds intersections")
+                diagnostics.insert(0, "no cage in view: no candidate plane looks like a rebar grid")
                 diagnostics += search.notes
-                return PerceptionResult(None, [], timings, diagnostics)
+                return PerceptionResult(None, [], timings, diagnostics, layer_search=search)
             top, dets = found
         else:
             top_or_none = segment_histogram(frame, rng, p.layer, search)
@@ -180,7 +202,9 @@ class Perception:
         self.last_bar_diameter_m = bar_d
         if not dets:
             diagnostics.append("no intersections detected on the tying layer")
-            return PerceptionResult(top.plane, [], timings, diagnostics, top, None, bar_d, spacing)
+            return PerceptionResult(
+                top.plane, [], timings, diagnostics, top, None, bar_d, spacing, search
+            )
 
         centers = np.array([d.center_px for d in dets])
         if p.order_method == "plane":
@@ -207,5 +231,5 @@ class Perception:
             self.pose_stage(frame, top, items, BarMeasurement(bar_d, spacing))
             lap("pose")
         return PerceptionResult(
-            top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing
+            top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing, search
         )

@@ -1,0 +1,244 @@
+"""The tying layer is chosen by grid evidence (perception.layer_evidence), not by nearness.
+
+Scenes: a 16 mm mesh at 0.55 m with a tool frame (four 20 mm pipes: four crossings) and a
+box between camera and cage, as on the real ToF frame where the near-to-far rule took the
+clutter plane. Recorded with the former rule (`segment_near_to_far`, the code before this
+change): on the tool-frame scenes it chose the frame plane (d 0.30 m) with 4 false
+detections and 0 of the mesh's 9-12 crossings; the new choice finds them all.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import perception.pipeline as pipeline_mod
+from cell.bench.detect import evaluate_frame
+from drivers.sim.cage import CageSpec, LayerSpec
+from drivers.sim.presets import site_camera
+from drivers.sim.render import Lighting, render
+from drivers.sim.scene import (
+    BoardSpec,
+    SceneMesh,
+    SceneSpec,
+    SimScene,
+    box_mesh,
+    build_scene,
+    tube_mesh,
+)
+from perception.camera_presets import camera_preset
+from perception.frames import CameraIntrinsics, RGBDFrame
+from perception.grid_detector import BarSet, GridDetector, GridParams
+from perception.layer_evidence import (
+    EvidenceParams,
+    GridEvidence,
+    _families,
+    crossing_support,
+    grid_evidence,
+    periodicity,
+)
+from perception.layers import TopLayer, segment_near_to_far
+from perception.pipeline import Perception
+from perception.planes import Plane
+
+D435 = camera_preset("d435")
+#: A 512x424 depth-only time-of-flight camera, like the real frame's.
+TOF = CameraIntrinsics(fx=365.0, fy=365.0, cx=256.0, cy=212.0, width=512, height=424)
+
+
+def _cage_pt(scene, x, y, z):
+    t = scene.world_T_cage
+    return t[:3, 3] + x * t[:3, 0] + y * t[:3, 1] + z * t[:3, 2]
+
+
+def _pipe(scene, p0, p1, d):
+    v, t = tube_mesh(np.linspace(_cage_pt(scene, *p0), _cage_pt(scene, *p1), 20), d / 2)
+    return SceneMesh("pipe", "box", "box", v, t)
+
+
+def _tool_clutter(scene, gap=0.22, w=0.16, h=0.12, d=0.02):
+    """A rectangular frame of pipes (four crossings) and a box, `gap` in front of the mesh."""
+    x0, x1, y0, y1, e = 0.03 - w / 2, 0.03 + w / 2, -h / 2, h / 2, 0.05
+    v, t = box_mesh(
+        _cage_pt(scene, 0.03, -0.13, gap + 0.05), (0.12, 0.06, 0.1), scene.world_T_cage[:3, :3]
+    )
+    return [
+        _pipe(scene, (x0 - e, y0, gap), (x1 + e, y0, gap), d),
+        _pipe(scene, (x0 - e, y1, gap), (x1 + e, y1, gap), d),
+        _pipe(scene, (x0, y0 - e, gap + d), (x0, y1 + e, gap + d), d),
+        _pipe(scene, (x1, y0 - e, gap + d), (x1, y1 + e, gap + d), d),
+        SceneMesh("tool_body", "box", "box", v, t),
+    ]
+
+
+def _mesh_frame(cam, seed, board=None, clutter=True, cage=True, depth_only=False):
+    lay = LayerSpec(0.016, 0.016, (0.15,), (0.15,))
+    back = replace(lay, spacing_horizontal_m=(0.2,), spacing_vertical_m=(0.2,))
+    spec = SceneSpec(
+        cage=CageSpec(front=lay, back=back, layer_gap_m=0.25), wall_gap_m=1.0, board=board
+    )
+    rng = np.random.default_rng(seed)
+    pose = site_camera(
+        spec, rng, 0.55, np.deg2rad(8.0), np.deg2rad(-4.0), np.deg2rad(2.0), (0.03, 0.02)
+    )
+    scene = build_scene(spec, np.random.default_rng(seed + 1), pose, cam)
+    meshes = list(scene.meshes)
+    if not cage:
+        meshes = [m for m in meshes if m.kind != "bar"]
+    if clutter:
+        meshes += _tool_clutter(scene)
+    scene = SimScene(spec, meshes, scene.targets if cage else [], scene.world_T_cage, scene.cage)
+    frame = render(scene, pose, cam, rng, lighting=Lighting())
+    if depth_only:
+        rgbd = frame.rgbd
+        frame = replace(
+            frame,
+            rgbd=RGBDFrame(np.zeros_like(rgbd.color), rgbd.depth_m, rgbd.intrinsics, rgbd.stamp_s),
+        )
+    return scene, frame
+
+
+def _old_choice(frame):
+    """The pipeline with the former near-to-far layer rule."""
+    saved = pipeline_mod.segment_semantic
+    pipeline_mod.segment_semantic = segment_near_to_far
+    try:
+        return Perception().run(frame.rgbd)
+    finally:
+        pipeline_mod.segment_semantic = saved
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    "cam,seed,board",
+    [
+        (D435, 101, None),  # a grid behind pipe + box clutter (a tool frame)
+        (TOF, 0, None),
+        (D435, 102, BoardSpec(coverage=0.3, gap_m=0.12, side="left")),  # ... and a board
+    ],
+    ids=["clutter_d435", "clutter_tof", "board_and_clutter_d435"],
+)
+def test_grid_behind_clutter_wins_over_the_nearer_plane(cam, seed, board):
+    scene, frame = _mesh_frame(cam, seed, board)
+    old = evaluate_frame(_old_choice(frame), frame, scene)
+    assert not old["layer_ok"] and old["fp"] >= 4, "the near-to-far rule took the clutter"
+    result = Perception().run(frame.rgbd)
+    ev = evaluate_frame(result, frame, scene)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 6
+    # Why the layer won is in the diagnostics and the result's layer search.
+    search = result.layer_search
+    assert search is not None and search.chosen is not None
+    won = search.scored[search.chosen].evidence
+    assert won.is_grid and all(
+        c.evidence.score < won.score for c in search.scored if c.distance_m < 0.45
+    )
+    assert any(d.startswith("tying layer") for d in result.diagnostics)
+    assert result.to_json()["layer_candidates"]["chosen"] == search.chosen
+
+
+@pytest.mark.timeout(120)
+def test_depth_only_tof_frame():
+    scene, frame = _mesh_frame(TOF, 3, depth_only=True)
+    assert not frame.rgbd.color.any()
+    ev = evaluate_frame(Perception().run(frame.rgbd), frame, scene)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 6
+
+
+@pytest.mark.timeout(120)
+def test_no_cage_gives_an_empty_result_with_a_diagnostic():
+    # The tool frame's plane alone is grid-like (four crossings of 20 mm pipes); without it
+    # there is only a board, a box and a wall: no candidate is a grid.
+    _, frame = _mesh_frame(TOF, 5, BoardSpec(0.4, 0.15, "right"), clutter=False, cage=False)
+    result = Perception().run(frame.rgbd)
+    assert result.intersections == [] and result.plane is None
+    assert result.diagnostics[0].startswith("no cage in view: no candidate plane looks like")
+    assert result.layer_search is not None and result.layer_search.scored
+    assert not any(c.evidence.is_grid for c in result.layer_search.scored)
+    assert any("no grid:" in d for d in result.diagnostics)
+
+
+# -- the score components on synthetic rasters ------------------------------------------
+
+
+def _layer_of(points_2d, z=0.8):
+    """A TopLayer of points on the plane z = `z` facing the camera."""
+    intr = CameraIntrinsics(fx=900.0, fy=900.0, cx=320.0, cy=240.0, width=640, height=480)
+    depth = np.full((480, 640), z, dtype=np.float32)
+    frame = RGBDFrame(np.zeros((480, 640, 3), np.uint8), depth, intr)
+    pts = np.column_stack([points_2d, np.full(len(points_2d), z)])
+    return TopLayer(
+        frame, Plane.make([0, 0, -1], z), np.ones((480, 640), bool), pts, np.arange(len(pts)), "t"
+    )
+
+
+def _grid_points(spacing=0.12, d=0.012, n=5, extent=0.6, step=0.002):
+    g = np.arange(-extent / 2, extent / 2, step)
+    xx, yy = np.meshgrid(g, g)
+    xx, yy = xx.ravel(), yy.ravel()
+    offs = (np.arange(n) - (n - 1) / 2) * spacing
+    on = np.zeros(len(xx), bool)
+    for o in offs:
+        on |= (np.abs(xx - o) <= d / 2) | (np.abs(yy - o) <= d / 2)
+    return np.column_stack([xx[on], yy[on]]), np.column_stack([xx, yy])
+
+
+@pytest.mark.timeout(30)
+def test_periodicity_peaks_at_the_bar_spacing_and_not_on_a_plateau():
+    cell = 0.002
+    prof = np.zeros(400)
+    prof[10::60] = 50.0  # bars every 0.12 m
+    value, lag = periodicity(prof, cell, EvidenceParams())
+    assert value > 0.8 and abs(lag - 0.12) < 0.005
+    plateau = np.zeros(400)
+    plateau[50:350] = 50.0  # a board: one wide step
+    assert periodicity(plateau, cell, EvidenceParams())[0] < 0.1
+    one = np.zeros(400)
+    one[200] = 50.0  # a lone edge or pipe
+    assert periodicity(one, cell, EvidenceParams())[0] < 0.05
+
+
+@pytest.mark.timeout(30)
+def test_families_crossings_and_coverage_on_a_grid_raster():
+    grid_pts, _ = _grid_points()
+    ev = grid_evidence(_layer_of(grid_pts), 0.002)
+    assert ev.is_grid, ev.reason
+    assert 85 <= ev.angle_deg <= 90 and ev.families > 0.6
+    assert ev.periodicity > 0.5 and abs(ev.spacing_m[0] - 0.12) < 0.01
+    assert ev.crossings == 25 and ev.support > 0.9
+    assert ev.coverage > 0.9
+    assert 0.008 <= ev.bar_diameter_m <= 0.018
+
+
+@pytest.mark.timeout(30)
+def test_board_and_single_pipe_are_no_grid():
+    _, board = _grid_points()
+    ev = grid_evidence(_layer_of(board), 0.002)
+    assert not ev.is_grid and ev.crossings == 0
+    g = np.arange(-0.3, 0.3, 0.002)
+    xx, yy = np.meshgrid(g, g)
+    pipe = np.column_stack([xx.ravel(), yy.ravel()])[np.abs(yy.ravel()) <= 0.01]
+    ev = grid_evidence(_layer_of(pipe), 0.002)
+    assert not ev.is_grid and ev.score == 0.0
+    assert isinstance(ev, GridEvidence) and "no grid" in ev.summary()
+
+
+@pytest.mark.timeout(30)
+def test_family_energy_and_arm_support_on_a_raster():
+    occ = np.zeros((300, 300), np.uint8)
+    for o in (50, 110, 170, 230):
+        occ[:, o - 3 : o + 3] = 1
+        occ[o - 3 : o + 3, :] = 1
+    cell = 0.002
+    lo = np.zeros(2)
+    hi = np.array([0.6, 0.6])
+    offs = (np.array([50, 110, 170, 230]) + 0.5) * cell
+    a = BarSet(np.array([1.0, 0.0]), np.array([0.0, 1.0]), offs, 0.012)
+    b = BarSet(np.array([0.0, 1.0]), np.array([1.0, 0.0]), offs, 0.012)
+    assert _families(occ, (a, b), 10.0) > 0.9
+    det = GridDetector(GridParams(cell_m=cell))
+    sup = crossing_support(det, occ, lo, hi, a, b, 600)
+    assert len(sup) == 16 and sup.min() > 0.9
+    # Filled beside the bars (a board with bar-like edges): no crossing has support.
+    board = occ.copy()
+    board[40:240, 40:240] = 1
+    assert len(crossing_support(det, board, lo, hi, a, b, 600)) <= 4
