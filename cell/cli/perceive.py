@@ -24,6 +24,20 @@ def load_single_frame(rgb: Path, depth: Path, camera: Path, max_pixels: int | No
     return load_frame_files(rgb, depth, camera, max_pixels=max_pixels or MAX_IMAGE_PIXELS)
 
 
+def _source_frames(path: Path, **options: Any) -> Any:
+    """(scene_id, im_id, SourceFrame) of every frame of `--source` (`perception.sources`);
+    a SourceFrame has `.frame`, `.warnings` and `.info` (per-frame facts of the source,
+    e.g. the reprojection residual of intrinsics fitted to a cloud)."""
+    from perception.sources import open_source
+
+    src = open_source(path, **options)
+    try:
+        for sf in src:
+            yield sf.scene_id, sf.im_id, sf
+    finally:
+        src.close()
+
+
 def make_detector(detector: str, model: Path | None) -> Any:
     from perception.detect import SHIPPED_MODEL, GridDetector, OnnxDetector, default_detector
     from rebar_common.errors import InputError
@@ -40,6 +54,13 @@ def make_detector(detector: str, model: Path | None) -> Any:
 
 def perceive(
     out: Annotated[Path, typer.Option(help="results JSON to write")],
+    source: Annotated[
+        Path | None,
+        typer.Option(
+            help="any recording or dataset: BOP root/split/scene folder, PNG pairs, organized "
+            ".pcd/.ply, ROS 2 bag (folder, .db3, .mcap), job.mcap (docs/recordings.md)"
+        ),
+    ] = None,
     dataset: Annotated[Path | None, typer.Option(help="BOP dataset directory")] = None,
     scene: Annotated[int | None, typer.Option(help="only this scene id")] = None,
     rgb: Annotated[
@@ -65,6 +86,14 @@ def perceive(
         int | None,
         typer.Option(help="refuse larger images, from the file header (default 16 MP)"),
     ] = None,
+    units: Annotated[
+        str | None, typer.Option(help="point cloud units: m | mm (default: from the values)")
+    ] = None,
+    depth_topic: Annotated[str | None, typer.Option(help="recording: depth topic")] = None,
+    color_topic: Annotated[str | None, typer.Option(help="recording: colour topic")] = None,
+    info_topic: Annotated[
+        str | None, typer.Option(help="recording: CameraInfo / calibration topic")
+    ] = None,
 ) -> None:
     """Tying layer, intersections, S-order and masks per frame, as JSON (and overlays)."""
     from cell.overlays import perception_overlay
@@ -75,16 +104,29 @@ def perceive(
     if layer_method not in ("semantic", "histogram"):
         raise InputError(f"--layer-method {layer_method!r}: expected semantic or histogram")
     single = (rgb, depth, camera)
-    if dataset is None and any(x is None for x in single):
-        raise InputError("give --dataset DIR, or all of --rgb, --depth and --camera")
+    if source is not None and (dataset is not None or rgb is not None or depth is not None):
+        raise InputError("give --source, or --dataset, or --rgb/--depth/--camera: one of them")
+    if source is None and dataset is None and any(x is None for x in single):
+        raise InputError("give --source PATH, --dataset DIR, or all of --rgb, --depth and --camera")
     if dataset is not None and any(x is not None for x in single):
         raise InputError("give either --dataset or --rgb/--depth/--camera, not both")
     params = PerceptionParams(layer_method=layer_method)  # type: ignore[arg-type]
     det = make_detector(detector, model)
     bar_d = None if bar_diameter_mm is None else bar_diameter_mm / 1000.0
     pipe = Perception.with_poses(params, det, bar_d) if pose else Perception(params, det)
-    frames: list[tuple[int, int, Any]] = []
-    if dataset is not None:
+    frames: Any = []
+    if source is not None:
+        frames = _source_frames(
+            source,
+            scene=scene,
+            camera=camera,
+            units=units,
+            depth_topic=depth_topic,
+            color_topic=color_topic,
+            info_topic=info_topic,
+            max_pixels=max_image_pixels,
+        )
+    elif dataset is not None:
         ds = BopDataset(dataset, **({"max_pixels": max_image_pixels} if max_image_pixels else {}))
         ids = ds.scene_ids() if scene is None else [scene]
         frames = [(sid, iid, None) for sid in ids for iid in ds.image_ids(sid)]
@@ -98,9 +140,23 @@ def perceive(
         for w in loaded.warnings:
             console.print(f"warning: {w}", style="yellow", markup=False)
         result = pipe.run(frame)
+        # Where each intersection's pose came from: the estimator, or the plane pose that
+        # stands in where it gives none (`pose.source` per intersection says which).
+        sources: dict[str, int] = {}
+        for it in result.intersections:
+            src = str(it.pose_info.get("source")) if it.cam_T_obj is not None else "none"
+            sources[src] = sources.get(src, 0) + 1
         records.append(
-            {"scene_id": sid, "im_id": iid, **result.to_json(), "warnings": list(loaded.warnings)}
+            {
+                "scene_id": sid,
+                "im_id": iid,
+                **result.to_json(),
+                "pose_sources": sources,
+                "warnings": list(loaded.warnings),
+            }
         )
+        if getattr(loaded, "info", None):  # --source: e.g. a fitted cloud's reprojection residual
+            records[-1]["source"] = loaded.info
         if overlay is not None:
             write_png(overlay / f"{sid:06d}_{iid:06d}.png", perception_overlay(frame, result))
         console.print(

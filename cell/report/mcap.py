@@ -1,28 +1,45 @@
 """The job's MCAP recording (foxglove-sdk), for Foxglove or any MCAP reader.
 
-| topic                 | schema            | what                                        |
-|-----------------------|-------------------|---------------------------------------------|
-| `/camera/rgb`         | RawImage rgb8     | the frame the zone was perceived from       |
-| `/camera/depth`       | RawImage 32FC1    | its depth (m)                               |
-| `/camera/calibration` | CameraCalibration | pinhole intrinsics                          |
-| `/camera/points`      | PointCloud        | the depth back-projected (every 4th pixel)  |
-| `/tf`                 | FrameTransforms   | world->base, base->flange, flange->camera,  |
-|                       |                   | base->tie targets; along the plan           |
-| `/arm/joint_states`   | JointStates       | the planned joint trajectory (25 Hz)        |
-| `/plan`               | JSON              | segment timing, tied and skipped            |
-| `/tf` (base moves)    | FrameTransforms   | world->base (sim) or odom->base (real base) |
-|                       |                   | at 10 Hz while the base drives              |
-| `/scene`              | SceneUpdate       | the simulated site as triangle meshes (sim) |
+| topic                  | schema             | what                                         |
+|------------------------|--------------------|----------------------------------------------|
+| `/robot_description`   | std_msgs/msg/String| the arm's URDF (JSON `{"data": urdf}`), once:|
+|                        | (JSON)             | Foxglove's 3D panel draws the arm from it    |
+|                        |                    | and `/arm/joint_states`                      |
+| `/camera/rgb`          | RawImage rgb8      | the frame the zone was perceived from        |
+| `/camera/depth`        | RawImage 32FC1     | its depth (m)                                |
+| `/camera/calibration`  | CameraCalibration  | pinhole intrinsics                           |
+| `/camera/points`       | PointCloud         | the depth back-projected (every 4th pixel)   |
+| `/perception/result`   | JSON               | what perception produced from that frame,    |
+|                        | (PerceptionRecord) | with the parameters and detector it ran with |
+|                        |                    | (`rebar-cell replay` re-runs and compares)   |
+| `/tf`                  | FrameTransforms    | world->base, base->flange, flange->tcp,      |
+|                        |                    | flange->camera (or base->camera), and        |
+|                        |                    | world->zone<k>/ix<n> targets; along the plan |
+| `/arm/joint_states`    | JointStates        | the planned joint trajectory (25 Hz)         |
+| `/plan`                | JSON (TyingPlan)   | segment timing, tied and skipped             |
+| `/tf` (base moves)     | FrameTransforms    | world->base (sim) or odom->base (real base)  |
+|                        |                    | at 10 Hz while the base drives               |
+| `/scene`               | SceneUpdate        | the simulated site as triangle meshes (sim)  |
 
-Log times are the cell's clock plus 1 s (MCAP log times must be positive; the sim clock
-starts at 0). foxglove is imported when a recording is opened.
+Targets are logged in the fixed frame (`world` in the sim, `odom` on a real base), so they
+stay on their crossings when the base moves on to the next zone.
+
+Log times: a real cell logs real UTC (its monotonic clock plus the UTC offset taken when
+the recording opens); the sim logs its clock from `SIM_EPOCH_S`, 2024-01-01T00:00:00Z, so a
+dry run's timeline starts at a fixed, recognisable date instead of 1970. foxglove is
+imported when a recording is opened.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import re
 import threading
+import time
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +54,10 @@ from perception.frames import RGBDFrame
 
 F64 = npt.NDArray[np.float64]
 
-#: Log times and stamps are the cell's clock plus this (MCAP log times must be positive).
-T_OFFSET_S = 1.0
+#: The sim's log times are its clock plus this: 2024-01-01T00:00:00Z (Unix seconds).
+SIM_EPOCH_S = 1_704_067_200.0
+#: The channel of what perception produced per recorded frame (`rebar-cell replay`).
+PERCEPTION_TOPIC = "/perception/result"
 #: At most one base pose per this while the base moves.
 BASE_POSE_PERIOD_S = 0.1
 #: The planned joint trajectory is logged at about this period.
@@ -52,6 +71,186 @@ _MESH_COLOURS = {
     "board": (0.95, 0.95, 0.92, 1.0),
     "box": (0.3, 0.45, 0.7, 1.0),
 }
+
+
+#: JSON Schema of `/plan` messages: every field named, so a plot or table panel lists them.
+PLAN_SCHEMA: dict[str, Any] = {
+    "title": "TyingPlan",
+    "type": "object",
+    "properties": {
+        "zone": {"type": "integer", "description": "work zone index"},
+        "tied": {
+            "type": "array",
+            "items": {"type": "integer"},
+            "description": "perception orders of the intersections the plan ties, in order",
+        },
+        "skipped": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "intersection": {"type": "integer"},
+                    "reason": {"type": "string"},
+                },
+                "required": ["intersection", "reason"],
+            },
+        },
+        "segments": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "kind": {"enum": ["transit", "approach", "tie", "retract"]},
+                    "intersection": {"type": ["integer", "null"]},
+                    "start_s": {"type": "number", "description": "from the plan start"},
+                    "duration_s": {"type": "number"},
+                },
+                "required": ["kind", "intersection", "start_s", "duration_s"],
+            },
+        },
+    },
+    "required": ["zone", "tied", "skipped", "segments"],
+}
+
+#: JSON Schema of `/perception/result` messages (one per perceived zone frame).
+PERCEPTION_SCHEMA: dict[str, Any] = {
+    "title": "PerceptionRecord",
+    "type": "object",
+    "properties": {
+        "zone": {"type": "integer"},
+        "frame_stamp_ns": {
+            "type": "integer",
+            "description": "log time of the /camera/* messages of the frame",
+        },
+        "config": {
+            "type": "object",
+            "description": "PerceptionParams, detector and pose stage the result came from",
+            "properties": {
+                "params": {"type": "object"},
+                "detector": {"type": "object"},
+                "pose_stage": {"type": ["string", "null"]},
+            },
+        },
+        "base_T_cam": {"type": ["array", "null"], "description": "4x4, rows"},
+        "result": {
+            "type": "object",
+            "description": "PerceptionResult.to_json(): plane, ordered intersections "
+            "(order, box_xywh, score, center_px, cam_T_obj, pose), timings, diagnostics",
+        },
+    },
+    "required": ["zone", "frame_stamp_ns", "config", "result"],
+}
+
+#: std_msgs/msg/String as JSON: the schema name Foxglove's 3D panel takes a URDF from on
+#: a `/robot_description` topic.
+ROBOT_DESCRIPTION_SCHEMA: dict[str, Any] = {
+    "title": "std_msgs/msg/String",
+    "type": "object",
+    "properties": {"data": {"type": "string", "description": "URDF XML"}},
+    "required": ["data"],
+}
+
+
+def robot_description(cell: Cell) -> str | None:
+    """The arm's URDF for a viewer: the cell's UR model with each collision shape also as a
+    visual, and without the URDF's `camera` link (the recording's `/tf` places the camera
+    from the calibrated mount). None when the model is not a generated UR model."""
+    from motion.robots.ur import ur_urdf
+
+    robot = cell.robot
+    text = getattr(robot, "urdf_text", None)
+    if text is None:
+        if robot.ur_type is None:
+            return None
+        rc = cell.config.robot
+        text = ur_urdf(
+            robot.ur_type,
+            flange_T_tcp=robot.flange_T_tcp,
+            base_T_arm=np.asarray(rc.base_T_arm, dtype=np.float64),
+        )
+    text = re.sub(
+        r'\s*<joint name="camera_joint".*?</joint>\s*<link name="camera"\s*/>', "", text, flags=re.S
+    )
+    return re.sub(
+        r"(\s*)<collision>(.*?)</collision>",
+        lambda m: f"{m.group(1)}<visual>{m.group(2)}</visual>{m.group(0)}",
+        text,
+        flags=re.S,
+    )
+
+
+def _jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _from_jsonable(cls: Any, data: Any) -> Any:
+    """A dataclass `cls` from `_jsonable` output (nested dataclasses, tuples restored)."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data or not f.init:
+            continue
+        v, hint = data[f.name], hints.get(f.name)
+        origin = typing.get_origin(hint)
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        target = hint if dataclasses.is_dataclass(hint) else None
+        if target is None and origin in (typing.Union, types.UnionType):
+            target = next((a for a in args if dataclasses.is_dataclass(a)), None)
+        if target is not None and isinstance(v, dict):
+            v = _from_jsonable(target, v)
+        elif isinstance(v, list) and (origin is tuple or isinstance(f.default, tuple)):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        kwargs[f.name] = v
+    return cls(**kwargs)
+
+
+def perception_config(pipe: Any) -> dict[str, Any]:
+    """How a `Perception` front end is configured, as JSON (`perception_from_config` inverts
+    it): its `PerceptionParams`, detector (name, ONNX model path, parameters) and pose stage."""
+    det = pipe.detector
+    detector: dict[str, Any] = {"name": getattr(det, "name", type(det).__name__)}
+    if getattr(det, "model_path", None) is not None:
+        detector["model_path"] = str(det.model_path)
+    if dataclasses.is_dataclass(getattr(det, "params", None)):
+        detector["params"] = _jsonable(det.params)
+    stage = pipe.pose_stage
+    return {
+        "params": _jsonable(pipe.params),
+        "detector": detector,
+        "pose_stage": None if stage is None else type(stage).__name__,
+    }
+
+
+def perception_from_config(config: dict[str, Any]) -> Any:
+    """The `Perception` front end a recorded `perception_config` describes."""
+    from perception.detect import GridDetector, OnnxDetector, OnnxParams
+    from perception.grid_detector import GridParams
+    from perception.pipeline import Perception, PerceptionParams
+    from perception.pose.stages import FuzzyPoseStage
+
+    params = _from_jsonable(PerceptionParams, config.get("params", {}))
+    d = config.get("detector", {})
+    det: Any
+    if d.get("name") == "onnx":
+        p = d.get("params")
+        det = OnnxDetector(d["model_path"], _from_jsonable(OnnxParams, p) if p else None)
+    else:
+        p = d.get("params")
+        det = GridDetector(_from_jsonable(GridParams, p) if p else None)
+    stage = FuzzyPoseStage() if config.get("pose_stage") is not None else None
+    return Perception(params, det, stage)
 
 
 def _quat(R: F64) -> tuple[float, float, float, float]:
@@ -98,6 +297,8 @@ class McapRecording:
         )
 
         self.cell = cell
+        #: Cell clock -> log time (s): the sim epoch, or the UTC offset of the monotonic clock.
+        self.t_base_s = SIM_EPOCH_S if cell.world is not None else time.time() - float(cell.now_s())
         self.base_poses_recorded = 0
         self._last_base_t_s = -math.inf
         self._lock = threading.Lock()
@@ -112,15 +313,47 @@ class McapRecording:
             "tf": FrameTransformsChannel("/tf", context=c),
             "joints": JointStatesChannel("/arm/joint_states", context=c),
             "plan": foxglove.Channel(
-                "/plan",
-                schema={"type": "object", "title": "TyingPlan"},
+                "/plan", schema=PLAN_SCHEMA, message_encoding="json", context=c
+            ),
+            "perception": foxglove.Channel(
+                PERCEPTION_TOPIC,
+                schema=PERCEPTION_SCHEMA,
+                message_encoding="json",
+                context=c,
+            ),
+            "robot": foxglove.Channel(
+                "/robot_description",
+                schema=foxglove.Schema(
+                    name="std_msgs/msg/String",
+                    encoding="jsonschema",
+                    data=json.dumps(ROBOT_DESCRIPTION_SCHEMA).encode(),
+                ),
                 message_encoding="json",
                 context=c,
             ),
             "scene": SceneUpdateChannel("/scene", context=c),
         }
+        t_open = float(cell.now_s()) + self.t_base_s
+        self._log_robot(t_open)
         if cell.world is not None and getattr(cell.world, "scene", None) is not None:
-            self._log_scene(cell.world.scene, float(cell.now_s()) + T_OFFSET_S)
+            self._log_scene(cell.world.scene, t_open)
+
+    def _log_robot(self, t_s: float) -> None:
+        """The URDF on `/robot_description` and the static flange->tcp (and camera) frames."""
+        from foxglove.messages import FrameTransforms
+
+        urdf = robot_description(self.cell)
+        ns = int(t_s * 1e9)
+        if urdf is not None:
+            self._ch["robot"].log(json.dumps({"data": urdf}).encode(), log_time=ns)
+        self._ch["tf"].log(FrameTransforms(transforms=self._static_tfs(t_s)), log_time=ns)
+
+    def _static_tfs(self, t_s: float) -> list[Any]:
+        cell = self.cell
+        tfs = [_tf("flange", "tcp", np.asarray(cell.robot.flange_T_tcp), t_s)]
+        parent = "flange" if cell.mount == "tool" else "base"
+        tfs.append(_tf(parent, "camera", np.asarray(cell.mount_T_cam), t_s))
+        return tfs
 
     def close(self) -> None:
         with self._lock:
@@ -139,7 +372,7 @@ class McapRecording:
         self.base_poses_recorded += 1
         from foxglove.messages import FrameTransforms
 
-        t = t_s + T_OFFSET_S
+        t = t_s + self.t_base_s
         world = self.cell.world
         if world is not None:
             tf = _tf("world", "base", world.world_T_base, t)
@@ -156,8 +389,9 @@ class McapRecording:
         with self._lock:
             if self._writer is None or out.frame is None:
                 return
-            t0 = float(out.frame.stamp_s) + T_OFFSET_S
+            t0 = float(out.frame.stamp_s) + self.t_base_s
             self._log_frame(out.frame, t0)
+            self._log_perception(out, t0)
             self._log_transforms(out, world_T_base, t0)
             if out.plan is not None and out.plan.segments:
                 self._log_plan(out.zone, out.plan, t0)
@@ -235,32 +469,53 @@ class McapRecording:
         )
 
     def _log_transforms(self, out: ZoneOutcome, world_T_base: F64 | None, t0: float) -> None:
-        """world->base, base->flange at the capture, the camera mount, base->tie targets."""
+        """world->base, base->flange at the capture, the camera mount and tcp, and the tie
+        targets in the fixed frame (world, or odom on a real base), where they stay put
+        when the base moves on."""
         from foxglove.messages import FrameTransforms
 
         cell = self.cell
         tfs = []
+        fixed, fixed_T_base = "base", np.eye(4)
         if world_T_base is not None:
-            tfs.append(_tf("world", "base", world_T_base, t0))
+            fixed, fixed_T_base = "world", np.asarray(world_T_base, dtype=np.float64)
+        else:
+            try:
+                odom_T_base = cell.base.odometry().odom_T_base
+                fixed, fixed_T_base = "odom", np.asarray(odom_T_base, dtype=np.float64)
+            except Exception:  # no odometry: the targets in the base frame, as a last resort
+                pass
+        if fixed != "base":
+            tfs.append(_tf(fixed, "base", fixed_T_base, t0))
         q = out.q_capture
         if q is not None:
             tfs.append(_tf("base", "flange", cell.robot.base_T_flange(q), t0))
-            if cell.mount == "tool":
-                tfs.append(_tf("flange", "camera", cell.mount_T_cam, t0))
-        if cell.mount == "base":
-            tfs.append(_tf("base", "camera", cell.mount_T_cam, t0))
+        tfs += self._static_tfs(t0)
         if out.base_T_cam is not None and out.perception is not None:
             for it in out.perception.intersections:
                 if it.cam_T_obj is not None:
                     tfs.append(
                         _tf(
-                            "base",
+                            fixed,
                             f"zone{out.zone}/ix{it.order}",
-                            out.base_T_cam @ it.cam_T_obj,
+                            fixed_T_base @ out.base_T_cam @ it.cam_T_obj,
                             t0,
                         )
                     )
         self._ch["tf"].log(FrameTransforms(transforms=tfs), log_time=int(t0 * 1e9))
+
+    def _log_perception(self, out: ZoneOutcome, t0: float) -> None:
+        """What perception produced from the zone's frame, and how it was configured."""
+        if out.perception is None or out.frame is None:
+            return
+        rec = {
+            "zone": out.zone,
+            "frame_stamp_ns": int(t0 * 1e9),
+            "config": perception_config(self.cell.perception),
+            "base_T_cam": None if out.base_T_cam is None else np.asarray(out.base_T_cam).tolist(),
+            "result": out.perception.to_json(),
+        }
+        self._ch["perception"].log(json.dumps(rec).encode(), log_time=int(t0 * 1e9))
 
     def _log_plan(self, zone: int, plan: TyingPlan, t0: float) -> None:
         """The plan's timing as JSON, then the joint trajectory and the flange along it."""
