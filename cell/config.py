@@ -244,6 +244,16 @@ class JobsConfig(_Strict):
     )
 
 
+class LiveConfig(_Strict):
+    """The live Foxglove view of `serve` (foxglove-sdk WebSocket server, docs/service.md)."""
+
+    enabled: bool = False
+    #: Loopback unless configured: the view carries camera frames and the cell's state.
+    host: str = "127.0.0.1"
+    #: 0 picks a free port (tests).
+    port: int = Field(default=8765, ge=0, le=65535)
+
+
 class CellConfig(_Strict):
     cell_id: str = Field(default="sim", pattern=r"^[A-Za-z0-9_\-]+$")
     camera: CameraConfig = Field(default_factory=CameraConfig)
@@ -255,6 +265,7 @@ class CellConfig(_Strict):
     survey: SurveyConfig = Field(default_factory=SurveyConfig)
     sim: SimConfig = Field(default_factory=SimConfig)
     jobs: JobsConfig = Field(default_factory=JobsConfig)
+    live: LiveConfig = Field(default_factory=LiveConfig)
     journal_path: Path = Path("runs/journal.sqlite")
 
     @model_validator(mode="after")

@@ -260,6 +260,8 @@ class CellService:
         self._pub_lock = threading.Lock()
         self._stop = threading.Event()
         self._state_thread: threading.Thread | None = None
+        #: The live Foxglove view (`[live]`), while the service runs with it on.
+        self.live: Any = None
         self.runner = JobRunner(cell, self.journal, publish=self._put, on_zone=on_zone)
         #: The API (DESIGN §5): key pattern below the cell's prefix -> handler.
         self._routes: tuple[Route, ...] = (
@@ -282,17 +284,42 @@ class CellService:
         self._decls.append(s.liveliness().declare_token(f"{self.prefix}/alive"))
         for note in self.journal.notes:
             log.warning("%s", note)
+        if self.config.live.enabled:
+            self._start_live()
         self.runner.start()
         self._state_thread = threading.Thread(target=self._state_loop, name="state", daemon=True)
         self._state_thread.start()
         log.info("cell service %r up", self.config.cell_id)
         return self
 
+    def _start_live(self) -> None:
+        """The live view, and the runner's hooks chained to it (after any already set)."""
+        from cell.report.live import LiveView
+
+        lc = self.config.live
+        self.live = live = LiveView(self.cell, lc.host, lc.port).start()
+        on_zone, on_base = self.runner.on_zone, self.runner.on_base_motion
+
+        def zone_hook(job_id: str, out: ZoneOutcome) -> None:
+            if on_zone is not None:
+                on_zone(job_id, out)
+            live.on_zone(job_id, out)
+
+        def base_hook(t_s: float) -> None:
+            if on_base is not None:
+                on_base(t_s)
+            live.on_base_motion(t_s)
+
+        self.runner.on_zone, self.runner.on_base_motion = zone_hook, base_hook
+
     def close(self) -> None:
         self._stop.set()
         self.runner.shutdown()
         if self._state_thread is not None:
             self._state_thread.join(2.0)
+        if self.live is not None:
+            self.live.close()
+            self.live = None
         self._pool.shutdown(wait=True, cancel_futures=True)
         self._estop_pool.shutdown(wait=True, cancel_futures=True)
         for d in reversed(self._decls):
@@ -327,6 +354,9 @@ class CellService:
     # -- publishing ----------------------------------------------------------------------
 
     def _put(self, suffix: str, payload: dict[str, Any]) -> None:
+        live = self.live
+        if live is not None:
+            live.publish(suffix, payload)
         s = self._session
         if s is None:
             return

@@ -94,6 +94,16 @@ def serve(
     listen: ListenOpt = None,
     connect: ConnectOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    live: Annotated[
+        bool,
+        typer.Option(
+            "--live", help="Live Foxglove view (WebSocket), as live.enabled = true in cell.toml."
+        ),
+    ] = False,
+    live_port: Annotated[
+        int | None,
+        typer.Option("--live-port", min=0, max=65535, help="Live view port (overrides live.port)."),
+    ] = None,
 ) -> None:
     """Run the cell service until SIGINT/SIGTERM."""
     from cell.service import CellService
@@ -103,6 +113,8 @@ def serve(
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
     cfg = effective_config(config, cell_id, listen, connect)
+    if live or live_port is not None:
+        cfg = with_live(cfg, live, live_port)
     svc = CellService(cfg)
     stop = threading.Event()
 
@@ -118,11 +130,21 @@ def serve(
         f"[bold]rebar-cell[/] serving cell [bold]{cfg.cell_id}[/] on {', '.join(cfg.zenoh.listen)}"
         f" (journal {cfg.journal_path})"
     )
+    if svc.live is not None:
+        console.print(f"live Foxglove view on [bold]{svc.live.url}[/] (Open connection...)")
     try:
         while not stop.wait(0.5):
             pass
     finally:
         svc.close()
+
+
+def with_live(cfg: CellConfig, enable: bool, port: int | None) -> CellConfig:
+    """The config with `--live` (turns the live view on) and `--live-port` applied."""
+    live = cfg.live.model_copy(
+        update={"enabled": cfg.live.enabled or enable, **({} if port is None else {"port": port})}
+    )
+    return cfg.model_copy(update={"live": live})
 
 
 def follow_with_progress(client: Any, job: dict[str, Any], timeout_s: float) -> dict[str, Any]:

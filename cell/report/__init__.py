@@ -7,6 +7,7 @@ recording (foxglove-sdk).
 | `images`   | `overlay_zone<k>.png` (perception overlay + pose axes), `plan_zone<k>.png` |
 | `summary`  | the per-zone dicts the demo writes into `summary.json`                |
 | `mcap`     | `job.mcap`: frames, transforms, the planned trajectory, the base's path |
+| `live`     | `LiveView`: the same channels live over foxglove's WebSocket server (`serve --live`) |
 """
 
 from cell.report.images import plan_image

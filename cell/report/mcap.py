@@ -285,7 +285,10 @@ class McapRecording:
     """`job.mcap` of one job: the site at the start, each zone's frame, poses and plan,
     and the base's path. Thread-safe; after `close` every call is a no-op."""
 
-    def __init__(self, path: Path, cell: Cell) -> None:
+    def __init__(self, path: Path | None, cell: Cell, context: Any = None) -> None:
+        """`path`: the MCAP file (None: no file). `context`: the foxglove `Context` whose
+        channels it logs to (default a new one); every sink of that context (this MCAP
+        writer, the live view's WebSocket server) gets the same messages."""
         import foxglove
         from foxglove.channels import (
             CameraCalibrationChannel,
@@ -302,8 +305,13 @@ class McapRecording:
         self.base_poses_recorded = 0
         self._last_base_t_s = -math.inf
         self._lock = threading.Lock()
-        self._ctx = foxglove.Context()
-        self._writer: Any = foxglove.open_mcap(str(path), allow_overwrite=True, context=self._ctx)
+        self._ctx = context if context is not None else foxglove.Context()
+        self._open = True
+        self._writer: Any = (
+            None
+            if path is None
+            else foxglove.open_mcap(str(path), allow_overwrite=True, context=self._ctx)
+        )
         c = self._ctx
         self._ch: dict[str, Any] = {
             "rgb": RawImageChannel("/camera/rgb", context=c),
@@ -333,10 +341,24 @@ class McapRecording:
             ),
             "scene": SceneUpdateChannel("/scene", context=c),
         }
-        t_open = float(cell.now_s()) + self.t_base_s
-        self._log_robot(t_open)
-        if cell.world is not None and getattr(cell.world, "scene", None) is not None:
-            self._log_scene(cell.world.scene, t_open)
+        self.log_static()
+
+    @property
+    def context(self) -> Any:
+        """The foxglove `Context` the channels belong to."""
+        return self._ctx
+
+    def log_static(self) -> None:
+        """The URDF, the static frames and the simulated site, stamped now (at open, and
+        again for a live viewer that subscribes later)."""
+        cell = self.cell
+        t_now = float(cell.now_s()) + self.t_base_s
+        with self._lock:
+            if not self._open:
+                return
+            self._log_robot(t_now)
+            if cell.world is not None and getattr(cell.world, "scene", None) is not None:
+                self._log_scene(cell.world.scene, t_now)
 
     def _log_robot(self, t_s: float) -> None:
         """The URDF on `/robot_description` and the static flange->tcp (and camera) frames."""
@@ -357,6 +379,7 @@ class McapRecording:
 
     def close(self) -> None:
         with self._lock:
+            self._open = False
             if self._writer is not None:
                 self._writer.close()
                 self._writer = None
@@ -366,7 +389,7 @@ class McapRecording:
     def log_base_pose(self, t_s: float) -> None:
         """The base pose at cell time `t_s`, at most every `BASE_POSE_PERIOD_S`: world->base
         in the sim, odom->base on a real base. Raises what reading the pose raises."""
-        if self._writer is None or t_s - self._last_base_t_s < BASE_POSE_PERIOD_S:
+        if not self._open or t_s - self._last_base_t_s < BASE_POSE_PERIOD_S:
             return
         self._last_base_t_s = t_s
         self.base_poses_recorded += 1
@@ -387,7 +410,7 @@ class McapRecording:
         """The zone's frame (images, calibration, points), its transforms and its plan, all
         stamped with the frame's time."""
         with self._lock:
-            if self._writer is None or out.frame is None:
+            if not self._open or out.frame is None:
                 return
             t0 = float(out.frame.stamp_s) + self.t_base_s
             self._log_frame(out.frame, t0)
