@@ -18,11 +18,11 @@ Per condition:
 - `pose_coverage`: share of the true-positive crossings whose pose came from the estimator
   (a `cam_T_obj` without the plane fallback of `FuzzyPoseStage`);
 - `adds_01d_pct`: % of true-positive crossings whose pose (estimator or plane fallback) is
-  within 0.1 d of GT, d the GT intersection model's diameter, the error ADD-S over the
-  model's symmetries: min over S_i of ADD(E, G S_i) (a missing pose fails);
+  within 0.1 d of GT, d the GT intersection model's diameter, the GT taken in the DESIGN §3
+  frame like the cell's poses, the error the smaller ADD over x's two signs (a missing
+  pose fails);
 - `canonical_rate`: share of true-positive crossings whose pose, canonicalised by paper 000
-  eq. 7 among the GT model's symmetries, is nearest (ADD) to the GT canonical pose rather
-  than to one of its symmetric twins, i.e. the same canonical symmetry choice as GT;
+  eq. 7, is nearest (ADD) to the GT itself rather than to its x-flipped twin;
 - `ms_per_frame_median`: wall time of `Perception.run` (pose stage included), median.
 
 `worst` holds the minimum of each rate over the conditions (maximum for the time). A
@@ -120,12 +120,20 @@ def from_estimator(item: Any) -> bool:
 
 
 class _PoseScorer:
-    """ADD-S over the symmetries and canonical agreement against GT, per model key."""
+    """ADD-S and canonical agreement against GT in the DESIGN §3 frame, per model key.
+
+    The cell's poses follow DESIGN §3 (z the layer normal toward the camera, x along the bar
+    closer to the image x axis, then eq. 7), which on a rolled camera is not the simulator's
+    object frame (x along the front bar). So the GT is relabelled into the same convention
+    (`design_intersection_frame`) before comparing; the ambiguity left is x's sign (a turn
+    of pi about z), which eq. 7 resolves and `canonical_rate` checks.
+    """
 
     def __init__(self) -> None:
         self._pts: dict[str, Any] = {}
 
     def score(self, T: Any, gt: Any, model: Any, key: str) -> tuple[bool, bool]:
+        from perception.pose.fuzzy import design_intersection_frame
         from perception.symmetry import canonical_pose
 
         if T is None:
@@ -133,17 +141,21 @@ class _PoseScorer:
         if key not in self._pts:
             self._pts[key] = model.sample_points(500, np.random.default_rng(0))
         p = self._pts[key]
-        syms = np.asarray(model.symmetries, dtype=np.float64)
+        G = np.asarray(gt, dtype=np.float64).copy()
+        z = G[:3, 2]
+        toward_camera = z if float(z @ -G[:3, 3]) > 0.0 else -z
+        G[:3, :3] = design_intersection_frame(G[:3, :3], toward_camera)
+        syms = np.stack([np.eye(4), np.diag([-1.0, -1.0, 1.0, 1.0])])
 
         def add_all(E: Any) -> Any:
             pe = p @ E[:3, :3].T + E[:3, 3]
-            Gs = gt[None] @ syms
+            Gs = G[None] @ syms
             pg = np.einsum("sij,nj->sni", Gs[:, :3, :3], p) + Gs[:, None, :3, 3]
             return np.linalg.norm(pg - pe[None], axis=2).mean(axis=1)
 
         ok = float(add_all(T).min()) <= 0.1 * model.diameter_m
         Tc, _ = canonical_pose(np.asarray(T, dtype=np.float64), syms)
-        canonical = int(np.argmin(add_all(Tc))) == 0  # nearest to GT itself (S_0 = identity)
+        canonical = int(np.argmin(add_all(Tc))) == 0  # nearest to GT itself, not its x-flip
         return ok, canonical
 
 

@@ -19,6 +19,8 @@ from perception.pose.core import (
     PoseInputError,
     check_plane,
     even_subset,
+    raycast_depth,
+    score_gate,
     visible_centroid_translation,
 )
 from perception.pose.estimator import CadEstimator
@@ -105,6 +107,12 @@ class FuzzyOrientedEstimator(CadEstimator):
         return np.asarray(self.model.symmetries, dtype=np.float64)
 
 
+#: The layer-aligned gate's depth tolerance in robust sigmas of the fit residuals, and its
+#: cap as a multiple of `PoseConfig.inlier_tol_m` (`LayerAlignedEstimator.gate_tolerance`).
+GATE_NOISE_SIGMAS = 2.5
+GATE_TOL_MAX_FACTOR = 3.0
+
+
 class LayerAlignedEstimator(FuzzyOrientedEstimator):
     """The fuzzy-oriented estimator for crossings of a layer (the pipeline's pose stage):
     the hypotheses are the model lying in the layer (z = the layer normal toward the
@@ -163,6 +171,39 @@ class LayerAlignedEstimator(FuzzyOrientedEstimator):
         R = np.asarray(hypotheses, dtype=np.float64)
         t = visible_centroid_translation(self.index.samples, self.index.sample_normals, obs, R)
         return R, t
+
+    def gate_tolerance(self, obs: Observation, R: F64, t: F64) -> F64:
+        """The depth tolerance (h,) of the gate score: `inlier_tol_m`, widened to
+        `GATE_NOISE_SIGMAS` robust sigmas of the observed points' distances to the fitted
+        model surface (at most `GATE_TOL_MAX_FACTOR` x `inlier_tol_m`).
+
+        A fixed 5 mm suits a D435 at 0.5-1 m; its depth noise grows with the square of the
+        distance (about 10 mm at 2 m), and a ToF camera adds amplitude noise and multipath,
+        so a right pose on two bars a few pixels wide scores below the gate on noise alone.
+        The residual spread of the fit itself measures that noise, whatever the sensor."""
+        cfg = self.config
+        pts = even_subset(obs.points, cfg.n_points)
+        Ro = R.transpose(0, 2, 1)
+        q = pts[None] @ Ro.transpose(0, 2, 1) - np.einsum("hij,hj->hi", Ro, t)[:, None]
+        cp, _ = self.index.lookup(q)
+        dist = np.linalg.norm(q - cp, axis=2)
+        sigma = 1.4826 * np.median(dist, axis=1)
+        return np.asarray(
+            np.clip(
+                GATE_NOISE_SIGMAS * sigma, cfg.inlier_tol_m, GATE_TOL_MAX_FACTOR * cfg.inlier_tol_m
+            ),
+            dtype=np.float64,
+        )
+
+    def _gate_score(self, obs: Observation, R: F64, t: F64) -> F64:
+        """`score_gate` with the noise-adapted depth tolerance (`gate_tolerance`)."""
+        z_ren = raycast_depth(self.index.scene, obs, R, t, self.config.raycast_threads)
+        tol = self.gate_tolerance(obs, R, t)
+        fsw = self.config.free_space_weight
+        return np.asarray(
+            [score_gate(obs, z_ren[i : i + 1], float(tol[i]), fsw)[0] for i in range(len(R))],
+            dtype=np.float64,
+        )
 
 
 def layer_image_x(n: F64) -> F64:

@@ -102,3 +102,57 @@ def test_x_runs_along_the_bar_closer_to_the_image_x_axis(
         assert abs(float(R[:, 0] @ _design_x(frame, j, n))) > 0.95, (i, R[:, 0])
         assert float(R[:, 2] @ n) > 0.95  # z toward the camera, along the layer normal
         np.testing.assert_allclose(np.cross(R[:, 2], R[:, 0]), R[:, 1], atol=1e-6)
+
+
+def _condition_frame(
+    name: str, spec: SceneSpec, distance_m: float, seed: int, scale: float
+) -> tuple[SimFrame, float]:
+    """One frame of robustness condition `name` (its camera, noise and colour mode) of the
+    cage `spec`, seen from `distance_m` at `scale` of the camera's resolution, and the
+    target bar diameter (the mean of the two directions)."""
+    from drivers.sim.conditions import CONDITIONS, ConditionFrame, ConditionSet, render_condition
+
+    cond = CONDITIONS[name]
+    rng = np.random.default_rng(seed)
+    pose = site_camera(
+        spec, rng, distance_m, np.deg2rad(8.0), np.deg2rad(3.0), np.deg2rad(2.0), (0.03, 0.02)
+    )
+    cs = ConditionSet(
+        name, cond.camera, cond.noise, cond.colour, seed, (ConditionFrame(spec, pose, Lighting()),)
+    )
+    _, sim = next(iter(render_condition(cs, rng, scale)))
+    d = 0.5 * (spec.cage.front.d_horizontal_m + spec.cage.front.d_vertical_m)
+    return sim, d
+
+
+def _cage(d: float, spacing: float) -> SceneSpec:
+    lay = LayerSpec(d, d, (spacing,), (spacing,))
+    return SceneSpec(cage=CageSpec(front=lay, back=lay, layer_gap_m=0.25))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(
+    ("name", "d", "spacing", "distance_m", "scale"),
+    [
+        ("d435_far", 0.010, 0.15, 1.6, 0.75),  # bars 4 px wide, D435 noise at 1.6 m
+        ("tof_512x424", 0.010, 0.15, 1.0, 1.0),  # grey amplitude only, ToF noise, flying pixels
+        ("bars_20_32mm", 0.028, 0.25, 1.1, 0.5),  # beyond the 25 mm of the old size list
+    ],
+)
+def test_the_estimator_covers_far_tof_and_thick_bar_frames(
+    name: str, d: float, spacing: float, distance_m: float, scale: float
+) -> None:
+    frame, _ = _condition_frame(name, _cage(d, spacing), distance_m, 7, scale)
+    result, pairs = _run(frame)
+    assert len(pairs) >= 6, len(pairs)
+    posed = [(i, j) for i, j in pairs if result.intersections[i].pose_info["source"] == "estimator"]
+    assert len(posed) >= 0.9 * len(pairs), (len(posed), len(pairs))
+    model = intersection_model(d, d)
+    pts = model.vertices[::5]
+    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
+    good = 0
+    for i, j in posed:
+        gt = frame.targets[j].cam_T_obj.copy()
+        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
+        good += adds(result.intersections[i].cam_T_obj, gt, pts) <= 0.1 * model.diameter_m  # type: ignore[arg-type]
+    assert good >= 0.9 * len(posed), (good, len(posed))
