@@ -127,7 +127,7 @@ class GridDetector:
         occ = np.asarray(
             cv2.morphologyEx(occ, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)), dtype=np.uint8
         )
-        cells = np.argwhere(occ > 0)[:, ::-1].astype(np.float64) * p.cell_m + lo + p.cell_m / 2
+        cells = _occupied_cells(occ, lo, p.cell_m)
 
         sets = self._bar_sets(occ, cells)
         if sets is None:
@@ -302,14 +302,31 @@ class GridDetector:
         return prof, lo, n
 
     def _refine_angle(self, cells: npt.NDArray[np.float64], theta0: float) -> float:
+        """The angle within +-2 deg of `theta0` (0.2 deg steps) with the sharpest projection
+        profile (largest sum of squared bin counts).
+
+        All 21 profiles are binned with one `bincount` (they were 21 `_profile` calls, most
+        of the bar search's time on small rasters); the offsets and bins are computed with
+        the same operations, so the scores (sums of squared counts: exact integers) and the
+        first best angle are the same.
+        """
         sub = cells[:: max(1, len(cells) // 40000)]
-        best, best_score = theta0, -1.0
-        for dt in np.deg2rad(np.arange(-2.0, 2.01, 0.2)):
-            prof, _, _ = self._profile(sub, theta0 + dt)
-            score = float((prof * prof).sum())
-            if score > best_score:
-                best, best_score = theta0 + dt, score
-        return best
+        thetas = [theta0 + dt for dt in np.deg2rad(np.arange(-2.0, 2.01, 0.2))]
+        if not len(sub):
+            return theta0
+        cell = self.params.cell_m
+        bins = np.empty((len(thetas), len(sub)), dtype=np.int64)
+        width = 0
+        for k, theta in enumerate(thetas):
+            off = sub @ np.array([-np.sin(theta), np.cos(theta)])
+            lo = off.min() - 0.01
+            bins[k] = ((off - lo) / cell).astype(int)
+            width = max(width, int((off.max() - lo) / cell + 2), int(bins[k].max()) + 1)
+        bins += np.arange(len(thetas))[:, None] * width
+        prof = np.bincount(bins.ravel(), minlength=len(thetas) * width).reshape(len(thetas), -1)
+        scores = (prof * prof).sum(axis=1)
+        best = int(np.argmax(scores))
+        return float(thetas[best]) if scores[best] > 0 else theta0
 
     def _bars_along(self, cells: npt.NDArray[np.float64], theta: float) -> BarSet | None:
         p = self.params
@@ -421,6 +438,18 @@ class GridDetector:
         if supported < min(3, len(fractions)):
             return None
         return float(np.mean(fractions))
+
+
+def _occupied_cells(
+    occ: npt.NDArray[np.uint8], lo: npt.NDArray[np.float64], cell_m: float
+) -> npt.NDArray[np.float64]:
+    """Centres (a, b) of the occupied cells in row-major order: what
+    `np.argwhere(occ > 0)[:, ::-1] * cell_m + lo + cell_m / 2` gives, from the flat indices
+    (a 2-D `argwhere` is several times slower)."""
+    flat = np.flatnonzero(occ)
+    ij = np.empty((len(flat), 2), dtype=np.float64)
+    ij[:, 1], ij[:, 0] = np.divmod(flat, occ.shape[1])
+    return ij * cell_m + lo + cell_m / 2
 
 
 def _box_any(

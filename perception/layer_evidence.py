@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 
-from perception.grid_detector import BarSet, GridDetector, GridParams, _box_any
+from perception.grid_detector import BarSet, GridDetector, GridParams, _box_any, _occupied_cells
 from perception.layers import TopLayer
 
 
@@ -203,6 +203,20 @@ def crossing_support(
     return np.asarray(mean_f[good], dtype=np.float64)
 
 
+def coarse_bound(top: TopLayer, cell_m: float, params: EvidenceParams | None = None) -> float:
+    """A cheap estimate of a layer's score, to skip a far candidate that cannot win
+    (`layers.score_candidates` multiplies it by a margin): the evidence on a raster of twice
+    the cell from a quarter of the samples (drawn with a fixed seed, so the caller's random
+    stream is untouched), i.e. the same samples per cell, so a filled surface stays filled
+    and a mesh keeps its bars. Infinite (no estimate) for a band too small to thin."""
+    n = len(top.points_cam)
+    if n < 4 * 400:
+        return float("inf")
+    keep = np.sort(np.random.default_rng(0).choice(n, n // 4, replace=False))
+    coarse = replace(top, points_cam=top.points_cam[keep], pixel_idx=top.pixel_idx[keep])
+    return grid_evidence(coarse, 2.0 * cell_m, params).score
+
+
 def grid_evidence(
     top: TopLayer, cell_m: float, params: EvidenceParams | None = None
 ) -> GridEvidence:
@@ -223,7 +237,7 @@ def grid_evidence(
     angle = float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))))
     diameter = 0.5 * (a_set.diameter_m + b_set.diameter_m)
     fam = _families(grid.occ, grid.sets, params.family_tol_deg)
-    cells = np.argwhere(grid.occ > 0)[:, ::-1].astype(np.float64) * cell_m + grid.lo + cell_m / 2
+    cells = _occupied_cells(grid.occ, grid.lo, cell_m)
     per, lags = [], []
     for s_ in grid.sets:
         theta = float(np.arctan2(s_.direction[1], s_.direction[0]))

@@ -92,14 +92,22 @@ class LayerCandidate:
     distance_m: float  # median distance of its band's points from the sensor
     points: int  # band points at full resolution (estimated from the subsample)
     evidence: GridEvidence
+    #: For a candidate not scored (see `score_candidates`): the upper bound on its score
+    #: that could not change the choice.
+    bound: float | None = None
+    #: Its thinned band and raster cell, to score it after all where needed.
+    sample: tuple[TopLayer, float] | None = field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "plane": self.plane.to_json(),
             "distance_m": round(self.distance_m, 4),
             "points": self.points,
             "evidence": self.evidence.to_json(),
         }
+        if self.bound is not None:
+            out["bound"] = round(self.bound, 4)
+        return out
 
 
 @dataclass
@@ -373,18 +381,66 @@ def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int
     return [first] + [i for i in by_score if i != first]
 
 
+def _first_choice(scored: list[LayerCandidate], params: LayerParams) -> int | None:
+    order = _choice_order(scored, params)
+    return order[0] if order else None
+
+
+def _skip_keeps_choice(
+    scored: list[LayerCandidate], i: int, bound: float, params: LayerParams, min_score: float
+) -> bool:
+    """Whether candidate `i` (farther than every candidate scored so far) leaves the winner
+    unchanged whatever its score in [0, `bound`]: below the best score so far it can neither
+    win nor be the outer layer of a nearer winner; above it, the outer layers that still
+    qualify only shrink as its score grows, so checking just above the best and at `bound`
+    covers the range."""
+    first = _first_choice(scored, params)
+    grids = [c.evidence.score for c in scored if c.evidence.is_grid]
+    best = max(grids) if grids else 0.0
+    if bound <= best or bound < min_score:
+        return True
+    for s in (np.nextafter(best, np.inf), bound):
+        trial = list(scored)
+        ev = trial[i].evidence
+        trial[i] = replace(trial[i], evidence=replace(ev, score=float(s), is_grid=True))
+        if _first_choice(trial, params) != first:
+            return False
+    return True
+
+
+#: A far candidate's score is bounded by this multiple of its coarse estimate.
+COARSE_MARGIN = 2.0
+
+
 def score_candidates(
     cloud: Cloud,
     params: LayerParams,
     rng: np.random.Generator,
     evidence_params: EvidenceParams | None = None,
+    prune: bool = True,
 ) -> list[LayerCandidate]:
-    """Every candidate plane with its grid evidence, measured on the strided subsample."""
-    from perception.layer_evidence import EvidenceParams, GridEvidence, grid_evidence, thin
+    """Every candidate plane with its grid evidence, measured on the strided subsample.
 
-    out: list[LayerCandidate] = []
+    Scored near to far. With `prune`, a candidate farther than a grid found already is first
+    estimated on a coarse raster (twice the cell, a quarter of the samples: the same samples
+    per cell; `coarse_bound`); when `COARSE_MARGIN` times that estimate cannot change the
+    winner (it cannot beat the nearer grid by 1 / `front_ratio`, see `_skip_keeps_choice`),
+    its full evidence is not computed (`evidence.reason` "not scored: ..."). The samples
+    are drawn in the list order whether scored or not, so the scored candidates' evidence is
+    the same as without pruning.
+    """
+    from perception.layer_evidence import (
+        EvidenceParams,
+        GridEvidence,
+        coarse_bound,
+        grid_evidence,
+        thin,
+    )
+
+    ep = evidence_params or EvidenceParams()
     area = params.stride_px * params.stride_px
     seen = np.zeros(len(cloud.sub_points), dtype=bool)
+    pending: list[tuple[Plane, float, int, TopLayer | None, float]] = []
     for plane in candidate_planes(cloud, params, rng):
         on = np.abs(plane.distance(cloud.sub_points)) <= params.band_m
         # A plane that mostly re-cuts the band of one scored already (a RANSAC plane at a
@@ -400,11 +456,50 @@ def score_candidates(
             else float("inf")
         )
         if n_full < params.min_layer_points:
-            ev = GridEvidence(reason=f"{n_full} points < {params.min_layer_points}")
+            pending.append((plane, dist, n_full, None, 0.0))
         else:
-            sample, cell_m = thin(sub, params.stride_px, evidence_params or EvidenceParams(), rng)
-            ev = grid_evidence(sample, cell_m, evidence_params)
-        out.append(LayerCandidate(plane, dist, n_full, ev))
+            sample, cell_m = thin(sub, params.stride_px, ep, rng)
+            pending.append((plane, dist, n_full, sample, cell_m))
+    out = [
+        LayerCandidate(pl, dist, n, GridEvidence(reason=f"{n} points < {params.min_layer_points}"))
+        for pl, dist, n, _, _ in pending
+    ]
+    todo = [i for i, t in enumerate(pending) if t[3] is not None]
+    done: list[int] = []
+    for i in sorted(todo, key=lambda j: pending[j][1]):
+        _, _, _, maybe, cell_m = pending[i]
+        assert maybe is not None
+        sample = maybe
+        if prune and any(out[j].evidence.is_grid for j in done):
+            bound = COARSE_MARGIN * coarse_bound(sample, cell_m, ep)
+            if _skip_keeps_choice(out, i, bound, params, ep.min_score):
+                out[i] = replace(
+                    out[i],
+                    evidence=GridEvidence(
+                        reason=f"not scored: coarse bound {bound:.2f} cannot change the choice"
+                    ),
+                    bound=bound,
+                    sample=(sample, cell_m),
+                )
+                continue
+        out[i] = replace(out[i], evidence=grid_evidence(sample, cell_m, evidence_params))
+        done.append(i)
+    return out
+
+
+def score_skipped(
+    scored: list[LayerCandidate], evidence_params: EvidenceParams | None = None
+) -> list[LayerCandidate]:
+    """The candidates with the full evidence of those `score_candidates` skipped."""
+    from perception.layer_evidence import grid_evidence
+
+    out = []
+    for c in scored:
+        if c.sample is not None:
+            c = replace(
+                c, evidence=grid_evidence(*c.sample, evidence_params), bound=None, sample=None
+            )
+        out.append(c)
     return out
 
 
@@ -435,7 +530,13 @@ def segment_semantic(
     scored = score_candidates(cloud, params, rng, evidence_params)
     search.scored = scored
     fallback: tuple[int, TopLayer, list[Detection]] | None = None
-    for i in _choice_order(scored, params):
+    tried: set[int] = set()
+    order = _choice_order(scored, params)
+    while order:
+        i = order.pop(0)
+        if i in tried:
+            continue
+        tried.add(i)
         top = cloud.layer(scored[i].plane, params.band_m, "semantic")
         dets = detector.detect(top)
         search.candidates.append(
@@ -446,6 +547,12 @@ def segment_semantic(
             return top, dets
         if fallback is None:
             fallback = (i, top, dets)
+        if any(c.sample is not None for c in scored):
+            # The winner was chosen without the skipped candidates; the next ones are taken
+            # by score, so score those now (as without pruning).
+            scored = score_skipped(scored, evidence_params)
+            search.scored = scored
+            order = [j for j in _choice_order(scored, params) if j not in tried]
     if fallback is None:
         return None
     # The grid evidence stands even where the detector finds few crossings (a box-only

@@ -242,3 +242,41 @@ def test_family_energy_and_arm_support_on_a_raster():
     board = occ.copy()
     board[40:240, 40:240] = 1
     assert len(crossing_support(det, board, lo, hi, a, b, 600)) <= 4
+
+
+# -- pruned scoring (issue 16: the layer choice's cost) ----------------------------------
+
+
+@pytest.mark.timeout(120)
+def test_pruned_scoring_keeps_the_choice_and_the_scored_evidence():
+    from perception.layers import Cloud, LayerParams, _choice_order, score_candidates, score_skipped
+
+    _, frame = _mesh_frame(D435, 101)
+    p = LayerParams()
+    full = score_candidates(Cloud(frame.rgbd, 3), p, np.random.default_rng(0), prune=False)
+    pruned = score_candidates(Cloud(frame.rgbd, 3), p, np.random.default_rng(0))
+    assert _choice_order(pruned, p)[0] == _choice_order(full, p)[0]
+    assert any(c.bound is not None for c in pruned), "the far layers are skipped"
+    for a, b in zip(full, pruned, strict=True):
+        if b.bound is None:
+            assert b.evidence == a.evidence
+        else:
+            assert not b.evidence.is_grid and b.evidence.reason.startswith("not scored")
+    # Scored after all, they are what the full scoring gives.
+    assert [c.evidence for c in score_skipped(pruned)] == [c.evidence for c in full]
+
+
+@pytest.mark.timeout(120)
+def test_skipped_candidates_are_scored_when_the_winner_gives_too_few_detections():
+    from perception.layers import LayerSearch, segment_semantic
+
+    class Nothing:
+        def detect(self, top):
+            return []
+
+    _, frame = _mesh_frame(D435, 101)
+    search = LayerSearch()
+    segment_semantic(frame.rgbd, Nothing(), np.random.default_rng(0), search=search)
+    assert search.scored and all(c.sample is None for c in search.scored)
+    assert not any(c.evidence.reason.startswith("not scored") for c in search.scored)
+    assert len(search.candidates) == sum(c.evidence.is_grid for c in search.scored)
