@@ -61,6 +61,67 @@ def _frames(preset: str, frames: int, seed: int, camera: str):  # type: ignore[n
             yield group.group, scene, render(scene, fs.world_T_cam, intr, rng, lighting=fs.lighting)
 
 
+class _GtTarget:
+    """A BOP ground-truth instance with what `evaluate_frame` reads of a sim target."""
+
+    def __init__(self, index: int, rec: dict[str, Any]) -> None:
+        info = rec["info"]
+        self.target_index = index
+        self.cam_T_obj = np.asarray(rec["cam_T_obj"], dtype=np.float64)
+        self.center_px = (float(info["center_px"][0]), float(info["center_px"][1]))
+        self.row, self.col = int(info["row"]), int(info["col"])
+        # The sim bench's visib_fract: visible share of the pixels inside the image (ours
+        # records the counts); BOP's own visib_fract (whole silhouette) otherwise.
+        n_in = info.get("px_count_in_image")
+        if n_in is not None and "px_count_visib" in info:
+            self.visib_fract = float(info["px_count_visib"]) / n_in if n_in else 0.0
+        else:
+            self.visib_fract = float(info.get("visib_fract", 1.0))
+
+
+def _source_frames(source: Path, scene: int | None):  # type: ignore[no-untyped-def]
+    """(group, scene-like, frame-like) of every image of a BOP recording with ground truth,
+    through `perception.sources`: what `evaluate_frame` reads of the simulator's."""
+    from types import SimpleNamespace
+
+    from perception.sources import open_source
+    from perception.sources.files import BopSource
+    from rebar_common.errors import InputError
+
+    src = open_source(source, scene=scene)
+    if not isinstance(src, BopSource):
+        src.close()
+        raise InputError(
+            f"--source {str(source)!r} is a {src.kind} source: the bench needs ground truth, "
+            "i.e. a BOP dataset with scene_gt.json, scene_gt_info.json (center_px, row, col) "
+            "and scene_planes.json (front), as `rebar-cell dataset` writes"
+        )
+    need = "center_px, row and col in scene_gt_info.json, a front plane in scene_planes.json"
+    try:
+        for sf in src:
+            gt = src.ground_truth(sf.scene_id, sf.im_id)
+            where = f"--source {str(source)!r} scene {sf.scene_id} image {sf.im_id}"
+            try:
+                targets = [_GtTarget(i, rec) for i, rec in enumerate(gt["gt"])]
+                params = [dict(gt["models"][rec["obj_id"]].get("params", {})) for rec in gt["gt"]]
+            except KeyError as err:
+                raise InputError(
+                    f"{where}: ground truth lacks {err} (the bench needs {need})"
+                ) from None
+            if "front" not in gt["planes"]:
+                raise InputError(f"{where}: no front plane (the bench needs {need})")
+            n, d = gt["planes"]["front"]
+            frame = SimpleNamespace(
+                rgbd=sf.frame, targets=targets, planes_cam={"front": (np.asarray(n), d)}
+            )
+            scene_like = SimpleNamespace(
+                targets=[SimpleNamespace(model=SimpleNamespace(params=p)) for p in params]
+            )
+            yield f"scene{sf.scene_id:06d}", scene_like, frame
+    finally:
+        src.close()
+
+
 def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
     """Scores of one perception result against the simulator's ground truth."""
     from perception.detection_metrics import match_centres
@@ -131,7 +192,11 @@ def run_detect_bench(
     detectors: dict[str, Any],
     camera: str = "d435",
     layer_method: str = "semantic",
+    source: Path | None = None,
+    scene: int | None = None,
 ) -> dict[str, Any]:
+    """The bench on simulated frames (`preset`, `frames` per group, `seed`), or, with
+    `source`, on every image of a BOP recording with ground truth (groups: its scenes)."""
     from perception.pipeline import Perception, PerceptionParams
 
     tallies = {name: _Tally() for name in detectors}
@@ -140,12 +205,17 @@ def run_detect_bench(
         name: Perception(PerceptionParams(layer_method=layer_method), det)
         for name, det in detectors.items()
     }  # type: ignore[arg-type]
-    for group, scene, frame in _frames(preset, frames, seed, camera):
+    stream = (
+        _frames(preset, frames, seed, camera) if source is None else _source_frames(source, scene)
+    )
+    n_frames = 0
+    for group, scene_like, frame in stream:
+        n_frames += 1
         for name, pipe in pipes.items():
             t0 = time.perf_counter()
             result = pipe.run(frame.rgbd)
             ms = (time.perf_counter() - t0) * 1e3
-            ev = evaluate_frame(result, frame, scene)
+            ev = evaluate_frame(result, frame, scene_like)
             for tally in (tallies[name], groups.setdefault(group, {}).setdefault(name, _Tally())):
                 tally.frames += 1
                 tally.tp += ev["tp"]
@@ -172,7 +242,7 @@ def run_detect_bench(
             "fn": t.fn,
         }
 
-    return {
+    out: dict[str, Any] = {
         "preset": preset,
         "frames": frames,
         "seed": seed,
@@ -181,6 +251,10 @@ def run_detect_bench(
         "detectors": {name: summary(t) for name, t in tallies.items()},
         "groups": {g: {name: summary(t) for name, t in per.items()} for g, per in groups.items()},
     }
+    if source is not None:
+        # A recording: its images, not a preset's; the keys the sim run fixes say so.
+        out.update(preset=None, frames=n_frames, seed=None, camera=None, source=str(source))
+    return out
 
 
 def bench_detect(
@@ -198,6 +272,16 @@ def bench_detect(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write the JSON result here")
     ] = None,
+    source: Annotated[
+        Path | None,
+        typer.Option(
+            help="bench on a recording with ground truth instead of simulated frames: a BOP "
+            "dataset (root, split or scene folder) as `rebar-cell dataset` writes "
+            "(scene_gt, scene_gt_info with center_px/row/col, scene_planes); --preset, "
+            "--frames, --seed and --camera are then unused"
+        ),
+    ] = None,
+    scene: Annotated[int | None, typer.Option(help="with --source: only this BOP scene")] = None,
 ) -> None:
     """Precision, recall, centre error, layer and S-order correctness, and speed."""
     from perception.detect import SHIPPED_MODEL, GridDetector, OnnxDetector
@@ -213,8 +297,17 @@ def bench_detect(
     model_path = model if model is not None else SHIPPED_MODEL
     if detector == "onnx" or (detector == "all" and (model is not None or SHIPPED_MODEL.is_file())):
         dets["onnx"] = OnnxDetector(model_path)
-    result = run_detect_bench(preset, frames, seed, dets, camera, layer_method)
-    table = Table(title=f"bench detect: {preset}, {frames} frames/group, seed {seed}")
+    if scene is not None and source is None:
+        raise InputError("--scene applies to --source only")
+    result = run_detect_bench(
+        preset, frames, seed, dets, camera, layer_method, source=source, scene=scene
+    )
+    title = (
+        f"bench detect: {preset}, {frames} frames/group, seed {seed}"
+        if source is None
+        else f"bench detect: {source} ({result['frames']} frames)"
+    )
+    table = Table(title=title)
     for col in (
         "detector",
         "precision",

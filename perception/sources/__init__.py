@@ -9,10 +9,13 @@
 | `rosbag`  | ROS 2 bag: folder with `metadata.yaml`, `.db3`, `.mcap` | `rosbag.RosBagSource`      |
 |           | of ROS 2 messages                                       |                            |
 | `mcap`    | MCAP of foxglove protobuf messages (our `job.mcap`)     | `foxglove_mcap.FoxgloveMcapSource` |
+| `realsense` | RealSense recording: SDK 2.59 `.db3`, older `.bag`    | `realsense.RealSenseSource` |
+|           | (pyrealsense2 playback, the `cameras` extra)            |                            |
 
 `open_source(path, **options)` detects the kind from the path (`kind=` forces one) and
 passes the options its reader takes; an option the kind does not take is an error. The
-readers import only numpy, OpenCV, Open3D, `mcap`, `protobuf` and `rosbags` besides
+readers import only numpy, OpenCV, Open3D, `mcap`, `protobuf`, `rosbags` (and, lazily,
+pyrealsense2 from the optional `cameras` extra) besides
 `perception` itself, so they sit in perception (DESIGN §2: perception imports only
 `rebar_common`); the cell's recording-specific knowledge (which channel holds the recorded
 perception results) stays in `cell`.
@@ -26,7 +29,7 @@ from typing import Any
 
 from perception.sources.base import FrameSource, SourceError, SourceFrame
 
-KINDS = ("bop", "png", "cloud", "rosbag", "mcap")
+KINDS = ("bop", "png", "cloud", "rosbag", "mcap", "realsense")
 
 __all__ = ["KINDS", "FrameSource", "SourceError", "SourceFrame", "detect_kind", "open_source"]
 
@@ -53,7 +56,9 @@ def detect_kind(path: Path) -> str:
     if suffix in (".pcd", ".ply"):
         return "cloud"
     if suffix == ".db3":
-        return "rosbag"
+        from perception.sources.realsense import is_realsense_db3
+
+        return "realsense" if is_realsense_db3(p) else "rosbag"
     if suffix == ".mcap":
         from perception.sources.foxglove_mcap import is_foxglove_mcap
 
@@ -61,13 +66,23 @@ def detect_kind(path: Path) -> str:
     if suffix in (".png", ".jpg", ".jpeg"):
         return "png"
     if suffix == ".bag":
+        from perception.sources.realsense import (
+            MissingExtraSourceError,
+            is_realsense_bag,
+            sdk_available,
+        )
+
+        if is_realsense_bag(p):
+            if not sdk_available():
+                raise MissingExtraSourceError(p)
+            return "realsense"
         raise SourceError(
-            f"source {str(p)!r}: RealSense / ROS 1 .bag recordings are not supported yet "
-            "(convert with `rosbags-convert` to a ROS 2 bag)"
+            f"source {str(p)!r}: ROS 1 .bag recordings are not supported (convert with "
+            "`rosbags-convert` to a ROS 2 bag); a RealSense .bag plays with pyrealsense2"
         )
     raise SourceError(
         f"source {str(p)!r}: unknown kind (expected a BOP folder, PNG pairs, .pcd/.ply, a ROS "
-        "2 bag folder/.db3/.mcap, or a foxglove .mcap)"
+        "2 bag folder/.db3/.mcap, a foxglove .mcap, or a RealSense .db3/.bag)"
     )
 
 
@@ -92,6 +107,10 @@ def _reader(kind: str) -> Any:
         from perception.sources.foxglove_mcap import FoxgloveMcapSource
 
         return FoxgloveMcapSource
+    if kind == "realsense":
+        from perception.sources.realsense import RealSenseSource
+
+        return RealSenseSource
     raise SourceError(f"source kind {kind!r}: expected one of {', '.join(KINDS)}")
 
 

@@ -69,12 +69,44 @@ class BopSource(SourceBase):
         self.dataset = _SplitDataset(root, split, max_pixels)
         self.split_dir = split
         self.scene = scene if scene is not None else only
+        self._models: dict[int, dict[str, Any]] | None = None
 
     def scene_ids(self) -> list[int]:
         return self.dataset.scene_ids() if self.scene is None else [self.scene]
 
     def info(self) -> dict[str, Any]:
         return {**super().info(), "split": str(self.split_dir), "scenes": self.scene_ids()}
+
+    def ground_truth(self, scene_id: int, im_id: int) -> dict[str, Any]:
+        """The image's ground truth from the scene's JSON (no image is read): `gt`, a list
+        of {obj_id, cam_T_obj (4x4, metres), info (its scene_gt_info record)}; `planes`,
+        {name: (n, d)} from `scene_planes.json` (ours; empty elsewhere); `models`, the
+        `models_info.json` records by obj_id (empty without one)."""
+        from perception.bop import pose_from_bop
+
+        _, gt, gti, planes = self.dataset._scene(scene_id)
+        key = str(im_id)
+        infos = gti.get(key, [])
+        if self._models is None:
+            self._models = {}
+            if (self.dataset.root / "models" / "models_info.json").is_file():
+                self._models = self.dataset.models_info()
+        models = self._models
+        return {
+            "gt": [
+                {
+                    "obj_id": int(rec["obj_id"]),
+                    "cam_T_obj": pose_from_bop(rec),
+                    "info": infos[i] if i < len(infos) else {},
+                }
+                for i, rec in enumerate(gt.get(key, []))
+            ],
+            "planes": {
+                name: (list(map(float, p["n"])), float(p["d"]))
+                for name, p in planes.get(key, {}).items()
+            },
+            "models": models,
+        }
 
     def __iter__(self) -> Iterator[SourceFrame]:
         k = 0
