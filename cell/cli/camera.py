@@ -142,7 +142,8 @@ def _play_recording(
                 if frames and sent >= frames:
                     return {"frames": sent, "resent": resent, "loops": loops, "recording": info}
                 due = t0 + loops * period_s + delays[k]
-                last = recorded[k - 1] if k > 0 else None
+                # Across a loop's wrap the frame held is the last one of the pass before.
+                last = recorded[k - 1] if k > 0 else (recorded[-1] if loops > 0 else None)
                 while True:
                     delay = due - time.monotonic()
                     if delay <= 0:

@@ -158,3 +158,53 @@ def test_publish_a_missing_recording_names_it(tmp_path: Path) -> None:
     )
     assert out.exit_code == 2
     assert "nope.mcap" in out.stderr
+
+
+def test_hold_covers_the_gap_when_a_loop_wraps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A sparse recording (a job.mcap has one frame per zone) looped with --hold-hz: the
+    cell reads frames at most 0.2 s old, so no gap between two sends may be longer than the
+    hold period, the wrap from the last frame back to the first included (it was not)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from perception.frames import CameraIntrinsics, RGBDFrame
+
+    intr = CameraIntrinsics(fx=100.0, fy=100.0, cx=16.0, cy=12.0, width=32, height=24)
+    recorded = [
+        RGBDFrame(
+            color=np.zeros((24, 32, 3), np.uint8),
+            depth_m=np.full((24, 32), 1.0, np.float32),
+            intrinsics=intr,
+            stamp_s=s,
+        )
+        for s in (0.0, 2.0)
+    ]
+
+    class FakeSource:
+        def info(self) -> dict[str, Any]:
+            return {"kind": "fake"}
+
+        def __iter__(self) -> Any:
+            return iter(SimpleNamespace(frame=f) for f in recorded)
+
+        def close(self) -> None:
+            pass
+
+    clock = {"t": 0.0}
+    fake_time = SimpleNamespace(
+        monotonic=lambda: clock["t"],
+        sleep=lambda s: clock.__setitem__("t", clock["t"] + max(0.0, s)),
+    )
+    monkeypatch.setattr(camera_cli, "time", fake_time)
+    monkeypatch.setattr("perception.sources.open_source", lambda path, **kw: FakeSource())
+    sent_at: list[float] = []
+    pub = SimpleNamespace(publish=lambda frame, age_s: sent_at.append(clock["t"]))
+    out = camera_cli._play_recording(
+        str(tmp_path), pub, rate=1.0, loop=True, frames=6, rate_hz=10.0, hold_hz=10.0, options={}
+    )
+    assert out["frames"] == 6 and out["loops"] >= 2
+    gaps = np.diff(sent_at)
+    assert gaps.max() <= 0.1 + 1e-9, gaps.max()
