@@ -31,7 +31,7 @@ from perception.layers import TopLayer
 from perception.models import intersection_model
 from perception.pipeline import BarMeasurement, PerceivedIntersection, PoseStage
 from perception.planes import Plane
-from perception.pose.core import ObservationError, PoseConfig
+from perception.pose.core import PoseConfig
 from perception.pose.fuzzy import (
     FuzzyOrientedEstimator,
     LayerAlignedEstimator,
@@ -58,10 +58,6 @@ MAX_TILT_DEG = 15.0
 #: translation), the layer plane fixing the other two, so a far or low-resolution crossing
 #: of a dozen points still pins them (the 6-DoF estimators keep `PoseConfig.min_points`).
 LAYER_MIN_POINTS = 12
-#: Crossings the diameter probe fits per frame, and the largest size it tries as a
-#: multiple of the measured bar width (`IntersectionPoseStage.probe_diameter`).
-PROBE_ITEMS = 4
-PROBE_MAX_FACTOR = 2.0
 #: Neighbour distance hint (m) of the plane pose's row search (a fixed 0.15 m).
 ROW_SPACING_HINT_M = 0.15
 
@@ -144,53 +140,7 @@ class IntersectionPoseStage:
         bars: BarMeasurement,
     ) -> None:
         d = self.diameter(bars)
-        if self.bar_diameter_m is None and bars.diameter_m is not None:
-            d = self.probe_diameter(frame, top.plane, items, bars.diameter_m, d)
         _estimate_items(self.estimator(d), frame, top.plane, items, design_frame=True)
-
-    def probe_diameter(
-        self,
-        frame: RGBDFrame,
-        plane: Plane,
-        items: Sequence[PerceivedIntersection],
-        measured_m: float,
-        snapped_m: float,
-    ) -> float:
-        """The standard diameter whose model explains `PROBE_ITEMS` crossings of the frame
-        best (summed render-and-compare ranking score), among the sizes from the snapped
-        measurement up to `PROBE_MAX_FACTOR` x the measured width.
-
-        The front end measures bar widths in pixels of its occupancy grid: far away, on a
-        low-resolution ToF camera or on thick bars it comes out short (28 mm bars at
-        1.1 m on a half-resolution D435 measure 16 mm), and a model too thin puts the
-        crossing's origin millimetres in front of the true one."""
-        cands = [s for s in STANDARD_DIAMETERS_M if snapped_m <= s <= PROBE_MAX_FACTOR * measured_m]
-        probe = [it for it in items if it.mask.pixel_count > 0]
-        if len(cands) < 2 or not probe:
-            return snapped_m
-        probe = [
-            probe[i]
-            for i in np.linspace(0, len(probe) - 1, min(PROBE_ITEMS, len(probe))).astype(int)
-        ]
-        h, w = frame.shape
-        masks = [it.mask.full(h, w) for it in probe]
-        best, best_score = snapped_m, -np.inf
-        for dia in cands:
-            est = self.estimator(dia)
-            total = 0.0
-            for m in masks:
-                pose = est.estimate(frame, m, plane)
-                if pose.cam_T_obj is None:
-                    continue
-                try:
-                    obs = est._observe(frame, m)
-                except ObservationError:
-                    continue
-                T = pose.cam_T_obj
-                total += float(est._score(obs, T[None, :3, :3], T[None, :3, 3])[0])
-            if total > best_score + 1e-9:
-                best, best_score = dia, total
-        return best
 
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
