@@ -206,6 +206,19 @@ def near_tie(p: F64, row: TieRow) -> bool:
     return float(np.linalg.norm(np.asarray(row.position_m) - p)) <= tol
 
 
+#: Crossings closer than this along the cage are one column (half the smallest bar spacing
+#: the grid detector takes, 0.05 m): band membership is decided per column.
+COLUMN_TOL_M = 0.02
+
+
+def column_y(positions_m: Sequence[F64]) -> list[float]:
+    """Each crossing's column position along the cage (y, cage frame): the median y of the
+    crossings within COLUMN_TOL_M of it. A column standing on a band edge is then in or
+    out as a whole, instead of split by millimetres of noise between its crossings."""
+    ys = np.asarray([float(p[1]) for p in positions_m], dtype=np.float64)
+    return [float(np.median(ys[np.abs(ys - y) <= COLUMN_TOL_M])) for y in ys]
+
+
 def select_in_cage(
     positions_m: Sequence[F64],
     centre_y_m: float,
@@ -218,8 +231,9 @@ def select_in_cage(
     (`near_tie`). Returns them and how many were left out as tied elsewhere."""
     keep: list[int] = []
     dropped = 0
+    cols = column_y(positions_m)
     for k, p in enumerate(positions_m):
-        if not in_zone(float(p[1]) - centre_y_m, band_m, seam_side):
+        if not in_zone(cols[k] - centre_y_m, band_m, seam_side):
             continue
         if any(near_tie(p, row) for row in other_rows):
             dropped += 1
@@ -245,9 +259,10 @@ def untied_in_bands(
             if any(float(np.linalg.norm(p - o)) <= MATCH_TOL_M for o in seen):
                 continue
             seen.append(p)
-    for p in seen:
+    cols = column_y(seen)
+    for p, col in zip(seen, cols, strict=True):
         for zone, c in enumerate(centres_y_m):
-            if not in_zone(float(p[1]) - c, band_m, 0.0):
+            if not in_zone(col - c, band_m, 0.0):
                 continue
             if any(near_tie(p, row) for row in rows):
                 break

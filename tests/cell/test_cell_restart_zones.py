@@ -331,3 +331,28 @@ def test_register_seam_finds_the_offset_and_refuses_what_it_cannot_tell() -> Non
     noisy[::2, 1] += 0.05
     with pytest.raises(SeamUnregistered, match="residual"):
         register_seam(noisy, before)
+
+
+def test_a_column_on_a_band_edge_is_in_or_out_whole() -> None:
+    """A grid column standing on the far edge of the last zone's band: millimetres of pose
+    noise put two of its crossings inside and one outside, and the one outside was neither
+    tied nor reported (a 2-zone job ended `done` with 17 of 18). Membership is per column."""
+    import numpy as np
+
+    from cell.jobs.registration import select_in_cage, untied_in_bands
+
+    band = 0.45
+    edge = -0.45 - band / 2  # the outer edge of zone 1's band, centred at -0.45
+    col = [
+        np.array([0.0, edge + dy, z]) for dy, z in ((0.0004, 0.62), (-0.0006, 0.78), (0.0002, 0.93))
+    ]
+    inner = [np.array([0.0, -0.52, z]) for z in (0.62, 0.78, 0.93)]
+    keep, _ = select_in_cage(col + inner, -0.45, band, 1.0, [])
+    chosen = {k for k in keep if k < 3}
+    assert chosen in (set(), {0, 1, 2}), chosen
+    assert set(range(3, 6)) <= set(keep)
+    # And the completeness check agrees with the selection: the column is in a band exactly
+    # when it was selected, so a column left untied is reported.
+    pose = type("P", (), {"seen_m": [p.tolist() for p in col + inner]})()
+    untied = untied_in_bands({1: pose}, [0.0, -0.45], band, [], [])  # type: ignore[dict-item]
+    assert len(untied.get(1, [])) == 3 + (3 if chosen else 0)
