@@ -11,7 +11,7 @@ the bar arms around it are occupied. Works for inclined views, rotated grids, bo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -21,6 +21,7 @@ from scipy.signal import find_peaks, peak_widths
 
 from perception.detection_types import Detection
 from perception.layers import TopLayer
+from perception.planes import Plane
 
 #: Bar widths from profile peaks on the 2 mm grid (closed by one cell) read about 2 mm wide.
 WIDTH_BIAS_M = 0.002
@@ -34,13 +35,22 @@ class GridParams:
     peak_rel_height: float = (
         0.12  # of the 90th percentile bar peak (short bars at the image corners are low)
     )
-    max_bar_width_m: float = 0.03  # wider profile peaks are not bars
+    # Wider profile peaks are not bars: the thickest rebar (32 mm) reads up to its diameter
+    # plus `WIDTH_BIAS_M` and a bar's flank seen obliquely, i.e. up to ~1.25 d at half height
+    # (at 0.03 the 28-32 mm bars of a heavy cage were dropped and the layer lost a family).
+    max_bar_width_m: float = 0.04
     arm_support_min: float = 0.5  # fraction of an arm's samples that must be occupied
     box_bar_diameters: float = 6.0  # box side in bar diameters
     min_box_px: float = 16.0
     max_grid_cells: int = 2_000_000
     border_margin_px: float = 12.0
     border_margin_bar_diameters: float = 1.0
+    # The cell is at least this many pixel footprints on the plane (at the layer's median
+    # depth and incidence): a sparse camera (a 512 x 424 ToF at 1.5 m: 4 mm per pixel)
+    # otherwise leaves the 2 mm raster holed between samples, wider than the one-cell
+    # closing fills, and bars break into dots. 0: `cell_m` always (the grid evidence sets
+    # its own cell from the footprint).
+    footprint_cells: float = 0.75
 
 
 @dataclass(frozen=True)
@@ -73,9 +83,13 @@ class GridDetector:
 
     def __init__(self, params: GridParams | None = None) -> None:
         self.params = params or GridParams()
+        self._base_params = self.params
         self.last_bar_diameter_m: float | None = None
         self.last_mid_plane_offset_m: float | None = None
         self.last_spacing_m: float | None = None
+        #: The last layer's mid-plane through its crossings (`_mid_plane`), None when the
+        #: last `detect` found no crossing.
+        self.last_mid_plane: Plane | None = None
 
     def measure_bars(self, top: TopLayer) -> tuple[float | None, float | None]:
         """The layer's bar diameter and smallest spacing (m), without finding the crossings:
@@ -97,8 +111,8 @@ class GridDetector:
 
     def _layer_grid(self, top: TopLayer) -> _LayerGrid | None:
         """The layer's points binned on the plane, and its two bar sets."""
-        p = self.params
         pts = top.points_cam
+        self.params = p = self._params_for(top)
         if len(pts) < 200:
             return None
         u_axis, v_axis = top.plane.basis()
@@ -134,8 +148,22 @@ class GridDetector:
             return None
         return _LayerGrid(sets, u_axis, v_axis, origin, lo, hi, occ, mean_h, has)
 
+    def _params_for(self, top: TopLayer) -> GridParams:
+        """The parameters for this layer: the cell widened to `footprint_cells` pixel
+        footprints where the camera samples the plane more sparsely than `cell_m`."""
+        base = self._base_params
+        pts = top.points_cam
+        if base.footprint_cells <= 0 or not len(pts):
+            return base
+        z = float(np.median(pts[::7, 2]))
+        cos_inc = max(abs(float(top.plane.n[2])), 0.5)
+        footprint = z / top.frame.intrinsics.fx / cos_inc
+        cell = base.footprint_cells * footprint
+        return base if cell <= base.cell_m else replace(base, cell_m=cell)
+
     def detect(self, top: TopLayer) -> list[Detection]:
         p = self.params
+        self.last_mid_plane = None
         grid = self._layer_grid(top)
         if grid is None:
             return []
@@ -166,6 +194,7 @@ class GridDetector:
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
+        self.last_mid_plane = self._mid_plane(top, accepted, origin, u_axis, v_axis, offset)
         for x0, score, _ in accepted:
             x = self._visible_half_correction(x0, origin, u_axis, v_axis, top.plane.n, a_set, b_set)
             p3 = origin + x[0] * u_axis + x[1] * v_axis + offset * top.plane.n
@@ -186,6 +215,48 @@ class GridDetector:
                 Detection(box_xywh=box, score=score, center_px=(float(uv[0]), float(uv[1])))
             )
         return dets
+
+    def _mid_plane(
+        self,
+        top: TopLayer,
+        accepted: list[tuple[npt.NDArray[np.float64], float, float | None]],
+        origin: npt.NDArray[np.float64],
+        u_axis: npt.NDArray[np.float64],
+        v_axis: npt.NDArray[np.float64],
+        offset: float,
+    ) -> Plane | None:
+        """The layer's mid-plane (where the crossings are tied): the plane through the
+        crossings at their own mid-plane heights.
+
+        The fitted plane runs through the visible bar surfaces; with thick bars (20-32 mm)
+        the two families' surfaces are a bar diameter apart and the fit lies anywhere in
+        between, at a tilt where bars are bowed. The crossings' mid-plane points (each
+        crossing's `_mid_plane_offset`, noisy +-2.5 mm, averaged by the fit) give the layer's
+        plane independent of which surface RANSAC took. Needs crossings spread over two
+        dimensions (>= 6, in-plane spread >= 5 cm both ways) and a plane within 10 deg of
+        the fit; otherwise the fitted plane moved by the layer's median offset. None
+        without crossings."""
+        if not accepted:
+            return None
+        n = top.plane.n
+        shifted = Plane(n.copy(), float(top.plane.d - offset))
+        pts = np.array(
+            [
+                origin + x[0] * u_axis + x[1] * v_axis + o * n
+                for x, _, o in accepted
+                if o is not None
+            ]
+        )
+        if len(pts) < 6:
+            return shifted
+        c = pts.mean(axis=0)
+        _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
+        if sv[1] / np.sqrt(len(pts)) < 0.05:
+            return shifted
+        m = vt[2] if float(vt[2] @ n) > 0 else -vt[2]
+        if np.degrees(np.arccos(min(1.0, float(m @ n)))) > 10.0:
+            return shifted
+        return Plane(m, -float(m @ c))
 
     def _visible_half_correction(
         self,
@@ -211,7 +282,9 @@ class GridDetector:
             across = s_.normal[0] * u_axis + s_.normal[1] * v_axis
             c_n, c_a = float(view @ n), float(view @ across)
             cos_t = abs(c_n) / max(float(np.hypot(c_n, c_a)), 1e-9)
-            r = 0.5 * max(s_.diameter_m - WIDTH_BIAS_M, 0.002)
+            # The width bias is one raster cell (`WIDTH_BIAS_M` on the 2 mm raster).
+            bias = WIDTH_BIAS_M * self.params.cell_m / 0.002
+            r = 0.5 * max(s_.diameter_m - bias, 0.002)
             shift = 0.5 * r * (1.0 - cos_t) * float(np.sign(c_a))
             if k == 0:
                 oa -= shift

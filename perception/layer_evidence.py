@@ -29,7 +29,14 @@ import numpy as np
 import numpy.typing as npt
 from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 
-from perception.grid_detector import BarSet, GridDetector, GridParams, _box_any, _occupied_cells
+from perception.grid_detector import (
+    WIDTH_BIAS_M,
+    BarSet,
+    GridDetector,
+    GridParams,
+    _box_any,
+    _occupied_cells,
+)
 from perception.layers import TopLayer
 
 
@@ -204,17 +211,25 @@ def crossing_support(
 
 
 def coarse_bound(top: TopLayer, cell_m: float, params: EvidenceParams | None = None) -> float:
+    """The coarse estimate of the score (see `coarse_evidence`)."""
+    return coarse_evidence(top, cell_m, params).score
+
+
+def coarse_evidence(
+    top: TopLayer, cell_m: float, params: EvidenceParams | None = None
+) -> GridEvidence:
     """A cheap estimate of a layer's score, to skip a far candidate that cannot win
     (`layers.score_candidates` multiplies it by a margin): the evidence on a raster of twice
     the cell from a quarter of the samples (drawn with a fixed seed, so the caller's random
     stream is untouched), i.e. the same samples per cell, so a filled surface stays filled
-    and a mesh keeps its bars. Infinite (no estimate) for a band too small to thin."""
+    and a mesh keeps its bars. An infinite score (no estimate) for a band too small to
+    thin."""
     n = len(top.points_cam)
     if n < 4 * 400:
-        return float("inf")
+        return GridEvidence(score=float("inf"), reason="too small for a coarse estimate")
     keep = np.sort(np.random.default_rng(0).choice(n, n // 4, replace=False))
     coarse = replace(top, points_cam=top.points_cam[keep], pixel_idx=top.pixel_idx[keep])
-    return grid_evidence(coarse, 2.0 * cell_m, params).score
+    return grid_evidence(coarse, 2.0 * cell_m, params)
 
 
 def grid_evidence(
@@ -226,7 +241,9 @@ def grid_evidence(
         GridParams(
             cell_m=cell_m,
             min_spacing_m=params.spacing_m[0],
-            max_bar_width_m=params.bar_diameter_m[1],
+            # A bar's profile peak reads up to ~1.25 d wide (`GridParams.max_bar_width_m`).
+            max_bar_width_m=1.25 * params.bar_diameter_m[1],
+            footprint_cells=0.0,  # `thin` chose the cell from the footprint already
         )
     )
     grid = det._layer_grid(top)
@@ -275,7 +292,11 @@ def grid_evidence(
         reasons.append(f"coverage {coverage:.2f} < {params.min_coverage}")
     if score < params.min_score:
         reasons.append(f"score {score:.2f} < {params.min_score}")
-    if not params.bar_diameter_m[0] - cell_m <= diameter <= params.bar_diameter_m[1]:
+    if (
+        not params.bar_diameter_m[0] - cell_m
+        <= diameter
+        <= params.bar_diameter_m[1] + WIDTH_BIAS_M + cell_m
+    ):
         reasons.append(f"bar width {diameter * 1000:.0f} mm outside the rebar range")
     return GridEvidence(
         families=fam,

@@ -71,6 +71,10 @@ class TopLayer:
     points_cam: npt.NDArray[np.float64]  # (N, 3) inlier points, camera frame
     pixel_idx: npt.NDArray[np.intp]  # (N,) flat pixel index of each point
     method: str
+    #: The layer's mid-plane through its crossings (where the ties go), when the detector
+    #: measured one (`GridDetector.last_mid_plane`); `plane` is the fit through the visible
+    #: bar surfaces, up to a bar diameter in front of it.
+    mid_plane: Plane | None = None
 
     @property
     def image(self) -> npt.NDArray[np.uint8]:
@@ -360,6 +364,19 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
     return out
 
 
+#: The periodicity floor of a grid (`EvidenceParams.min_periodicity`).
+_MIN_PERIODICITY = 0.2
+
+
+def _outer_score(c: LayerCandidate) -> float:
+    """The score the outer-layer rule compares: the grid score without its periodicity
+    factor. Periodicity tells a grid from a board or clutter (the floor), but it does not rank
+    two layers of one cage: a front layer with mixed spacings (100 / 200 mm) reads half as
+    periodic as the regular back mesh seen through it, and an occluder in front removes its
+    crossings too, so its full score fell below `front_ratio` of the back layer's."""
+    return c.evidence.score / max(c.evidence.periodicity, _MIN_PERIODICITY)
+
+
 def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int]:
     """Indices of the grid candidates in the order to try them: the winner first (the best
     score, or a nearer parallel layer scoring at least `front_ratio` of it), then the other
@@ -375,7 +392,7 @@ def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int
         for i in grids
         if scored[i].distance_m < scored[best].distance_m
         and scored[i].plane.angle_to(scored[best].plane) <= max_angle
-        and scored[i].evidence.score >= params.front_ratio * scored[best].evidence.score
+        and _outer_score(scored[i]) >= params.front_ratio * _outer_score(scored[best])
     ]
     first = min(outer, key=lambda i: scored[i].distance_m) if outer else best
     return [first] + [i for i in by_score if i != first]
@@ -387,22 +404,33 @@ def _first_choice(scored: list[LayerCandidate], params: LayerParams) -> int | No
 
 
 def _skip_keeps_choice(
-    scored: list[LayerCandidate], i: int, bound: float, params: LayerParams, min_score: float
+    scored: list[LayerCandidate],
+    i: int,
+    bound: float,
+    params: LayerParams,
+    min_score: float,
+    periodicity: float = _MIN_PERIODICITY,
 ) -> bool:
     """Whether candidate `i` (farther than every candidate scored so far) leaves the winner
     unchanged whatever its score in [0, `bound`]: below the best score so far it can neither
     win nor be the outer layer of a nearer winner; above it, the outer layers that still
     qualify only shrink as its score grows, so checking just above the best and at `bound`
-    covers the range."""
+    covers the range (its unknown periodicity taken at the extremes that make its
+    `_outer_score` smallest and largest)."""
     first = _first_choice(scored, params)
     grids = [c.evidence.score for c in scored if c.evidence.is_grid]
     best = max(grids) if grids else 0.0
     if bound <= best or bound < min_score:
         return True
-    for s in (np.nextafter(best, np.inf), bound):
+    # Its periodicity is unknown too: the rule's score (`_outer_score`) is taken smallest at
+    # the best score with periodicity 1 and largest at `bound` with `periodicity` (the
+    # coarse estimate's, the floor's without one).
+    for s, per in ((np.nextafter(best, np.inf), 1.0), (bound, periodicity)):
         trial = list(scored)
         ev = trial[i].evidence
-        trial[i] = replace(trial[i], evidence=replace(ev, score=float(s), is_grid=True))
+        trial[i] = replace(
+            trial[i], evidence=replace(ev, score=float(s), periodicity=per, is_grid=True)
+        )
         if _first_choice(trial, params) != first:
             return False
     return True
@@ -432,7 +460,7 @@ def score_candidates(
     from perception.layer_evidence import (
         EvidenceParams,
         GridEvidence,
-        coarse_bound,
+        coarse_evidence,
         grid_evidence,
         thin,
     )
@@ -471,8 +499,12 @@ def score_candidates(
         assert maybe is not None
         sample = maybe
         if prune and any(out[j].evidence.is_grid for j in done):
-            bound = COARSE_MARGIN * coarse_bound(sample, cell_m, ep)
-            if _skip_keeps_choice(out, i, bound, params, ep.min_score):
+            coarse = coarse_evidence(sample, cell_m, ep)
+            bound = COARSE_MARGIN * coarse.score
+            # The outer-layer rule's score (`_outer_score`, the score over the periodicity)
+            # is bounded like the score: `COARSE_MARGIN` times the coarse estimate's.
+            per = min(1.0, max(coarse.periodicity, _MIN_PERIODICITY))
+            if _skip_keeps_choice(out, i, bound, params, ep.min_score, per):
                 out[i] = replace(
                     out[i],
                     evidence=GridEvidence(
@@ -544,7 +576,8 @@ def segment_semantic(
         )
         if len(dets) >= params.min_detections:
             search.chosen = i
-            return top, dets
+            mid = getattr(detector, "last_mid_plane", None)
+            return (replace(top, mid_plane=mid) if isinstance(mid, Plane) else top), dets
         if fallback is None:
             fallback = (i, top, dets)
         if any(c.sample is not None for c in scored):

@@ -1,0 +1,126 @@
+"""GridDetector and the layer choice off the presets (issue 16): one frame per fixed cause,
+rendered from the robustness conditions (`drivers.sim.conditions`, tuning seeds >= 100)."""
+
+import numpy as np
+import pytest
+
+from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+from perception.grid_detector import GridDetector
+from perception.layers import Cloud, LayerParams, segment_semantic
+from perception.planes import Plane
+
+
+def _frame(name: str, seed: int, index: int):
+    rng = condition_rng(name, seed)
+    cs = draw_condition(name, index + 1, rng)
+    for k, (scene, sim) in enumerate(render_condition(cs, rng)):
+        if k == index:
+            return scene, sim
+    raise AssertionError("unreachable")
+
+
+def _front(sim) -> Plane:
+    n, d = sim.planes_cam["front"]
+    return Plane.make(n, d)
+
+
+def _layer_ok(plane: Plane, gt: Plane) -> bool:
+    """`bench detect`'s front-layer test: <= 2 deg, <= 15 mm in d."""
+    return bool(np.degrees(plane.angle_to(gt)) <= 2.0 and abs(plane.d - gt.d) <= 0.015)
+
+
+@pytest.fixture(scope="module")
+def thick_bars():
+    # 20-32 mm bars, 150-300 mm spacing, seen from ~0.9 m: the front layer has 10 crossings
+    # in view.
+    return _frame("bars_20_32mm", 101, 1)
+
+
+@pytest.fixture(scope="module")
+def thick_bars_offset():
+    # 20-32 mm bars whose fitted (visible-surface) plane lies 17 mm in front of the layer.
+    return _frame("bars_20_32mm", 100, 1)
+
+
+def test_thick_bars_are_bars(thick_bars):
+    """28-32 mm bars read up to ~1.25 d wide in the projection profile; at a 30 mm width
+    limit one family was lost (7 of the 10 crossings, and the layer choice fell through to the
+    back layer)."""
+    _, sim = thick_bars
+    gt = _front(sim)
+    top = Cloud(sim.rgbd, 3).layer(gt, LayerParams().band_m, "gt")
+    det = GridDetector()
+    dets = det.detect(top)
+    assert len(dets) >= 10
+    assert det.last_bar_diameter_m is not None and det.last_bar_diameter_m > 0.02
+
+
+def test_thick_bars_front_layer_chosen(thick_bars):
+    _, sim = thick_bars
+    found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    top, dets = found
+    assert len(dets) >= 10
+    # The chosen layer is the front one (its fitted plane within a bar diameter of it).
+    assert abs(top.plane.d - _front(sim).d) <= 0.032
+
+
+def test_mid_plane_through_crossings(thick_bars_offset):
+    """With thick bars the visible-surface fit lies up to a bar diameter in front of the
+    layer; the plane through the crossings' mid-plane points is the layer's."""
+    _, sim = thick_bars_offset
+    gt = _front(sim)
+    found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    top, _ = found
+    assert not _layer_ok(top.plane, gt)  # the cause: the surface fit is 17 mm off
+    assert top.mid_plane is not None
+    assert _layer_ok(top.mid_plane, gt)
+
+
+def test_sparse_tof_raster_follows_the_pixel_footprint():
+    """A 512x424 ToF at ~1.4 m samples the plane every ~4 mm: on a fixed 2 mm raster the
+    bars broke into dots (4 of 137 crossings found, 17 false); the raster cell follows the
+    pixel footprint."""
+    from cell.bench.detect import evaluate_frame
+    from perception.pipeline import Perception
+
+    scene, sim = _frame("tof_512x424", 104, 0)
+    res = Perception().run(sim.rgbd)
+    ev = evaluate_frame(res, sim, scene)
+    assert ev["layer_ok"]
+    assert ev["tp"] >= 0.95 * (ev["tp"] + ev["fn"])
+    assert ev["fp"] <= 0.02 * max(1, ev["tp"])
+
+
+def test_d435_raster_unchanged():
+    """The D435 (fx 910) samples finer than 2 mm within 2 m: its raster stays at 2 mm."""
+    from perception.grid_detector import GridParams
+
+    _, sim = _frame("d435_far", 100, 0)
+    top = Cloud(sim.rgbd, 3).layer(_front(sim), LayerParams().band_m, "gt")
+    det = GridDetector()
+    assert det._params_for(top).cell_m == GridParams().cell_m
+
+
+def _cand(d: float, score: float, periodicity: float):
+    from perception.layer_evidence import GridEvidence
+    from perception.layers import LayerCandidate
+
+    ev = GridEvidence(periodicity=periodicity, score=score, is_grid=True, crossings=10)
+    return LayerCandidate(Plane.make([0.0, 0.0, -1.0], d), d, 50000, ev)
+
+
+def test_outer_layer_rule_ignores_periodicity():
+    """The front layer with mixed 100 / 200 mm spacings reads half as periodic as the
+    regular back mesh seen through it, and an occluder (a tool jaw) removes some of its
+    crossings: its full score was 0.28 of the back layer's (< `front_ratio`), and the back
+    layer was tied. The outer-layer rule compares the scores without periodicity (the
+    numbers of occ_jaw's failing frame)."""
+    from perception.layers import LayerParams, _choice_order
+
+    front, back = _cand(0.498, 2.10, 0.28), _cand(0.790, 7.56, 0.62)
+    assert _choice_order([front, back], LayerParams())[0] == 0
+    # A nearer grid that is weak on crossings as well is still not the outer layer.
+    weak = _cand(0.498, 0.9, 0.6)
+    assert _choice_order([weak, back], LayerParams())[0] == 1
