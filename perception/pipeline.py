@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from perception.detect import Detector, GridDetector
 from perception.detection_types import Detection
-from perception.frames import RGBDFrame
+from perception.frames import CameraIntrinsics, RGBDFrame
 from perception.layers import (
     LayerParams,
     LayerSearch,
@@ -41,6 +41,10 @@ class PerceptionParams:
     mask_c: float = 5.0
     layer: LayerParams = field(default_factory=LayerParams)
     seed: int = 0  # RANSAC draws: every frame starts from this seed, so results are repeatable
+    #: A layer seen more obliquely than this (the angle between its normal and the viewing
+    #: rays through the crossings) is not tied: the tool cannot reach a crossing square-on
+    #: and the depth on the bars is mostly grazing-angle noise (issue 16's bad-input list).
+    max_obliquity_deg: float = 60.0
 
 
 @dataclass
@@ -207,6 +211,16 @@ class Perception:
             )
 
         centers = np.array([d.center_px for d in dets])
+        obliquity_deg = layer_obliquity_deg(top.plane, frame.intrinsics, centers)
+        if obliquity_deg > p.max_obliquity_deg:
+            diagnostics.append(
+                f"cage too oblique to tie: the tying layer is seen at {obliquity_deg:.0f} deg "
+                f"from its normal (limit {p.max_obliquity_deg:.0f} deg); {len(dets)} crossings "
+                "detected, none reported"
+            )
+            return PerceptionResult(
+                top.plane, [], timings, diagnostics, top, None, bar_d, spacing, search
+            )
         if p.order_method == "plane":
             ordering = s_order_plane(centers, top.plane, frame.intrinsics, spacing)
         else:
@@ -233,3 +247,20 @@ class Perception:
         return PerceptionResult(
             top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing, search
         )
+
+
+def layer_obliquity_deg(
+    plane: Plane, intrinsics: CameraIntrinsics, centers_px: npt.ArrayLike
+) -> float:
+    """How obliquely the layer is seen (deg): the angle between its normal (toward the
+    camera) and the mean viewing ray through the detected crossings `centers_px` (n, 2)."""
+    c = np.asarray(centers_px, dtype=np.float64).reshape(-1, 2)
+    rays = np.column_stack(
+        [(c[:, 0] - intrinsics.cx) / intrinsics.fx, (c[:, 1] - intrinsics.cy) / intrinsics.fy]
+    )
+    rays = np.column_stack([rays, np.ones(len(c))])
+    mean = rays.mean(axis=0)
+    mean /= np.linalg.norm(mean)
+    n = np.asarray(plane.n, dtype=np.float64)
+    cos = float(np.clip(abs(n @ -mean), 0.0, 1.0))
+    return float(np.degrees(np.arccos(cos)))
