@@ -11,13 +11,12 @@ waiting `tie()` returns `aborted`.
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from dataclasses import dataclass
 from typing import TypeVar
 
 from drivers.errors import DeviceFault, DriverConfigError, NotConnected
-from drivers.interfaces import TieResult, TieStatus, ToolStatus, TyingTool
+from drivers.interfaces import StopCounter, TieResult, TieStatus, ToolStatus, TyingTool
 from drivers.protocol import tool_protocol as tp
 from drivers.protocol.link import Refused, SerialLink
 from drivers.protocol.messages import NACK_BUSY, NACK_FAULTED, Message
@@ -60,8 +59,7 @@ class SerialTool(TyingTool):
         self.link = SerialLink(config.port, config.baudrate, tp.TOOL_MESSAGES, "tool")
         self._connected = False
         # Bumped by every stop(); a tie whose trigger raced a stop aborts its own cycle.
-        self._stop_generation = 0
-        self._stop_lock = threading.Lock()
+        self._stops = StopCounter()
 
     def connect(self) -> None:
         self.link.open(write_timeout_s=self.config.timeout_s)
@@ -95,19 +93,15 @@ class SerialTool(TyingTool):
 
     @property
     def stop_generation(self) -> int:
-        with self._stop_lock:
-            return self._stop_generation
+        return self._stops.value
 
     def tie(
         self, timeout_s: float | None = None, *, stop_generation: int | None = None
     ) -> TieResult:
-        with self._stop_lock:
-            generation = self._stop_generation if stop_generation is None else stop_generation
+        generation = self._stops.resolve(stop_generation)
         self._check()
         timeout = self.config.tie_timeout_s if timeout_s is None else timeout_s
-        with self._stop_lock:
-            stopped = self._stop_generation != generation
-        if stopped:
+        if self._stops.stopped_since(generation):
             # A stop since the caller's last check: never send the trigger. One that lands
             # after this check is caught below, once the trigger is acknowledged.
             log.warning("tool: tie refused, a stop came before the trigger")
@@ -125,7 +119,7 @@ class SerialTool(TyingTool):
             if err.reason == NACK_BUSY:
                 raise DeviceFault("tool is busy with an earlier tie (a timed-out cycle?)") from None
             raise
-        if self._stop_generation != generation:
+        if self._stops.stopped_since(generation):
             # stop() ran while the trigger was on its way: its Abort may have reached the
             # tool before the cycle started, so end this cycle too.
             self._abort()
@@ -163,8 +157,7 @@ class SerialTool(TyingTool):
         return self._request(tp.Abort(), tp.AbortAck)
 
     def stop(self) -> bool:
-        with self._stop_lock:
-            self._stop_generation += 1
+        self._stops.bump()
         if not self._connected:
             return False
         try:

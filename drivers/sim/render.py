@@ -416,16 +416,8 @@ def render(
     # Depth noise and ground truth run in a worker thread while this thread shades the
     # colour image (numpy, OpenCV and Open3D release the GIL on large arrays).
     depth_job = _POOL.submit(noise_and_truth)
-    if colour != "rgb":
-        if colour == "amplitude" and amplitude is not None:
-            grey = np.float32(255.0) * np.sqrt(np.clip(amplitude, 0.0, 1.0))
-            grey += np.float32(lighting.rgb_noise_sigma) * rng.standard_normal(
-                n_px, dtype=np.float32
-            )
-            g8 = np.clip(grey, 0, 255).astype(np.uint8).reshape(shape.height, shape.width)
-            color_u8 = np.repeat(g8[:, :, None], 3, axis=2)
-        else:
-            color_u8 = np.zeros((shape.height, shape.width, 3), dtype=np.uint8)
+
+    def finish(color_u8: npt.NDArray[np.uint8]) -> SimFrame:
         return _finish(
             scene,
             world_T_cam,
@@ -438,6 +430,18 @@ def render(
             mesh_idx,
             shape,
         )
+
+    if colour != "rgb":
+        if colour == "amplitude" and amplitude is not None:
+            grey = np.float32(255.0) * np.sqrt(np.clip(amplitude, 0.0, 1.0))
+            grey += np.float32(lighting.rgb_noise_sigma) * rng.standard_normal(
+                n_px, dtype=np.float32
+            )
+            g8 = np.clip(grey, 0, 255).astype(np.uint8).reshape(shape.height, shape.width)
+            color_u8 = np.repeat(g8[:, :, None], 3, axis=2)
+        else:
+            color_u8 = np.zeros((shape.height, shape.width, 3), dtype=np.uint8)
+        return finish(color_u8)
 
     # Shading with per-pixel material parameters looked up by mesh.
 
@@ -476,18 +480,7 @@ def render(
         np.multiply(albedo_t[:, ch][mesh], lum, out=color[:, ch])
         color[:, ch] += offset
     color_u8 = np.clip(color, 0, 255).astype(np.uint8).reshape(shape.height, shape.width, 3)
-    return _finish(
-        scene,
-        world_T_cam,
-        cam_T_world,
-        intrinsics,
-        stamp_s,
-        color_u8,
-        depth_job,
-        depth_true,
-        mesh_idx,
-        shape,
-    )
+    return finish(color_u8)
 
 
 def _finish(

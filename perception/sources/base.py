@@ -7,17 +7,19 @@ from. Every problem with the input is a `SourceError` naming the file and what i
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
 from perception.bop import FrameFileError
 from perception.frames import CameraIntrinsics, RGBDFrame
+
+T = TypeVar("T")
 
 
 class SourceError(FrameFileError):
@@ -96,6 +98,17 @@ class SourceBase:
 
     def __iter__(self) -> Iterator[SourceFrame]:  # pragma: no cover - every source overrides
         raise NotImplementedError
+
+
+def nearest_within(
+    items: Iterable[T], t: float, tol: float, stamp: Callable[[T], float]
+) -> T | None:
+    """The item whose `stamp` is nearest `t`, or None when none is within `tol` (the pairing
+    of depth and colour frames every recording source does)."""
+    best = min(items, key=lambda it: abs(stamp(it) - t), default=None)
+    if best is None or abs(stamp(best) - t) > tol:
+        return None
+    return best
 
 
 def grey_from_depth(depth_m: npt.NDArray[np.float32]) -> npt.NDArray[np.uint8]:

@@ -24,6 +24,7 @@ from perception.sources.base import (
     SourceFrame,
     check_registered,
     grey_from_depth,
+    nearest_within,
 )
 
 RAW_IMAGE = "foxglove.RawImage"
@@ -225,10 +226,8 @@ class FoxgloveMcapSource(SourceBase):
             )
 
     def _near(self, msgs: dict[int, Any], t: int) -> Any:
-        best = min(msgs, key=lambda x: abs(x - t), default=None)
-        if best is None or abs(best - t) > self.max_dt_ns:
-            return None
-        return msgs[best]
+        best = nearest_within(msgs, t, self.max_dt_ns, float)
+        return None if best is None else msgs[best]
 
     def _make(self, k: int, t_ns: int, dmsg: Any, cmsg: Any, kmsg: Any) -> SourceFrame:
         where = f"MCAP {str(self.path)!r}"

@@ -36,6 +36,7 @@ from perception.sources.base import (
     SourceFrame,
     check_registered,
     grey_from_depth,
+    nearest_within,
 )
 
 EXTRA = "cameras"
@@ -321,10 +322,8 @@ class RealSenseSource(SourceBase):
                     if not later and not ended:
                         break  # wait for a colour frame at or after this depth frame
                     depths.popleft()
-                    best = min(
-                        colours, key=lambda c: abs(float(c.get_timestamp()) - t), default=None
-                    )
-                    if best is None or abs(float(best.get_timestamp()) - t) > max_dt_ms:
+                    best = nearest_within(colours, t, max_dt_ms, lambda c: float(c.get_timestamp()))
+                    if best is None:
                         self._unpaired += 1
                         continue
                     # Older colour frames can no longer be the nearest to a later depth frame.

@@ -32,6 +32,7 @@ from perception.sources.base import (
     SourceFrame,
     check_registered,
     grey_from_depth,
+    nearest_within,
 )
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -345,11 +346,12 @@ class RosBagSource(SourceBase):
         k = 0
         self.unpaired_depth = 0
 
-        def nearest(stamp: float) -> Any:
-            best = min(colours, key=lambda c: abs(c[0] - stamp), default=None)
-            if best is None or abs(best[0] - stamp) > self.max_dt_s:
+        def paired(stamp: float, dmsg: Any) -> SourceFrame | None:
+            best = nearest_within(colours, stamp, self.max_dt_s, lambda c: c[0])
+            if best is None:
+                self.unpaired_depth += 1
                 return None
-            return best[1]
+            return self._make(k, dmsg, best[1])
 
         try:
             for conn, _t, raw in self._reader.messages(connections=conns):
@@ -366,21 +368,15 @@ class RosBagSource(SourceBase):
                 # A depth image is decided once a colour image at or after its stamp (or
                 # past the pairing window) has arrived: later ones are only farther away.
                 while pending and colours and colours[-1][0] >= pending[0][0]:
-                    stamp, dmsg = pending.popleft()
-                    cmsg = nearest(stamp)
-                    if cmsg is None:
-                        self.unpaired_depth += 1
-                        continue
-                    yield self._make(k, dmsg, cmsg)
-                    k += 1
+                    frame = paired(*pending.popleft())
+                    if frame is not None:
+                        yield frame
+                        k += 1
             while pending:
-                stamp, dmsg = pending.popleft()
-                cmsg = nearest(stamp)
-                if cmsg is None:
-                    self.unpaired_depth += 1
-                    continue
-                yield self._make(k, dmsg, cmsg)
-                k += 1
+                frame = paired(*pending.popleft())
+                if frame is not None:
+                    yield frame
+                    k += 1
         except SourceError:
             raise
         except Exception as err:

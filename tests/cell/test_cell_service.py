@@ -32,9 +32,17 @@ def test_full_dry_run_tie_then_dock_over_zenoh(make_service: Any) -> None:
     assert len(states[-1]["joint_positions_rad"]) == 6 and states[-1]["base_pose"] is not None
 
     events: list[dict[str, Any]] = []
+    # Subscribed before the submit: on the virtual clock the job may be perceiving before a
+    # subscriber declared after the submit reaches the service (zenoh keeps one session's
+    # declarations and queries in order).
+    sub = client.session.declare_subscriber(
+        f"{client.prefix}/events/jobs/**",
+        lambda sample: events.append(json.loads(sample.payload.to_bytes())),
+    )
     rec = client.submit({"kind": "tie"})
     assert rec["state"] == "queued" and rec["kind"] == "tie" and rec["reason"] is None
-    final = client.follow(rec["job_id"], 60.0, on_event=events.append)
+    final = client.follow(rec["job_id"], 60.0)
+    sub.undeclare()
     assert final["state"] == "done", final["reason"]
     assert final["progress"]["done"] == final["progress"]["total"] >= 6
     tied = [i for i in final["results"]["intersections"] if i["tie"] == "ok"]

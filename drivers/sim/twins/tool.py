@@ -10,7 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.errors import DriverConfigError
-from drivers.interfaces import TieResult, TieStatus, ToolStatus, TyingTool
+from drivers.interfaces import StopCounter, TieResult, TieStatus, ToolStatus, TyingTool
 from drivers.sim.twins.lifecycle import SimLink
 from drivers.sim.world import SimWorld
 
@@ -49,10 +49,8 @@ class SimTool(SimLink, TyingTool):
         # A stop bumps the generation; a cycle aborts when it changed since the cycle began,
         # so a stop can never be lost between the check and the wait. The event only wakes
         # a wall-clock wait early.
-        self._stop_lock = threading.Lock()
-        self._stop_generation = 0
+        self._stops = StopCounter()
         self._stop_wake = threading.Event()
-        self._stops = 0
         self._aborted_ties = 0
         self._last_status: TieStatus | None = None
         #: Set while a cycle runs (tests wait on it rather than polling `busy`).
@@ -61,7 +59,7 @@ class SimTool(SimLink, TyingTool):
     @property
     def stop_count(self) -> int:
         """How many times `stop()` was called (read-only, for tests and diagnostics)."""
-        return self._stops
+        return self._stops.value
 
     @property
     def aborted_ties(self) -> int:
@@ -99,7 +97,7 @@ class SimTool(SimLink, TyingTool):
         clock = self.world.clock
         end_s = clock.now_s() + duration_s
         while True:
-            if self._stop_generation != generation:
+            if self._stops.stopped_since(generation):
                 return False
             remaining_s = end_s - clock.now_s()
             if remaining_s <= 0.0:
@@ -112,21 +110,19 @@ class SimTool(SimLink, TyingTool):
 
     @property
     def stop_generation(self) -> int:
-        with self._stop_lock:
-            return self._stop_generation
+        return self._stops.value
 
     def tie(
         self, timeout_s: float | None = None, *, stop_generation: int | None = None
     ) -> TieResult:
-        with self._stop_lock:
-            generation = self._stop_generation if stop_generation is None else stop_generation
+        generation = self._stops.resolve(stop_generation)
         self._check_link()
         timeout = self.config.tie_timeout_s if timeout_s is None else timeout_s
         if self._fault is not None:
             status = TieStatus.NO_WIRE if self._fault == "no_wire" else TieStatus.JAM
             return TieResult(status, 0.0, f"tool faulted ({self._fault}) before the tie")
-        with self._stop_lock:
-            if self._stop_generation != generation:
+        with self._stops.lock:
+            if self._stops.stopped_since(generation):
                 # The point of command: a stop since the caller's last check wins.
                 log.warning("sim tool: tie refused, a stop came before the trigger")
                 self._last_status = TieStatus.ABORTED
@@ -183,9 +179,8 @@ class SimTool(SimLink, TyingTool):
         return TieResult(TieStatus.OK, self.config.cycle_time_s)
 
     def stop(self) -> bool:
-        with self._stop_lock:
-            self._stop_generation += 1
-            self._stops += 1
+        with self._stops.lock:
+            self._stops.bump()
             self._stop_wake.set()
         return self.is_connected
 
