@@ -22,6 +22,7 @@ from scipy.signal import find_peaks, peak_widths
 from perception.detection_types import Detection
 from perception.layers import TopLayer
 from perception.planes import Plane
+from perception.surfaces import Surface
 
 #: Bar widths from profile peaks on the 2 mm grid (closed by one cell) read about 2 mm wide.
 WIDTH_BIAS_M = 0.002
@@ -66,9 +67,7 @@ class _LayerGrid:
     """The layer's points binned on its plane (rows = b, cols = a), and its bar sets."""
 
     sets: tuple[BarSet, BarSet]
-    u_axis: npt.NDArray[np.float64]
-    v_axis: npt.NDArray[np.float64]
-    origin: npt.NDArray[np.float64]
+    surface: Surface
     lo: npt.NDArray[np.float64]
     hi: npt.NDArray[np.float64]
     occ: npt.NDArray[np.uint8]
@@ -90,6 +89,12 @@ class GridDetector:
         #: The last layer's mid-plane through its crossings (`_mid_plane`), None when the
         #: last `detect` found no crossing.
         self.last_mid_plane: Plane | None = None
+        #: The last layer's two bar directions (camera frame, at the layer's centre): set A
+        #: (rows) first. A cylinder fit tries each as the axis.
+        self.last_bar_directions: tuple[npt.NDArray[np.float64], ...] = ()
+        #: The last layer's crossings on its mid-surface (camera frame), in the raster's
+        #: order; a curved layer is refitted through them.
+        self.last_crossings_cam: list[npt.NDArray[np.float64]] = []
 
     def measure_bars(self, top: TopLayer) -> tuple[float | None, float | None]:
         """The layer's bar diameter and smallest spacing (m), without finding the crossings:
@@ -115,10 +120,9 @@ class GridDetector:
         self.params = p = self._params_for(top)
         if len(pts) < 200:
             return None
-        u_axis, v_axis = top.plane.basis()
-        origin = -top.plane.d * top.plane.n
-        rel = pts - origin
-        ab = np.stack([rel @ u_axis, rel @ v_axis], axis=1)
+        surface = top.layer_surface
+        uvh = surface.to_uvh(pts)
+        ab = uvh[:, :2]
         lo = np.percentile(ab, 0.2, axis=0) - 0.02
         hi = np.percentile(ab, 99.8, axis=0) + 0.02
         size = np.ceil((hi - lo) / p.cell_m).astype(int)
@@ -130,7 +134,7 @@ class GridDetector:
         # Mean height of the points above the plane per cell (toward the camera), to put
         # each crossing on the layer's mid-plane rather than on the fitted surface plane.
         flat = ij[:, 1] * size[0] + ij[:, 0]
-        height = top.plane.distance(pts[inside])
+        height = uvh[inside, 2]
         count = np.bincount(flat, minlength=size[0] * size[1])
         mean_h = (
             np.bincount(flat, weights=height, minlength=size[0] * size[1]) / np.maximum(count, 1)
@@ -146,7 +150,7 @@ class GridDetector:
         sets = self._bar_sets(occ, cells)
         if sets is None:
             return None
-        return _LayerGrid(sets, u_axis, v_axis, origin, lo, hi, occ, mean_h, has)
+        return _LayerGrid(sets, surface, lo, hi, occ, mean_h, has)
 
     def _params_for(self, top: TopLayer) -> GridParams:
         """The parameters for this layer: the cell widened to `footprint_cells` pixel
@@ -168,7 +172,7 @@ class GridDetector:
         if grid is None:
             return []
         sets = grid.sets
-        u_axis, v_axis, origin = grid.u_axis, grid.v_axis, grid.origin
+        surface = grid.surface
         lo, hi, occ, mean_h, has = grid.lo, grid.hi, grid.occ, grid.mean_h, grid.has
         a_set, b_set = sets
         self._set_bar_stats(sets)
@@ -194,10 +198,17 @@ class GridDetector:
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
-        self.last_mid_plane = self._mid_plane(top, accepted, origin, u_axis, v_axis, offset)
+        self.last_mid_plane = (
+            self._mid_plane(top, accepted, surface, offset) if top.surface is None else None
+        )
+        self.last_bar_directions = tuple(
+            _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
+        )
+        self.last_crossings_cam = []
         for x0, score, _ in accepted:
-            x = self._visible_half_correction(x0, origin, u_axis, v_axis, top.plane.n, a_set, b_set)
-            p3 = origin + x[0] * u_axis + x[1] * v_axis + offset * top.plane.n
+            x = self._visible_half_correction(x0, surface, a_set, b_set)
+            p3 = surface.from_uvh([[x[0], x[1], offset]])[0]
+            self.last_crossings_cam.append(p3)
             if p3[2] <= 0:
                 continue
             uv = intr.project(p3[None])[0]
@@ -220,9 +231,7 @@ class GridDetector:
         self,
         top: TopLayer,
         accepted: list[tuple[npt.NDArray[np.float64], float, float | None]],
-        origin: npt.NDArray[np.float64],
-        u_axis: npt.NDArray[np.float64],
-        v_axis: npt.NDArray[np.float64],
+        surface: Surface,
         offset: float,
     ) -> Plane | None:
         """The layer's mid-plane (where the crossings are tied): the plane through the
@@ -241,11 +250,7 @@ class GridDetector:
         n = top.plane.n
         shifted = Plane(n.copy(), float(top.plane.d - offset))
         pts = np.array(
-            [
-                origin + x[0] * u_axis + x[1] * v_axis + o * n
-                for x, _, o in accepted
-                if o is not None
-            ]
+            [surface.from_uvh([[x[0], x[1], o]])[0] for x, _, o in accepted if o is not None]
         )
         if len(pts) < 6:
             return shifted
@@ -261,10 +266,7 @@ class GridDetector:
     def _visible_half_correction(
         self,
         x: npt.NDArray[np.float64],
-        origin: npt.NDArray[np.float64],
-        u_axis: npt.NDArray[np.float64],
-        v_axis: npt.NDArray[np.float64],
-        n: npt.NDArray[np.float64],
+        surface: Surface,
         a: BarSet,
         b: BarSet,
     ) -> npt.NDArray[np.float64]:
@@ -275,7 +277,7 @@ class GridDetector:
         across the bar, so the occupied cells' centre lies r (1 - cos theta) / 2 toward the
         camera: crossings seen obliquely came out pulled toward the image centre.
         """
-        p = origin + x[0] * u_axis + x[1] * v_axis
+        p, u_axis, v_axis, n = surface.frame_at(x)
         view = -p / max(float(np.linalg.norm(p)), 1e-9)  # toward the camera
         oa, ob = float(x @ a.normal), float(x @ b.normal)
         for k, s_ in enumerate((a, b)):
@@ -553,3 +555,15 @@ def _cross(
     if abs(np.linalg.det(m)) < 1e-6:
         return None
     return np.asarray(np.linalg.solve(m, np.array([oa, ob])), dtype=np.float64)
+
+
+def _direction_3d(
+    surface: Surface,
+    lo: npt.NDArray[np.float64],
+    hi: npt.NDArray[np.float64],
+    direction: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """A bar direction of the raster (2-D, in (u, v)) in the camera frame, at the centre."""
+    _, u_axis, v_axis, _ = surface.frame_at(0.5 * (lo + hi))
+    d = direction[0] * u_axis + direction[1] * v_axis
+    return np.asarray(d / np.linalg.norm(d), dtype=np.float64)

@@ -35,6 +35,7 @@ from perception.grid_detector import (
     GridDetector,
     GridParams,
     _box_any,
+    _direction_3d,
     _occupied_cells,
 )
 from perception.layers import TopLayer
@@ -73,9 +74,13 @@ class GridEvidence:
     score: float = 0.0
     is_grid: bool = False
     reason: str = ""
+    #: The two bar directions (camera frame, unit), set A first: where a strip of a
+    #: cylindrical cage fails the floor, a cylinder fit tries each as the axis.
+    bar_directions: tuple[tuple[float, ...], ...] = ()
 
     def to_json(self) -> dict[str, object]:
         out = asdict(self)
+        out.pop("bar_directions")
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in out.items()}
 
     def summary(self) -> str:
@@ -310,4 +315,8 @@ def grid_evidence(
         score=score,
         is_grid=not reasons,
         reason="; ".join(reasons),
+        bar_directions=tuple(
+            tuple(float(x) for x in _direction_3d(grid.surface, grid.lo, grid.hi, s_.direction))
+            for s_ in grid.sets
+        ),
     )

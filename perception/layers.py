@@ -33,10 +33,12 @@ from scipy.signal import find_peaks
 from perception.detection_types import Detection
 from perception.frames import RGBDFrame
 from perception.planes import Plane, ransac_plane
+from perception.surfaces import PlaneSurface, Surface
 from rebar_common.errors import InputError
 
 if TYPE_CHECKING:
     from perception.layer_evidence import EvidenceParams, GridEvidence
+    from perception.surfaces import CylinderSurface
 
 LayerMethod = Literal["histogram", "semantic"]
 
@@ -59,6 +61,10 @@ class LayerParams:
     front_ratio: float = 0.35
     front_parallel_deg: float = 10.0
     axis_peaks: bool = True  # also propose the histogram peaks along the optical axis
+    #: Try a cylinder through the chosen layer's strip (a pile or column cage,
+    #: `perception.curved_layers`); it replaces the plane where it holds clearly more
+    #: crossings.
+    curved: bool = True
 
 
 @dataclass(frozen=True)
@@ -75,6 +81,14 @@ class TopLayer:
     #: measured one (`GridDetector.last_mid_plane`); `plane` is the fit through the visible
     #: bar surfaces, up to a bar diameter in front of it.
     mid_plane: Plane | None = None
+    #: A curved layer's surface (a cylinder: `perception.curved_layers`); None: `plane`.
+    #: `plane` is then the tangent plane at the layer's centre.
+    surface: Surface | None = None
+
+    @property
+    def layer_surface(self) -> Surface:
+        """The surface the layer's bars follow: `surface`, or `plane` as one."""
+        return self.surface if self.surface is not None else PlaneSurface(self.plane)
 
     @property
     def image(self) -> npt.NDArray[np.uint8]:
@@ -576,8 +590,9 @@ def segment_semantic(
         )
         if len(dets) >= params.min_detections:
             search.chosen = i
-            mid = getattr(detector, "last_mid_plane", None)
-            return (replace(top, mid_plane=mid) if isinstance(mid, Plane) else top), dets
+            return _curved_or_flat(
+                cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
+            )
         if fallback is None:
             fallback = (i, top, dets)
         if any(c.sample is not None for c in scored):
@@ -587,11 +602,154 @@ def segment_semantic(
             search.scored = scored
             order = [j for j in _choice_order(scored, params) if j not in tried]
     if fallback is None:
-        return None
+        curved = _curved_from_strips(cloud, scored, detector, params, rng, evidence_params)
+        if curved is not None:
+            search.notes.append(
+                f"curved layer: no plane is a grid, but a cylinder of radius "
+                f"{curved[0].surface.radius_m:.3f} m through a strip is, with "  # type: ignore[union-attr]
+                f"{len(curved[1])} crossings"
+            )
+        return curved
     # The grid evidence stands even where the detector finds few crossings (a box-only
     # detector on an unfamiliar view): the best grid is still the tying layer.
     search.chosen = fallback[0]
     return fallback[1], fallback[2]
+
+
+#: Strips (candidates with two bar families but below the grid floor) tried as the seed
+#: of a cylinder when no plane is a grid, nearest first.
+MAX_CURVE_SEEDS = 3
+
+
+def _curved_from_strips(
+    cloud: Cloud,
+    scored: list[LayerCandidate],
+    detector: LayerDetector,
+    params: LayerParams,
+    rng: np.random.Generator,
+    evidence_params: EvidenceParams,
+) -> tuple[TopLayer, list[Detection]] | None:
+    """A cylindrical cage seen close up: the plane through it holds a strip too narrow to
+    read as a grid (two or three longitudinal bars: no periodicity). A candidate with two
+    bar families at a grid's angle seeds a cylinder along each family; the cylinder's layer
+    must itself pass the grid floor and hold `min_detections` crossings."""
+    if not params.curved:
+        return None
+    from perception.curved_layers import cylinder_layer, fit_cylinder
+    from perception.layer_evidence import grid_evidence, thin
+
+    lo, hi = evidence_params.family_angle_deg
+    seeds = sorted(
+        (
+            c
+            for c in scored
+            if len(c.evidence.bar_directions) == 2 and lo <= c.evidence.angle_deg <= hi
+        ),
+        key=lambda c: c.distance_m,
+    )[:MAX_CURVE_SEEDS]
+    best: tuple[TopLayer, list[Detection]] | None = None
+    for seed in seeds:
+        fits = [
+            fit_cylinder(cloud.sub_points, seed.plane, np.asarray(a), params.band_m, rng)
+            for a in seed.evidence.bar_directions
+        ]
+        fits_ok = [f for f in fits if f is not None]
+        if not fits_ok:
+            continue
+        fit = max(fits_ok, key=lambda f: f.inliers)
+        layer = cylinder_layer(cloud.frame, fit.surface, params.band_m)
+        on_grid = (layer.pixel_idx // cloud.frame.intrinsics.width) % params.stride_px == 0
+        on_grid &= (layer.pixel_idx % cloud.frame.intrinsics.width) % params.stride_px == 0
+        sub = replace(
+            layer, points_cam=layer.points_cam[on_grid], pixel_idx=layer.pixel_idx[on_grid]
+        )
+        if len(sub.points_cam) * params.stride_px**2 < params.min_layer_points:
+            continue
+        sample, cell_m = thin(sub, params.stride_px, evidence_params, rng)
+        # Half the periodicity floor: a close view of a pile cage holds three bars a
+        # family, too few periods for the full floor; the circle through the points is the
+        # structural evidence the periodicity gives a plane.
+        curved_floor = replace(
+            evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity
+        )
+        if not grid_evidence(sample, cell_m, curved_floor).is_grid:
+            continue
+        layer, dets = _refined_cylinder(cloud, fit.surface, detector, params)
+        if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
+            best = (layer, dets)
+    return best
+
+
+def _refined_cylinder(
+    cloud: Cloud, surface: CylinderSurface, detector: LayerDetector, params: LayerParams
+) -> tuple[TopLayer, list[Detection]]:
+    """The cylinder's layer and detections, refitted once through the crossings found
+    (`refit_through_crossings`) where that finds at least as many."""
+    from perception.curved_layers import cylinder_layer, refit_through_crossings
+
+    layer = cylinder_layer(cloud.frame, surface, params.band_m)
+    dets = detector.detect(layer)
+    crossings = getattr(detector, "last_crossings_cam", None)
+    offset = getattr(detector, "last_mid_plane_offset_m", None)
+    if not crossings or offset is None:
+        return layer, dets
+    refit = refit_through_crossings(surface, list(crossings), float(offset))
+    if refit is None:
+        return layer, dets
+    state = dict(vars(detector))
+    layer2 = cylinder_layer(cloud.frame, refit, params.band_m)
+    dets2 = detector.detect(layer2)
+    if len(dets2) >= len(dets):
+        return layer2, dets2
+    vars(detector).clear()
+    vars(detector).update(state)
+    return layer, dets
+
+
+def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:
+    mid = getattr(detector, "last_mid_plane", None)
+    return replace(top, mid_plane=mid) if isinstance(mid, Plane) else top
+
+
+def _curved_or_flat(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+    rng: np.random.Generator,
+    search: LayerSearch,
+) -> tuple[TopLayer, list[Detection]]:
+    """The chosen plane's layer, or the cylinder through its strip where that holds clearly
+    more crossings (`perception.curved_layers`). The detector's measurements (bar diameter,
+    spacing, mid-plane) stay those of the layer returned."""
+    if not params.curved:
+        return top, dets
+    from perception.curved_layers import fit_cylinder, more_crossings
+
+    directions = tuple(getattr(detector, "last_bar_directions", ()))
+    if len(directions) != 2:
+        from perception.grid_detector import GridDetector
+
+        probe = GridDetector()
+        probe.detect(top)
+        directions = probe.last_bar_directions
+    fits = [fit_cylinder(cloud.sub_points, top.plane, a, params.band_m, rng) for a in directions]
+    fits_ok = [f for f in fits if f is not None]
+    if not fits_ok:
+        return top, dets
+    fit = max(fits_ok, key=lambda f: f.inliers)
+    flat_state = dict(vars(detector))
+    curved, curved_dets = _refined_cylinder(cloud, fit.surface, detector, params)
+    if more_crossings(len(curved_dets), len(dets)):
+        search.notes.append(
+            f"curved layer: a cylinder of radius {fit.surface.radius_m:.3f} m through the chosen "
+            f"plane's strip holds {len(curved_dets)} crossings against the strip's {len(dets)}"
+        )
+        return curved, curved_dets
+    vars(detector).clear()
+    vars(detector).update(flat_state)
+    return top, dets
 
 
 def segment_near_to_far(

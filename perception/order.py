@@ -17,6 +17,7 @@ import numpy.typing as npt
 
 from perception.frames import CameraIntrinsics
 from perception.planes import Plane
+from perception.surfaces import Surface
 from rebar_common.errors import InputError
 
 OrderMethod = Literal["plane", "pixel"]
@@ -61,9 +62,10 @@ def s_order_pixel(centers_px: npt.ArrayLike, row_threshold_px: float = 50.0) -> 
 
 
 def plane_coordinates(
-    centers_px: npt.ArrayLike, plane: Plane, intrinsics: CameraIntrinsics
+    centers_px: npt.ArrayLike, plane: Plane | Surface, intrinsics: CameraIntrinsics
 ) -> npt.NDArray[np.float64]:
-    """(u, v) in metres on the plane of each pixel's ray: u along image x, v image-up."""
+    """(u, v) in metres on the plane of each pixel's ray: u along image x, v image-up; on a
+    curved layer's surface, its own (u, v) (a cylinder unrolled)."""
     c = np.asarray(centers_px, dtype=np.float64).reshape(-1, 2)
     rays = np.stack(
         [
@@ -73,6 +75,8 @@ def plane_coordinates(
         ],
         axis=1,
     )
+    if not isinstance(plane, Plane):
+        return plane.to_uvh(plane.ray_intersection(rays))[:, :2]
     pts = plane.ray_intersection(rays)
     u_axis, v_axis = plane.basis()
     return np.stack([pts @ u_axis, pts @ v_axis], axis=1)
@@ -103,7 +107,7 @@ def row_direction(uv: npt.NDArray[np.float64]) -> float:
 
 def s_order_plane(
     centers_px: npt.ArrayLike,
-    plane: Plane,
+    plane: Plane | Surface,
     intrinsics: CameraIntrinsics,
     spacing_m: float | None = None,
 ) -> Ordering:

@@ -222,7 +222,8 @@ class Perception:
                 top.plane, [], timings, diagnostics, top, None, bar_d, spacing, search
             )
         if p.order_method == "plane":
-            ordering = s_order_plane(centers, top.plane, frame.intrinsics, spacing)
+            surface = top.plane if top.surface is None else top.surface
+            ordering = s_order_plane(centers, surface, frame.intrinsics, spacing)
         else:
             ordering = s_order_pixel(centers, p.row_threshold_px)
         lap("order")
@@ -236,7 +237,7 @@ class Perception:
                 for d in ordered
             ]
         )
-        points = top.plane.ray_intersection(rays)
+        points = top.layer_surface.ray_intersection(rays)
         items = [
             PerceivedIntersection(k, d, m, points[k])
             for k, (d, m) in enumerate(zip(ordered, masks, strict=True))

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -122,33 +123,74 @@ def _source_frames(source: Path, scene: int | None):  # type: ignore[no-untyped-
         src.close()
 
 
+#: A crossing seen more obliquely than this (its normal against the ray to it) is
+#: don't-care: perception does not tie a layer beyond it (`PerceptionParams.
+#: max_obliquity_deg`), and the sides of a cylindrical cage reach it within the image.
+MAX_COUNTED_OBLIQUITY_DEG = 60.0
+
+
+@dataclass(frozen=True)
+class GroundTruthSplit:
+    """A frame's GT crossings: those counted, the don't-care ones, and each one's match
+    radius (px)."""
+
+    counted: list[Any]
+    dont_care: list[Any]
+    radius_px: Callable[[Any], float]
+
+
+def split_targets(sim_frame: Any, scene: Any) -> GroundTruthSplit:
+    """Counted GT crossings: at least half visible, in view with their arms (the centre at
+    least 3.5 projected bar diameters and 12 px inside the image; the detector reports from
+    2 diameters of its own, upward-biased, bar-width estimate, so the band between is
+    don't-care) and seen within `MAX_COUNTED_OBLIQUITY_DEG` of their normal."""
+    intr = sim_frame.rgbd.intrinsics
+    cos_max = float(np.cos(np.deg2rad(MAX_COUNTED_OBLIQUITY_DEG)))
+
+    def bar_px(t: Any) -> float:
+        par = scene.targets[t.target_index].model.params
+        d = max(float(par.get("d_x_m", 0.0)), float(par.get("d_y_m", 0.0)))
+        return float(intr.fx * d / max(float(t.cam_T_obj[2, 3]), 1e-3))
+
+    def facing(t: Any) -> bool:
+        p = np.asarray(t.cam_T_obj[:3, 3], dtype=np.float64)
+        z = np.asarray(t.cam_T_obj[:3, 2], dtype=np.float64)
+        return abs(float(z @ p)) >= cos_max * float(np.linalg.norm(p))
+
+    def counted(t: Any) -> bool:
+        u, v = t.center_px
+        m = max(12.0, 3.5 * bar_px(t))
+        in_view = m <= u < intr.width - m and m <= v < intr.height - m
+        return bool(t.visib_fract >= 0.5 and in_view and facing(t))
+
+    def radius(t: Any) -> float:
+        return max(5.0, 0.5 * bar_px(t))
+
+    targets = sim_frame.targets
+    return GroundTruthSplit(
+        [t for t in targets if counted(t)], [t for t in targets if not counted(t)], radius
+    )
+
+
+def curved_layer_ok(result: Any, sim_frame: Any, scene: Any, gt: list[Any]) -> bool:
+    """On a cylindrical cage: the chosen layer is curved and passes within the layer band
+    (25 mm) of at least 90 % of the counted GT crossings (their mid-surface origins)."""
+    surface = None if result.layer is None else result.layer.surface
+    if surface is None or not gt:
+        return False
+    origins = np.array([np.asarray(t.cam_T_obj[:3, 3], dtype=np.float64) for t in gt])
+    h = surface.to_uvh(origins)[:, 2]
+    return bool(np.mean(np.abs(h) <= 0.025) >= 0.9)
+
+
 def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
     """Scores of one perception result against the simulator's ground truth."""
     from perception.detection_metrics import match_centres
     from perception.order import boustrophedon_from_grid
     from perception.planes import Plane
 
-    intr = sim_frame.rgbd.intrinsics
-    targets = sim_frame.targets
-
-    def counted(t: Any) -> bool:
-        # In view with its arms: the centre at least 3.5 projected bar diameters (and
-        # 12 px) inside the image; the detector reports from 2 diameters of its own
-        # (upward-biased) bar-width estimate, so the band between is don't-care.
-        u, v = t.center_px
-        m = max(12.0, 3.5 * bar_px(t))
-        return t.visib_fract >= 0.5 and m <= u < intr.width - m and m <= v < intr.height - m
-
-    def bar_px(t: Any) -> float:
-        par = scene.targets[t.target_index].model.params
-        d = max(float(par.get("d_x_m", 0.0)), float(par.get("d_y_m", 0.0)))
-        return intr.fx * d / max(float(t.cam_T_obj[2, 3]), 1e-3)
-
-    def radius(t: Any) -> float:
-        return max(5.0, 0.5 * bar_px(t))
-
-    gt = [t for t in targets if counted(t)]
-    dc = [t for t in targets if not counted(t)]
+    split = split_targets(sim_frame, scene)
+    gt, dc, radius = split.counted, split.dont_care, split.radius_px
     preds = [i.detection.center_px for i in result.intersections]
     m = match_centres(
         preds,
@@ -159,11 +201,18 @@ def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
     )
     n, d = sim_frame.planes_cam["front"]
     layer_ok = False
-    if result.plane is not None:
+    curved = getattr(getattr(scene, "cage", None), "wrap", None) is not None
+    if curved:
+        layer_ok = curved_layer_ok(result, sim_frame, scene, gt)
+    elif result.plane is not None:
         gt_plane = Plane.make(n, d)
+        # The GT plane is the layer's mid-plane (its crossings): compared with the layer's
+        # own mid-plane where the detector measured one, not with the fit through the
+        # visible bar surfaces (half a 32 mm bar in front of it).
+        mid = getattr(result.layer, "mid_plane", None)
+        chosen = mid if mid is not None else result.plane
         layer_ok = (
-            np.degrees(result.plane.angle_to(gt_plane)) <= 2.0
-            and abs(result.plane.d - gt_plane.d) <= 0.015
+            np.degrees(chosen.angle_to(gt_plane)) <= 2.0 and abs(chosen.d - gt_plane.d) <= 0.015
         )
     order_ok = False
     if not m.false_positives and not m.missed and preds:

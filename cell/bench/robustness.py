@@ -83,25 +83,11 @@ def parse_seeds(text: str) -> list[int]:
 
 def _matched_pairs(result: Any, sim: Any, scene: Any) -> list[tuple[int, Any]]:
     """(prediction index, GT target) of the true positives, with `bench detect`'s rule."""
+    from cell.bench.detect import split_targets
     from perception.detection_metrics import match_centres
 
-    intr = sim.rgbd.intrinsics
-
-    def bar_px(t: Any) -> float:
-        par = scene.targets[t.target_index].model.params
-        d = max(float(par.get("d_x_m", 0.0)), float(par.get("d_y_m", 0.0)))
-        return float(intr.fx * d / max(float(t.cam_T_obj[2, 3]), 1e-3))
-
-    def counted(t: Any) -> bool:
-        u, v = t.center_px
-        m = max(12.0, 3.5 * bar_px(t))
-        return bool(t.visib_fract >= 0.5 and m <= u < intr.width - m and m <= v < intr.height - m)
-
-    def radius(t: Any) -> float:
-        return max(5.0, 0.5 * bar_px(t))
-
-    gt = [t for t in sim.targets if counted(t)]
-    dc = [t for t in sim.targets if not counted(t)]
+    split = split_targets(sim, scene)
+    gt, dc, radius = split.counted, split.dont_care, split.radius_px
     preds = [i.detection.center_px for i in result.intersections]
     m = match_centres(
         preds,

@@ -14,11 +14,18 @@ presets' cages are unchanged: `single_layer` (one mesh, both bar directions touc
 front layer, no back layer) and ribbed bars (`rib_height_frac` > 0: the tube radius
 modulated by transverse or helical ribs, `drivers.sim.scene.ribbed_tube_mesh`; the bar
 axes and the ground truth stay those of the nominal bar).
+
+A cylindrical cage (`cylinder_radius_m` set: a pile or column cage) is the flat cage built
+as above and wrapped about an axis along cage y (`CylinderWrap`): the horizontal bars become
+closed hoops of the front layer's radius plus their height, the vertical bars the
+longitudinal bars, evenly spaced round the circumference; a crossing's pose is turned with
+the surface, so its z is the local outward normal. At the cage origin the wrapped and the
+flat cage agree (position and frame), so cameras aimed at the origin see the cage as before.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -57,6 +64,38 @@ class CageSpec:
     rib_height_frac: float = 0.0  # rib height over the bar diameter (0: smooth bars)
     rib_pitch_frac: float = 0.65  # rib spacing along the bar over the bar diameter
     rib_starts: int = 0  # 0: transverse ring ribs; 1 or 2: helical ribs with that many starts
+    #: Radius of the front layer's mid-surface (m) for a cylindrical cage; None: flat.
+    #: `width_m` is then ignored (the hoops are closed) and `overhang_m` applies to the
+    #: longitudinal bars only.
+    cylinder_radius_m: float | None = None
+
+
+@dataclass(frozen=True)
+class CylinderWrap:
+    """The map from the flat cage frame to a cylinder of radius `radius_m` about the axis
+    x = 0, z = -radius_m (parallel to cage y): flat x is arc length, flat z the height
+    above the radius (outward)."""
+
+    radius_m: float
+
+    def to_curved(self, p_flat: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        p = np.asarray(p_flat, dtype=np.float64)
+        phi = p[..., 0] / self.radius_m
+        r = self.radius_m + p[..., 2]
+        return np.stack([r * np.sin(phi), p[..., 1], r * np.cos(phi) - self.radius_m], axis=-1)
+
+    def to_flat(self, p_curved: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        p = np.asarray(p_curved, dtype=np.float64)
+        w = p[..., 2] + self.radius_m
+        phi = np.arctan2(p[..., 0], w)
+        r = np.hypot(p[..., 0], w)
+        return np.stack([self.radius_m * phi, p[..., 1], r - self.radius_m], axis=-1)
+
+    def rotation_at(self, x_flat_m: float) -> npt.NDArray[np.float64]:
+        """The wrap's rotation at flat x (about cage y): flat directions to curved ones."""
+        phi = x_flat_m / self.radius_m
+        c, s = np.cos(phi), np.sin(phi)
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 @dataclass(frozen=True)
@@ -99,6 +138,9 @@ class Cage:
     spec: CageSpec
     bars: tuple[Bar, ...]
     intersections: tuple[Intersection, ...]
+    #: Set for a cylindrical cage: the bars' `axis_points_c` and the crossings' poses are
+    #: wrapped; `wrap.to_flat` gives the flat cage back (the renderer's normals use it).
+    wrap: CylinderWrap | None = None
 
     def bars_in(self, layer: str) -> list[Bar]:
         return [b for b in self.bars if b.layer == layer]
@@ -158,20 +200,37 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
     )
     if spec.single_layer:
         layers = layers[:1]
+    wrap = None if spec.cylinder_radius_m is None else CylinderWrap(spec.cylinder_radius_m)
+    # Hoops need many axis samples to be round; every bar gets the same count (the
+    # renderer's bar table is one array).
+    n_axis = 41 if wrap is None else max(41, int(np.ceil(2 * np.pi * wrap.radius_m / 0.01)) + 1)
     for layer, lspec, z_mid in layers:
         h_front = lspec.front_bars == "horizontal"
         sep = (lspec.d_horizontal_m + lspec.d_vertical_m) / 2.0  # axis separation within the layer
         z_h = z_mid + (sep / 2.0 if h_front else -sep / 2.0)
         z_v = z_mid + (-sep / 2.0 if h_front else sep / 2.0)
         ys = _positions(spec.height_m, lspec.spacing_horizontal_m, rng, spec.jitter_m)[::-1]
-        xs = _positions(spec.width_m, lspec.spacing_vertical_m, rng, spec.jitter_m)
+        if wrap is None:
+            xs = _positions(spec.width_m, lspec.spacing_vertical_m, rng, spec.jitter_m)
+            hoop_len = spec.width_m + 2 * spec.overhang_m
+        else:
+            # Longitudinal bars evenly round the layer's own circumference.
+            circ = 2 * np.pi * (wrap.radius_m + z_mid)
+            n_long = max(3, int(round(circ / lspec.spacing_vertical_m[0])))
+            pitch = 2 * np.pi * wrap.radius_m / n_long  # in flat x (arc at the front radius)
+            xs = np.asarray(
+                (np.arange(n_long) - (n_long - 1) / 2.0) * pitch
+                + rng.uniform(-spec.jitter_m, spec.jitter_m, size=n_long),
+                dtype=np.float64,
+            )
+            hoop_len = 2 * np.pi * wrap.radius_m
         hs = [
             Bar(
                 len(bars) + i,
                 layer,
                 "horizontal",
                 lspec.d_horizontal_m,
-                _bar_axis("horizontal", y, z_h, spec.width_m + 2 * spec.overhang_m, spec, rng),
+                _bar_axis("horizontal", y, z_h, hoop_len, spec, rng, n_axis),
             )
             for i, y in enumerate(ys)
         ]
@@ -182,7 +241,9 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
                 layer,
                 "vertical",
                 lspec.d_vertical_m,
-                _bar_axis("vertical", x, z_v, spec.height_m + 2 * spec.overhang_m, spec, rng),
+                _bar_axis(
+                    "vertical", x, z_v, spec.height_m + 2 * spec.overhang_m, spec, rng, n_axis
+                ),
             )
             for i, x in enumerate(xs)
         ]
@@ -195,7 +256,20 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
     for r, hb in enumerate(hs):
         for c, vb in enumerate(vs):
             intersections.append(_crossing(len(intersections), r, c, hb, vb, x_front))
-    return Cage(spec=spec, bars=tuple(bars), intersections=tuple(intersections))
+    if wrap is None:
+        return Cage(spec=spec, bars=tuple(bars), intersections=tuple(intersections))
+    bars = [replace(b, axis_points_c=wrap.to_curved(b.axis_points_c)) for b in bars]
+    intersections = [
+        replace(ix, cage_T_obj=_wrapped_pose(wrap, ix.cage_T_obj)) for ix in intersections
+    ]
+    return Cage(spec, tuple(bars), tuple(intersections), wrap)
+
+
+def _wrapped_pose(wrap: CylinderWrap, cage_T_obj: Mat4) -> Mat4:
+    """A flat crossing pose on the cylinder: its origin wrapped, its frame turned with the
+    surface (z stays the outward normal)."""
+    p = cage_T_obj[:3, 3]
+    return make_T(wrap.rotation_at(float(p[0])) @ cage_T_obj[:3, :3], wrap.to_curved(p))
 
 
 def _crossing(index: int, row: int, col: int, hb: Bar, vb: Bar, x_front: bool) -> Intersection:

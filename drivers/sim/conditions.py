@@ -24,10 +24,11 @@ from 0.5-1.0 m, incidence +-20 deg, pitch +-5 deg, roll +-3 deg, with the D435 m
 | occ_jaw | a tool-jaw-like box (40-70 x 30-50 x 120-250 mm) reaching toward the cage |
 | occ_pipe | a 40-110 mm PVC pipe across the view, 0.05-0.3 m in front of the cage |
 | single_layer | one mesh only (both bar directions touching, no back layer), 150-200 mm grid |
+| cylinder | a pile / column cage: 12-20 mm hoops outside 16-25 mm longitudinal bars, radius 0.25-1.0 m, 120-200 mm pitch both ways; 0.5-1.1 m, small aim offsets |
+| cylinder_tof | the same cage with the 512x424 ToF (grey amplitude) at 0.45-0.8 m, roll +-15 deg, a tool-jaw box in front |
 
-Not modelled (yet): a cylindrical cage (longitudinal bars and hoops). The renderer's
-analytic bar normals and the ground truth's planar front layer assume straight bars along
-the cage x and y axes; a hoop needs both generalised.
+A cylindrical cage's crossings on the far side face away from the camera and are not
+ground truth (`drivers.sim.render`); the front layer is the hoop surface, not a plane.
 """
 
 from __future__ import annotations
@@ -195,6 +196,16 @@ def _single_layer(rng: np.random.Generator) -> SceneSpec:
     return replace(spec, wall_gap_m=float(rng.uniform(0.3, 1.0)))
 
 
+def _cylinder(rng: np.random.Generator) -> SceneSpec:
+    radius = float(rng.uniform(0.25, 1.0))
+    d_hoop = float(rng.choice([0.012, 0.016, 0.020]))
+    d_long = float(rng.choice([0.016, 0.020, 0.025]))
+    lay = _grid(d_hoop, d_long, (float(rng.uniform(0.12, 0.2)),), (float(rng.uniform(0.12, 0.2)),))
+    spec = _cage_spec(rng, lay, lay, single_layer=True, cylinder_radius_m=radius)
+    # The wall stands behind the far side of the cage.
+    return replace(spec, wall_gap_m=2.0 * radius + float(rng.uniform(0.3, 1.0)))
+
+
 def _plate(rng: np.random.Generator) -> tuple[OccluderSpec, ...]:
     w = float(rng.uniform(0.25, 0.5))
     return (
@@ -261,6 +272,20 @@ CONDITIONS: dict[str, Condition] = {
         Condition("occ_jaw", occluders=_jaw),
         Condition("occ_pipe", occluders=_pipe),
         Condition("single_layer", scene=_single_layer),
+        Condition(
+            "cylinder",
+            scene=_cylinder,
+            view=_View(dist=(0.5, 1.1), yaw_deg=15.0, aim=(0.03, 0.15)),
+        ),
+        Condition(
+            "cylinder_tof",
+            "tof_512x424",
+            TOF_NOISE,
+            "amplitude",
+            scene=_cylinder,
+            view=_View(dist=(0.45, 0.8), yaw_deg=10.0, roll_deg=(-15.0, 15.0), aim=(0.02, 0.1)),
+            occluders=_jaw,
+        ),
     )
 }
 

@@ -122,6 +122,8 @@ class _BarTable:
         bars = [m.bar for m in scene.meshes]
         first = next((b for b in bars if b is not None), None)
         self.is_bar = np.array([b is not None for b in bars], dtype=bool)
+        # A cylindrical cage's normals are computed in its flat frame and turned back.
+        self.wrap = None if scene.cage is None else scene.cage.wrap
         if first is None:
             return
         n_pts = len(first.axis_points_c)
@@ -133,10 +135,11 @@ class _BarTable:
             if b is None:
                 continue
             k = 0 if b.orientation == "horizontal" else 1
-            self.axes[i] = b.axis_points_c
+            axis = b.axis_points_c if self.wrap is None else self.wrap.to_flat(b.axis_points_c)
+            self.axes[i] = axis
             self.along[i] = k
-            self.s0[i] = b.axis_points_c[0, k]
-            self.ds[i] = (b.axis_points_c[-1, k] - b.axis_points_c[0, k]) / (n_pts - 1)
+            self.s0[i] = axis[0, k]
+            self.ds[i] = (axis[-1, k] - axis[0, k]) / (n_pts - 1)
         self.n_pts = n_pts
 
     def normals(
@@ -150,6 +153,8 @@ class _BarTable:
         mapping F to the cage frame; normals returned rotated by `out_R_cage`."""
         R = cage_T_pts[:3, :3].astype(np.float32)
         p_c = pts @ R.T + cage_T_pts[:3, 3].astype(np.float32)
+        if self.wrap is not None:
+            p_c = self.wrap.to_flat(p_c).astype(np.float32)
         flat_axes = self.axes.reshape(-1, 3)
         nrm = np.empty_like(p_c)
         # Horizontal and vertical bars apart, so the along-bar coordinate is a plain column.
@@ -171,6 +176,12 @@ class _BarTable:
             d[:, k] = 0.0  # bars are nearly straight: drop the along-axis part
             nrm[sel] = d
         nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm))[:, None], np.float32(1e-9))
+        if self.wrap is not None:  # flat directions turned with the surface (about cage y)
+            phi = p_c[:, 0] / np.float32(self.wrap.radius_m)
+            c, s = np.cos(phi), np.sin(phi)
+            nx, nz = nrm[:, 0].copy(), nrm[:, 2].copy()
+            nrm[:, 0] = c * nx + s * nz
+            nrm[:, 2] = -s * nx + c * nz
         return (nrm @ out_R_cage.T.astype(np.float32)).astype(np.float32)
 
 
@@ -518,9 +529,14 @@ def _ground_truth(
     shape = ImageShape(intr.height, intr.width)
     # Candidate targets: origin in front of the camera and projecting near the image.
     cands = []
+    wrap = None if scene.cage is None else scene.cage.wrap
     for i, tg in enumerate(scene.targets):
         p = cam_T_world[:3, :3] @ tg.world_T_obj[:3, 3] + cam_T_world[:3, 3]
         if p[2] <= 0.05:
+            continue
+        # On a cylindrical cage the crossings of the far side face away from the camera:
+        # seen through the gaps from inside, they are not the tying layer.
+        if wrap is not None and float(cam_T_world[:3, :3] @ tg.world_T_obj[:3, 2] @ p) >= 0.0:
             continue
         u, v = intr.project(p[None])[0]
         # The crop is a square of half size crop_half: its corners reach sqrt(2) times that.
@@ -549,6 +565,8 @@ def _ground_truth(
     with np.errstate(divide="ignore", invalid="ignore"):
         t_plane = ((p_w - rays[0, :3]).astype(np.float32) @ n_w.astype(np.float32)) / denom
     reach = max(float(tg.crop_half_m or tg.model.diameter_m) for tg in scene.targets)
+    if wrap is not None:  # the sides of a cylinder lie up to its radius behind the front
+        reach += wrap.radius_m
     depth_flat = depth_true.reshape(-1)
     occluder = (flat_mesh >= 0) & ~target_meshes[flat_mesh] & (depth_flat < t_plane + reach)
     recast = np.flatnonzero(roi.reshape(-1) & occluder)

@@ -68,10 +68,16 @@ def snap_diameter(estimate_m: float) -> float:
     return min(STANDARD_DIAMETERS_M, key=lambda s: abs(s - d))
 
 
+def local_plane(top: TopLayer, item: PerceivedIntersection) -> Plane:
+    """The layer's plane at a crossing: the layer plane, or on a curved layer (a cylinder)
+    its tangent plane there, so z is the local surface normal (DESIGN §3 locally)."""
+    return top.plane if top.surface is None else top.surface.tangent_plane(item.point_cam)
+
+
 def _estimate_items(
     estimator: FuzzyOrientedEstimator | ReferenceEstimator,
     frame: RGBDFrame,
-    plane: Plane | None,
+    top: TopLayer,
     items: Sequence[PerceivedIntersection],
     design_frame: bool = False,
 ) -> None:
@@ -79,12 +85,13 @@ def _estimate_items(
     `design_frame`: relabel the model frame as the DESIGN §3 intersection frame
     (`design_intersection_frame`: z toward the camera, x along the bar closer to image x)."""
     h, w = frame.shape
-    n = None if plane is None else np.asarray(plane.n, dtype=np.float64)
     for item in items:
         mask = item.mask.full(h, w)
         if not mask.any():
             item.pose_info = {"ok": False, "reason": "empty mask"}
             continue
+        plane = local_plane(top, item)
+        n = np.asarray(plane.n, dtype=np.float64)
         pose = estimator.estimate(frame, mask, plane)
         item.pose_info = {
             "ok": pose.ok,
@@ -95,7 +102,7 @@ def _estimate_items(
             "source": "estimator" if pose.ok else None,
         }
         T = pose.cam_T_obj if pose.ok else None
-        if T is not None and design_frame and n is not None:
+        if T is not None and design_frame:
             T = T.copy()
             T[:3, :3] = design_intersection_frame(T[:3, :3], n)
         item.cam_T_obj = T
@@ -140,7 +147,7 @@ class IntersectionPoseStage:
         bars: BarMeasurement,
     ) -> None:
         d = self.diameter(bars)
-        _estimate_items(self.estimator(d), frame, top.plane, items, design_frame=True)
+        _estimate_items(self.estimator(d), frame, top, items, design_frame=True)
 
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
@@ -181,6 +188,9 @@ def plane_pose_stage(
     uses the fixed `ROW_SPACING_HINT_M`, not the measured spacing."""
     if not items:
         return
+    if top.surface is not None:
+        _curved_pose(top, items)
+        return
     n = np.asarray(top.plane.n, dtype=np.float64)  # toward the camera
     pts = np.asarray([it.point_cam for it in items], dtype=np.float64)
     x = _row_direction(pts, n, ROW_SPACING_HINT_M)
@@ -193,6 +203,23 @@ def plane_pose_stage(
     for it in items:
         T = np.eye(4)
         T[:3, :3] = R
+        T[:3, 3] = it.point_cam
+        it.cam_T_obj = T
+        it.pose_info = {"method": "plane", "source": "plane"}
+
+
+def _curved_pose(top: TopLayer, items: list[PerceivedIntersection]) -> None:
+    """The plane pose on a curved layer: z the local normal, x the surface direction (along
+    the hoops or the axis) nearer image x, toward image +x."""
+    assert top.surface is not None
+    surface = top.surface
+    for it in items:
+        uv = surface.to_uvh(it.point_cam[None])[0, :2]
+        _, u_axis, v_axis, n = surface.frame_at(uv)
+        x = u_axis if abs(u_axis[0]) >= abs(v_axis[0]) else v_axis
+        x = x if x[0] >= 0 else -x
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, np.cross(n, x), n], axis=1)
         T[:3, 3] = it.point_cam
         it.cam_T_obj = T
         it.pose_info = {"method": "plane", "source": "plane"}
@@ -226,10 +253,10 @@ class FuzzyPoseStage:
         bars: BarMeasurement,
     ) -> None:
         self.fuzzy(frame, top, items, bars)
-        n = np.asarray(top.plane.n, dtype=np.float64)
         for item in items:
             if item.cam_T_obj is None:
                 continue
+            n = np.asarray(local_plane(top, item).n, dtype=np.float64)
             # A crossing lies in its layer: a z axis far off the layer normal (fitted to
             # thousands of points) is a refinement that slid on a few noisy bar pixels,
             # and would send the tool in from the side.
@@ -260,4 +287,4 @@ class ReferencePoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement | None = None,
     ) -> None:
-        _estimate_items(self.estimator, frame, top.plane, items)
+        _estimate_items(self.estimator, frame, top, items)

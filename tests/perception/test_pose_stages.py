@@ -35,7 +35,7 @@ def _rot_x(deg: float) -> np.ndarray:
 
 def test_tilted_or_missing_estimates_fall_back_on_the_plane_pose() -> None:
     # Layer facing the camera: normal -z (toward the camera at the origin).
-    top: Any = SimpleNamespace(plane=Plane.make([0.0, 0.0, -1.0], 0.8))
+    top: Any = SimpleNamespace(plane=Plane.make([0.0, 0.0, -1.0], 0.8), surface=None)
     flip = np.diag([1.0, -1.0, -1.0])  # object z = -camera z: along the layer normal
 
     def fake_fuzzy(

@@ -247,6 +247,8 @@ def test_reference_pose_stage_fills_the_pipeline_items(scene_data, ref4):
     full = SimpleNamespace(full=lambda h, w: mask)
     empty = SimpleNamespace(full=lambda h, w: np.zeros_like(mask))
     items = [SimpleNamespace(mask=full), SimpleNamespace(mask=empty)]
-    ReferencePoseStage(ref4)(frame, SimpleNamespace(plane=plane), items, BarMeasurement())
+    ReferencePoseStage(ref4)(
+        frame, SimpleNamespace(plane=plane, surface=None), items, BarMeasurement()
+    )
     assert items[0].pose_info["ok"] and items[0].cam_T_obj.shape == (4, 4)
     assert items[1].pose_info == {"ok": False, "reason": "empty mask"}

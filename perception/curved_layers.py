@@ -1,0 +1,258 @@
+"""Curved tying layers: the hoop surface of a pile or column cage, from its planar strip.
+
+A plane through a cylindrical cage holds only the strip of it nearest the camera (a 0.5 m
+radius leaves the +-25 mm band 0.3 m from the apex). The planar layer choice still finds that
+strip, and its grid gives the two bar directions; the longitudinal bars run along the axis.
+For each direction taken as the axis, the points behind the strip are cut across the axis
+and a circle is fitted to them by RANSAC (`fit_cylinder`): three points per hypothesis, the
+inliers those within `tol_m` of the circle whose outward normal faces the camera (the far
+side of the cage, seen from inside through the gaps, faces away). A circle that holds
+clearly more of the cloud than the strip did (`min_gain`) gives the cylinder layer
+(`cylinder_layer`); the detector runs on it, and the cylinder is the tying layer where it
+finds clearly more crossings than the strip (`choose_curved`). A flat cage gives no such
+circle: its points lie on a line across any axis, so the fit is a radius past
+`max_radius_m` or no gain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from perception.frames import RGBDFrame
+from perception.layers import TopLayer
+from perception.planes import Plane
+from perception.surfaces import CylinderSurface
+
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    min_radius_m: float = 0.15
+    #: Pile and column cages are 0.25-1.0 m in radius; a wider circle is a flat or bowed
+    #: layer, which the plane already holds.
+    max_radius_m: float = 1.6
+    iterations: int = 240
+    eval_points: int = 2500  # hypotheses are scored on a subset of this size
+    tol_m: float = 0.012  # inlier distance from the circle
+    #: Points seen more obliquely than this on the cylinder are not kept (grazing bars are
+    #: mostly noise there, and the tool cannot reach them square-on).
+    max_obliquity_deg: float = 72.0
+    #: Depth behind the strip searched for the rest of the cylinder.
+    behind_m: float = 0.8
+    #: The cylinder must hold at least this multiple of the strip's band points.
+    min_gain: float = 0.8
+    #: ... and the detector must find this many more crossings on it (and `min_gain_frac`
+    #: more) than on the strip.
+    min_more_crossings: int = 2
+    min_gain_frac: float = 0.15
+
+
+@dataclass(frozen=True)
+class CylinderFit:
+    surface: CylinderSurface
+    inliers: int  # subsample points on it
+    strip_points: int  # subsample points in the strip's band
+
+
+def _circles(p1: F64, p2: F64, p3: F64) -> tuple[F64, F64]:
+    """Circumcircles (centres (K, 2), radii (K,)) of K point triples in 2-D."""
+    ax, ay = p1[:, 0], p1[:, 1]
+    bx, by = p2[:, 0], p2[:, 1]
+    cx, cy = p3[:, 0], p3[:, 1]
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    centre = np.stack([ux, uy], axis=1)
+    return centre, np.hypot(ax - ux, ay - uy)
+
+
+def _kasa(sh: F64) -> tuple[F64, float] | None:
+    """Algebraic least-squares circle through 2-D points."""
+    if len(sh) < 3:
+        return None
+    A = np.column_stack([sh, np.ones(len(sh))])
+    b = -(sh**2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = -0.5 * sol[:2]
+    r2 = float(c @ c - sol[2])
+    return (c, float(np.sqrt(r2))) if r2 > 0 else None
+
+
+def _geometric(sh: F64, c: F64, r: float, iterations: int = 5) -> tuple[F64, float]:
+    """Gauss-Newton on the orthogonal distances |p - c| - r, from an algebraic start (the
+    algebraic fit shrinks the radius of a short, noisy arc)."""
+    x = np.array([c[0], c[1], r], dtype=np.float64)
+    for _ in range(iterations):
+        d = sh - x[:2]
+        rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+        res = rho - x[2]
+        J = np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(sh))])
+        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        x += step
+        if np.abs(step).max() < 1e-6:
+            break
+    return x[:2], float(x[2])
+
+
+def fit_cylinder(
+    points: F64,
+    strip: Plane,
+    axis: F64,
+    band_m: float,
+    rng: np.random.Generator,
+    params: CylinderParams | None = None,
+) -> CylinderFit | None:
+    """The cylinder about an axis along `axis` (unit, in the strip's plane) through the
+    camera-facing part of `points` (a strided cloud, camera frame), or None when no circle
+    holds `min_gain` times the strip's band points with a radius in range."""
+    p = params or CylinderParams()
+    n = np.asarray(strip.n, dtype=np.float64)
+    a = axis - (axis @ n) * n
+    a = a / np.linalg.norm(a)
+    e = np.cross(a, n)
+    h_all = strip.distance(points)
+    strip_points = int((np.abs(h_all) <= band_m).sum())
+    near = (h_all <= band_m) & (h_all >= -p.behind_m)
+    pts = points[near]
+    if len(pts) < 50 or strip_points < 20:
+        return None
+    sh = np.column_stack([pts @ e, h_all[near]])
+    view = -pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    view2 = np.column_stack([view @ e, view @ n])
+    cos_max = np.cos(np.deg2rad(p.max_obliquity_deg))
+    ev = rng.choice(len(sh), size=min(p.eval_points, len(sh)), replace=False)
+    # One point of each triple in the strip itself: the circle passes through the layer.
+    in_strip = np.flatnonzero(np.abs(sh[:, 1]) <= band_m)
+    k = p.iterations
+    i1 = in_strip[rng.integers(0, len(in_strip), k)]
+    i2 = rng.integers(0, len(sh), k)
+    i3 = rng.integers(0, len(sh), k)
+    centre, radius = _circles(sh[i1], sh[i2], sh[i3])
+    ok = (
+        np.isfinite(radius)
+        & (radius >= p.min_radius_m)
+        & (radius <= p.max_radius_m)
+        # Seen from outside: the axis lies behind the strip.
+        & (centre[:, 1] < -0.5 * radius)
+    )
+    if not ok.any():
+        return None
+    centre, radius = centre[ok], radius[ok]
+
+    def inliers(
+        c: F64, r: float, idx: npt.NDArray[np.intp] | slice, tol: float
+    ) -> npt.NDArray[np.bool_]:
+        d = sh[idx] - c
+        rho = np.hypot(d[:, 0], d[:, 1])
+        facing = np.einsum("ij,ij->i", d, view2[idx]) / np.maximum(rho, 1e-9)
+        return np.asarray((np.abs(rho - r) <= tol) & (facing >= cos_max))
+
+    refine_tol_m = (p.tol_m, p.tol_m, 0.6 * p.tol_m, 0.4 * p.tol_m)
+
+    d = sh[ev][None, :, :] - centre[:, None, :]
+    rho = np.hypot(d[..., 0], d[..., 1])
+    facing = np.einsum("kij,ij->ki", d, view2[ev]) / np.maximum(rho, 1e-9)
+    counts = ((np.abs(rho - radius[:, None]) <= p.tol_m) & (facing >= cos_max)).sum(axis=1)
+    best = int(np.argmax(counts))
+    c, r = centre[best], float(radius[best])
+    for tol in refine_tol_m:  # refine on the inliers of the whole cut, tightening
+        on = inliers(c, r, slice(None), tol)
+        fit = _kasa(sh[on])
+        if fit is None:
+            return None
+        c, r = _geometric(sh[on], *fit)
+    if not p.min_radius_m <= r <= p.max_radius_m or c[1] >= -0.5 * r:
+        return None
+    count = int(inliers(c, r, slice(None), p.tol_m).sum())
+    if count < p.min_gain * strip_points:
+        return None
+    # The axis line: cross coordinate c[0] along e, height c[1] above the strip.
+    axis_point = c[0] * e + (c[1] - strip.d) * n
+    return CylinderFit(CylinderSurface.facing_camera(axis_point, a, r), count, strip_points)
+
+
+def cylinder_layer(
+    frame: RGBDFrame,
+    surface: CylinderSurface,
+    band_m: float,
+    params: CylinderParams | None = None,
+) -> TopLayer:
+    """The frame's points within `band_m` of the cylinder on its camera-facing side."""
+    p = params or CylinderParams()
+    intr = frame.intrinsics
+    z = frame.depth_m.astype(np.float32)
+    a_u = ((np.arange(intr.width) - intr.cx) / intr.fx).astype(np.float32)
+    b_v = ((np.arange(intr.height) - intr.cy) / intr.fy).astype(np.float32)
+    ax = surface.axis.astype(np.float32)
+    c = surface.axis_point.astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        x = z * a_u[None, :] - c[0]
+        y = z * b_v[:, None] - c[1]
+        w = z - c[2]
+        t = x * ax[0] + y * ax[1] + w * ax[2]
+        x -= t * ax[0]
+        y -= t * ax[1]
+        w -= t * ax[2]
+        rho = np.sqrt(x * x + y * y + w * w)
+        # Facing: the outward normal (x, y, w) / rho against the ray back to the camera.
+        ray_norm = np.sqrt(a_u[None, :] ** 2 + b_v[:, None] ** 2 + 1.0)
+        facing = -(x * a_u[None, :] + y * b_v[:, None] + w) / (rho * ray_norm)
+        mask = (
+            frame.valid
+            & (np.abs(rho - np.float32(surface.radius_m)) <= np.float32(band_m))
+            & (facing >= np.float32(np.cos(np.deg2rad(p.max_obliquity_deg))))
+        )
+    points, idx = frame.points(mask)
+    if len(points):
+        t_mid = float(np.median((points - surface.axis_point) @ surface.axis))
+        apex = surface.axis_point + t_mid * surface.axis + surface.radius_m * surface.e0
+        plane = surface.tangent_plane(apex)
+    else:
+        plane = surface.tangent_plane(surface.axis_point + surface.radius_m * surface.e0)
+    return TopLayer(frame, plane, mask, points, idx, "cylinder", surface=surface)
+
+
+def more_crossings(n_curved: int, n_flat: int, params: CylinderParams | None = None) -> bool:
+    """Whether the cylinder's crossings clearly outnumber the strip's."""
+    p = params or CylinderParams()
+    return n_curved >= n_flat + max(p.min_more_crossings, int(np.ceil(p.min_gain_frac * n_flat)))
+
+
+def refit_through_crossings(
+    surface: CylinderSurface,
+    crossings_cam: list[F64],
+    mid_offset_m: float,
+    params: CylinderParams | None = None,
+) -> CylinderSurface | None:
+    """The cylinder refitted through the detected crossings (on the mid-surface, where the
+    detector put them), moved back out to the visible bar surfaces by the layer's mid
+    offset. The cloud fit mixes the hoops' and the longitudinal bars' surfaces (a bar
+    diameter apart) and mixed pixels at the bars' edges, which bends it (up to 10-30 % in
+    radius on a small or sparse cage); the crossings are a bar's measured mid-points. None
+    where they do not span the arc (fewer than 3 distinct positions round it) or the
+    refit is implausible."""
+    p = params or CylinderParams()
+    if len(crossings_cam) < 4:
+        return None
+    pts = np.asarray(crossings_cam, dtype=np.float64) - surface.axis_point
+    xy = np.column_stack([pts @ surface.e0, pts @ surface.e1])
+    angles = np.arctan2(xy[:, 1], xy[:, 0])
+    if np.ptp(angles) * surface.radius_m < 0.1:  # under 10 cm of arc: no curvature to fit
+        return None
+    start = _kasa(xy)
+    if start is None:
+        return None
+    c, r_mid = _geometric(xy, *start)
+    r_vis = r_mid - mid_offset_m
+    if not p.min_radius_m <= r_vis <= p.max_radius_m:
+        return None
+    if abs(r_vis - surface.radius_m) > 0.35 * surface.radius_m:
+        return None
+    centre = surface.axis_point + c[0] * surface.e0 + c[1] * surface.e1
+    return CylinderSurface.facing_camera(centre, surface.axis, r_vis)

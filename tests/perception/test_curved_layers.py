@@ -1,0 +1,128 @@
+"""Curved (cylindrical) tying layers: the surface, the cylinder fit, the simulator's pile
+cage and the pipeline on it (issue 16 item 2)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cell.bench.detect import evaluate_frame, split_targets
+from drivers.sim.cage import CageSpec, CylinderWrap, LayerSpec, build_cage
+from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+from perception.curved_layers import fit_cylinder
+from perception.grid_detector import GridDetector
+from perception.layers import Cloud, LayerParams, segment_semantic
+from perception.pipeline import Perception
+from perception.pose.stages import FuzzyPoseStage
+from perception.surfaces import CylinderSurface
+from rebar_common.se3 import inv
+
+
+def _frames(name: str, seed: int):  # type: ignore[no-untyped-def]
+    rng = condition_rng(name, seed)
+    return list(render_condition(draw_condition(name, 1, rng), rng))
+
+
+def _true_cylinder(scene, sim) -> CylinderSurface:  # type: ignore[no-untyped-def]
+    cam_T_cage = inv(sim.world_T_cam) @ scene.world_T_cage
+    radius = scene.cage.spec.cylinder_radius_m
+    centre = cam_T_cage[:3, :3] @ np.array([0.0, 0.0, -radius]) + cam_T_cage[:3, 3]
+    return CylinderSurface.facing_camera(centre, cam_T_cage[:3, 1], radius)
+
+
+def test_cylinder_surface_round_trip_and_local_frames() -> None:
+    rng = np.random.default_rng(0)
+    cyl = CylinderSurface.facing_camera([0.1, 0.05, 1.5], [0.05, 1.0, 0.1], 0.5)
+    uvh = np.column_stack([rng.uniform(-0.3, 0.3, (40, 2)), rng.uniform(-0.02, 0.02, 40)])
+    p = cyl.from_uvh(uvh)
+    np.testing.assert_allclose(cyl.to_uvh(p), uvh, atol=1e-12)
+    for q in uvh[:5]:
+        origin, u, v, n = cyl.frame_at(q[:2])
+        np.testing.assert_allclose(np.cross(u, v), n, atol=1e-12)  # right-handed
+        assert n @ -origin > 0  # the normal faces the camera
+        plane = cyl.tangent_plane(origin)
+        assert abs(plane.distance(origin[None])[0]) < 1e-12
+    on = cyl.from_uvh(np.column_stack([uvh[:, :2], np.zeros(40)]))
+    hit = cyl.ray_intersection(on / on[:, 2:3])
+    np.testing.assert_allclose(hit, on, atol=1e-9)
+    assert cyl.u_along == "hoop"  # the hoops run nearer image x for a vertical axis
+
+
+def test_wrap_is_exact_and_keeps_the_origin() -> None:
+    wrap = CylinderWrap(0.6)
+    p = np.random.default_rng(1).uniform(-0.5, 0.5, (30, 3)) * [1.0, 1.0, 0.05]
+    np.testing.assert_allclose(wrap.to_flat(wrap.to_curved(p)), p, atol=1e-12)
+    np.testing.assert_allclose(wrap.to_curved(np.zeros(3)), np.zeros(3), atol=1e-15)
+    cage = build_cage(
+        CageSpec(single_layer=True, cylinder_radius_m=0.6, front=LayerSpec()),
+        np.random.default_rng(2),
+    )
+    # Every crossing's z is the outward normal of the cylinder through its origin.
+    for ix in cage.intersections[:40]:
+        o = ix.cage_T_obj[:3, 3]
+        radial = np.array([o[0], 0.0, o[2] + 0.6])
+        radial /= np.linalg.norm(radial)
+        assert ix.cage_T_obj[:3, 2] @ radial > 0.999
+
+
+def test_far_side_crossings_are_not_ground_truth() -> None:
+    scene, sim = _frames("cylinder", 3)[0]
+    assert scene.cage.wrap is not None and sim.targets
+    for t in sim.targets:
+        p, z = t.cam_T_obj[:3, 3], t.cam_T_obj[:3, 2]
+        assert z @ -p > 0, "a crossing facing away from the camera is ground truth"
+    split = split_targets(sim, scene)
+    # The sides reach past 60 deg of obliquity: those are don't-care, not misses.
+    oblique = [
+        t
+        for t in sim.targets
+        if abs(t.cam_T_obj[:3, 2] @ t.cam_T_obj[:3, 3])
+        < np.cos(np.deg2rad(60.0)) * np.linalg.norm(t.cam_T_obj[:3, 3])
+    ]
+    assert all(t in split.dont_care for t in oblique)
+
+
+def test_fit_recovers_the_cylinder_and_a_flat_cage_gives_none() -> None:
+    scene, sim = _frames("cylinder", 4)[0]
+    truth = _true_cylinder(scene, sim)
+    det = GridDetector()
+    found = segment_semantic(sim.rgbd, det, np.random.default_rng(0), LayerParams(curved=False))
+    assert found is not None
+    strip, _ = found
+    cloud = Cloud(sim.rgbd, 3)
+    fits = [
+        fit_cylinder(cloud.sub_points, strip.plane, a, 0.025, np.random.default_rng(0))
+        for a in det.last_bar_directions
+    ]
+    ok = [f for f in fits if f is not None]
+    assert len(ok) == 1, "exactly one bar direction is the axis"
+    fit = ok[0].surface
+    assert np.degrees(np.arccos(abs(fit.axis @ truth.axis))) < 2.0
+    # The fit runs through the visible bar surfaces, a bar or two outside the mid-surface.
+    assert abs(fit.radius_m - truth.radius_m) < 0.12 * truth.radius_m
+
+    _, flat_sim = _frames("single_layer", 4)[0]
+    det = GridDetector()
+    found = segment_semantic(flat_sim.rgbd, det, np.random.default_rng(0))
+    assert found is not None and found[0].surface is None
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_pipeline_ties_a_pile_cage_with_local_normals(seed: int) -> None:
+    scene, sim = _frames("cylinder", seed)[0]
+    result = Perception(pose_stage=FuzzyPoseStage()).run(sim.rgbd)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    ev = evaluate_frame(result, sim, scene)
+    assert ev["layer_ok"]
+    assert ev["tp"] >= 0.8 * (ev["tp"] + ev["fn"])
+    assert ev["fp"] <= 0.1 * max(ev["tp"], 1)
+    truth = _true_cylinder(scene, sim)
+    tilts = []
+    for it in result.intersections:
+        assert it.cam_T_obj is not None
+        p = it.cam_T_obj[:3, 3]
+        _, _, _, n_true = truth.frame_at(truth.to_uvh(p[None])[0, :2])
+        tilts.append(np.degrees(np.arccos(np.clip(it.cam_T_obj[:3, 2] @ n_true, -1, 1))))
+    # z is the local normal (a single plane's normal would be 20-50 deg off at the sides;
+    # seed 6's 0.28 m cage is fitted ~30 % wide, which tilts its sides by up to ~9 deg).
+    assert np.percentile(tilts, 90) < 12.0
