@@ -43,6 +43,8 @@ F64 = npt.NDArray[np.float64]
 CAGE_DISTANCE_M = 1.5
 #: The config's default stand-off (`docking.standoff_m`), kept for the sim's geometry.
 DEFAULT_STANDOFF_M = DockingConfig().standoff_m
+#: Width of the simulated cage (centred on the world's y = 0).
+SIM_CAGE_WIDTH_M = 3.0
 #: Height of the cage centre above the floor in the simulated scene.
 CAGE_CENTRE_HEIGHT_M = 0.70
 #: The simulated robot starts this far from the docking pose: (dx toward the cage, dy, yaw).
@@ -164,10 +166,13 @@ def build_cell(
     start_pose: tuple[float, float, float] | None = None,
     q0_rad: F64 | None = None,
     pose_stage: PoseStage | None = None,
+    cage_width_m: float | None = None,
 ) -> Cell:
     """Build (not connect) the cell. `intrinsics` overrides the camera's (tests use half
     resolution); `start_pose` is the simulated base's true (x, y, yaw) in the world and
-    `q0_rad` its arm's joints (a restarted service restores them from the journal)."""
+    `q0_rad` its arm's joints (a restarted service restores them from the journal);
+    `cage_width_m` sizes the simulated cage (`SIM_CAGE_WIDTH_M` by default: a bench sizes
+    it to the job)."""
     from drivers.sim.clock import SimClock
     from drivers.sim.world import SimWorld
 
@@ -192,7 +197,11 @@ def build_cell(
 
         rng = np.random.default_rng(config.sim.seed)
         spec = SceneSpec(
-            cage=CageSpec(width_m=3.0, height_m=1.2), cage_center_height_m=CAGE_CENTRE_HEIGHT_M
+            cage=CageSpec(
+                width_m=SIM_CAGE_WIDTH_M if cage_width_m is None else cage_width_m,
+                height_m=1.2,
+            ),
+            cage_center_height_m=CAGE_CENTRE_HEIGHT_M,
         )
         scene = build_scene(spec, rng)
         if start_pose is None:
@@ -221,6 +230,14 @@ def build_cell(
     def params(role: str) -> dict[str, Any]:
         spec = getattr(d, role)
         p = dict(spec.params)
+        if role == "arm" and spec.type == "sim" and "limits" not in p:
+            # The twin refuses what the real arm would: the model's own joint limits.
+            lim = robot.limits
+            p["limits"] = {
+                "q_min_rad": [float(v) for v in lim.lower_rad],
+                "q_max_rad": [float(v) for v in lim.upper_rad],
+                "qd_max_rad_s": [float(v) for v in lim.velocity_rad_s],
+            }
         if role == "camera" and spec.type == "sim":
             p.setdefault("mount", "flange" if config.camera.mount == "tool" else "base")
             p.setdefault("mount_T_cam", config.camera.mount_T_cam)

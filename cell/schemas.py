@@ -71,7 +71,13 @@ class CageJobSpec(_Request):
 
     kind: Literal["cage"]
     zones: int = Field(default=1, ge=1, le=50)
-    zone_width_m: float = Field(default=0.45, gt=0.05, le=3.0)
+    zone_width_m: float | None = Field(
+        default=None,
+        gt=0.05,
+        le=3.0,
+        description="zone width along the cage (m); default: from the arm's reach and the "
+        "camera's view (cell.jobs.zones)",
+    )
     direction: Literal["left", "right"] = "right"
     standoff_m: float | None = Field(default=None, gt=0.2, le=3.0)
     heading_tol_rad: float = Field(default=0.5 * 3.141592653589793 / 180.0, gt=0, le=0.2)

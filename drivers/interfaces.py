@@ -438,8 +438,18 @@ class ToolStatus:
     ties_done: int = 0
 
 
+#: A tying tool's cycle when its config does not say (s).
+DEFAULT_TIE_CYCLE_S = 1.2
+
+
 class TyingTool(Device):
     role: ClassVar[str] = "tool"
+
+    @property
+    def nominal_cycle_s(self) -> float:
+        """How long one tie cycle takes (s), from the tool's config: what a tying plan
+        allows for the tie and overlaps its planning with."""
+        return DEFAULT_TIE_CYCLE_S
 
     @property
     @abstractmethod

@@ -16,7 +16,14 @@ from dataclasses import dataclass
 from typing import TypeVar
 
 from drivers.errors import DeviceFault, DriverConfigError, NotConnected
-from drivers.interfaces import StopCounter, TieResult, TieStatus, ToolStatus, TyingTool
+from drivers.interfaces import (
+    DEFAULT_TIE_CYCLE_S,
+    StopCounter,
+    TieResult,
+    TieStatus,
+    ToolStatus,
+    TyingTool,
+)
 from drivers.protocol import tool_protocol as tp
 from drivers.protocol.link import Refused, SerialLink
 from drivers.protocol.messages import NACK_BUSY, NACK_FAULTED, Message
@@ -47,6 +54,8 @@ class SerialToolConfig:
     #: While a tie runs, ask for the status this often in case `TieDone` was lost.
     status_poll_s: float = 0.25
     timeout_s: float = 1.0
+    #: The tool's nominal tie cycle (s): what the tying plans allow for each tie.
+    cycle_time_s: float = DEFAULT_TIE_CYCLE_S
 
 
 class SerialTool(TyingTool):
@@ -90,6 +99,10 @@ class SerialTool(TyingTool):
             retries=self.config.retries,
             seq=seq,
         )
+
+    @property
+    def nominal_cycle_s(self) -> float:
+        return self.config.cycle_time_s
 
     @property
     def stop_generation(self) -> int:

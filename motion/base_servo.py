@@ -27,7 +27,7 @@ ACCEL_FRACTION = 0.8
 TOL = 2e-4
 SETTLE_SPEED = 5e-3
 #: Proportional gain near the goal (1/s).
-GAIN_PER_S = 2.0
+GAIN_PER_S = 4.0
 #: Slack on top of the leg's nominal duration before it counts as not settling (s).
 BUDGET_SLACK_S = 5.0
 

@@ -1,6 +1,17 @@
 """Tying plans: for each ordered intersection approach -> tie (dwell for the tool cycle) ->
 retract, joined by joint-space transits; unreachable or colliding intersections are skipped
-with a reason instead of failing the plan."""
+with a reason instead of failing the plan.
+
+Blending (`PlanOptions.blend`): the arm stops only where the tool path needs it, at each
+tie. A retract leaves the layer along the tool axis and, instead of stopping at the
+stand-off, runs on at its cruise speed into the transit, which is planned from that
+moving state straight to the next approach entered at speed; the approach then slows to
+rest on the crossing. The lines stay straight and at their own tool speed; only the
+stand-off stops go. Where a blended transit cannot be planned inside the limits or
+collides, the plan falls back to the stop at the stand-off for that transit
+(`TyingPlan.blend_fallbacks`). Every segment, blended or not, is limit- and
+collision-checked before it is kept.
+"""
 
 from __future__ import annotations
 
@@ -14,14 +25,17 @@ import numpy.typing as npt
 from motion.collision import CagePlane, CollisionChecker
 from motion.errors import MotionInputError, PoseError
 from motion.ik import IKSolver
-from motion.model import RobotModel
+from motion.model import JointLimits, RobotModel
 from motion.targets import DEFAULT_STANDOFF_M, tool_targets
 from motion.trajectory import (
     DEFAULT_PERIOD_S,
     CartesianLimits,
+    LinePath,
+    State,
     cartesian_line,
     dwell,
     joint_motion,
+    joint_motion_states,
     limit_violations,
 )
 from motion.types import JointTrajectory
@@ -31,12 +45,20 @@ from rebar_common.se3 import Mat4, check_pose
 Vec = npt.NDArray[np.float64]
 SegmentKind = Literal["transit", "approach", "tie", "retract"]
 
+#: The tying tool's nominal cycle (s), for plans made without the tool's own figure.
+DEFAULT_TIE_DWELL_S = 1.2
+#: A blended transit enters and leaves the lines at joint speeds and accelerations under
+#: these fractions of the transit's own limits, so Ruckig has room to shape it.
+BLEND_VELOCITY_FRACTION = 0.9
+BLEND_ACCELERATION_FRACTION = 0.5
+
 
 @dataclass(frozen=True)
 class PlanOptions:
     period_s: float = DEFAULT_PERIOD_S
     standoff_m: float = DEFAULT_STANDOFF_M
-    tie_dwell_s: float = 0.8  # one cycle of the tying tool
+    #: One cycle of the tying tool (the cell passes its tool's configured cycle).
+    tie_dwell_s: float = DEFAULT_TIE_DWELL_S
     # Transits run at a fraction of the arm's limits; the lines have their own tool limits.
     transit_velocity_scale: float = 0.6
     transit_acceleration_scale: float = 0.5
@@ -46,6 +68,9 @@ class PlanOptions:
     cage_margin_m: float = 0.02
     self_collision: bool = True
     return_to_start: bool = False
+    #: Leave each retract and enter each approach at speed (see the module docstring);
+    #: False stops at every stand-off.
+    blend: bool = True
 
 
 @dataclass(frozen=True)
@@ -79,6 +104,8 @@ class TyingPlan:
     limits_violations: int = 0
     collision_checks: int = 0
     note: str = ""  # e.g. why the optional return to the start was left out
+    #: Transits that had to stop at the stand-off because the blended one did not pass.
+    blend_fallbacks: int = 0
 
     @property
     def duration_s(self) -> float:
@@ -107,10 +134,53 @@ class TyingPlan:
         return out
 
     def trajectory(self, label: str = "tying_plan") -> JointTrajectory:
-        """The whole plan as one trajectory (segments meet at rest, so it is continuous)."""
+        """The whole plan as one trajectory (segments meet in position and velocity)."""
         if not self.segments:
             raise MotionError("the plan has no segments")
         return JointTrajectory.concatenate([s.trajectory for s in self.segments], label)
+
+    def moves(self) -> list[tuple[PlanSegment, ...]]:
+        """The plan cut at its ties: each move runs from rest to rest (the start, a tie,
+        the end), the tie segments alone. An arm driver streams each move as one
+        trajectory: a blended join must never wait between two `execute` calls."""
+        out: list[tuple[PlanSegment, ...]] = []
+        run: list[PlanSegment] = []
+        for s in self.segments:
+            if s.kind == "tie":
+                if run:
+                    out.append(tuple(run))
+                    run = []
+                out.append((s,))
+            else:
+                run.append(s)
+        if run:
+            out.append(tuple(run))
+        return out
+
+
+@dataclass
+class _Retract:
+    """The last kept retract: its line, so it can be timed again to leave at speed."""
+
+    index: int  # in the segment list
+    path: LinePath
+    label: str
+
+
+def blend_speed(path: LinePath, at_end: bool, limits: JointLimits) -> float:
+    """The tool speed (m/s) at which a transit under `limits` can take over from (or hand
+    over to) the line at its end (or start): the line's cruise speed, or less where the
+    joints' speeds or accelerations there would crowd the transit's limits."""
+    _q, qd1, qdd1 = path.state(at_end, 1.0)  # per unit of tool speed (and its square)
+    v = np.abs(qd1) + 1e-12
+    a = np.abs(qdd1) + 1e-12
+    return float(
+        min(
+            path.sd_max,
+            np.min(BLEND_VELOCITY_FRACTION * limits.velocity_rad_s / v),
+            np.min(np.sqrt(BLEND_ACCELERATION_FRACTION * limits.acceleration_rad_s2 / a)),
+        )
+    )
 
 
 def plan_tying(
@@ -119,6 +189,7 @@ def plan_tying(
     q_start_rad: npt.ArrayLike,
     *,
     cage: CagePlane | None = None,
+    transit_cage: CagePlane | None = None,
     options: PlanOptions | None = None,
     ik: IKSolver | None = None,
     checker: CollisionChecker | None = None,
@@ -126,8 +197,11 @@ def plan_tying(
 ) -> TyingPlan:
     """Plan the tying of intersections `base_T_objs` in the given order from `q_start_rad`.
 
-    `rng` feeds IK's random restarts (only used when the other seeds fail). `ik` and
-    `checker` may be passed in to reuse them across plans.
+    `cage` is what the lines into the layer are checked against (it starts behind the
+    crossings: the tool reaches in to tie); `transit_cage` (default: `cage`) what the
+    transits are checked against, the bars' front surface where it is known. `rng` feeds
+    IK's random restarts (only used when the other seeds fail). `ik` and `checker` may be
+    passed in to reuse them across plans.
     """
     opt = options or PlanOptions()
     q_start = robot.check_q(q_start_rad, "q_start_rad")
@@ -141,6 +215,7 @@ def plan_tying(
     coll = checker or CollisionChecker(
         robot, self_collision=opt.self_collision, cage_margin_m=opt.cage_margin_m
     )
+    transit_plane = transit_cage if transit_cage is not None else cage
     coll.set_cage(cage, opt.cage_margin_m)
     transit_limits = robot.limits.scaled(
         opt.transit_velocity_scale, opt.transit_acceleration_scale, opt.transit_jerk_scale
@@ -152,13 +227,26 @@ def plan_tying(
     if hit0 is not None:
         raise MotionInputError(f"q_start_rad is in collision ({hit0[0]} with {hit0[1]})")
 
-    segments: list[PlanSegment] = []
+    # (kind, intersection, trajectory); start times are laid out at the end, since a kept
+    # retract is timed again when the next transit blends out of it.
+    parts: list[tuple[SegmentKind, int | None, JointTrajectory]] = []
     skipped: list[SkippedIntersection] = []
     tied: list[int] = []
-    t_now = 0.0
     n_checks = 0
     n_violations = 0
+    fallbacks = 0
     prev_tcp = robot.base_T_tcp(q_now)
+    last: _Retract | None = None
+
+    def check_transit(traj: JointTrajectory) -> tuple[str, str] | None:
+        nonlocal n_checks
+        coll.set_cage(transit_plane, opt.cage_margin_m)
+        try:
+            n, hit = coll.check_path(traj.q_rad, opt.collision_step_rad)
+        finally:
+            coll.set_cage(cage, opt.cage_margin_m)
+        n_checks += n
+        return hit
 
     for i, b_T_obj in enumerate(poses):
         try:
@@ -178,29 +266,22 @@ def plan_tying(
                 label=f"approach[{i}]",
                 check=False,
             )
-            approach = line.trajectory
-            q_tie = approach.q_end_rad
+            approach_rest = line.trajectory
+            path = line.path
+            if path is None:  # cartesian_line always gives its path
+                raise MotionError(f"approach[{i}]: the line has no path")
+            q_tie = approach_rest.q_end_rad
             if robot.manipulability(q_tie) < solver.options.min_manipulability:
                 skipped.append(SkippedIntersection(i, f"tie[{i}]: pose is near a singularity"))
                 continue
-            transit = joint_motion(
-                q_now,
-                res.q_rad,
-                transit_limits,
-                period_s=period,
-                joint_names=names,
-                label=f"transit[{i}]",
-                check=False,
-            )
             tie = dwell(
                 q_tie, opt.tie_dwell_s, period_s=period, joint_names=names, label=f"tie[{i}]"
             )
-            retract = approach.reversed(label=f"retract[{i}]")
         except MotionError as e:
             skipped.append(SkippedIntersection(i, str(e)))
             continue
 
-        bad = limit_violations(transit, transit_limits) + limit_violations(approach, robot.limits)
+        bad = limit_violations(approach_rest, robot.limits)
         if bad:
             n_violations += len(bad)
             v = bad[0]
@@ -210,43 +291,103 @@ def plan_tying(
                 )
             )
             continue
-        # The retract retraces the approach's states, so checking those covers both.
-        hit = None
-        for traj in (transit, approach):
-            n, hit = coll.check_path(traj.q_rad, opt.collision_step_rad)
-            n_checks += n
-            if hit is not None:
-                hit = (f"{traj.label}: {hit[0]}", hit[1])
-                break
+        # The line's states are the same however it is timed, and the retract retraces
+        # them: checking them once covers the approach and the retract.
+        n, hit = coll.check_path(approach_rest.q_rad, opt.collision_step_rad)
+        n_checks += n
         if hit is not None:
-            skipped.append(SkippedIntersection(i, f"collision: {hit[0]} with {hit[1]}"))
+            skipped.append(
+                SkippedIntersection(i, f"collision: approach[{i}]: {hit[0]} with {hit[1]}")
+            )
             continue
 
-        steps: tuple[tuple[SegmentKind, JointTrajectory], ...] = (
-            ("transit", transit),
-            ("approach", approach),
-            ("tie", tie),
-            ("retract", retract),
-        )
-        for kind, traj in steps:
-            segments.append(PlanSegment(kind, i, traj, t_now))
-            t_now += traj.duration_s
+        # The transit into this approach: blended first, then stopping at the stand-off.
+        tries: list[tuple[float, float]] = []
+        if opt.blend:
+            sd_in = blend_speed(path, False, transit_limits)
+            sd_out = 0.0 if last is None else blend_speed(last.path, True, transit_limits)
+            tries.append((sd_in, sd_out))
+        tries.append((0.0, 0.0))
+        kept: tuple[JointTrajectory, JointTrajectory, JointTrajectory | None] | None = None
+        reason = ""
+        for k, (sd_in, sd_out) in enumerate(tries):
+            rest = k == len(tries) - 1
+            try:
+                approach = path.timed(sd_in, 0.0, period_s=period, label=f"approach[{i}]")
+                if last is not None:
+                    prev_retract: JointTrajectory | None = last.path.timed(
+                        0.0, sd_out, period_s=period, label=last.label
+                    )
+                    start: State = last.path.state(True, sd_out)
+                else:
+                    prev_retract = None
+                    zero = np.zeros_like(q_now)
+                    start = (q_now, zero, zero)
+                transit = joint_motion_states(
+                    start,
+                    path.state(False, sd_in),
+                    transit_limits,
+                    period_s=period,
+                    joint_names=names,
+                    label=f"transit[{i}]",
+                )
+            except MotionError as e:
+                reason = str(e)
+                continue
+            bad = limit_violations(transit, transit_limits) + limit_violations(
+                approach, robot.limits
+            )
+            if prev_retract is not None:
+                bad += limit_violations(prev_retract, robot.limits)
+            if bad:
+                if rest:
+                    n_violations += len(bad)
+                v = bad[0]
+                reason = f"{len(bad)} limit violation(s), first {v.kind} of joint {v.joint}"
+                continue
+            hit = check_transit(transit)
+            if hit is not None:
+                reason = f"collision: transit[{i}]: {hit[0]} with {hit[1]}"
+                continue
+            kept = (transit, approach, prev_retract)
+            fallbacks += int(opt.blend and rest)
+            break
+        if kept is None:
+            skipped.append(SkippedIntersection(i, reason))
+            continue
+
+        transit, approach, prev_retract = kept
+        if last is not None and prev_retract is not None:
+            parts[last.index] = ("retract", parts[last.index][1], prev_retract)
+        back = path.reversed()
+        retract = back.timed(0.0, 0.0, period_s=period, label=f"retract[{i}]")
+        parts += [
+            ("transit", i, transit),
+            ("approach", i, approach),
+            ("tie", i, tie),
+            ("retract", i, retract),
+        ]
+        last = _Retract(len(parts) - 1, back, f"retract[{i}]")
         tied.append(i)
         q_now = retract.q_end_rad
         prev_tcp = tgt.tie
 
     return_note = ""
-    if opt.return_to_start and segments:
+    if opt.return_to_start and parts:
         home = joint_motion(
             q_now, q_start, transit_limits, period_s=period, joint_names=names, label="return"
         )
-        n, hit = coll.check_path(home.q_rad, opt.collision_step_rad)
-        n_checks += n
+        hit = check_transit(home)
         if hit is None:
-            segments.append(PlanSegment("transit", None, home, t_now))
+            parts.append(("transit", None, home))
         else:
             return_note = f"return to start collides ({hit[0]} with {hit[1]}); left out"
 
+    segments: list[PlanSegment] = []
+    t_now = 0.0
+    for kind, idx, traj in parts:
+        segments.append(PlanSegment(kind, idx, traj, t_now))
+        t_now += traj.duration_s
     return TyingPlan(
         segments=tuple(segments),
         skipped=tuple(skipped),
@@ -255,4 +396,5 @@ def plan_tying(
         limits_violations=n_violations,
         collision_checks=n_checks,
         note=return_note,
+        blend_fallbacks=fallbacks,
     )

@@ -96,13 +96,29 @@ def _sample_profiles(traj: ruckig.Trajectory, t_s: Vec) -> tuple[Vec, Vec]:
 def _ruckig_rest_to_rest(
     start: Vec, goal: Vec, v_max: Vec, a_max: Vec, j_max: Vec, period_s: float, what: str
 ) -> tuple[Vec, Vec]:
-    n = start.size
+    zero = np.zeros_like(start)
+    return _ruckig_states(
+        (start, zero, zero), (goal, zero, zero), v_max, a_max, j_max, period_s, what
+    )
+
+
+State = tuple[Vec, Vec, Vec]  # position, velocity, acceleration
+
+
+def _ruckig_states(
+    start: State, goal: State, v_max: Vec, a_max: Vec, j_max: Vec, period_s: float, what: str
+) -> tuple[Vec, Vec]:
+    """A time-synchronised jerk-limited motion between two full states (positions,
+    velocities, accelerations), sampled at `period_s`; the last sample is the goal."""
+    n = start[0].size
     otg = ruckig.Ruckig(n, period_s)
     inp = ruckig.InputParameter(n)
-    inp.current_position = start.tolist()
-    inp.target_position = goal.tolist()
-    inp.current_velocity = [0.0] * n
-    inp.target_velocity = [0.0] * n
+    inp.current_position = start[0].tolist()
+    inp.current_velocity = start[1].tolist()
+    inp.current_acceleration = start[2].tolist()
+    inp.target_position = goal[0].tolist()
+    inp.target_velocity = goal[1].tolist()
+    inp.target_acceleration = goal[2].tolist()
     inp.max_velocity = v_max.tolist()
     inp.max_acceleration = a_max.tolist()
     inp.max_jerk = j_max.tolist()
@@ -118,7 +134,7 @@ def _ruckig_rest_to_rest(
     n_steps = round(traj.duration / period_s)
     t = np.minimum(np.arange(n_steps + 1) * period_s, traj.duration)
     q, qd = _sample_profiles(traj, t)
-    q[-1], qd[-1] = goal, 0.0
+    q[-1], qd[-1] = goal[0], goal[1]
     return q, qd
 
 
@@ -153,6 +169,46 @@ def joint_motion(
     if check:
         check_limits(traj, limits)
     return traj
+
+
+def joint_motion_states(
+    start: State,
+    goal: State,
+    limits: JointLimits,
+    *,
+    period_s: float = DEFAULT_PERIOD_S,
+    joint_names: tuple[str, ...] = (),
+    label: str = "joint_motion",
+) -> JointTrajectory:
+    """A jerk-limited joint motion from one moving state to another (a transit that
+    leaves a line and enters the next at speed instead of stopping at either end).
+
+    Both states must lie inside `limits` (velocity and acceleration); the samples are not
+    checked here: the caller counts the violations."""
+    _check_period(period_s)
+    q0 = _joint_vector(start[0], limits, "start position")
+    q1 = _joint_vector(goal[0], limits, "goal position")
+    vecs = [np.asarray(v, dtype=np.float64).reshape(-1) for v in (*start[1:], *goal[1:])]
+    for v, lim, what in zip(
+        vecs,
+        (limits.velocity_rad_s, limits.acceleration_rad_s2) * 2,
+        ("start velocity", "start acceleration", "goal velocity", "goal acceleration"),
+        strict=True,
+    ):
+        if v.shape != (limits.n,) or not np.isfinite(v).all():
+            raise TrajectoryError(f"{label}: {what} is not {limits.n} finite values")
+        if (np.abs(v) > lim).any():
+            raise TrajectoryError(f"{label}: {what} {v.round(4).tolist()} exceeds the limits")
+    q, qd = _ruckig_states(
+        (q0, vecs[0], vecs[1]),
+        (q1, vecs[2], vecs[3]),
+        limits.velocity_rad_s,
+        limits.acceleration_rad_s2,
+        limits.jerk_rad_s3,
+        period_s,
+        label,
+    )
+    return JointTrajectory(q, qd, period_s, joint_names, label)
 
 
 def joint_motion_chain(
@@ -201,6 +257,7 @@ class CartesianLine:
     trajectory: JointTrajectory
     knots_q_rad: Vec  # (n_knots, n_joints), IK at each knot
     knots_s_m: Vec  # arc length of each knot along the line
+    path: LinePath | None = None  # to time the same line again (`LinePath.timed`)
 
 
 def _interpolate_pose(a_T_b: Mat4, a_T_c: Mat4, u: float) -> Mat4:
@@ -268,44 +325,122 @@ def cartesian_line(
             )
         q_prev = q
         knots[k] = q = q_next
-    s = np.linspace(0.0, length_m, n_int + 1)
-    spline = CubicSpline(s, knots, axis=0)
-    d1 = spline(s, 1)
-    d2 = spline(s, 2)
-    d3 = spline(s, 3)
-    dq_ds = np.abs(d1).max(axis=0) + 1e-12
-    d2q_ds2 = np.abs(d2).max(axis=0) + 1e-12
-    d3q_ds3 = np.abs(d3).max(axis=0) + 1e-12
-    v_j, a_j, j_j = limits.velocity_rad_s, limits.acceleration_rad_s2, limits.jerk_rad_s3
-    # Chain rule: qd = q' sd, qdd = q' sdd + q'' sd^2, qddd = q' sddd + 3 q'' sd sdd + q''' sd^3.
-    # Share each joint limit between the terms so the sum stays under it.
-    sd = min(
-        lim_c.velocity_m_s,
-        float(np.min(0.95 * v_j / dq_ds)),
-        float(np.min(np.sqrt(0.25 * a_j / d2q_ds2))),
-        float(np.min(np.cbrt(0.2 * j_j / d3q_ds3))),
-    )
-    sdd = min(lim_c.acceleration_m_s2, float(np.min(0.7 * a_j / dq_ds)))
-    sdd = min(sdd, float(np.min(0.3 * j_j / (3.0 * d2q_ds2 * sd))))
-    sddd = min(lim_c.jerk_m_s3, float(np.min(0.45 * j_j / dq_ds)))
-    s_t, sd_t = _ruckig_rest_to_rest(
-        np.array([0.0]),
-        np.array([length_m]),
-        np.array([sd]),
-        np.array([sdd]),
-        np.array([sddd]),
-        period_s,
-        label,
-    )
-    s_t = np.clip(s_t[:, 0], 0.0, length_m)
-    q_t = spline(s_t)
-    qd_t = spline(s_t, 1) * sd_t[:, 0:1]
-    q_t[0], q_t[-1] = knots[0], knots[-1]
-    qd_t[-1] = 0.0
-    traj = JointTrajectory(q_t, qd_t, period_s, ik.robot.joint_names, label)
+    path = LinePath.from_knots(knots, length_m, limits, lim_c, ik.robot.joint_names)
+    traj = path.timed(period_s=period_s, label=label)
     if check:
         check_limits(traj, limits)
-    return CartesianLine(traj, knots, s)
+    return CartesianLine(traj, knots, path.knots_s_m, path)
+
+
+@dataclass(frozen=True)
+class LinePath:
+    """A straight tool line as a joint path q(s) over its arc length s, with the limits
+    on s(t) that keep every joint inside its own; timed with any speeds at its ends
+    (`timed`), so a line can be entered or left at speed and blended into a transit."""
+
+    knots_q_rad: Vec
+    knots_s_m: Vec
+    spline: CubicSpline
+    sd_max: float
+    sdd_max: float
+    sddd_max: float
+    joint_names: tuple[str, ...] = ()
+
+    @property
+    def length_m(self) -> float:
+        return float(self.knots_s_m[-1])
+
+    @classmethod
+    def from_knots(
+        cls,
+        knots: Vec,
+        length_m: float,
+        limits: JointLimits,
+        cartesian: CartesianLimits,
+        joint_names: tuple[str, ...] = (),
+    ) -> LinePath:
+        s = np.linspace(0.0, length_m, knots.shape[0])
+        spline = CubicSpline(s, knots, axis=0)
+        d1 = spline(s, 1)
+        d2 = spline(s, 2)
+        d3 = spline(s, 3)
+        dq_ds = np.abs(d1).max(axis=0) + 1e-12
+        d2q_ds2 = np.abs(d2).max(axis=0) + 1e-12
+        d3q_ds3 = np.abs(d3).max(axis=0) + 1e-12
+        v_j, a_j, j_j = limits.velocity_rad_s, limits.acceleration_rad_s2, limits.jerk_rad_s3
+        # Chain rule: qd = q' sd, qdd = q' sdd + q'' sd^2, qddd = q' sddd + 3 q'' sd sdd +
+        # q''' sd^3. Share each joint limit between the terms so the sum stays under it.
+        sd = min(
+            cartesian.velocity_m_s,
+            float(np.min(0.95 * v_j / dq_ds)),
+            float(np.min(np.sqrt(0.25 * a_j / d2q_ds2))),
+            float(np.min(np.cbrt(0.2 * j_j / d3q_ds3))),
+        )
+        sdd = min(cartesian.acceleration_m_s2, float(np.min(0.7 * a_j / dq_ds)))
+        sdd = min(sdd, float(np.min(0.3 * j_j / (3.0 * d2q_ds2 * sd))))
+        sddd = min(cartesian.jerk_m_s3, float(np.min(0.45 * j_j / dq_ds)))
+        return cls(np.asarray(knots, dtype=np.float64), s, spline, sd, sdd, sddd, joint_names)
+
+    def reversed(self) -> LinePath:
+        """The same line run from its end to its start."""
+        knots = self.knots_q_rad[::-1].copy()
+        s = self.knots_s_m
+        return LinePath(
+            knots,
+            s.copy(),
+            CubicSpline(s, knots, axis=0),
+            self.sd_max,
+            self.sdd_max,
+            self.sddd_max,
+            self.joint_names,
+        )
+
+    def state(self, at_end: bool, sd: float) -> State:
+        """Joint position, velocity and acceleration at the start (or the end) of the line
+        while the tool moves along it at `sd` (m/s) without accelerating."""
+        s = self.length_m if at_end else 0.0
+        q = np.asarray(self.knots_q_rad[-1 if at_end else 0], dtype=np.float64)
+        return (
+            q,
+            np.asarray(self.spline(s, 1) * sd, dtype=np.float64),
+            np.asarray(self.spline(s, 2) * sd * sd, dtype=np.float64),
+        )
+
+    def timed(
+        self,
+        sd_start: float = 0.0,
+        sd_end: float = 0.0,
+        *,
+        period_s: float = DEFAULT_PERIOD_S,
+        label: str = "line",
+    ) -> JointTrajectory:
+        """The line timed from tool speed `sd_start` to `sd_end` (m/s, at most `sd_max`)."""
+        _check_period(period_s)
+        for what, v in (("sd_start", sd_start), ("sd_end", sd_end)):
+            if not (np.isfinite(v) and 0.0 <= v <= self.sd_max * (1 + 1e-9)):
+                raise TrajectoryError(
+                    f"{label}: {what}={v} m/s: expected 0 <= speed <= {self.sd_max:.4f}"
+                )
+        L = self.length_m
+        z = np.zeros(1)
+        s_t, sd_t = _ruckig_states(
+            (z, np.array([min(sd_start, self.sd_max)]), z),
+            (np.array([L]), np.array([min(sd_end, self.sd_max)]), z),
+            np.array([self.sd_max]),
+            np.array([self.sdd_max]),
+            np.array([self.sddd_max]),
+            period_s,
+            label,
+        )
+        s_t = np.clip(s_t[:, 0], 0.0, L)
+        q_t = self.spline(s_t)
+        qd_t = self.spline(s_t, 1) * sd_t[:, 0:1]
+        q_t[0], q_t[-1] = self.knots_q_rad[0], self.knots_q_rad[-1]
+        if sd_start == 0.0:
+            qd_t[0] = 0.0
+        if sd_end == 0.0:
+            qd_t[-1] = 0.0
+        return JointTrajectory(q_t, qd_t, period_s, self.joint_names, label)
 
 
 def _joint_vector(q: npt.ArrayLike, limits: JointLimits, name: str) -> Vec:

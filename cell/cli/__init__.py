@@ -13,7 +13,7 @@ One module per command group, each exposing `register(app)` for its group:
 | `cell.cli.teach`    | `teach`                                          |
 | `cell.cli.sim`      | `sim generate`, `sim view`                       |
 | `cell.cli.ursim`    | `sim ursim`                                      |
-| `cell.bench.*`      | `bench sim`, `plan`, `detect`, `docking`, `pose` |
+| `cell.bench.*`      | `bench sim`, `plan`, `cycle`, `detect`, `docking`, `pose` |
 
 `main` is the console script (`rebar-cell = "cell.cli:main"`); `python -m cell.cli` runs
 the same.
@@ -55,6 +55,7 @@ SIM_MODULES = ["cell.cli.sim", "cell.cli.ursim"]
 BENCH_MODULES: list[str] = [
     "cell.bench.sim",
     "cell.bench.plan",
+    "cell.bench.cycle",
     "cell.bench.detect",
     "cell.bench.docking",
     "cell.bench.pose",

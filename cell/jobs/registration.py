@@ -91,12 +91,17 @@ class SeamUnregistered(JobError):
 
 def bar_spacing(points_m: F64) -> float:
     """The grid's bar spacing: the median distance of each crossing to its nearest
-    neighbour (DEFAULT_SPACING_M with fewer than two crossings)."""
+    neighbour (DEFAULT_SPACING_M with fewer than two crossings). Points within MATCH_TOL_M
+    of each other are one crossing seen by two captures (the journalled crossings of every
+    earlier zone hold each seam twice), not a spacing."""
     P = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     if len(P) < 2:
         return DEFAULT_SPACING_M
-    d = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2) + np.eye(len(P)) * 1e9
-    return float(np.median(d.min(axis=1)))
+    d = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=2)
+    d[d <= MATCH_TOL_M] = np.inf
+    near = d.min(axis=1)
+    near = near[np.isfinite(near)]
+    return float(np.median(near)) if near.size else DEFAULT_SPACING_M
 
 
 def register_seam(now_m: F64, before_m: F64, spacing_m: float | None = None) -> F64:

@@ -41,6 +41,7 @@ from cell.jobs.move import move_along
 from cell.jobs.records import MoveRecord
 from cell.jobs.states import Aborted, AbortFlags, IllegalTransition, JobMachine
 from cell.jobs.tie import ZoneOutcome, check_cage_tied, recount, results_from_rows, tie_zone
+from cell.jobs.zones import zone_width_for
 from cell.journal import Journal
 from cell.schemas import (
     TERMINAL_STATES,
@@ -526,6 +527,11 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
     """Dock and tie each zone, moving along the cage between them."""
     rec, lock = ctx.rec, ctx.machine.lock
     sign = -1.0 if spec.direction == "right" else 1.0
+    if spec.zone_width_m is None:
+        # Sized from the cell (deterministic, so a resumed job gets the same zones).
+        spec = spec.model_copy(update={"zone_width_m": zone_width_for(ctx.cell)})
+        log.info("job %s: zones %.3f m wide (reach and view)", ctx.job_id, spec.zone_width_m)
+    width = float(spec.zone_width_m or 0.0)
     for zone in range(rec.zone, spec.zones):
         with lock:
             rec.zone = zone
@@ -536,11 +542,11 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
                 ctx,
                 zone,
                 spec.max_count,
-                band_m=spec.zone_width_m,
+                band_m=width,
                 # The zone tied before lies on the side the base came from.
                 seam_side=0.0 if zone == 0 else -sign,
                 # Zone k's band lies k shifts along the cage frame (anchored on zone 0).
-                lateral_m=sign * spec.zone_width_m,
+                lateral_m=sign * width,
             )
             with lock:
                 rec.results.zones_done = zone + 1
@@ -548,7 +554,7 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
         if zone + 1 < spec.zones:
             ctx.check()
             ctx.machine.transition(JobState.MOVING)
-            move_along(ctx, zone, sign * spec.zone_width_m)
+            move_along(ctx, zone, sign * width)
             with lock:
                 rec.zone = zone + 1
                 ctx.save()

@@ -41,12 +41,37 @@ from cell.schemas import CageJobSpec, IntersectionResult, JobRecord, JobState, P
 from drivers.interfaces import TieStatus
 from motion.collision import CagePlane
 from motion.plan import PlanOptions, TyingPlan, plan_tying
+from motion.sequence import choose_s_variant
+from motion.types import JointTrajectory
 from perception.pipeline import PerceivedIntersection, PerceptionResult
 from rebar_common.errors import JobError
 
 log = logging.getLogger(__name__)
 
 F64 = npt.NDArray[np.float64]
+
+#: The straight line into a crossing starts this far in front of it (m): 4 cm in front of
+#: the bars (CAGE_FRONT_M), where the jaws still clear them; everything farther out is a
+#: transit, collision-checked against the bars' front.
+LINE_STANDOFF_M = 0.06
+#: Transits run at these fractions of the model's joint limits (velocity, acceleration,
+#: jerk): the velocity kept under the arm's own limit by a margin, the accelerations and
+#: jerks the model's planning limits, which are conservative already.
+TRANSIT_SCALES = (0.9, 1.0, 1.0)
+
+
+def plan_options(ctx: JobContext) -> PlanOptions:
+    """The cell's tying plans: the tool's own cycle as the tie, blended transits."""
+    v, a, j = TRANSIT_SCALES
+    return PlanOptions(
+        standoff_m=LINE_STANDOFF_M,
+        tie_dwell_s=ctx.cell.tool.nominal_cycle_s,
+        transit_velocity_scale=v,
+        transit_acceleration_scale=a,
+        transit_jerk_scale=j,
+        return_to_start=False,
+        blend=True,
+    )
 
 
 @dataclass
@@ -59,6 +84,8 @@ class ZoneOutcome:
     base_T_cam: F64 | None
     q_capture: F64 | None
     frame: Any = None
+    #: CPU time of this zone's planning (s, the planning thread's own).
+    plan_cpu_s: float = 0.0
 
 
 @dataclass
@@ -234,22 +261,41 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
         ctx.robot.cage_front = CagePlane(p0 + CAGE_FRONT_M * n_b, n_b)
     q_start = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
     t0 = time.perf_counter()
+    c0 = time.thread_time()
+    opts = plan_options(ctx)
+    # The S variant (row- or column-wise, from which corner) the arm ties quickest.
+    variant = choose_s_variant(
+        cell.robot,
+        [z.poses[k] for k in z.todo],
+        q_start,
+        cell.robot.limits.scaled(
+            opts.transit_velocity_scale,
+            opts.transit_acceleration_scale,
+            opts.transit_jerk_scale,
+        ),
+        ik=cell.ik,
+        standoff_m=opts.standoff_m,
+        rng=np.random.default_rng(z.zone),
+    )
+    z.todo = [z.todo[k] for k in variant.order]
     plan = plan_tying(
         cell.robot,
         [z.poses[k] for k in z.todo],
         q_start,
         cage=cage_plane,
-        options=PlanOptions(return_to_start=False),
+        transit_cage=ctx.robot.cage_front,
+        options=opts,
         ik=cell.ik,
         # One checker for the plans and the survey moves (plan_tying places its cage).
         checker=ctx.collision_checker(),
         rng=np.random.default_rng(z.zone),
     )
     plan_s = time.perf_counter() - t0
+    plan_cpu_s = time.thread_time() - c0
     if ctx.on_zone is not None:
         ctx.on_zone(
             ctx.job_id,
-            ZoneOutcome(z.zone, result, plan, b_T_c, z.seen.q_rad, z.seen.frame),
+            ZoneOutcome(z.zone, result, plan, b_T_c, z.seen.q_rad, z.seen.frame, plan_cpu_s),
         )
     order_of = {j: z.items[k].order for j, k in enumerate(z.todo)}
     z.jord = journal_orders(list(order_of.values()), {row.order for row in z.prior})
@@ -274,12 +320,15 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
         ctx.save()
         ctx.emit("state")
     log.info(
-        "zone %d: %d intersections, %d already tied, %d planned, %d skipped (plan %.0f ms)",
+        "zone %d: %d intersections, %d already tied, %d planned, %d skipped, S variant %s, "
+        "%d blend fallback(s) (plan %.0f ms)",
         z.zone,
         len(z.poses),
         len(z.done_idx),
         len(plan.tied),
         len(plan.skipped),
+        variant.name,
+        plan.blend_fallbacks,
         plan_s * 1e3,
     )
     return plan, order_of, pos_of
@@ -295,28 +344,46 @@ def _tie_all(
     order_of: dict[int, int],
     pos_of: dict[int, F64],
 ) -> None:
+    """Stream the plan one move at a time: each move (retract, transit, approach, joined
+    at speed) is one trajectory from rest at one tie to rest at the next, so the arm never
+    waits between two streamed pieces while moving. A move's sim time is shared out over
+    its segments by their planned durations (the phase timings of each tie)."""
     cell = ctx.cell
     ctx.check()
     ctx.machine.transition(JobState.TYING)
     times: dict[int, dict[str, float]] = {}
-    for s in list(plan.segments):
-        i = s.intersection
-        if i is None:
-            ctx.execute(s.trajectory)
+    for move in plan.moves():
+        first = move[0]
+        if first.kind == "tie":
+            i = first.intersection
+            if i is not None:
+                _tie_one(ctx, z, order_of[i], pos_of[i], times.setdefault(i, {}))
             continue
-        t = times.setdefault(i, {})
-        if s.kind == "tie":
-            _tie_one(ctx, z, order_of[i], pos_of[i], t)
-            continue
-        if s.kind == "approach":
+        if any(s.kind == "approach" for s in move):
             ctx.robot.tool_in_cage = True
+        traj = (
+            first.trajectory
+            if len(move) == 1
+            else JointTrajectory.concatenate(
+                [s.trajectory for s in move], "+".join(s.trajectory.label for s in move)
+            )
+        )
         t0s = cell.now_s()
-        ctx.execute(s.trajectory)
-        t[f"{s.kind}_s"] = cell.now_s() - t0s
-        if s.kind == "retract":
+        ctx.execute(traj)
+        took_s = cell.now_s() - t0s
+        planned_s = sum(s.duration_s for s in move)
+        for s in move:
+            if s.intersection is None:
+                continue
+            t = times.setdefault(s.intersection, {})
+            share = took_s * s.duration_s / planned_s if planned_s > 0 else 0.0
+            t[f"{s.kind}_s"] = t.get(f"{s.kind}_s", 0.0) + share
+        if move[-1].kind == "retract":
             ctx.robot.tool_in_cage = False
-            # The tie was reported already: add its retract.
-            _add_timing(ctx, z, order_of[i], t)
+        for s in move:
+            if s.kind == "retract" and s.intersection is not None:
+                # The tie was reported already: add its retract.
+                _add_timing(ctx, z, order_of[s.intersection], times[s.intersection])
 
 
 def _tie_one(ctx: JobContext, z: _Zone, order: int, pos: F64, timings: dict[str, float]) -> None:
@@ -429,10 +496,9 @@ def check_cage_tied(ctx: JobContext, spec: CageJobSpec) -> None:
             if r.tie == "skipped" and r.zone in poses:
                 p = np.asarray(r.position_base_m, dtype=np.float64)
                 skipped.append(carry(p, cage_T(poses[r.zone].pose))[0])
-    centres = [sign * spec.zone_width_m * k for k in range(spec.zones)]
-    untied = untied_in_bands(
-        poses, centres, spec.zone_width_m, ctx.journal.ties(ctx.job_id), skipped
-    )
+    width = float(spec.zone_width_m or 0.0)  # the runner sets it before the first zone
+    centres = [sign * width * k for k in range(spec.zones)]
+    untied = untied_in_bands(poses, centres, width, ctx.journal.ties(ctx.job_id), skipped)
     if untied:
         what = "; ".join(
             f"zone {k}: {len(ps)} at y " + ", ".join(f"{float(p[1]):+.3f}" for p in ps) + " m"

@@ -68,7 +68,7 @@ def test_an_estop_during_trajectory_checking_never_moves_the_arm(
 
     def engage_while_checking(traj: Any, *args: Any, **kw: Any) -> None:
         check(traj, *args, **kw)
-        if traj.label.startswith("approach") and not fired.is_set():
+        if "approach" in traj.label and not fired.is_set():
             fired.set()
             svc.runner.set_estop(True)
 
@@ -85,7 +85,7 @@ def test_an_estop_during_trajectory_checking_never_moves_the_arm(
     rec = client.follow(job["job_id"], 60.0)
     assert fired.is_set(), "no approach was planned"
     assert rec["state"] == "failed" and rec["reason"] == "estop"
-    stopped = [r for r in results if r.label.startswith("approach")]
+    stopped = [r for r in results if "approach" in r.label]
     assert stopped and stopped[-1].reason == "stopped" and stopped[-1].n_sent == 0
     assert svc.cell.tool.ties_done == 0
 

@@ -191,7 +191,8 @@ def test_cage_seam_under_odometry_slip_ties_every_crossing_once(
         start_pose=(CAGE_DISTANCE_M - DEFAULT_STANDOFF_M + dx, dy_m, yaw),
         drivers={"base": {"params": {"noise": {"v_scale_error": odometry_scale_error}}}},
     )
-    rec = r.wait(r.submit({"kind": "cage", "zones": 2}).job_id, 300)
+    # The band edges above are those of 0.45 m zones (the default is sized from the cell).
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2, "zone_width_m": 0.45}).job_id, 300)
     assert rec.state == JobState.DONE, rec.reason
     # Ground truth: where the simulated tool actually fired, in the world.
     tcp = np.array([0.0, 0.0, r.cell.config.robot.tcp_offset_m, 1.0])

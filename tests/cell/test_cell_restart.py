@@ -151,7 +151,10 @@ def test_sigkill_while_moving_between_zones_finishes_the_same_move(
     client = CellClient("kill", [endpoint], timeout_s=10.0)
     try:
         assert client.wait_alive(60.0), log.read_text()
-        job_id = client.submit({"kind": "cage", "zones": 2, "max_count": 2})["job_id"]
+        # 0.45 m zones: the move between them is long enough to be killed in.
+        job_id = client.submit({"kind": "cage", "zones": 2, "max_count": 2, "zone_width_m": 0.45})[
+            "job_id"
+        ]
         db = tmp_path / "journal.sqlite"
 
         def into_the_move() -> bool:

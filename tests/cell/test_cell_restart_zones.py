@@ -115,7 +115,7 @@ runner.on_phase, runner.on_event, runner.on_base_motion = on_phase, on_event, on
 svc.start()
 r = rec()
 if r is None:
-    r = runner.submit({"kind": "cage", "zones": 3})
+    r = runner.submit({"kind": "cage", "zones": 3, "zone_width_m": 0.45})
 final = runner.wait(r.job_id, 240.0)
 with open(out, "w") as f:
     json.dump(final.model_dump(mode="json"), f)
@@ -274,7 +274,7 @@ def test_odometry_reset_mid_job_ties_every_crossing_once(runner: Any) -> None:
 
     r.on_base_motion = on_base_motion
     with r._lock:  # the hook must know the job before its first base move
-        rec = r.submit({"kind": "cage", "zones": 3})
+        rec = r.submit({"kind": "cage", "zones": 3, "zone_width_m": 0.45})
         job["id"] = rec.job_id
     done = r.wait(rec.job_id, 50)
     assert done.state == JobState.DONE, (done.reason, resets)
@@ -290,7 +290,7 @@ def test_a_seam_that_cannot_be_registered_fails_the_job(runner: Any) -> None:
     # bar spacing: whether zone 0's seam column is the one 7 cm to one side or 8 cm to
     # the other cannot be told from the grid. The job must fail, not guess.
     r = runner(base={"params": {"noise": {"v_scale_error": 0.18}}})
-    rec = r.wait(r.submit({"kind": "cage", "zones": 2}).job_id, 50)
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2, "zone_width_m": 0.45}).job_id, 50)
     assert rec.state == JobState.FAILED
     assert rec.reason is not None and rec.reason.startswith("seam_unregistered: "), rec.reason
     assert rec.results.zones_done == 1

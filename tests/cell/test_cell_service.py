@@ -50,7 +50,10 @@ def test_full_dry_run_tie_then_dock_over_zenoh(make_service: Any) -> None:
     for i in tied:
         assert len(i["base_T_tcp"]) == 4 and i["timings_s"]["tie_s"] > 0
     orders = [i["order"] for i in tied]
-    assert orders == sorted(orders)
+    # Each crossing once, along the S-path from whichever end the arm ties quicker
+    # (`motion.sequence.choose_s_variant`).
+    assert len(set(orders)) == len(orders)
+    assert orders in (sorted(orders), sorted(orders, reverse=True))
     states_seen = [e["state"] for e in events if e["type"] == "state"]
     for s in ("perceiving", "planning", "tying"):
         assert s in states_seen
@@ -60,7 +63,7 @@ def test_full_dry_run_tie_then_dock_over_zenoh(make_service: Any) -> None:
     assert [j["job_id"] for j in client.jobs()] == [rec["job_id"]]
     # The journal has every tie, written before its event.
     rows = svc.journal.ties(rec["job_id"])
-    assert sorted(r.order for r in rows if r.status == "ok") == orders
+    assert sorted(r.order for r in rows if r.status == "ok") == sorted(orders)
 
     # A dock job: the closed loop converges within the tolerances.
     d = client.follow(client.submit({"kind": "dock"})["job_id"], 60.0)

@@ -9,6 +9,7 @@ import pytest
 
 from motion.base_servo import (
     BUDGET_SLACK_S,
+    GAIN_PER_S,
     DRIVE_SPEED_MAX_MPS,
     TOL,
     TURN_SPEED_MAX_RADPS,
@@ -47,7 +48,7 @@ def test_command_is_limited_by_speed_braking_distance_and_gain() -> None:
     leg = LegServo.for_leg(1.0, False, Pose2D(0, 0, 0), **LIMITS)
     assert leg.command_for(1.0) == pytest.approx(DRIVE_SPEED_MAX_MPS)
     assert leg.command_for(-1.0) == pytest.approx(-DRIVE_SPEED_MAX_MPS)
-    assert leg.command_for(0.01) == pytest.approx(0.02)  # gain 2 /s near the goal
+    assert leg.command_for(0.01) == pytest.approx(GAIN_PER_S * 0.01)  # the gain near the goal
     step = leg.step(Pose2D(1.0 - TOL / 2, 0, 0), speed=0.0)
     assert step.settled and step.command == 0.0
     moving = leg.step(Pose2D(1.0 - TOL / 2, 0, 0), speed=0.1)

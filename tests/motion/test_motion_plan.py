@@ -58,7 +58,8 @@ def test_plan_structure_and_limits(setup: tuple[RobotModel, IKSolver, np.ndarray
     assert np.isclose(whole.duration_s, plan.duration_s)
     assert limit_violations(whole, robot.limits) == []
     ties = [s for s in plan.segments if s.kind == "tie"]
-    assert all(np.isclose(s.duration_s, 0.8) for s in ties)
+    # The dwell is one tool cycle (the tool's nominal 1.2 s unless the cell passes its own).
+    assert all(np.isclose(s.duration_s, 1.2) for s in ties)
     # The TCP is on each crossing during its tie, tool z into the layer.
     for s in ties:
         T = robot.base_T_tcp(s.trajectory.q_start_rad)

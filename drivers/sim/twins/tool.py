@@ -112,6 +112,10 @@ class SimTool(SimLink, TyingTool):
     def stop_generation(self) -> int:
         return self._stops.value
 
+    @property
+    def nominal_cycle_s(self) -> float:
+        return self.config.cycle_time_s
+
     def tie(
         self, timeout_s: float | None = None, *, stop_generation: int | None = None
     ) -> TieResult:
