@@ -9,8 +9,8 @@ import pytest
 
 from motion.base_servo import (
     BUDGET_SLACK_S,
-    GAIN_PER_S,
     DRIVE_SPEED_MAX_MPS,
+    GAIN_PER_S,
     TOL,
     TURN_SPEED_MAX_RADPS,
     LegServo,
