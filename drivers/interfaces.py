@@ -30,6 +30,7 @@ import logging
 import math
 import threading
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import ClassVar, Self
@@ -207,6 +208,30 @@ class ExecutionResult:
     @property
     def n_sent(self) -> int:
         return int(self.q_sent_rad.shape[0])
+
+    @staticmethod
+    def from_samples(
+        trajectory: JointTrajectory,
+        period_s: float,
+        sent: Sequence[FloatArray],
+        measured: Sequence[FloatArray],
+        stamps_s: Sequence[float],
+        completed: bool,
+        reason: str,
+    ) -> ExecutionResult:
+        """The result of streaming `trajectory` from the per-sample lists a driver kept
+        (empty lists give `(0, n_joints)` arrays)."""
+        shape = (0, trajectory.n_joints)
+        return ExecutionResult(
+            label=trajectory.label,
+            period_s=period_s,
+            n_planned=trajectory.n_samples,
+            q_sent_rad=np.array(sent) if len(sent) else np.zeros(shape),
+            q_measured_rad=np.array(measured) if len(measured) else np.zeros(shape),
+            stamps_s=np.array(stamps_s, dtype=np.float64),
+            completed=completed,
+            reason=reason,
+        )
 
 
 def check_trajectory(trajectory: JointTrajectory, limits: ArmLimits, q_now_rad: FloatArray) -> None:

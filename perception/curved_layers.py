@@ -4,14 +4,15 @@ A plane through a cylindrical cage holds only the strip of it nearest the camera
 radius leaves the +-25 mm band 0.3 m from the apex). The planar layer choice still finds that
 strip, and its grid gives the two bar directions; the longitudinal bars run along the axis.
 For each direction taken as the axis, the points behind the strip are cut across the axis
-and a circle is fitted to them by RANSAC (`fit_cylinder`): three points per hypothesis, the
-inliers those within `tol_m` of the circle whose outward normal faces the camera (the far
-side of the cage, seen from inside through the gaps, faces away). A circle that holds
-clearly more of the cloud than the strip did (`min_gain`) gives the cylinder layer
-(`cylinder_layer`); the detector runs on it, and the cylinder is the tying layer where it
-finds clearly more crossings than the strip (`choose_curved`). A flat cage gives no such
-circle: its points lie on a line across any axis, so the fit is a radius past
-`max_radius_m` or no gain.
+and a circle is fitted to them by RANSAC (`fit_cylinder`): three points per hypothesis, one
+of them in the strip, the inliers those within `tol_m` of the circle whose outward normal
+faces the camera (the far side of the cage, seen from inside through the gaps, faces away),
+then a geometric refinement on ever tighter inliers. A circle that holds at least `min_gain`
+of the strip's points gives the cylinder layer (`cylinder_layer`); the detector runs on it,
+the cylinder is refitted once through the crossings it finds (`refit_through_crossings`),
+and it is the tying layer where it holds clearly more crossings than the strip
+(`more_crossings`). A flat cage gives no such circle: its points lie on a line across any
+axis, so the fit is a radius past `max_radius_m`.
 """
 
 from __future__ import annotations
@@ -43,7 +44,9 @@ class CylinderParams:
     max_obliquity_deg: float = 72.0
     #: Depth behind the strip searched for the rest of the cylinder.
     behind_m: float = 0.8
-    #: The cylinder must hold at least this multiple of the strip's band points.
+    #: The cylinder must hold at least this multiple of the strip's band points (less than
+    #: 1: a small cage's strip holds much of what the camera sees of it; the crossings
+    #: decide, `more_crossings`).
     min_gain: float = 0.8
     #: ... and the detector must find this many more crossings on it (and `min_gain_frac`
     #: more) than on the strip.
@@ -54,8 +57,7 @@ class CylinderParams:
 @dataclass(frozen=True)
 class CylinderFit:
     surface: CylinderSurface
-    inliers: int  # subsample points on it
-    strip_points: int  # subsample points in the strip's band
+    inliers: int  # points of the strided cloud on it
 
 
 def _circles(p1: F64, p2: F64, p3: F64) -> tuple[F64, F64]:
@@ -145,36 +147,35 @@ def fit_cylinder(
         return None
     centre, radius = centre[ok], radius[ok]
 
-    def inliers(
-        c: F64, r: float, idx: npt.NDArray[np.intp] | slice, tol: float
-    ) -> npt.NDArray[np.bool_]:
-        d = sh[idx] - c
+    def inliers(c: F64, r: float, tol: float) -> npt.NDArray[np.bool_]:
+        """Points of the cut within `tol` of the circle and facing the camera on it."""
+        d = sh - c
         rho = np.hypot(d[:, 0], d[:, 1])
-        facing = np.einsum("ij,ij->i", d, view2[idx]) / np.maximum(rho, 1e-9)
+        facing = np.einsum("ij,ij->i", d, view2) / np.maximum(rho, 1e-9)
         return np.asarray((np.abs(rho - r) <= tol) & (facing >= cos_max))
 
-    refine_tol_m = (p.tol_m, p.tol_m, 0.6 * p.tol_m, 0.4 * p.tol_m)
-
+    # Every hypothesis against the evaluation subset at once (the same test as `inliers`).
     d = sh[ev][None, :, :] - centre[:, None, :]
     rho = np.hypot(d[..., 0], d[..., 1])
     facing = np.einsum("kij,ij->ki", d, view2[ev]) / np.maximum(rho, 1e-9)
     counts = ((np.abs(rho - radius[:, None]) <= p.tol_m) & (facing >= cos_max)).sum(axis=1)
     best = int(np.argmax(counts))
     c, r = centre[best], float(radius[best])
-    for tol in refine_tol_m:  # refine on the inliers of the whole cut, tightening
-        on = inliers(c, r, slice(None), tol)
+    # Refined on the inliers of the whole cut, tightening onto one bar surface.
+    for tol in (p.tol_m, p.tol_m, 0.6 * p.tol_m, 0.4 * p.tol_m):
+        on = inliers(c, r, tol)
         fit = _kasa(sh[on])
         if fit is None:
             return None
         c, r = _geometric(sh[on], *fit)
     if not p.min_radius_m <= r <= p.max_radius_m or c[1] >= -0.5 * r:
         return None
-    count = int(inliers(c, r, slice(None), p.tol_m).sum())
+    count = int(inliers(c, r, p.tol_m).sum())
     if count < p.min_gain * strip_points:
         return None
     # The axis line: cross coordinate c[0] along e, height c[1] above the strip.
     axis_point = c[0] * e + (c[1] - strip.d) * n
-    return CylinderFit(CylinderSurface.facing_camera(axis_point, a, r), count, strip_points)
+    return CylinderFit(CylinderSurface.facing_camera(axis_point, a, r), count)
 
 
 def cylinder_layer(
@@ -235,15 +236,15 @@ def refit_through_crossings(
     offset. The cloud fit mixes the hoops' and the longitudinal bars' surfaces (a bar
     diameter apart) and mixed pixels at the bars' edges, which bends it (up to 10-30 % in
     radius on a small or sparse cage); the crossings are a bar's measured mid-points. None
-    where they do not span the arc (fewer than 3 distinct positions round it) or the
-    refit is implausible."""
+    with fewer than 4 crossings, under 10 cm of arc between them (no curvature to fit) or
+    a refit radius out of range or more than 35 % off the cloud fit."""
     p = params or CylinderParams()
     if len(crossings_cam) < 4:
         return None
     pts = np.asarray(crossings_cam, dtype=np.float64) - surface.axis_point
     xy = np.column_stack([pts @ surface.e0, pts @ surface.e1])
     angles = np.arctan2(xy[:, 1], xy[:, 0])
-    if np.ptp(angles) * surface.radius_m < 0.1:  # under 10 cm of arc: no curvature to fit
+    if np.ptp(angles) * surface.radius_m < 0.1:
         return None
     start = _kasa(xy)
     if start is None:

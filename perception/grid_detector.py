@@ -168,6 +168,8 @@ class GridDetector:
     def detect(self, top: TopLayer) -> list[Detection]:
         p = self.params
         self.last_mid_plane = None
+        self.last_bar_directions = ()
+        self.last_crossings_cam = []
         grid = self._layer_grid(top)
         if grid is None:
             return []
@@ -204,7 +206,6 @@ class GridDetector:
         self.last_bar_directions = tuple(
             _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
         )
-        self.last_crossings_cam = []
         for x0, score, _ in accepted:
             x = self._visible_half_correction(x0, surface, a_set, b_set)
             p3 = surface.from_uvh([[x[0], x[1], offset]])[0]

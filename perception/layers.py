@@ -33,12 +33,11 @@ from scipy.signal import find_peaks
 from perception.detection_types import Detection
 from perception.frames import RGBDFrame
 from perception.planes import Plane, ransac_plane
-from perception.surfaces import PlaneSurface, Surface
+from perception.surfaces import CylinderSurface, PlaneSurface, Surface
 from rebar_common.errors import InputError
 
 if TYPE_CHECKING:
     from perception.layer_evidence import EvidenceParams, GridEvidence
-    from perception.surfaces import CylinderSurface
 
 LayerMethod = Literal["histogram", "semantic"]
 
@@ -174,6 +173,14 @@ class Cloud:
             mask = self.frame.valid & (np.abs(dist) <= band_m)
         points, idx = self.frame.points(mask)
         return TopLayer(self.frame, plane, mask, points, idx, method)
+
+    def subsample(self, layer: TopLayer) -> TopLayer:
+        """A full-resolution layer cut down to this cloud's strided pixels (what the grid
+        evidence is measured on, as `sub_layer` gives for a plane)."""
+        width = self.frame.intrinsics.width
+        row, col = np.divmod(layer.pixel_idx, width)
+        on = (row % self.stride_px == 0) & (col % self.stride_px == 0)
+        return replace(layer, points_cam=layer.points_cam[on], pixel_idx=layer.pixel_idx[on])
 
     def sub_layer(self, plane: Plane, band_m: float) -> TopLayer:
         """The layer's strided subsample (what the grid evidence is measured on); its mask
@@ -602,14 +609,7 @@ def segment_semantic(
             search.scored = scored
             order = [j for j in _choice_order(scored, params) if j not in tried]
     if fallback is None:
-        curved = _curved_from_strips(cloud, scored, detector, params, rng, evidence_params)
-        if curved is not None:
-            search.notes.append(
-                f"curved layer: no plane is a grid, but a cylinder of radius "
-                f"{curved[0].surface.radius_m:.3f} m through a strip is, with "  # type: ignore[union-attr]
-                f"{len(curved[1])} crossings"
-            )
-        return curved
+        return _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
     # The grid evidence stands even where the detector finds few crossings (a box-only
     # detector on an unfamiliar view): the best grid is still the tying layer.
     search.chosen = fallback[0]
@@ -628,6 +628,7 @@ def _curved_from_strips(
     params: LayerParams,
     rng: np.random.Generator,
     evidence_params: EvidenceParams,
+    search: LayerSearch,
 ) -> tuple[TopLayer, list[Detection]] | None:
     """A cylindrical cage seen close up: the plane through it holds a strip too narrow to
     read as a grid (two or three longitudinal bars: no periodicity). A candidate with two
@@ -635,7 +636,7 @@ def _curved_from_strips(
     must itself pass the grid floor and hold `min_detections` crossings."""
     if not params.curved:
         return None
-    from perception.curved_layers import cylinder_layer, fit_cylinder
+    from perception.curved_layers import cylinder_layer
     from perception.layer_evidence import grid_evidence, thin
 
     lo, hi = evidence_params.family_angle_deg
@@ -647,62 +648,83 @@ def _curved_from_strips(
         ),
         key=lambda c: c.distance_m,
     )[:MAX_CURVE_SEEDS]
+    # Half the periodicity floor: a close view of a pile cage holds three bars a family,
+    # too few periods for the full floor; the circle through the points is the structural
+    # evidence the periodicity gives a plane.
+    curved_floor = replace(evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity)
     best: tuple[TopLayer, list[Detection]] | None = None
     for seed in seeds:
-        fits = [
-            fit_cylinder(cloud.sub_points, seed.plane, np.asarray(a), params.band_m, rng)
-            for a in seed.evidence.bar_directions
-        ]
-        fits_ok = [f for f in fits if f is not None]
-        if not fits_ok:
+        directions = [np.asarray(a) for a in seed.evidence.bar_directions]
+        surface = _best_cylinder(cloud, seed.plane, directions, params, rng)
+        if surface is None:
             continue
-        fit = max(fits_ok, key=lambda f: f.inliers)
-        layer = cylinder_layer(cloud.frame, fit.surface, params.band_m)
-        on_grid = (layer.pixel_idx // cloud.frame.intrinsics.width) % params.stride_px == 0
-        on_grid &= (layer.pixel_idx % cloud.frame.intrinsics.width) % params.stride_px == 0
-        sub = replace(
-            layer, points_cam=layer.points_cam[on_grid], pixel_idx=layer.pixel_idx[on_grid]
-        )
+        layer = cylinder_layer(cloud.frame, surface, params.band_m)
+        sub = cloud.subsample(layer)
         if len(sub.points_cam) * params.stride_px**2 < params.min_layer_points:
             continue
         sample, cell_m = thin(sub, params.stride_px, evidence_params, rng)
-        # Half the periodicity floor: a close view of a pile cage holds three bars a
-        # family, too few periods for the full floor; the circle through the points is the
-        # structural evidence the periodicity gives a plane.
-        curved_floor = replace(
-            evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity
-        )
         if not grid_evidence(sample, cell_m, curved_floor).is_grid:
             continue
-        layer, dets = _refined_cylinder(cloud, fit.surface, detector, params)
+        layer, dets = _refined_cylinder(cloud, layer, detector, params)
         if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
             best = (layer, dets)
+    if best is not None:
+        assert isinstance(best[0].surface, CylinderSurface)
+        search.notes.append(
+            f"curved layer: no plane is a grid, but a cylinder of radius "
+            f"{best[0].surface.radius_m:.3f} m through a strip is, with {len(best[1])} crossings"
+        )
     return best
 
 
+def _best_cylinder(
+    cloud: Cloud,
+    strip: Plane,
+    directions: list[npt.NDArray[np.float64]],
+    params: LayerParams,
+    rng: np.random.Generator,
+) -> CylinderSurface | None:
+    """The cylinder through `strip` along whichever bar direction holds the most points."""
+    from perception.curved_layers import fit_cylinder
+
+    fits = [fit_cylinder(cloud.sub_points, strip, a, params.band_m, rng) for a in directions]
+    found = [f for f in fits if f is not None]
+    return max(found, key=lambda f: f.inliers).surface if found else None
+
+
+def _detector_state(detector: LayerDetector) -> dict[str, object]:
+    """What a trial `detect` overwrites (its `last_*` measurements, its parameters): kept
+    so the layer that is not chosen leaves the detector as the chosen one left it."""
+    return dict(vars(detector))
+
+
+def _restore_detector(detector: LayerDetector, state: dict[str, object]) -> None:
+    vars(detector).clear()
+    vars(detector).update(state)
+
+
 def _refined_cylinder(
-    cloud: Cloud, surface: CylinderSurface, detector: LayerDetector, params: LayerParams
+    cloud: Cloud, layer: TopLayer, detector: LayerDetector, params: LayerParams
 ) -> tuple[TopLayer, list[Detection]]:
-    """The cylinder's layer and detections, refitted once through the crossings found
-    (`refit_through_crossings`) where that finds at least as many."""
+    """A cylinder layer's detections, and the layer refitted once through the crossings
+    found (`refit_through_crossings`) where that finds at least as many."""
     from perception.curved_layers import cylinder_layer, refit_through_crossings
 
-    layer = cylinder_layer(cloud.frame, surface, params.band_m)
+    assert isinstance(layer.surface, CylinderSurface)
     dets = detector.detect(layer)
     crossings = getattr(detector, "last_crossings_cam", None)
     offset = getattr(detector, "last_mid_plane_offset_m", None)
     if not crossings or offset is None:
         return layer, dets
-    refit = refit_through_crossings(surface, list(crossings), float(offset))
+    refit = refit_through_crossings(layer.surface, list(crossings), float(offset))
     if refit is None:
         return layer, dets
-    state = dict(vars(detector))
+    state = _detector_state(detector)
     layer2 = cylinder_layer(cloud.frame, refit, params.band_m)
     dets2 = detector.detect(layer2)
     if len(dets2) >= len(dets):
         return layer2, dets2
-    vars(detector).clear()
-    vars(detector).update(state)
+    _restore_detector(detector, state)
     return layer, dets
 
 
@@ -725,30 +747,29 @@ def _curved_or_flat(
     spacing, mid-plane) stay those of the layer returned."""
     if not params.curved:
         return top, dets
-    from perception.curved_layers import fit_cylinder, more_crossings
+    from perception.curved_layers import cylinder_layer, more_crossings
 
-    directions = tuple(getattr(detector, "last_bar_directions", ()))
+    directions = list(getattr(detector, "last_bar_directions", ()))
     if len(directions) != 2:
         from perception.grid_detector import GridDetector
 
         probe = GridDetector()
         probe.detect(top)
-        directions = probe.last_bar_directions
-    fits = [fit_cylinder(cloud.sub_points, top.plane, a, params.band_m, rng) for a in directions]
-    fits_ok = [f for f in fits if f is not None]
-    if not fits_ok:
+        directions = list(probe.last_bar_directions)
+    surface = _best_cylinder(cloud, top.plane, directions, params, rng)
+    if surface is None:
         return top, dets
-    fit = max(fits_ok, key=lambda f: f.inliers)
-    flat_state = dict(vars(detector))
-    curved, curved_dets = _refined_cylinder(cloud, fit.surface, detector, params)
+    flat_state = _detector_state(detector)
+    curved, curved_dets = _refined_cylinder(
+        cloud, cylinder_layer(cloud.frame, surface, params.band_m), detector, params
+    )
     if more_crossings(len(curved_dets), len(dets)):
         search.notes.append(
-            f"curved layer: a cylinder of radius {fit.surface.radius_m:.3f} m through the chosen "
+            f"curved layer: a cylinder of radius {surface.radius_m:.3f} m through the chosen "
             f"plane's strip holds {len(curved_dets)} crossings against the strip's {len(dets)}"
         )
         return curved, curved_dets
-    vars(detector).clear()
-    vars(detector).update(flat_state)
+    _restore_detector(detector, flat_state)
     return top, dets
 
 

@@ -35,11 +35,10 @@ from typing import Annotated, Any
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 import typer
 from rich.console import Console
-from rich.table import Table
 
+from cell.bench.table import print_checks
 from rebar_common.errors import InputError
 
 F64 = npt.NDArray[np.float64]
@@ -127,34 +126,20 @@ class _Recorder:
         arm.execute = recorded
 
 
-def _capsules(robot: Any) -> tuple[Any, Any, list[tuple[int, str, float, float]]]:
-    geom = robot.geometry
-    caps = []
-    for k, obj in enumerate(geom.geometryObjects):
-        if int(obj.parentJoint) == 0:  # fixed to the base: never moves toward the cage
-            continue
-        g = obj.geometry
-        caps.append((k, obj.name, float(g.radius), float(g.halfLength)))
-    return geom, pin.GeometryData(geom), caps
-
-
 def plane_clearance_m(
     robot: Any, q_rad: F64, point_m: F64, normal: F64, skip: tuple[str, ...] = ()
 ) -> float:
-    """Least signed distance of the robot's moving capsules to the plane (positive: on
-    the normal's side) over the joint states `q_rad` (n, 6)."""
-    geom, gdata, caps = _capsules(robot)
-    data = robot.model.createData()
+    """Least signed distance of the arm's collision capsules (`base_sweep.robot_parts`,
+    without its added tool body) to the plane (positive: on the normal's side) over the
+    joint states `q_rad` (n, 6)."""
+    from motion.base_sweep import robot_parts
+
     best = math.inf
     for q in q_rad:
-        pin.updateGeometryPlacements(robot.model, data, geom, gdata, q)
-        for k, name, radius, half in caps:
-            if name in skip:
-                continue
-            M = gdata.oMg[k]
-            axis = M.rotation[:, 2] * half
-            for end in (M.translation - axis, M.translation + axis):
-                best = min(best, float(normal @ (end - point_m)) - radius)
+        parts = robot_parts(robot, q)
+        keep = [k for k, name in enumerate(parts.names) if name != "tool" and name not in skip]
+        d = np.minimum((parts.a_m[keep] - point_m) @ normal, (parts.b_m[keep] - point_m) @ normal)
+        best = min(best, float(np.min(d - parts.radius_m[keep])))
     return best
 
 
@@ -323,15 +308,11 @@ def _print_table(res: dict[str, Any], console: Console) -> None:
         ("min clearance to the cage (m)", f"{res['min_clearance_m']:.3f}", "> 0", res["min_clearance_m"] > 0.0),
         ("zone width (m)", f"{res['zone_width_m']:.3f}" + ("" if res["zone_width_given"] else " (from reach and view)"), "", True),
     ]  # fmt: skip
-    table = Table(
-        title=f"bench cycle: {res['robot']}, {res['zones']} zone(s), seed {res['seed']}, "
+    title = (
+        f"bench cycle: {res['robot']}, {res['zones']} zone(s), seed {res['seed']}, "
         f"tool {res['tool_cycle_s']:.2f} s (sim clock)"
     )
-    for col in ("metric", "value", "target", "ok"):
-        table.add_column(col)
-    for name, value, target, ok in rows:
-        table.add_row(name, value, target, "[green]yes[/]" if ok else "[red]no[/]")
-    console.print(table)
+    print_checks(title, rows, console)
 
 
 def register(app: typer.Typer) -> None:

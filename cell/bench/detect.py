@@ -172,7 +172,7 @@ def split_targets(sim_frame: Any, scene: Any) -> GroundTruthSplit:
     )
 
 
-def curved_layer_ok(result: Any, sim_frame: Any, scene: Any, gt: list[Any]) -> bool:
+def curved_layer_ok(result: Any, gt: list[Any]) -> bool:
     """On a cylindrical cage: the chosen layer is curved and passes within the layer band
     (25 mm) of at least 90 % of the counted GT crossings (their mid-surface origins)."""
     surface = None if result.layer is None else result.layer.surface
@@ -203,7 +203,7 @@ def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
     layer_ok = False
     curved = getattr(getattr(scene, "cage", None), "wrap", None) is not None
     if curved:
-        layer_ok = curved_layer_ok(result, sim_frame, scene, gt)
+        layer_ok = curved_layer_ok(result, gt)
     elif result.plane is not None:
         gt_plane = Plane.make(n, d)
         # The GT plane is the layer's mid-plane (its crossings): compared with the layer's

@@ -21,8 +21,8 @@ import numpy as np
 import numpy.typing as npt
 import typer
 from rich.console import Console
-from rich.table import Table
 
+from cell.bench.table import print_checks
 from drivers.sim.cage import Cage, CageSpec, Intersection, build_cage
 from motion.collision import CagePlane, CollisionChecker
 from motion.ik import IKSolver
@@ -304,12 +304,7 @@ def _print_table(res: dict[str, Any], console: Console) -> None:
         ("intersections per zone", f"{res['intersections_per_zone_mean']:.1f}", "~30", True),
         ("tied per zone (S-order)", f"{res['tied_per_zone_mean']:.1f}", "", True),
     ]
-    table = Table(title=f"bench plan: {res['zones']} zone(s), seed {res['seed']}")
-    for col in ("metric", "value", "target", "ok"):
-        table.add_column(col)
-    for name, value, target, ok in rows:
-        table.add_row(name, value, target, "[green]yes[/]" if ok else "[red]no[/]")
-    console.print(table)
+    print_checks(f"bench plan: {res['zones']} zone(s), seed {res['seed']}", rows, console)
 
 
 def register(app: typer.Typer) -> None:

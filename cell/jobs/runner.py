@@ -527,11 +527,11 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
     """Dock and tie each zone, moving along the cage between them."""
     rec, lock = ctx.rec, ctx.machine.lock
     sign = -1.0 if spec.direction == "right" else 1.0
-    if spec.zone_width_m is None:
+    width = spec.zone_width_m
+    if width is None:
         # Sized from the cell (deterministic, so a resumed job gets the same zones).
-        spec = spec.model_copy(update={"zone_width_m": zone_width_for(ctx.cell)})
-        log.info("job %s: zones %.3f m wide (reach and view)", ctx.job_id, spec.zone_width_m)
-    width = float(spec.zone_width_m or 0.0)
+        width = zone_width_for(ctx.cell)
+        log.info("job %s: zones %.3f m wide (reach and view)", ctx.job_id, width)
     for zone in range(rec.zone, spec.zones):
         with lock:
             rec.zone = zone

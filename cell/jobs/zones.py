@@ -30,15 +30,19 @@ MAX_HALF_WIDTH_M = 1.0
 MIN_WIDTH_M = 0.15
 
 
-def view_width_m(cell: Cell) -> float:
-    """The camera's view across the layer from the survey pose (m), where the layer stands
-    `cell.standoff_m` ahead of the base (docked)."""
+def survey_depth_m(cell: Cell) -> float:
+    """How far along the optical axis the docked layer (`cell.standoff_m` ahead of the
+    base) lies from the camera at the survey pose (m)."""
     base_T_cam = cell.base_T_cam(cell.q_survey)
     z_cam = base_T_cam[:3, 2]  # optical axis
-    depth_m = (cell.standoff_m - float(base_T_cam[0, 3])) / max(float(z_cam[0]), 1e-6)
+    return (cell.standoff_m - float(base_T_cam[0, 3])) / max(float(z_cam[0]), 1e-6)
+
+
+def view_width_m(cell: Cell) -> float:
+    """The camera's view across the docked layer from the survey pose (m)."""
     intr = cell.intrinsics
     half = min(intr.cx, intr.width - intr.cx) / intr.fx
-    return 2.0 * depth_m * half
+    return 2.0 * survey_depth_m(cell) * half
 
 
 def reach_half_width_m(cell: Cell, heights_m: tuple[float, ...]) -> float:
@@ -68,9 +72,7 @@ def zone_width_for(cell: Cell) -> float:
     view = VIEW_FRACTION * view_width_m(cell)
     intr = cell.intrinsics
     tcp_h = float(cell.robot.base_T_tcp(cell.q_survey)[2, 3])
-    base_T_cam = cell.base_T_cam(cell.q_survey)
-    depth = cell.standoff_m - float(base_T_cam[0, 3])
-    half_v = depth * min(intr.cy, intr.height - intr.cy) / intr.fy
+    half_v = survey_depth_m(cell) * min(intr.cy, intr.height - intr.cy) / intr.fy
     heights = (tcp_h - half_v / 1.5, tcp_h + half_v / 1.5)
     reach = 2.0 * reach_half_width_m(cell, heights)
     return float(max(MIN_WIDTH_M, min(view - SEAM_OVERLAP_M, reach)))

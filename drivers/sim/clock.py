@@ -71,3 +71,22 @@ class SimClock:
     def wall_timeout_s(self, sim_duration_s: float) -> float:
         """Wall-clock seconds that `sim_duration_s` of sim time takes (0 when virtual)."""
         return 0.0 if self.is_virtual else sim_duration_s / self.time_scale
+
+
+class HandOverClock(SimClock):
+    """A virtual clock that, the first time sim time reaches `at_s`, sets `reached` and
+    waits (at most `wait_s` of wall time) for `resume`: another thread acts at an exact
+    sim time (a stop in the middle of a move) without sleeps or races."""
+
+    def __init__(self, at_s: float, wait_s: float = 5.0) -> None:
+        super().__init__(time_scale=0.0)
+        self.at_s = at_s
+        self.wait_s = wait_s
+        self.reached = threading.Event()
+        self.resume = threading.Event()
+
+    def sleep_s(self, duration_s: float) -> None:
+        super().sleep_s(duration_s)
+        if self.now_s() >= self.at_s and not self.reached.is_set():
+            self.reached.set()
+            self.resume.wait(self.wait_s)

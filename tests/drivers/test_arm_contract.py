@@ -10,7 +10,7 @@ import pytest
 
 from drivers.errors import ConnectionLost, LimitExceeded, NotConnected, ProtectiveStop
 from drivers.interfaces import ArmDriver, ArmLimits
-from drivers.sim.clock import SimClock
+from drivers.sim.clock import HandOverClock
 from drivers.sim.twins import SimArm, SimArmConfig
 from drivers.sim.world import SimWorld
 from motion.types import JointTrajectory
@@ -127,26 +127,9 @@ def test_latency_and_tracking_error(world: SimWorld) -> None:
     np.testing.assert_allclose(arm.joint_state().q_rad, traj.q_rad[-1], atol=6e-3)
 
 
-class _HandOverClock(SimClock):
-    """A virtual clock that, once sim time reaches `at_s`, hands over to another thread and
-    waits (bounded) until that thread has done its part: events ordered without sleeps."""
-
-    def __init__(self, at_s: float) -> None:
-        super().__init__(time_scale=0.0)
-        self.at_s = at_s
-        self.reached = threading.Event()
-        self.resume = threading.Event()
-
-    def sleep_s(self, duration_s: float) -> None:
-        super().sleep_s(duration_s)
-        if self.now_s() >= self.at_s and not self.reached.is_set():
-            self.reached.set()
-            self.resume.wait(5.0)
-
-
 @pytest.mark.timeout(30)
 def test_stop_from_another_thread_ends_the_motion() -> None:
-    clock = _HandOverClock(at_s=1.0)
+    clock = HandOverClock(at_s=1.0)
     world = SimWorld(clock=clock)
     arm = SimArm(SimArmConfig(), world)
     arm.connect()

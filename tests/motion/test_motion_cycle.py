@@ -10,7 +10,7 @@ import threading
 import numpy as np
 import pytest
 
-from drivers.sim.clock import SimClock
+from drivers.sim.clock import HandOverClock
 from drivers.sim.twins.arm import SimArm, SimArmConfig
 from drivers.sim.world import SimWorld
 from motion.collision import CagePlane, CollisionChecker
@@ -141,23 +141,6 @@ def test_every_move_of_the_plan_is_collision_checked(
     assert all("collision: transit" in s.reason for s in plan2.skipped)
 
 
-class _HandOverClock(SimClock):
-    """A virtual clock that, once sim time reaches `at_s`, hands over to another thread and
-    waits (bounded) until that thread has done its part: events ordered without sleeps."""
-
-    def __init__(self, at_s: float) -> None:
-        super().__init__(time_scale=0.0)
-        self.at_s = at_s
-        self.reached = threading.Event()
-        self.resume = threading.Event()
-
-    def sleep_s(self, duration_s: float) -> None:
-        super().sleep_s(duration_s)
-        if self.now_s() >= self.at_s and not self.reached.is_set():
-            self.reached.set()
-            self.resume.wait(5.0)
-
-
 @pytest.mark.timeout(30)
 def test_estop_stops_a_blended_move_within_one_control_period(blended: TyingPlan) -> None:
     move = next(
@@ -168,7 +151,7 @@ def test_estop_stops_a_blended_move_within_one_control_period(blended: TyingPlan
     t_stop_s = move[0].duration_s + 0.5 * move[1].duration_s
     k_stop = round(t_stop_s / traj.period_s)
     assert np.abs(traj.qd_rad_s[k_stop]).max() > 0.05
-    clock = _HandOverClock(at_s=t_stop_s)
+    clock = HandOverClock(at_s=t_stop_s)
     world = SimWorld(clock=clock, q0_rad=tuple(traj.q_rad[0]))
     arm = SimArm(SimArmConfig(), world)
     arm.connect()

@@ -137,16 +137,8 @@ class SimArm(SimLink, ArmDriver):
         stamps: list[float] = []
 
         def result(completed: bool, reason: str) -> ExecutionResult:
-            shape = (0, trajectory.n_joints)
-            return ExecutionResult(
-                label=trajectory.label,
-                period_s=period_s,
-                n_planned=trajectory.n_samples,
-                q_sent_rad=np.array(sent) if sent else np.zeros(shape),
-                q_measured_rad=np.array(measured) if measured else np.zeros(shape),
-                stamps_s=np.array(stamps, dtype=np.float64),
-                completed=completed,
-                reason=reason,
+            return ExecutionResult.from_samples(
+                trajectory, period_s, sent, measured, stamps, completed, reason
             )
 
         self._executing = True
