@@ -4,7 +4,7 @@ A pure controller: it holds no driver and no clock. The caller reads the odometr
 `LegServo.step` for the next command, sends it and sleeps one control period. P control
 on the remaining error, limited three ways: the leg's speed limit, the speed from which
 the base can still stop in the remaining distance at `accel` (sqrt(2·a·|e|)), and a gain
-of 2 /s near the goal. The leg is done when the error is under `tol` and the base has
+of `GAIN_PER_S` near the goal. The leg is done when the error is under `tol` and the base has
 stopped (`settle_speed`); `budget_s` bounds how long that may take before the caller
 gives up.
 

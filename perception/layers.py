@@ -114,6 +114,9 @@ class LayerCandidate:
     bound: float | None = None
     #: Its thinned band and raster cell, to score it after all where needed.
     sample: tuple[TopLayer, float] | None = field(default=None, compare=False, repr=False)
+    #: The share of the image width and height its band's pixels span (2nd to 98th
+    #: percentile): a layer seen close up fills the view, a tool frame or a box does not.
+    view_span: tuple[float, float] = (0.0, 0.0)
 
     def to_json(self) -> dict[str, object]:
         out: dict[str, object] = {
@@ -394,28 +397,103 @@ def _outer_score(c: LayerCandidate) -> float:
     factor. Periodicity tells a grid from a board or clutter (the floor), but it does not rank
     two layers of one cage: a front layer with mixed spacings (100 / 200 mm) reads half as
     periodic as the regular back mesh seen through it, and an occluder in front removes its
-    crossings too, so its full score fell below `front_ratio` of the back layer's."""
-    return c.evidence.score / max(c.evidence.periodicity, _MIN_PERIODICITY)
+    crossings too, so its full score fell below `front_ratio` of the back layer's. A
+    candidate below the floor (an outer layer seen close up, `_same_bars`) is scored by
+    the same product of its factors, the periodicity of two bars a family left out."""
+    ev = c.evidence
+    if not ev.is_grid:
+        return ev.crossings * ev.support * ev.families * ev.coverage
+    return ev.score / max(ev.periodicity, _MIN_PERIODICITY)
+
+
+#: A nearer parallel candidate below the grid floor is still the cage's outer layer when
+#: its two bar families run within this angle of the grid's and it holds this many
+#: supported crossings: seen close up (0.25-0.45 m) a front layer shows three or four
+#: crossings and two bars a family, too few for the floor, while the back layer behind it
+#: fills the view with a grid. Boards, plates and tool parts carry no two such families.
+OUTER_FAMILY_TOL_DEG = 8.0
+OUTER_MIN_CROSSINGS = 2
+
+
+def _same_bars(c: LayerCandidate, grid: LayerCandidate, band_m: float) -> bool:
+    """Whether `c` (below the floor) is another layer carrying the two bar families of
+    `grid`: its band clear of the grid's (a plane through the front of the grid's own thick
+    bars is that layer cut again), its families within `OUTER_FAMILY_TOL_DEG`."""
+    ev, ref = c.evidence, grid.evidence
+    if abs(c.plane.d - grid.plane.d) < 2.0 * band_m:
+        return False
+    if len(ev.bar_directions) != 2 or len(ref.bar_directions) != 2:
+        return False
+    if ev.families <= 0.0 or ev.crossings < OUTER_MIN_CROSSINGS:
+        return False
+    cos_tol = np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))
+    mine, theirs = np.asarray(ev.bar_directions), np.asarray(ref.bar_directions)
+    return bool((np.abs(mine @ theirs.T).max(axis=1) >= cos_tol).all())
+
+
+#: A layer below the floor spans at least this share of the view's width or height: seen
+#: close up, its bars run across the view (a tool frame or a box covers a patch of it; a
+#: front layer at an angle to the camera may leave its band in a strip of the other
+#: direction).
+OUTER_MIN_VIEW_SPAN = 0.6
+
+
+def _view_span(layer: TopLayer) -> tuple[float, float]:
+    if len(layer.pixel_idx) < 10:
+        return (0.0, 0.0)
+    intr = layer.frame.intrinsics
+    rows, cols = np.divmod(layer.pixel_idx, intr.width)
+    c_lo, c_hi = np.percentile(cols, [2.0, 98.0])
+    r_lo, r_hi = np.percentile(rows, [2.0, 98.0])
+    return (float(c_hi - c_lo) / intr.width, float(r_hi - r_lo) / intr.height)
+
+
+def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None:
+    """The nearest outer layer of the best grid, if any: a nearer parallel candidate
+
+    - that is a grid itself, with an outer score (`_outer_score`) of at least `front_ratio`
+      of the best grid's; or
+    - below the floor, carrying the grid's bars (`_same_bars`) and spanning the view
+      (`OUTER_MIN_VIEW_SPAN`), with an outer score per unit of view of at least
+      `front_ratio` of the grid's: the same mesh seen nearer fills the image with fewer
+      crossings, by the square of the distance ratio. Grids are not compared per unit of
+      view: a small frame of pipes close in front (a tool) would then outrank the cage.
+    """
+    grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
+    if not grids:
+        return None
+    best = max(grids, key=lambda i: scored[i].evidence.score)
+    b = scored[best]
+    max_angle = np.deg2rad(params.front_parallel_deg)
+
+    def per_view(c: LayerCandidate) -> float:
+        return _outer_score(c) / max(c.distance_m, 1e-3) ** 2
+
+    def is_outer(c: LayerCandidate) -> bool:
+        if c.distance_m >= b.distance_m or c.plane.angle_to(b.plane) > max_angle:
+            return False
+        if c.evidence.is_grid:
+            return _outer_score(c) >= params.front_ratio * _outer_score(b)
+        return (
+            _same_bars(c, b, params.band_m)
+            and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
+            and per_view(c) >= params.front_ratio * per_view(b)
+        )
+
+    outer = [i for i, c in enumerate(scored) if is_outer(c)]
+    return min(outer, key=lambda i: scored[i].distance_m) if outer else None
 
 
 def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int]:
-    """Indices of the grid candidates in the order to try them: the winner first (the best
-    score, or a nearer parallel layer scoring at least `front_ratio` of it), then the other
-    grids by score."""
+    """Indices of the candidates in the order to try them: the winner first (the outer
+    layer of the best grid, `_outer_pick`, or the best grid), then the other grids by
+    score."""
     grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
     if not grids:
         return []
     by_score = sorted(grids, key=lambda i: -scored[i].evidence.score)
-    best = by_score[0]
-    max_angle = np.deg2rad(params.front_parallel_deg)
-    outer = [
-        i
-        for i in grids
-        if scored[i].distance_m < scored[best].distance_m
-        and scored[i].plane.angle_to(scored[best].plane) <= max_angle
-        and _outer_score(scored[i]) >= params.front_ratio * _outer_score(scored[best])
-    ]
-    first = min(outer, key=lambda i: scored[i].distance_m) if outer else best
+    outer = _outer_pick(scored, params)
+    first = outer if outer is not None else by_score[0]
     return [first] + [i for i in by_score if i != first]
 
 
@@ -490,6 +568,7 @@ def score_candidates(
     area = params.stride_px * params.stride_px
     seen = np.zeros(len(cloud.sub_points), dtype=bool)
     pending: list[tuple[Plane, float, int, TopLayer | None, float]] = []
+    spans: list[tuple[float, float]] = []
     for plane in candidate_planes(cloud, params, rng):
         on = np.abs(plane.distance(cloud.sub_points)) <= params.band_m
         # A plane that mostly re-cuts the band of one scored already (a RANSAC plane at a
@@ -504,14 +583,21 @@ def score_candidates(
             if len(sub.points_cam)
             else float("inf")
         )
+        spans.append(_view_span(sub))
         if n_full < params.min_layer_points:
             pending.append((plane, dist, n_full, None, 0.0))
         else:
             sample, cell_m = thin(sub, params.stride_px, ep, rng)
             pending.append((plane, dist, n_full, sample, cell_m))
     out = [
-        LayerCandidate(pl, dist, n, GridEvidence(reason=f"{n} points < {params.min_layer_points}"))
-        for pl, dist, n, _, _ in pending
+        LayerCandidate(
+            pl,
+            dist,
+            n,
+            GridEvidence(reason=f"{n} points < {params.min_layer_points}"),
+            view_span=span,
+        )
+        for (pl, dist, n, _, _), span in zip(pending, spans, strict=True)
     ]
     todo = [i for i, t in enumerate(pending) if t[3] is not None]
     done: list[int] = []
@@ -585,6 +671,7 @@ def segment_semantic(
     fallback: tuple[int, TopLayer, list[Detection]] | None = None
     tried: set[int] = set()
     order = _choice_order(scored, params)
+    outer = _outer_pick(scored, params)
     while order:
         i = order.pop(0)
         if i in tried:
@@ -595,7 +682,9 @@ def segment_semantic(
         search.candidates.append(
             {"d": top.plane.d, "points": float(len(top.points_cam)), "detections": float(len(dets))}
         )
-        if len(dets) >= params.min_detections:
+        # The outer layer of a grid is the tying layer however few crossings it shows:
+        # the layer behind it is never tied through it.
+        if len(dets) >= params.min_detections or i == outer:
             search.chosen = i
             return _curved_or_flat(
                 cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
@@ -608,6 +697,7 @@ def segment_semantic(
             scored = score_skipped(scored, evidence_params)
             search.scored = scored
             order = [j for j in _choice_order(scored, params) if j not in tried]
+            outer = _outer_pick(scored, params)
     if fallback is None:
         return _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
     # The grid evidence stands even where the detector finds few crossings (a box-only

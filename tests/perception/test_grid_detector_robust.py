@@ -124,3 +124,57 @@ def test_outer_layer_rule_ignores_periodicity():
     # A nearer grid that is weak on crossings as well is still not the outer layer.
     weak = _cand(0.498, 0.9, 0.6)
     assert _choice_order([weak, back], LayerParams())[0] == 1
+
+
+def _below_floor(d: float, crossings: int, directions, span: float = 0.9):  # type: ignore[no-untyped-def]
+    from perception.layer_evidence import GridEvidence
+    from perception.layers import LayerCandidate
+
+    ev = GridEvidence(
+        families=0.8,
+        angle_deg=90.0,
+        periodicity=0.08,
+        crossings=crossings,
+        support=0.9,
+        coverage=0.98,
+        score=0.1,
+        is_grid=False,
+        reason="periodicity below the floor",
+        bar_directions=directions,
+    )
+    return LayerCandidate(Plane.make([0.0, 0.0, -1.0], d), d, 30000, ev, view_span=(span, 0.3))
+
+
+def test_a_close_front_layer_below_the_floor_is_still_the_outer_layer():
+    """Seen from 0.35 m the front layer shows two or three crossings (no periodicity, below
+    the grid floor) while the back layer behind it fills the view with a grid: the front,
+    carrying the grid's two bar families, is the tying layer; the back is never tied
+    through it (d435_near's failing frames, 0.82 precision before)."""
+    from dataclasses import replace
+
+    from perception.layers import LayerParams, _choice_order
+
+    xy = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    grid = _cand(0.52, 2.31, 0.50)
+    back = replace(grid, evidence=replace(grid.evidence, bar_directions=xy))
+    front = _below_floor(0.35, 2, xy)
+    assert _choice_order([front, back], LayerParams())[0] == 0
+    # Bars turned 30 deg off the grid's are not that cage's outer layer.
+    c, s = np.cos(np.deg2rad(30.0)), np.sin(np.deg2rad(30.0))
+    turned = _below_floor(0.35, 2, ((c, s, 0.0), (-s, c, 0.0)))
+    assert _choice_order([turned, back], LayerParams())[0] == 1
+    # A band overlapping the grid's (its own thick bars cut again) is not another layer.
+    recut = _below_floor(0.50, 12, xy)
+    assert _choice_order([recut, back], LayerParams())[0] == 1
+    # One crossing is no evidence of a layer, and a patch of the view is a tool frame.
+    assert _choice_order([_below_floor(0.35, 1, xy), back], LayerParams())[0] == 1
+    assert _choice_order([_below_floor(0.35, 3, xy, span=0.3), back], LayerParams())[0] == 1
+
+
+def test_close_up_frame_ties_the_front_layer():
+    _, sim = _frame("d435_near", 104, 0)
+    found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    top, _ = found
+    gt = _front(sim)
+    assert abs(top.plane.d - gt.d) < 0.03, "the back layer was chosen through the front"
