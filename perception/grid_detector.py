@@ -200,8 +200,12 @@ class GridDetector:
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
+        # Each crossing at its own mid-plane height (where its ridges were read).
+        mids = np.array(
+            [surface.from_uvh([[x[0], x[1], o]])[0] for x, _, o in accepted if o is not None]
+        ).reshape(-1, 3)
         self.last_mid_plane = (
-            self._mid_plane(top, accepted, surface, offset) if top.surface is None else None
+            self._mid_plane(top, mids, accepted, offset) if top.surface is None else None
         )
         self.last_bar_directions = tuple(
             _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
@@ -231,8 +235,8 @@ class GridDetector:
     def _mid_plane(
         self,
         top: TopLayer,
+        pts: npt.NDArray[np.float64],
         accepted: list[tuple[npt.NDArray[np.float64], float, float | None]],
-        surface: Surface,
         offset: float,
     ) -> Plane | None:
         """The layer's mid-plane (where the crossings are tied): the plane through the
@@ -250,9 +254,6 @@ class GridDetector:
             return None
         n = top.plane.n
         shifted = Plane(n.copy(), float(top.plane.d - offset))
-        pts = np.array(
-            [surface.from_uvh([[x[0], x[1], o]])[0] for x, _, o in accepted if o is not None]
-        )
         if len(pts) < 6:
             return shifted
         c = pts.mean(axis=0)

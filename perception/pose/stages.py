@@ -270,6 +270,42 @@ class FuzzyPoseStage:
             plane_pose_stage(frame, top, missing, bars)
             for item, info in zip(missing, before, strict=True):
                 item.pose_info = {**info, **item.pose_info, "fallback": "plane", "source": "plane"}
+        onto_mid_surface(top, items)
+
+
+def onto_mid_surface(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
+    """Remove the depth bias the poses of a layer share: move them along their z so that,
+    in the median, they lie on the layer's mid-plane (where the bars touch, the crossings'
+    origins).
+
+    The estimator places a crossing by fitting its model to the visible bar surfaces, so
+    its depth is off by however far the model's diameter is off the bars' (snapped from a
+    width that reads short where edge pixels drop out: 3-5 mm in front on a ToF or a far
+    view); the plane pose sits on the visible surface itself. That error is the layer's,
+    not the crossing's: the detector's mid-plane (`TopLayer.mid_plane`, through each
+    crossing's height read from its two ridges) gives it, as the median height of the
+    poses above it, for the estimator's poses and the plane poses apart. Each pose keeps
+    its own height relative to the others (a bowed layer's crossings are not on one
+    plane). A layer without the detector's mid-plane, or a curved one, is left as it is."""
+    mid = top.mid_plane
+    if top.surface is not None or mid is None:
+        return
+    for source in ("estimator", "plane"):
+        group = [
+            (it, it.cam_T_obj)
+            for it in items
+            if it.cam_T_obj is not None
+            and it.pose_info.get("source") == source
+            and abs(float(it.cam_T_obj[:3, 2] @ mid.n)) >= 0.5
+        ]
+        if not group:
+            continue
+        bias = float(np.median(mid.distance(np.array([T[:3, 3] for _, T in group]))))
+        for it, T in group:
+            moved = T.copy()
+            moved[:3, 3] = T[:3, 3] - (bias / float(T[:3, 2] @ mid.n)) * T[:3, 2]
+            it.cam_T_obj = moved
+            it.pose_info = {**it.pose_info, "layer_depth_bias_mm": round(bias * 1e3, 2)}
 
 
 class ReferencePoseStage:

@@ -136,18 +136,10 @@ def _cage(d: float, spacing: float) -> SceneSpec:
     [
         ("d435_far", 0.010, 0.15, 1.6, 0.75),  # bars 4 px wide, D435 noise at 1.6 m
         ("tof_512x424", 0.010, 0.15, 1.0, 1.0),  # grey amplitude only, ToF noise, flying pixels
-        pytest.param(
-            "bars_20_32mm",
-            0.028,
-            0.25,
-            1.1,
-            0.5,
-            # Known gap: the front end measures 28 mm bars at half resolution as ~16 mm, and
-            # the model snapped to that is too thin. A per-frame diameter probe fixed this
-            # frame but moved seam crossings of cage jobs by millimetres across a zone's band
-            # edge (test_cell_jobs seam test), so it was withdrawn.
-            marks=pytest.mark.xfail(strict=True, reason="bar width measured short on thick bars"),
-        ),
+        # 28 mm bars at half resolution read ~16 mm wide and the model snapped to that is
+        # too thin; the layer's depth bias is taken out against its mid-plane
+        # (`onto_mid_surface`), so the poses still land within 0.1 d.
+        ("bars_20_32mm", 0.028, 0.25, 1.1, 0.5),
     ],
 )
 def test_the_estimator_covers_far_tof_and_thick_bar_frames(

@@ -15,6 +15,7 @@ from perception.pose.stages import (
     MAX_TILT_DEG,
     FuzzyPoseStage,
     IntersectionPoseStage,
+    onto_mid_surface,
     snap_diameter,
 )
 
@@ -35,7 +36,9 @@ def _rot_x(deg: float) -> np.ndarray:
 
 def test_tilted_or_missing_estimates_fall_back_on_the_plane_pose() -> None:
     # Layer facing the camera: normal -z (toward the camera at the origin).
-    top: Any = SimpleNamespace(plane=Plane.make([0.0, 0.0, -1.0], 0.8), surface=None)
+    top: Any = SimpleNamespace(
+        plane=Plane.make([0.0, 0.0, -1.0], 0.8), surface=None, mid_plane=None
+    )
     flip = np.diag([1.0, -1.0, -1.0])  # object z = -camera z: along the layer normal
 
     def fake_fuzzy(
@@ -71,3 +74,37 @@ def test_the_bar_diameter_comes_from_the_caller_or_the_measurement_passed_in() -
     assert stage.diameter(BarMeasurement(0.014, 0.15)) == snap_diameter(0.014) == 0.012
     assert stage.diameter(BarMeasurement()) == DEFAULT_DIAMETER_M
     assert IntersectionPoseStage(0.016).diameter(BarMeasurement(0.010, None)) == 0.016
+
+
+def test_the_layers_depth_bias_is_taken_out_against_its_mid_plane() -> None:
+    """Poses all 4 mm in front of the mid-plane (a model too thin for the bars), on a
+    layer bowed by +-3 mm: they move back by the shared 4 mm and keep their own heights;
+    the plane poses' own bias is taken apart; a curved layer is left alone."""
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)  # the mid-plane at z = 0.8, normal -z
+    bow = np.array([-3.0, -1.0, 0.0, 1.0, 3.0]) * 1e-3
+    flip = np.diag([1.0, -1.0, -1.0])  # object z along the layer normal
+    items = []
+    for k, b in enumerate(bow):
+        it = _item(k, 0.15 * k)
+        T = np.eye(4)
+        T[:3, :3] = flip
+        T[:3, 3] = [0.15 * k, 0.0, 0.8 - 0.004 - b]  # 4 mm toward the camera, plus the bow
+        it.cam_T_obj = T
+        it.pose_info = {"source": "estimator"}
+        items.append(it)
+    plane_item = _item(9, 0.9)
+    Tp = np.eye(4)
+    Tp[:3, :3] = flip
+    Tp[:3, 3] = [0.9, 0.0, 0.8 - 0.009]  # on the visible surface, 9 mm in front
+    plane_item.cam_T_obj, plane_item.pose_info = Tp, {"source": "plane"}
+    top: Any = SimpleNamespace(plane=mid, surface=None, mid_plane=mid)
+    onto_mid_surface(top, [*items, plane_item])
+    heights = np.array([mid.distance(it.cam_T_obj[:3, 3][None])[0] for it in items])  # type: ignore[index]
+    np.testing.assert_allclose(heights, bow, atol=1e-12)
+    assert items[0].pose_info["layer_depth_bias_mm"] == 4.0
+    assert abs(mid.distance(plane_item.cam_T_obj[:3, 3][None])[0]) < 1e-12  # type: ignore[index]
+
+    curved: Any = SimpleNamespace(plane=mid, surface=object(), mid_plane=mid)
+    before = items[0].cam_T_obj.copy()  # type: ignore[union-attr]
+    onto_mid_surface(curved, items)
+    np.testing.assert_array_equal(items[0].cam_T_obj, before)
