@@ -26,8 +26,11 @@ ACCEL_FRACTION = 0.8
 #: Done when the remaining error is under this (m or rad) and the speed under SETTLE_SPEED.
 TOL = 2e-4
 SETTLE_SPEED = 5e-3
-#: Proportional gain near the goal (1/s).
-GAIN_PER_S = 4.0
+#: Proportional gain near the goal (1/s). The P tail is what a leg spends settling: 8/s
+#: settles a quarter turn or a 0.65 m drive about 0.8 s sooner than 4/s, without
+#: overshoot at the base's limits; at a 20 ms period its loop gain per period is 0.16, and
+#: it stays stable with up to ~0.1 s of command latency (gain x delay < pi/2 with margin 2).
+GAIN_PER_S = 8.0
 #: Slack on top of the leg's nominal duration before it counts as not settling (s).
 BUDGET_SLACK_S = 5.0
 

@@ -20,6 +20,8 @@ Vec = npt.NDArray[np.float64]
 CAGE_NAME = "cage_halfspace"
 # Where the half-space sits while no cage is set: far behind the robot, colliding with nothing.
 _PARKED = make_T(np.eye(3), (0.0, 0.0, -1.0e3))
+#: How many cage placements a checker keeps built (see `CollisionChecker.set_cage`).
+PLACEMENTS_KEPT = 4
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,7 @@ class CollisionChecker:
         self.geometry = geom
         self._gdata = pin.GeometryData(geom)
         self.cage_margin_m = cage_margin_m
+        self._placements: list[tuple[CagePlane | None, float, pin.SE3]] = []
         self.set_cage(cage)
 
     @property
@@ -121,8 +124,14 @@ class CollisionChecker:
     def set_cage(self, cage: CagePlane | None, margin_m: float | None = None) -> None:
         """Place the cage half-space (None removes it); `margin_m` inflates it toward the robot."""
         m = self.cage_margin_m if margin_m is None else margin_m
-        T = _PARKED if cage is None else cage.base_T_plane(m)
-        self.geometry.geometryObjects[self._cage_id].placement = pin.SE3(T[:3, :3], T[:3, 3])
+        # A plan swaps between its two planes (the line's and the transits') around every
+        # transit check: their placements are built once.
+        placement = next((p for c, pm, p in self._placements if c is cage and pm == m), None)
+        if placement is None:
+            T = _PARKED if cage is None else cage.base_T_plane(m)
+            placement = pin.SE3(T[:3, :3], T[:3, 3])
+            self._placements = [(cage, m, placement), *self._placements[: PLACEMENTS_KEPT - 1]]
+        self.geometry.geometryObjects[self._cage_id].placement = placement
 
     def first_collision(self, q_rad: Vec) -> tuple[str, str] | None:
         """Names of the first colliding pair at `q_rad`, or None when collision-free."""

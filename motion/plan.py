@@ -15,7 +15,7 @@ collision-checked before it is kept.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -181,6 +181,47 @@ def blend_speed(path: LinePath, at_end: bool, limits: JointLimits) -> float:
             np.min(np.sqrt(BLEND_ACCELERATION_FRACTION * limits.acceleration_rad_s2 / a)),
         )
     )
+
+
+def _return_home(
+    last: _Retract | None,
+    q_now: Vec,
+    q_start: Vec,
+    limits: JointLimits,
+    line_limits: JointLimits,
+    period_s: float,
+    names: tuple[str, ...],
+    check: Callable[[JointTrajectory], tuple[str, str] | None],
+) -> tuple[tuple[JointTrajectory, JointTrajectory | None] | None, tuple[str, str] | None]:
+    """The move back to `q_start` after the last tie under `limits`, blended out of the
+    last retract (`last`, kept under `line_limits`) where both keep their limits and the
+    move clears the cage, else from rest: ((return, retimed retract or None), None), or
+    (None, the colliding pair)."""
+    if last is not None:
+        sd_out = blend_speed(last.path, True, limits)
+        try:
+            retract = last.path.timed(0.0, sd_out, period_s=period_s, label=last.label)
+            zero = np.zeros_like(q_start)
+            home = joint_motion_states(
+                last.path.state(True, sd_out),
+                (q_start, zero, zero),
+                limits,
+                period_s=period_s,
+                joint_names=names,
+                label="return",
+            )
+        except MotionError:
+            pass
+        else:
+            if not limit_violations(home, limits) + limit_violations(retract, line_limits):
+                hit = check(home)
+                if hit is None:
+                    return (home, retract), None
+    home = joint_motion(
+        q_now, q_start, limits, period_s=period_s, joint_names=names, label="return"
+    )
+    rest_hit = check(home)
+    return ((home, None), None) if rest_hit is None else (None, rest_hit)
 
 
 def plan_tying(
@@ -374,13 +415,21 @@ def plan_tying(
 
     return_note = ""
     if opt.return_to_start and parts:
-        home = joint_motion(
-            q_now, q_start, transit_limits, period_s=period, joint_names=names, label="return"
+        home, hit = _return_home(
+            last if opt.blend else None,
+            q_now,
+            q_start,
+            transit_limits,
+            robot.limits,
+            period,
+            names,
+            check_transit,
         )
-        hit = check_transit(home)
-        if hit is None:
-            parts.append(("transit", None, home))
-        else:
+        if hit is None and home is not None:
+            if last is not None and home[1] is not None:
+                parts[last.index] = ("retract", parts[last.index][1], home[1])
+            parts.append(("transit", None, home[0]))
+        elif hit is not None:
             return_note = f"return to start collides ({hit[0]} with {hit[1]}); left out"
 
     segments: list[PlanSegment] = []

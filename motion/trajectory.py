@@ -332,6 +332,20 @@ def cartesian_line(
     return CartesianLine(traj, knots, path.knots_s_m, path)
 
 
+class _MirroredSpline:
+    """q(L - s) of a spline q(s) on [0, L], with its derivatives: the path of a line run
+    backwards, without fitting a second spline (the mirror of a not-a-knot cubic spline is
+    the not-a-knot spline of the mirrored knots)."""
+
+    def __init__(self, spline: CubicSpline | _MirroredSpline, length_m: float) -> None:
+        self._spline = spline
+        self._length_m = length_m
+
+    def __call__(self, s: npt.ArrayLike, nu: int = 0) -> Vec:
+        d = self._spline(self._length_m - np.asarray(s, dtype=np.float64), nu)
+        return np.asarray(-d if nu % 2 else d, dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class LinePath:
     """A straight tool line as a joint path q(s) over its arc length s, with the limits
@@ -340,7 +354,7 @@ class LinePath:
 
     knots_q_rad: Vec
     knots_s_m: Vec
-    spline: CubicSpline
+    spline: CubicSpline | _MirroredSpline
     sd_max: float
     sdd_max: float
     sddd_max: float
@@ -388,7 +402,7 @@ class LinePath:
         return LinePath(
             knots,
             s.copy(),
-            CubicSpline(s, knots, axis=0),
+            _MirroredSpline(self.spline, self.length_m),
             self.sd_max,
             self.sdd_max,
             self.sddd_max,

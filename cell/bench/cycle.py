@@ -61,7 +61,11 @@ class Layout:
 
 
 LAYOUTS: dict[str, Layout] = {
-    "ur10e": Layout(arm_height_m=0.0, standoff_m=1.00, survey_tcp_distance_m=0.40),
+    # A UR10e reaches 1.4 m along the layer from a 1.1 m stand-off; it surveys from 0.75 m
+    # (camera to layer) so that its zones (0.85 m, view-limited) use most of that reach.
+    # From 1.0 m and a 0.6 m survey depth the view limited its zones to 0.65 m, and the
+    # base shifts cost a fifth of the job.
+    "ur10e": Layout(arm_height_m=0.0, standoff_m=1.10, survey_tcp_distance_m=0.55),
     "ur5e": Layout(arm_height_m=0.40, standoff_m=0.85, survey_tcp_distance_m=0.30),
 }
 

@@ -69,7 +69,9 @@ def plan_options(ctx: JobContext) -> PlanOptions:
         transit_velocity_scale=v,
         transit_acceleration_scale=a,
         transit_jerk_scale=j,
-        return_to_start=False,
+        # Back to the survey pose the zone was seen from, blended out of the last retract:
+        # the arm leaves the zone at speed instead of stopping there first.
+        return_to_start=True,
         blend=True,
     )
 
