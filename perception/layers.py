@@ -66,6 +66,15 @@ class LayerParams:
     curved: bool = True
 
 
+#: A crossing's bars lie between these many (mean) bar diameters behind and in front of
+#: its mid-plane: the back bar's axis half a diameter behind, the front bar's top a
+#: diameter in front, with room for a thicker bar in a mixed layer (its mean reads short).
+BARS_BACK = 0.6
+BARS_FRONT = 1.4
+#: Depth noise allowed on top of the bars' extent (m).
+BARS_MARGIN_M = 0.010
+
+
 @dataclass(frozen=True)
 class TopLayer:
     """The tying layer of one frame."""
@@ -92,9 +101,34 @@ class TopLayer:
     @property
     def image(self) -> npt.NDArray[np.uint8]:
         """Colour image of the tying layer only, background removed (black)."""
+        return self.image_of(self.inlier_mask)
+
+    def image_of(self, mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.uint8]:
+        """Colour image of the (height, width) `mask`'s pixels only, the rest black."""
         img = np.zeros_like(self.frame.color)
-        img[self.inlier_mask] = self.frame.color[self.inlier_mask]
+        img[mask] = self.frame.color[mask]
         return img
+
+    def bars_mask(self, bar_diameter_m: float | None) -> npt.NDArray[np.bool_]:
+        """The layer's pixels with all of its bars' visible surfaces: `inlier_mask`, and
+        on a flat layer with a mid-plane, every pixel from the back bars' axes to the
+        front bars' tops around it (`BARS_BACK` and `BARS_FRONT` bar diameters, plus
+        `BARS_MARGIN_M` of depth noise). The band around the fitted plane cuts the front
+        bar of a crossing of thick bars (a 32 mm bar's top is 32 mm in front of the
+        mid-plane, past the band), and a crossing's mask then lost its front bar."""
+        mid = self.mid_plane
+        if mid is None or self.surface is not None or bar_diameter_m is None:
+            return self.inlier_mask
+        intr = self.frame.intrinsics
+        n = mid.n.astype(np.float32)
+        a = (np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
+        b = (np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
+        ray_dot = (n[0] * a)[None, :] + (n[1] * b)[:, None] + n[2]
+        with np.errstate(invalid="ignore"):
+            h = self.frame.depth_m * ray_dot + np.float32(mid.d)
+        lo = -(BARS_BACK * bar_diameter_m + BARS_MARGIN_M)
+        hi = BARS_FRONT * bar_diameter_m + BARS_MARGIN_M
+        return np.asarray(self.inlier_mask | (self.frame.valid & (h >= lo) & (h <= hi)), bool)
 
 
 class LayerDetector(Protocol):
@@ -686,9 +720,12 @@ def segment_semantic(
         # the layer behind it is never tied through it.
         if len(dets) >= params.min_detections or i == outer:
             search.chosen = i
-            return _curved_or_flat(
+            top, dets = _curved_or_flat(
                 cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
             )
+            # After the cylinder test: a curved layer seen as a plane has a deep extent,
+            # and a re-cut to it would hold the crossings the cylinder is chosen for.
+            return _whole_bars(cloud, top, dets, detector, params)
         if fallback is None:
             fallback = (i, top, dets)
         if any(c.sample is not None for c in scored):
@@ -816,6 +853,88 @@ def _refined_cylinder(
         return layer2, dets2
     _restore_detector(detector, state)
     return layer, dets
+
+
+#: The layer's depth profile is read this far (m) either side of its mid-plane, in bins
+#: of BARS_BIN_M; its extent is the run of bins round the densest holding at least
+#: BARS_RUN_FRACTION of the densest's points.
+BARS_SEARCH_M = 0.07
+BARS_BIN_M = 0.0025
+BARS_RUN_FRACTION = 0.08
+#: Sparse bins the run bridges between two dense ones (m): half a 32 mm front bar.
+BARS_GAP_M = 0.016
+
+
+def bars_extent_m(heights_m: npt.NDArray[np.float64]) -> tuple[float, float] | None:
+    """The depth extent (lo, hi) of a layer's bars from the heights of its points above
+    its mid-plane: the run of dense bins around the densest, bridging gaps of up to
+    `BARS_GAP_M` (module constants). None without points near the plane."""
+    h = heights_m[np.abs(heights_m) <= BARS_SEARCH_M]
+    if len(h) < 50:
+        return None
+    edges = np.arange(-BARS_SEARCH_M, BARS_SEARCH_M + BARS_BIN_M / 2, BARS_BIN_M)
+    counts, _ = np.histogram(h, bins=edges)
+    # Smoothed over three bins: depth noise leaves single thin bins inside a bar's extent.
+    smooth = np.convolve(counts, np.ones(3) / 3.0, mode="same")
+    peak = int(np.argmax(smooth))
+    dense = np.flatnonzero(smooth >= BARS_RUN_FRACTION * smooth[peak])
+    # The front bar of a thick crossing shows only its front half, the back bar too: the
+    # two families' surfaces are apart by up to half the front bar's diameter, a gap of
+    # sparse bins (silhouettes only) the run bridges.
+    gap = int(round(BARS_GAP_M / BARS_BIN_M))
+    k = int(np.searchsorted(dense, peak))
+    lo_k = hi_k = k
+    while lo_k > 0 and dense[lo_k] - dense[lo_k - 1] <= gap + 1:
+        lo_k -= 1
+    while hi_k < len(dense) - 1 and dense[hi_k + 1] - dense[hi_k] <= gap + 1:
+        hi_k += 1
+    return float(edges[dense[lo_k]]), float(edges[dense[hi_k] + 1])
+
+
+def _whole_bars(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+) -> tuple[TopLayer, list[Detection]]:
+    """The chosen flat layer re-cut to hold its bars whole where they are thicker than
+    its band: a crossing of 25-32 mm bars spans up to 50 mm of depth, and the band (twice
+    `band_m` around the plane through the visible surfaces) cut off the front bar's ridge,
+    so its occupancy split in two strips and its width, its centre line and the crossings
+    read wrong. The re-cut band is the layer's own depth extent round its mid-plane
+    (`bars_extent_m`); it is kept where the detector finds about as many crossings
+    (`BARS_RECUT_SLACK`)."""
+    mid = top.mid_plane
+    if mid is None or top.surface is not None or not dets:
+        return top, dets
+    extent = bars_extent_m(mid.distance(cloud.sub_points))
+    if extent is None:
+        return top, dets
+    lo, hi = extent
+    # The band already held: what lies within it of the mid-plane.
+    band_lo = -(top.plane.d - mid.d) - params.band_m
+    band_hi = -(top.plane.d - mid.d) + params.band_m
+    if lo >= band_lo - BARS_CUT_TOL_M and hi <= band_hi + BARS_CUT_TOL_M:
+        return top, dets
+    lo, hi = min(lo, band_lo), max(hi, band_hi)
+    centre = Plane(mid.n.copy(), float(mid.d - 0.5 * (lo + hi)))
+    state = _detector_state(detector)
+    whole = replace(cloud.layer(centre, 0.5 * (hi - lo), top.method), plane=top.plane)
+    dets2 = detector.detect(whole)
+    if len(dets2) >= len(dets) - max(BARS_RECUT_SLACK, BARS_RECUT_SLACK_FRACTION * len(dets)):
+        return _with_mid_plane(whole, detector), dets2
+    _restore_detector(detector, state)
+    return top, dets
+
+
+#: The re-cut layer stands while its detector finds no more than this many crossings
+#: fewer (or this share of them): a crossing at the image border comes and goes with the
+#: band; a wrong re-cut loses the grid.
+BARS_RECUT_SLACK = 2
+BARS_RECUT_SLACK_FRACTION = 0.1
+#: The bars count as cut when their extent reaches past the band by more than this (m).
+BARS_CUT_TOL_M = 0.004
 
 
 def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:

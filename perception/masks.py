@@ -81,15 +81,23 @@ def intersection_masks(
     return out
 
 
+#: The crossing's component is the largest within this share of the box side of its
+#: centre: the pixel under the centre may be a speck cut off by depth noise.
+CENTRE_RADIUS_FRACTION = 0.1
+
+
 def _component_at(fg: npt.NDArray[np.bool_], u: float, v: float) -> npt.NDArray[np.bool_]:
     if not fg.any():
         return fg
-    _, labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
-    ui = int(np.clip(round(u), 0, fg.shape[1] - 1))
-    vi = int(np.clip(round(v), 0, fg.shape[0] - 1))
-    label = labels[vi, ui]
-    if label == 0:  # the centre fell in a depth hole: take the component nearest to it
-        ys, xs = np.nonzero(labels)
-        k = int(np.argmin((xs - u) ** 2 + (ys - v) ** 2))
-        label = labels[ys[k], xs[k]]
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
+    r = max(2.0, CENTRE_RADIUS_FRACTION * max(fg.shape))
+    ys, xs = np.mgrid[0 : fg.shape[0], 0 : fg.shape[1]]
+    near = labels[((xs - u) ** 2 + (ys - v) ** 2 <= r * r) & (labels > 0)]
+    if near.size:
+        found = np.unique(near)
+        label = int(found[np.argmax(stats[found, cv2.CC_STAT_AREA])])
+    else:  # the centre fell in a depth hole: take the component nearest to it
+        yy, xx = np.nonzero(labels)
+        k = int(np.argmin((xx - u) ** 2 + (yy - v) ** 2))
+        label = int(labels[yy[k], xx[k]])
     return np.asarray(labels == label, dtype=bool)

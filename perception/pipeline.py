@@ -228,7 +228,10 @@ class Perception:
             ordering = s_order_pixel(centers, p.row_threshold_px)
         lap("order")
         ordered = [dets[i] for i in ordering.order]
-        masks = intersection_masks(top.image, top.inlier_mask, ordered, p.mask_block_px, p.mask_c)
+        bars_mask = top.bars_mask(bar_d)
+        masks = intersection_masks(
+            top.image_of(bars_mask), bars_mask, ordered, p.mask_block_px, p.mask_c
+        )
         lap("masks")
         intr = frame.intrinsics
         rays = np.array(
@@ -237,7 +240,13 @@ class Perception:
                 for d in ordered
             ]
         )
-        points = top.layer_surface.ray_intersection(rays)
+        # Each crossing where its ray meets the layer's mid-plane (where the bars touch),
+        # not the plane through the visible surfaces: off the optical axis, a few mm of
+        # depth between the two is as much again sideways.
+        on = (
+            top.layer_surface if top.mid_plane is None or top.surface is not None else top.mid_plane
+        )
+        points = on.ray_intersection(rays)
         items = [
             PerceivedIntersection(k, d, m, points[k])
             for k, (d, m) in enumerate(zip(ordered, masks, strict=True))

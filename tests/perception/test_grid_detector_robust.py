@@ -6,7 +6,8 @@ import pytest
 
 from drivers.sim.conditions import condition_rng, draw_condition, render_condition
 from perception.grid_detector import GridDetector
-from perception.layers import Cloud, LayerParams, segment_semantic
+from perception.layers import Cloud, LayerParams, bars_extent_m, segment_semantic
+from perception.pipeline import Perception
 from perception.planes import Plane
 
 
@@ -178,3 +179,43 @@ def test_close_up_frame_ties_the_front_layer():
     top, _ = found
     gt = _front(sim)
     assert abs(top.plane.d - gt.d) < 0.03, "the back layer was chosen through the front"
+
+
+def test_bars_extent_bridges_the_hidden_halves():
+    """A crossing of a 32 mm front bar on 20 mm back bars shows the back bars' front half
+    (-10..0 mm about the mid-plane) and the front bar's (16..32 mm): the extent spans both
+    across the sparse 0..16 mm between, but not a layer 80 mm behind."""
+    rng = np.random.default_rng(0)
+    back = rng.uniform(-0.010, 0.0, 4000)
+    front = rng.uniform(0.016, 0.032, 6000)
+    sides = rng.uniform(0.0, 0.016, 60)  # silhouettes only
+    behind = rng.uniform(-0.09, -0.075, 3000)
+    extent = bars_extent_m(np.concatenate([back, front, sides, behind]))
+    assert extent is not None
+    lo, hi = extent
+    assert -0.0125 <= lo <= -0.0075 and 0.032 <= hi <= 0.036
+    assert bars_extent_m(np.zeros(10)) is None  # too few points near the plane
+
+
+def test_thick_front_bar_is_held_whole():
+    """32 mm horizontal bars in front of 20 mm vertical ones at 1.2 m: the layer band
+    around the visible-surface plane cut off the front bars' ridges, their occupancy split
+    into two strips, and every crossing came out ~12 mm off along the vertical bars (and
+    its mask a single pixel). The layer re-cut to its bars' depth extent holds them whole."""
+    _, sim = _frame("bars_20_32mm", 101, 0)
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and result.layer.mid_plane is not None
+    assert result.bar_diameter_m is not None and result.bar_diameter_m > 0.02
+    errors = []
+    for it in result.intersections:
+        c = np.asarray(it.detection.center_px)
+        d = [np.hypot(*(c - np.asarray(t.center_px))) for t in sim.targets]
+        j = int(np.argmin(d))
+        if d[j] < 15.0:
+            gt = sim.targets[j].cam_T_obj
+            e = it.point_cam - gt[:3, 3]
+            n = gt[:3, 2]
+            errors.append(float(np.linalg.norm(e - (e @ n) * n)))
+    assert len(errors) >= 20
+    assert np.percentile(errors, 90) < 0.005, np.percentile(errors, 90)
+    assert min(it.mask.pixel_count for it in result.intersections) >= 50
