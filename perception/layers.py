@@ -703,6 +703,7 @@ def segment_semantic(
     scored = score_candidates(cloud, params, rng, evidence_params)
     search.scored = scored
     fallback: tuple[int, TopLayer, list[Detection]] | None = None
+    fallback_state: dict[str, object] = {}
     tried: set[int] = set()
     order = _choice_order(scored, params)
     outer = _outer_pick(scored, params)
@@ -712,6 +713,7 @@ def segment_semantic(
             continue
         tried.add(i)
         top = cloud.layer(scored[i].plane, params.band_m, "semantic")
+        state = _detector_state(detector)
         dets = detector.detect(top)
         search.candidates.append(
             {"d": top.plane.d, "points": float(len(top.points_cam)), "detections": float(len(dets))}
@@ -720,14 +722,11 @@ def segment_semantic(
         # the layer behind it is never tied through it.
         if len(dets) >= params.min_detections or i == outer:
             search.chosen = i
-            top, dets = _curved_or_flat(
-                cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
-            )
-            # After the cylinder test: a curved layer seen as a plane has a deep extent,
-            # and a re-cut to it would hold the crossings the cylinder is chosen for.
-            return _whole_bars(cloud, top, dets, detector, params)
+            return _chosen(cloud, top, dets, detector, params, rng, search)
         if fallback is None:
             fallback = (i, top, dets)
+            fallback_state = _detector_state(detector)
+        _restore_detector(detector, state)
         if any(c.sample is not None for c in scored):
             # The winner was chosen without the skipped candidates; the next ones are taken
             # by score, so score those now (as without pruning).
@@ -735,12 +734,38 @@ def segment_semantic(
             search.scored = scored
             order = [j for j in _choice_order(scored, params) if j not in tried]
             outer = _outer_pick(scored, params)
+            if fallback is not None and outer == fallback[0]:
+                # The grid scored now has the candidate tried first as its outer layer
+                # (it was the best grid while the rest were unscored): that one is tied.
+                search.chosen = outer
+                _restore_detector(detector, fallback_state)
+                return _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
     if fallback is None:
         return _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
     # The grid evidence stands even where the detector finds few crossings (a box-only
     # detector on an unfamiliar view): the best grid is still the tying layer.
     search.chosen = fallback[0]
+    _restore_detector(detector, fallback_state)
     return fallback[1], fallback[2]
+
+
+def _chosen(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+    rng: np.random.Generator,
+    search: LayerSearch,
+) -> tuple[TopLayer, list[Detection]]:
+    """The chosen plane's layer as it is tied: with its mid-plane, the cylinder through
+    it where that holds clearly more (`_curved_or_flat`), its bars held whole
+    (`_whole_bars`) after the cylinder test: a curved layer seen as a plane has a deep
+    extent, and a re-cut to it would hold the crossings the cylinder is chosen for."""
+    top, dets = _curved_or_flat(
+        cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
+    )
+    return _whole_bars(cloud, top, dets, detector, params)
 
 
 #: Strips (candidates with two bar families but below the grid floor) tried as the seed

@@ -28,6 +28,7 @@ from perception.layers import (
     segment_semantic,
 )
 from perception.masks import IntersectionMask, intersection_masks
+from perception.near_occluders import bands_in_front
 from perception.order import Ordering, s_order_pixel, s_order_plane
 from perception.planes import Plane
 
@@ -45,6 +46,9 @@ class PerceptionParams:
     #: rays through the crossings) is not tied: the tool cannot reach a crossing square-on
     #: and the depth on the bars is mostly grazing-angle noise (issue 16's bad-input list).
     max_obliquity_deg: float = 60.0
+    #: Refuse a layer with bands of invalid depth across the view in front of it (bars
+    #: nearer than the camera's minimum range: `perception.near_occluders`).
+    check_unmeasured_bars: bool = True
 
 
 @dataclass
@@ -210,6 +214,20 @@ class Perception:
                 top.plane, [], timings, diagnostics, top, None, bar_d, spacing, search
             )
 
+        if p.check_unmeasured_bars:
+            in_front = bands_in_front(frame, top.layer_surface, top.points_cam)
+            if in_front:
+                diagnostics.append(
+                    f"bars in front without depth: {len(in_front)} band(s) of invalid depth "
+                    f"cross the view ({', '.join(f'{b.angle_deg:.0f}' for b in in_front)} deg) "
+                    f"in front of the tying layer at {_layer_distance_m(top):.2f} m, nearer "
+                    "than the camera measures (under its minimum range?); the layer behind "
+                    f"is not tied through them ({len(dets)} crossings detected, none "
+                    "reported): move the camera back"
+                )
+                # No tying layer: the one found is behind what the camera cannot see.
+                return PerceptionResult(None, [], timings, diagnostics, layer_search=search)
+            lap("near")
         centers = np.array([d.center_px for d in dets])
         obliquity_deg = layer_obliquity_deg(top.plane, frame.intrinsics, centers)
         if obliquity_deg > p.max_obliquity_deg:
@@ -257,6 +275,12 @@ class Perception:
         return PerceptionResult(
             top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing, search
         )
+
+
+def _layer_distance_m(top: TopLayer) -> float:
+    """The median distance of the layer's points along the optical axis (m)."""
+    pts = top.points_cam
+    return float(np.median(pts[:: max(1, len(pts) // 5000), 2])) if len(pts) else 0.0
 
 
 def layer_obliquity_deg(

@@ -139,11 +139,12 @@ class GroundTruthSplit:
     radius_px: Callable[[Any], float]
 
 
-def split_targets(sim_frame: Any, scene: Any) -> GroundTruthSplit:
+def split_targets(sim_frame: Any, scene: Any, min_range_m: float = 0.0) -> GroundTruthSplit:
     """Counted GT crossings: at least half visible, in view with their arms (the centre at
     least 3.5 projected bar diameters and 12 px inside the image; the detector reports from
     2 diameters of its own, upward-biased, bar-width estimate, so the band between is
-    don't-care) and seen within `MAX_COUNTED_OBLIQUITY_DEG` of their normal."""
+    don't-care), seen within `MAX_COUNTED_OBLIQUITY_DEG` of their normal, and no nearer
+    than the camera's minimum range `min_range_m` (nearer, it has no depth to tie by)."""
     intr = sim_frame.rgbd.intrinsics
     cos_max = float(np.cos(np.deg2rad(MAX_COUNTED_OBLIQUITY_DEG)))
 
@@ -161,7 +162,8 @@ def split_targets(sim_frame: Any, scene: Any) -> GroundTruthSplit:
         u, v = t.center_px
         m = max(12.0, 3.5 * bar_px(t))
         in_view = m <= u < intr.width - m and m <= v < intr.height - m
-        return bool(t.visib_fract >= 0.5 and in_view and facing(t))
+        in_range = float(t.cam_T_obj[2, 3]) >= min_range_m
+        return bool(t.visib_fract >= 0.5 and in_view and facing(t) and in_range)
 
     def radius(t: Any) -> float:
         return max(5.0, 0.5 * bar_px(t))
@@ -183,13 +185,20 @@ def curved_layer_ok(result: Any, gt: list[Any]) -> bool:
     return bool(np.mean(np.abs(h) <= 0.025) >= 0.9)
 
 
-def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
-    """Scores of one perception result against the simulator's ground truth."""
+def evaluate_frame(
+    result: Any, sim_frame: Any, scene: Any, min_range_m: float = 0.0
+) -> dict[str, Any]:
+    """Scores of one perception result against the simulator's ground truth.
+
+    `min_range_m`: the camera's minimum range. Crossings nearer are don't-care; a frame
+    whose front layer lies wholly nearer (none of its crossings counted, some in view)
+    has its layer right when perception reports none: the layer behind must not be
+    tied through it."""
     from perception.detection_metrics import match_centres
     from perception.order import boustrophedon_from_grid
     from perception.planes import Plane
 
-    split = split_targets(sim_frame, scene)
+    split = split_targets(sim_frame, scene, min_range_m)
     gt, dc, radius = split.counted, split.dont_care, split.radius_px
     preds = [i.detection.center_px for i in result.intersections]
     m = match_centres(
@@ -202,7 +211,14 @@ def evaluate_frame(result: Any, sim_frame: Any, scene: Any) -> dict[str, Any]:
     n, d = sim_frame.planes_cam["front"]
     layer_ok = False
     curved = getattr(getattr(scene, "cage", None), "wrap", None) is not None
-    if curved:
+    under_range = (
+        min_range_m > 0.0
+        and not gt
+        and any(float(t.cam_T_obj[2, 3]) < min_range_m for t in sim_frame.targets)
+    )
+    if under_range:
+        layer_ok = result.layer is None and not result.intersections
+    elif curved:
         layer_ok = curved_layer_ok(result, gt)
     elif result.plane is not None:
         gt_plane = Plane.make(n, d)

@@ -14,7 +14,10 @@ Per condition:
   (`cell.bench.detect.evaluate_frame`: centre within max(5 px, half the projected bar
   diameter), counted GT visible >= 50 % and its arms in view, don't-care band);
 - `layer_correct_rate`: frames whose chosen plane is the GT front layer (<= 2 deg, <= 15 mm
-  in d, as `bench detect`);
+  in d, as `bench detect`); a frame whose front layer lies wholly nearer than the camera's
+  minimum range (the condition's `DepthNoise.min_range_m`: no depth there) is right when
+  perception reports no layer, and its crossings are don't-care, as are single crossings
+  nearer than that range;
 - `pose_coverage`: share of the true-positive crossings whose pose came from the estimator
   (a `cam_T_obj` without the plane fallback of `FuzzyPoseStage`);
 - `adds_01d_pct`: % of true-positive crossings whose pose (estimator or plane fallback) is
@@ -81,12 +84,14 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
-def _matched_pairs(result: Any, sim: Any, scene: Any) -> list[tuple[int, Any]]:
+def _matched_pairs(
+    result: Any, sim: Any, scene: Any, min_range_m: float = 0.0
+) -> list[tuple[int, Any]]:
     """(prediction index, GT target) of the true positives, with `bench detect`'s rule."""
     from cell.bench.detect import split_targets
     from perception.detection_metrics import match_centres
 
-    split = split_targets(sim, scene)
+    split = split_targets(sim, scene, min_range_m)
     gt, dc, radius = split.counted, split.dont_care, split.radius_px
     preds = [i.detection.center_px for i in result.intersections]
     m = match_centres(
@@ -212,14 +217,14 @@ def run_robustness_bench(
                 t0 = time.perf_counter()
                 result = pipe.run(sim.rgbd)
                 t["ms"].append((time.perf_counter() - t0) * 1e3)
-                ev = evaluate_frame(result, sim, scene)
+                ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
                 t["frames"] += 1
                 t["tp"] += ev["tp"]
                 t["fp"] += ev["fp"]
                 t["fn"] += ev["fn"]
                 t["crossings"] += ev["tp"] + ev["fn"]
                 t["layer_ok"] += ev["layer_ok"]
-                for i, target in _matched_pairs(result, sim, scene):
+                for i, target in _matched_pairs(result, sim, scene, cs.noise.min_range_m):
                     item = result.intersections[i]
                     tgt = scene.targets[target.target_index]
                     t["estimator"] += from_estimator(item)

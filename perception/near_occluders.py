@@ -1,0 +1,190 @@
+"""Bars in front of the tying layer that the depth camera cannot measure.
+
+A stereo D4xx gives no depth nearer than its minimum range (0.28 m at 1280x720), a ToF
+camera none nearer than its own (0.5 m for the Azure Kinect class). A cage seen from
+closer than that shows its outer layer as bands of invalid depth across the image, and the
+layer behind it, which does have depth, reads as a good grid: tied, the tool would go
+through the outer bars to reach it. So the layer choice is checked for such bands: long,
+straight runs of invalid depth, wider than speckle, with measured depth on both sides
+behind the chosen layer (a band beside a measured object at the layer or nearer is that
+object's stereo shadow or a dark patch on it, not a bar in front; a band with unmeasured
+depth on one side is the edge of a larger surface out of range, a board, not a bar).
+
+The test runs on the invalid-depth mask cut down `DOWNSAMPLE` times, turned through
+`ANGLE_STEP_DEG` steps; at each angle a column is a band where at least
+`BAND_INVALID_FRACTION` of its pixels inside the image are invalid and it spans at least
+`BAND_LENGTH_FRACTION` of the image along that direction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from perception.frames import RGBDFrame
+from perception.surfaces import Surface
+
+#: The invalid-depth mask is tested at 1/DOWNSAMPLE of the frame's resolution.
+DOWNSAMPLE = 4
+ANGLE_STEP_DEG = 5.0
+#: A band column is this invalid over its length in the image...
+BAND_INVALID_FRACTION = 0.8
+#: ...and the column spans this share of the image's extent along the band.
+BAND_LENGTH_FRACTION = 0.6
+#: A band is at least this wide (full-resolution pixels): a 6 mm bar at a D4xx's 0.28 m
+#: minimum range is 19 px wide; speckle and thin-structure losses are narrower.
+BAND_MIN_WIDTH_PX = 12.0
+#: ... and at most this share of the image's short side (a wall or a board out of range is
+#: not a bar).
+BAND_MAX_WIDTH_FRACTION = 0.15
+#: The measured depth beside a band must lie this far (m) behind the chosen layer...
+SHADOW_MARGIN_M = 0.03
+#: ... and cover this share of the strip either side of it (as wide as the band).
+SIDE_VALID_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class UnmeasuredBand:
+    """A band of invalid depth crossing the view: its direction in the image (deg, 0 =
+    image x), its width (full-resolution px), the share of the image it spans, and a
+    pixel (u, v) on its centre line (full resolution)."""
+
+    angle_deg: float
+    width_px: float
+    span: float
+    centre_px: tuple[float, float]
+
+
+def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[UnmeasuredBand]:
+    """Bands of invalid depth in front of a layer `layer_distance_m` from the camera
+    (module docstring): at most one per direction, the widest."""
+    h, w = frame.shape
+    hs, ws = max(1, h // DOWNSAMPLE), max(1, w // DOWNSAMPLE)
+    invalid = cv2.resize((~frame.valid).astype(np.uint8), (ws, hs), interpolation=cv2.INTER_AREA)
+    depth = cv2.resize(
+        np.where(frame.valid, frame.depth_m, 0.0).astype(np.float32),
+        (ws, hs),
+        interpolation=cv2.INTER_NEAREST,
+    )
+    inside = np.ones((hs, ws), np.uint8)
+    min_w = BAND_MIN_WIDTH_PX / DOWNSAMPLE
+    max_w = BAND_MAX_WIDTH_FRACTION * min(hs, ws)
+    found: list[UnmeasuredBand] = []
+    centre = (ws / 2.0, hs / 2.0)
+    for angle in np.arange(0.0, 180.0, ANGLE_STEP_DEG):
+        # Turn the image so the direction `angle` runs down the columns.
+        M = np.asarray(cv2.getRotationMatrix2D(centre, 90.0 - float(angle), 1.0), np.float64)
+        size = int(np.ceil(np.hypot(hs, ws)))
+        M[:, 2] += np.array([size / 2.0 - centre[0], size / 2.0 - centre[1]])
+        inv_r = np.asarray(cv2.warpAffine(invalid, M, (size, size), flags=cv2.INTER_NEAREST))
+        in_r = np.asarray(
+            cv2.warpAffine(inside, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.uint8
+        )
+        dep_r = np.asarray(
+            cv2.warpAffine(depth, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.float32
+        )
+        length = in_r.sum(axis=0).astype(np.float64)
+        frac = inv_r.sum(axis=0) / np.maximum(length, 1.0)
+        full = length.max()
+        band_cols = (frac >= BAND_INVALID_FRACTION) & (length >= BAND_LENGTH_FRACTION * full)
+        best: UnmeasuredBand | None = None
+        for c0, c1 in _runs(band_cols):
+            width = c1 - c0
+            if not (min_w <= width <= max_w):
+                continue
+            if not _far_on_both_sides(dep_r, in_r, c0, c1, layer_distance_m):
+                continue
+            col = 0.5 * (c0 + c1)
+            rows = np.flatnonzero(in_r[:, int(col)])
+            row = 0.5 * (rows[0] + rows[-1]) if rows.size else size / 2.0
+            back = cv2.invertAffineTransform(M)
+            u, v = back @ np.array([col, row, 1.0])
+            band = UnmeasuredBand(
+                float(angle),
+                width * DOWNSAMPLE,
+                float(length[c0:c1].mean() / full),
+                (float(u) * DOWNSAMPLE, float(v) * DOWNSAMPLE),
+            )
+            if best is None or band.width_px > best.width_px:
+                best = band
+        if best is not None:
+            found.append(best)
+    return found
+
+
+def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """[start, end) of each run of True."""
+    m = np.concatenate(([False], mask, [False])).astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
+def _far_on_both_sides(
+    depth: npt.NDArray[np.float32],
+    inside: npt.NDArray[np.uint8],
+    c0: int,
+    c1: int,
+    layer_distance_m: float,
+) -> bool:
+    """Whether the strips either side of columns [c0, c1) are mostly measured
+    (`SIDE_VALID_FRACTION`: a bar has background on both sides; the edge of a board out of
+    range has more of the board on one) and lie behind the layer (by `SHADOW_MARGIN_M`)."""
+    width = max(2, c1 - c0)
+    for a, b in ((c0 - width, c0), (c1, c1 + width)):
+        a, b = max(0, a), min(depth.shape[1], b)
+        if b <= a:
+            return False
+        seen = inside[:, a:b] > 0
+        measured = seen & (depth[:, a:b] > 0.0)
+        if measured.sum() < SIDE_VALID_FRACTION * max(int(seen.sum()), 1):
+            return False
+        if float(np.median(depth[:, a:b][measured])) < layer_distance_m + SHADOW_MARGIN_M:
+            return False
+    return True
+
+
+#: A band along which the chosen layer itself would lie nearer than its own nearest
+#: measured point, less this (m), is that layer passing under the camera's range (a layer
+#: seen at an angle, its near side too close), not a bar in front of it.
+UNDER_RANGE_MARGIN_M = 0.01
+#: The layer's nearest measured point: this low percentile of its points' depths.
+NEAREST_PERCENTILE = 1.0
+
+
+def bands_in_front(
+    frame: RGBDFrame, surface: Surface, layer_points_cam: npt.NDArray[np.float64]
+) -> list[UnmeasuredBand]:
+    """The `unmeasured_bands` that lie in front of the layer on `surface` whose measured
+    points are `layer_points_cam` (N, 3): those along which the layer, were it there,
+    would have been measured (its depth on the band's centre line, in the median, within
+    what it shows elsewhere)."""
+    if not len(layer_points_cam):
+        return []
+    z_layer = layer_points_cam[:: max(1, len(layer_points_cam) // 5000), 2]
+    bands = unmeasured_bands(frame, float(np.median(z_layer)))
+    if not bands:
+        return []
+    nearest = float(np.percentile(z_layer, NEAREST_PERCENTILE))
+    intr = frame.intrinsics
+    h, w = frame.shape
+    out = []
+    for b in bands:
+        a = np.deg2rad(b.angle_deg)
+        t = np.linspace(-np.hypot(h, w) / 2, np.hypot(h, w) / 2, 64)
+        u = b.centre_px[0] + t * np.cos(a)
+        v = b.centre_px[1] + t * np.sin(a)
+        on = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        if not on.any():
+            continue
+        rays = np.column_stack(
+            [(u[on] - intr.cx) / intr.fx, (v[on] - intr.cy) / intr.fy, np.ones(int(on.sum()))]
+        )
+        z = surface.ray_intersection(rays)[:, 2]
+        z = z[np.isfinite(z) & (z > 0)]
+        if z.size and float(np.median(z)) < nearest - UNDER_RANGE_MARGIN_M:
+            continue
+        out.append(b)
+    return out

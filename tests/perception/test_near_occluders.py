@@ -1,0 +1,115 @@
+"""Bars in front of the tying layer without depth (`perception.near_occluders`): a cage seen
+nearer than the camera's minimum range, whose outer layer reads as bands of invalid depth
+while the layer behind it reads as a good grid (issue 16, d435_near)."""
+
+import numpy as np
+import pytest
+
+from cell.bench.detect import evaluate_frame
+from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+from perception.frames import CameraIntrinsics, RGBDFrame
+from perception.near_occluders import bands_in_front, unmeasured_bands
+from perception.pipeline import Perception
+from perception.planes import Plane
+from perception.surfaces import PlaneSurface
+
+INTR = CameraIntrinsics(fx=910.0, fy=910.0, cx=640.0, cy=360.0, width=1280, height=720)
+
+
+def _frame(depth: np.ndarray) -> RGBDFrame:
+    color = np.full((*depth.shape, 3), 90, np.uint8)
+    return RGBDFrame(color, depth.astype(np.float32), INTR)
+
+
+def _wall(z_m: float) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return z_m + rng.normal(0.0, 0.002, (INTR.height, INTR.width))
+
+
+def _layer_points(z_m: float) -> np.ndarray:
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-0.3, 0.3, (5000, 2))
+    return np.column_stack([xy, np.full(5000, z_m)])
+
+
+def test_bars_under_range_are_found_across_the_view():
+    depth = _wall(1.5)  # a wall behind the layer at 0.55 m
+    depth[300:326, :] = 0.0  # a horizontal bar 26 px wide, nearer than the range
+    depth[:, 700:724] = 0.0  # a vertical one
+    bands = unmeasured_bands(_frame(depth), 0.55)
+    angles = sorted(b.angle_deg for b in bands)
+    assert 0.0 in angles and 90.0 in angles
+    wide = next(b for b in bands if b.angle_deg == 0.0)
+    assert 16.0 <= wide.width_px <= 40.0 and wide.span > 0.9
+    # In front of a layer at 0.55 m: the layer would have been measured along them.
+    surface = PlaneSurface(Plane.make([0.0, 0.0, -1.0], 0.55))
+    assert len(bands_in_front(_frame(depth), surface, _layer_points(0.55))) >= 2
+
+
+def test_speckle_shadows_and_board_edges_are_not_bars():
+    depth = _wall(1.5)
+    rng = np.random.default_rng(2)
+    depth[rng.random(depth.shape) < 0.05] = 0.0  # speckle
+    depth[:, 400:404] = 0.0  # a 4 px shadow line
+    assert unmeasured_bands(_frame(depth), 0.55) == []
+    board = _wall(1.5)
+    board[:, :500] = 0.0  # a board out of range over the left of the view
+    assert unmeasured_bands(_frame(board), 0.55) == []
+    # A band beside measured depth at the layer itself is a shadow of the layer's bars.
+    shadow = np.full((INTR.height, INTR.width), 1.8)
+    shadow[:, 600:640] = 0.55
+    shadow[:, 640:670] = 0.0
+    assert unmeasured_bands(_frame(shadow), 0.55) == []
+
+
+def test_a_layer_passing_under_the_range_is_not_its_own_occluder():
+    """Vertical bars of a layer seen at an angle, a wall behind: on the layer's near side
+    its bars are under the range, invalid bands with the wall either side. They are the
+    layer itself (the plane there lies nearer than any point it shows), not bars in front;
+    a bar under the range in front of the layer's measured side is."""
+    n = np.array([0.35, 0.0, -1.0])
+    n /= np.linalg.norm(n)
+    plane = Plane.make(n, 0.36 * abs(n[2]))
+    u = (np.arange(INTR.width) - INTR.cx) / INTR.fx
+    z_col = -plane.d / (n[0] * u + n[2])  # the plane's depth down each image column
+    depth = _wall(1.5)
+    bar_cols = [c for c in range(40, INTR.width - 40, 160)]
+    for c in bar_cols:
+        depth[:, c : c + 26] = z_col[c : c + 26][None]
+    depth[(depth < 0.3) & (depth > 0.0)] = 0.0  # the camera's minimum range
+    frame = _frame(depth)
+    measured = [c for c in bar_cols if z_col[c] >= 0.3]
+    assert len(measured) < len(bar_cols)  # some bars are under the range
+    pts = np.column_stack([np.zeros(len(measured)), np.zeros(len(measured)), z_col[measured]])
+    bands = unmeasured_bands(frame, float(np.median(z_col[measured])))
+    assert any(b.angle_deg == 90.0 for b in bands)  # the under-range bars are bands...
+    assert bands_in_front(frame, PlaneSurface(plane), pts) == []  # ...of the layer itself
+    # A horizontal bar in front of the measured side is in front.
+    depth[340:366, :] = 0.0
+    assert any(b.angle_deg == 0.0 for b in bands_in_front(_frame(depth), PlaneSurface(plane), pts))
+
+
+@pytest.fixture(scope="module")
+def under_range_frame():
+    # d435_near, tuning seed 111: the front layer at 0.27 m, under the D435's 0.28 m; the
+    # back layer at 0.54 m was tied through it (8 false crossings).
+    rng = condition_rng("d435_near", 111)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    return cs, scene, sim
+
+
+def test_perception_refuses_the_layer_behind_unmeasured_bars(under_range_frame):
+    cs, scene, sim = under_range_frame
+    result = Perception().run(sim.rgbd)
+    assert result.intersections == []
+    assert result.layer is None
+    assert any("bars in front without depth" in d for d in result.diagnostics)
+    # The bench scores the refusal right, and the back layer tied through it wrong.
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0
+    no_check = Perception()
+    no_check.params = type(no_check.params)(check_unmeasured_bars=False)
+    tied_through = no_check.run(sim.rgbd)
+    ev2 = evaluate_frame(tied_through, sim, scene, cs.noise.min_range_m)
+    assert tied_through.intersections and not ev2["layer_ok"] and ev2["fp"] > 0
