@@ -11,6 +11,7 @@ the bar arms around it are occupied. Works for inclined views, rotated grids, bo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import cv2
@@ -73,6 +74,52 @@ class _LayerGrid:
     occ: npt.NDArray[np.uint8]
     mean_h: npt.NDArray[np.float64]
     has: npt.NDArray[np.bool_]
+
+
+#: A curved layer's crossings sit at their own mid-surface heights, smoothed by a
+#: quadratic in (u, v) over at least this many crossings' readings (else the median).
+HEIGHT_MODEL_MIN_CROSSINGS = 8
+
+
+def mid_height_model(
+    accepted: list[tuple[npt.NDArray[np.float64], float, float | None]], offset: float
+) -> Callable[[npt.NDArray[np.float64]], float] | None:
+    """The mid-surface height above a curved layer's surface as a function of (u, v): a
+    least-squares quadratic (1, u, v, u^2, uv, v^2) through the crossings' own readings,
+    once trimmed of those more than 3 robust sigmas off. A cylinder fitted to the bars'
+    surfaces is off by 5-30 % in radius (two bar families and mixed pixels); its height
+    above the true mid-surface then grows toward the sides, where every crossing placed
+    at the layer's one median height came out up to 8 px off in the image. None with too
+    few readings (the median height stands)."""
+    rows = [(x[0], x[1], o) for x, _, o in accepted if o is not None]
+    if len(rows) < HEIGHT_MODEL_MIN_CROSSINGS:
+        return None
+    a = np.asarray(rows, dtype=np.float64)
+    u, v, h = a[:, 0], a[:, 1], a[:, 2]
+    u0, v0 = float(u.mean()), float(v.mean())
+
+    def design(uu: npt.NDArray[np.float64], vv: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        du, dv = uu - u0, vv - v0
+        return np.column_stack([np.ones_like(du), du, dv, du * du, du * dv, dv * dv])
+
+    A = design(u, v)
+    keep = np.ones(len(h), dtype=bool)
+    coef: npt.NDArray[np.float64] = np.zeros(6)
+    for _ in range(2):
+        coef = np.asarray(np.linalg.lstsq(A[keep], h[keep], rcond=None)[0], dtype=np.float64)
+        r = h - A @ coef
+        sigma = 1.4826 * float(np.median(np.abs(r[keep]))) + 1e-4
+        keep = np.abs(r) <= 3.0 * sigma
+        if keep.sum() < HEIGHT_MODEL_MIN_CROSSINGS:
+            return None
+    # Beyond the crossings read, the model is not extrapolated past their range of heights.
+    lo, hi = float(h[keep].min()), float(h[keep].max())
+
+    def height(x: npt.NDArray[np.float64]) -> float:
+        val = float((design(np.array([x[0]]), np.array([x[1]])) @ coef)[0])
+        return min(max(val, lo), hi)
+
+    return height
 
 
 class GridDetector:
@@ -210,9 +257,11 @@ class GridDetector:
         self.last_bar_directions = tuple(
             _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
         )
+        height = mid_height_model(accepted, offset) if top.surface is not None else None
         for x0, score, _ in accepted:
             x = self._visible_half_correction(x0, surface, a_set, b_set)
-            p3 = surface.from_uvh([[x[0], x[1], offset]])[0]
+            h = offset if height is None else height(x0)
+            p3 = surface.from_uvh([[x[0], x[1], h]])[0]
             self.last_crossings_cam.append(p3)
             if p3[2] <= 0:
                 continue

@@ -10,7 +10,7 @@ from cell.bench.detect import evaluate_frame, split_targets
 from drivers.sim.cage import CageSpec, CylinderWrap, LayerSpec, build_cage
 from drivers.sim.conditions import condition_rng, draw_condition, render_condition
 from perception.curved_layers import fit_cylinder
-from perception.grid_detector import GridDetector
+from perception.grid_detector import GridDetector, mid_height_model
 from perception.layers import Cloud, LayerParams, segment_semantic
 from perception.pipeline import Perception
 from perception.pose.stages import FuzzyPoseStage
@@ -126,3 +126,32 @@ def test_pipeline_ties_a_pile_cage_with_local_normals(seed: int) -> None:
     # z is the local normal (a single plane's normal would be 20-50 deg off at the sides;
     # seed 6's 0.28 m cage is fitted ~30 % wide, which tilts its sides by up to ~9 deg).
     assert np.percentile(tilts, 90) < 12.0
+
+
+def testmid_height_model_follows_the_crossings_readings():
+    """The mid-surface height over a fitted cylinder grows toward the sides where its
+    radius is off: a quadratic through the crossings' own readings gives it, an outlier
+    reading trimmed, clamped to the range read."""
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-0.3, 0.3, 30)
+    v = rng.uniform(-0.3, 0.3, 30)
+    h = -0.004 + 0.05 * u**2 + rng.normal(0.0, 0.0005, 30)
+    h[3] = 0.05  # a misread ridge
+    accepted = [(np.array([a, b]), 1.0, float(c)) for a, b, c in zip(u, v, h, strict=True)]
+    height = mid_height_model(accepted, float(np.median(h)))
+    assert height is not None
+    for a in (-0.25, 0.0, 0.25):
+        assert height(np.array([a, 0.1])) == pytest.approx(-0.004 + 0.05 * a * a, abs=0.0012)
+    assert height(np.array([5.0, 0.0])) <= float(np.sort(h)[-2]) + 1e-9  # not extrapolated
+    assert mid_height_model(accepted[:5], 0.0) is None  # too few: the median height stands
+
+
+def test_pile_cage_crossings_land_where_the_bars_cross():
+    """cylinder_tof, tuning seed 104: a cylinder fitted 9 % small put the crossings toward
+    the far side 6-8 px off (5 false, 5 missed) at the layer's one median height."""
+    rng = condition_rng("cylinder_tof", 104)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["tp"] >= 20 and ev["fp"] == 0 and ev["fn"] <= 1, ev
