@@ -76,21 +76,24 @@ class _LayerGrid:
     has: npt.NDArray[np.bool_]
 
 
-#: A curved layer's crossings sit at their own mid-surface heights, smoothed by a
-#: quadratic in (u, v) over at least this many crossings' readings (else the median).
+#: A layer's crossings sit at their own mid-surface heights, a quadratic in (u, v) over at
+#: least this many crossings' readings (else the layer's median).
 HEIGHT_MODEL_MIN_CROSSINGS = 8
 
 
 def mid_height_model(
     accepted: list[tuple[npt.NDArray[np.float64], float, float | None]], offset: float
 ) -> Callable[[npt.NDArray[np.float64]], float] | None:
-    """The mid-surface height above a curved layer's surface as a function of (u, v): a
+    """The mid-surface height above a layer's surface as a function of (u, v): a
     least-squares quadratic (1, u, v, u^2, uv, v^2) through the crossings' own readings,
-    once trimmed of those more than 3 robust sigmas off. A cylinder fitted to the bars'
-    surfaces is off by 5-30 % in radius (two bar families and mixed pixels); its height
-    above the true mid-surface then grows toward the sides, where every crossing placed
-    at the layer's one median height came out up to 8 px off in the image. None with too
-    few readings (the median height stands)."""
+    once trimmed of those more than 3 robust sigmas off. A cylinder fitted to the bars' surfaces is off by 5-30 % in radius
+    (two bar families and mixed pixels); its height above the true mid-surface then grows
+    toward the sides, where every crossing placed at the layer's one median height came out
+    up to 8 px off in the image; bars bowed 12-25 mm out of a flat layer put crossings at
+    the image's sides 5-9 px off the same way. A single reading is noisy (+-2.5 mm); the
+    model smooths it (the median residual of a crossing's nearest readings, tried on top,
+    followed the bows no better and cost pose accuracy). None with too few readings (the
+    median height stands)."""
     rows = [(x[0], x[1], o) for x, _, o in accepted if o is not None]
     if len(rows) < HEIGHT_MODEL_MIN_CROSSINGS:
         return None
@@ -257,7 +260,7 @@ class GridDetector:
         self.last_bar_directions = tuple(
             _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
         )
-        height = mid_height_model(accepted, offset) if top.surface is not None else None
+        height = mid_height_model(accepted, offset)
         for x0, score, _ in accepted:
             x = self._visible_half_correction(x0, surface, a_set, b_set)
             h = offset if height is None else height(x0)
