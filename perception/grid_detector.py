@@ -76,6 +76,10 @@ class _LayerGrid:
     has: npt.NDArray[np.bool_]
 
 
+#: The ridge-gap diameter needs this many crossings with both ridges read.
+RIDGE_MIN_CROSSINGS = 8
+
+
 #: A layer's crossings sit at their own mid-surface heights, a quadratic in (u, v) over at
 #: least this many crossings' readings (else the layer's median).
 HEIGHT_MODEL_MIN_CROSSINGS = 8
@@ -135,6 +139,13 @@ class GridDetector:
         self._base_params = self.params
         self.last_bar_diameter_m: float | None = None
         self.last_mid_plane_offset_m: float | None = None
+        #: The front bars' diameter read in depth: the median over the crossings of the
+        #: gap between their two bars' ridges (the front bar's top stands its diameter
+        #: above the back bar's); None with fewer than RIDGE_MIN_CROSSINGS read. On bars a
+        #: few pixels wide the width in pixels reads 30 % short to 60 % long (mixed and
+        #: flying pixels at the edges), the ridges within about 2.5 mm.
+        self.last_ridge_diameter_m: float | None = None
+        self._ridge_gaps: list[float] = []
         self.last_spacing_m: float | None = None
         #: The last layer's mid-plane through its crossings (`_mid_plane`), None when the
         #: last `detect` found no crossing.
@@ -217,6 +228,8 @@ class GridDetector:
 
     def detect(self, top: TopLayer) -> list[Detection]:
         p = self.params
+        self._ridge_gaps = []
+        self.last_ridge_diameter_m = None
         self.last_mid_plane = None
         self.last_bar_directions = ()
         self.last_crossings_cam = []
@@ -250,6 +263,8 @@ class GridDetector:
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
+        if len(self._ridge_gaps) >= RIDGE_MIN_CROSSINGS:
+            self.last_ridge_diameter_m = float(np.median(self._ridge_gaps))
         # Each crossing at its own mid-plane height (where its ridges were read).
         mids = np.array(
             [surface.from_uvh([[x[0], x[1], o]])[0] for x, _, o in accepted if o is not None]
@@ -382,7 +397,10 @@ class GridDetector:
                 # 90th percentile: cells at the silhouette average in side surfaces and
                 # multipath pushes steel edges back, so lower readings are biased low.
                 ridges.append(float(np.percentile(vals, 90)))
-        return min(ridges) if len(ridges) == 2 else None
+        if len(ridges) != 2:
+            return None
+        self._ridge_gaps.append(abs(ridges[0] - ridges[1]))
+        return min(ridges)
 
     # -- bar directions and positions -------------------------------------------------
 

@@ -121,6 +121,11 @@ class BarMeasurement:
 
     diameter_m: float | None = None
     spacing_m: float | None = None
+    #: The front bars' diameter read in depth (`GridDetector.last_ridge_diameter_m`), and
+    #: how many pixels wide the bars are in the image (the smaller of the two diameters at
+    #: the layer's median distance); None where not measured.
+    ridge_diameter_m: float | None = None
+    width_px: float | None = None
 
 
 #: A pose stage fills `cam_T_obj` and `pose_info` of the items, given the frame, the tying
@@ -270,7 +275,13 @@ class Perception:
             for k, (d, m) in enumerate(zip(ordered, masks, strict=True))
         ]
         if self.pose_stage is not None:
-            self.pose_stage(frame, top, items, BarMeasurement(bar_d, spacing))
+            ridge_d = getattr(self.detector, "last_ridge_diameter_m", None)
+            dist = _layer_distance_m(top)
+            # The narrower reading says how thin the bars are (a wide one may be the edges'
+            # flying pixels).
+            narrow = min(d for d in (bar_d, ridge_d) if d) if (bar_d or ridge_d) else None
+            width_px = narrow * frame.intrinsics.fx / dist if narrow and dist > 0 else None
+            self.pose_stage(frame, top, items, BarMeasurement(bar_d, spacing, ridge_d, width_px))
             lap("pose")
         return PerceptionResult(
             top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing, search

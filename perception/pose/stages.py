@@ -47,6 +47,9 @@ STANDARD_DIAMETERS_M = (0.006, 0.008, 0.010, 0.012, 0.014, 0.016, 0.020, 0.025, 
 #: The grid detector's bar width comes from profile peaks on a 2 mm occupancy grid closed by
 #: one cell, which widens bars by about 2 mm (measured on the simulator presets).
 WIDTH_ESTIMATE_BIAS_M = 0.002
+#: Bars narrower than this in the image (px) have their model diameter capped by the one
+#: read in depth from the ridges (`IntersectionPoseStage.diameter`).
+RIDGE_BELOW_PX = 5.0
 #: The bar diameter used when neither the caller nor the pipeline's measurement gives one.
 DEFAULT_DIAMETER_M = 0.010
 #: Largest angle between an estimated intersection z axis and the layer normal that the
@@ -133,11 +136,23 @@ class IntersectionPoseStage:
         return self._estimators[key]
 
     def diameter(self, bars: BarMeasurement) -> float:
-        """The bar diameter of the model: the given one, else the measured one snapped."""
+        """The bar diameter of the model: the given one, else the measured one snapped.
+
+        On bars under `RIDGE_BELOW_PX` wide the width in pixels is unreliable: mixed and
+        flying pixels at the edges read it 30 % short to 60 % long. There the diameter
+        read in depth from the ridges (`BarMeasurement.ridge_diameter_m`, within ~2.5 mm)
+        caps it: of the two, the smaller. A model wider than the bars as observed (the
+        edges lost) fails the render-and-compare gate, one a size thinner does not, and
+        the layer's depth bias it leaves is taken out against the mid-plane
+        (`onto_mid_surface`)."""
         if self.bar_diameter_m is not None:
             return self.bar_diameter_m
         est = bars.diameter_m
-        return snap_diameter(est) if est is not None else DEFAULT_DIAMETER_M
+        d = snap_diameter(est) if est is not None else DEFAULT_DIAMETER_M
+        ridge = bars.ridge_diameter_m
+        if ridge is not None and bars.width_px is not None and bars.width_px < RIDGE_BELOW_PX:
+            d = min(d, min(STANDARD_DIAMETERS_M, key=lambda s: abs(s - ridge)))
+        return d
 
     def __call__(
         self,

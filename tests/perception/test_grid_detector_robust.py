@@ -219,3 +219,15 @@ def test_thick_front_bar_is_held_whole():
     assert len(errors) >= 20
     assert np.percentile(errors, 90) < 0.005, np.percentile(errors, 90)
     assert min(it.mask.pixel_count for it in result.intersections) >= 50
+
+
+def test_ridge_gap_reads_the_front_bars_diameter_on_a_thin_tof_mesh():
+    """tof_512x424, tuning seed 101: 10 / 8 mm bars about 4 px wide read 15 mm wide (their
+    edges' flying pixels inside the band); the gap between the two bars' ridges reads the
+    front bar's diameter in depth."""
+    _, sim = _frame("tof_512x424", 101, 1)
+    found = segment_semantic(sim.rgbd, det := GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    assert det.last_bar_diameter_m is not None and det.last_bar_diameter_m > 0.013
+    assert det.last_ridge_diameter_m is not None
+    assert 0.007 <= det.last_ridge_diameter_m <= 0.0115

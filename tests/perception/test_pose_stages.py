@@ -76,6 +76,20 @@ def test_the_bar_diameter_comes_from_the_caller_or_the_measurement_passed_in() -
     assert IntersectionPoseStage(0.016).diameter(BarMeasurement(0.010, None)) == 0.016
 
 
+def test_thin_bars_model_is_capped_by_the_ridge_diameter() -> None:
+    """On bars a few pixels wide the width reads long where flying pixels line the edges
+    (15 mm for 10/8 mm bars on a 512x424 ToF at 0.9 m): the ridge gap caps the model; a
+    ridge reading larger than the width does not widen it, and wide bars keep the width."""
+    stage = IntersectionPoseStage()
+    over = BarMeasurement(0.0152, 0.15, ridge_diameter_m=0.0083, width_px=3.0)
+    assert stage.diameter(over) == 0.008
+    under = BarMeasurement(0.0066, 0.15, ridge_diameter_m=0.0105, width_px=2.4)
+    assert stage.diameter(under) == snap_diameter(0.0066)
+    wide = BarMeasurement(0.0152, 0.15, ridge_diameter_m=0.0083, width_px=12.0)
+    assert stage.diameter(wide) == snap_diameter(0.0152)
+    assert stage.diameter(BarMeasurement(0.0152, 0.15, None, 3.0)) == snap_diameter(0.0152)
+
+
 def test_the_layers_depth_bias_is_taken_out_against_its_mid_plane() -> None:
     """Poses all 4 mm in front of the mid-plane (a model too thin for the bars), on a
     layer bowed by +-3 mm: they move back by the shared 4 mm and keep their own heights;
