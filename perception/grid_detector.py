@@ -11,7 +11,7 @@ the bar arms around it are occupied. Works for inclined views, rotated grids, bo
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import warnings
 from dataclasses import dataclass, replace
 
 import cv2
@@ -85,31 +85,54 @@ RIDGE_MIN_CROSSINGS = 8
 HEIGHT_MODEL_MIN_CROSSINGS = 8
 
 
+@dataclass(frozen=True)
+class MidHeightModel:
+    """The mid-surface height above a layer's surface, h(u, v) = c . (1, du, dv, du^2,
+    du dv, dv^2) about (u0, v0), clamped to the heights read [lo_m, hi_m]; `span_m` is
+    the smaller extent of the readings along u and v."""
+
+    coef: npt.NDArray[np.float64]
+    u0: float
+    v0: float
+    lo_m: float
+    hi_m: float
+    span_m: float
+
+    def __call__(self, x: npt.NDArray[np.float64]) -> float:
+        du, dv = float(x[0]) - self.u0, float(x[1]) - self.v0
+        val = float(self.coef @ np.array([1.0, du, dv, du * du, du * dv, dv * dv]))
+        return min(max(val, self.lo_m), self.hi_m)
+
+    @property
+    def curvature_per_m(self) -> float:
+        """The largest principal curvature of the height field (1/m): 1 / R where the
+        surface bends with radius R away from the fitted one."""
+        c = self.coef
+        hessian = np.array([[2.0 * c[3], c[4]], [c[4], 2.0 * c[5]]])
+        return float(np.abs(np.linalg.eigvalsh(hessian)).max())
+
+
 def mid_height_model(
-    accepted: list[tuple[npt.NDArray[np.float64], float, float | None]], offset: float
-) -> Callable[[npt.NDArray[np.float64]], float] | None:
+    accepted: list[tuple[npt.NDArray[np.float64], float, float | None]],
+) -> MidHeightModel | None:
     """The mid-surface height above a layer's surface as a function of (u, v): a
     least-squares quadratic (1, u, v, u^2, uv, v^2) through the crossings' own readings,
-    once trimmed of those more than 3 robust sigmas off. A cylinder fitted to the bars' surfaces is off by 5-30 % in radius
-    (two bar families and mixed pixels); its height above the true mid-surface then grows
-    toward the sides, where every crossing placed at the layer's one median height came out
-    up to 8 px off in the image; bars bowed 12-25 mm out of a flat layer put crossings at
-    the image's sides 5-9 px off the same way. A single reading is noisy (+-2.5 mm); the
-    model smooths it (the median residual of a crossing's nearest readings, tried on top,
-    followed the bows no better and cost pose accuracy). None with too few readings (the
-    median height stands)."""
+    once trimmed of those more than 3 robust sigmas off. A cylinder fitted to the bars'
+    surfaces is off by 5-30 % in radius (two bar families and mixed pixels); its height
+    above the true mid-surface then grows toward the sides, where every crossing placed at
+    the layer's one median height came out up to 8 px off in the image; bars bowed
+    12-25 mm out of a flat layer put crossings at the image's sides 5-9 px off the same
+    way. A single reading is noisy (+-2.5 mm); the model smooths it (the median residual
+    of a crossing's nearest readings, tried on top, followed the bows no better and cost
+    pose accuracy). None with too few readings (the median height stands)."""
     rows = [(x[0], x[1], o) for x, _, o in accepted if o is not None]
     if len(rows) < HEIGHT_MODEL_MIN_CROSSINGS:
         return None
     a = np.asarray(rows, dtype=np.float64)
     u, v, h = a[:, 0], a[:, 1], a[:, 2]
     u0, v0 = float(u.mean()), float(v.mean())
-
-    def design(uu: npt.NDArray[np.float64], vv: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        du, dv = uu - u0, vv - v0
-        return np.column_stack([np.ones_like(du), du, dv, du * du, du * dv, dv * dv])
-
-    A = design(u, v)
+    du, dv = u - u0, v - v0
+    A = np.column_stack([np.ones_like(du), du, dv, du * du, du * dv, dv * dv])
     keep = np.ones(len(h), dtype=bool)
     coef: npt.NDArray[np.float64] = np.zeros(6)
     for _ in range(2):
@@ -120,13 +143,8 @@ def mid_height_model(
         if keep.sum() < HEIGHT_MODEL_MIN_CROSSINGS:
             return None
     # Beyond the crossings read, the model is not extrapolated past their range of heights.
-    lo, hi = float(h[keep].min()), float(h[keep].max())
-
-    def height(x: npt.NDArray[np.float64]) -> float:
-        val = float((design(np.array([x[0]]), np.array([x[1]])) @ coef)[0])
-        return min(max(val, lo), hi)
-
-    return height
+    span = min(float(np.ptp(u[keep])), float(np.ptp(v[keep])))
+    return MidHeightModel(coef, u0, v0, float(h[keep].min()), float(h[keep].max()), span)
 
 
 class GridDetector:
@@ -146,6 +164,9 @@ class GridDetector:
         #: flying pixels at the edges), the ridges within about 2.5 mm.
         self.last_ridge_diameter_m: float | None = None
         self._ridge_gaps: list[float] = []
+        #: The last layer's mid-surface height model (`mid_height_model`), None when too
+        #: few crossings were read.
+        self.last_height_model: MidHeightModel | None = None
         self.last_spacing_m: float | None = None
         #: The last layer's mid-plane through its crossings (`_mid_plane`), None when the
         #: last `detect` found no crossing.
@@ -230,6 +251,7 @@ class GridDetector:
         p = self.params
         self._ridge_gaps = []
         self.last_ridge_diameter_m = None
+        self.last_height_model = None
         self.last_mid_plane = None
         self.last_bar_directions = ()
         self.last_crossings_cam = []
@@ -245,19 +267,17 @@ class GridDetector:
         intr = top.frame.intrinsics
         integral = np.asarray(cv2.integral(occ), dtype=np.int32)  # int32 for uint8 input
         dets: list[Detection] = []
-        accepted: list[tuple[npt.NDArray[np.float64], float, float | None]] = []
+        candidates = []
         for oa in a_set.offsets_m:
             for ob in b_set.offsets_m:
                 x = _cross(a_set.normal, oa, b_set.normal, ob)
                 if x is None or not ((lo < x) & (x < hi)).all():
                     continue
-                x = self._refine(occ, lo, x, a_set, b_set)
-                score = self._support(integral, lo, x, a_set, b_set)
-                if score is None:
-                    continue
-                accepted.append(
-                    (x, float(score), self._mid_plane_offset(mean_h, has, lo, x, a_set, b_set))
-                )
+                candidates.append(self._refine(occ, lo, x, a_set, b_set))
+        scores = self._supports(integral, lo, candidates, a_set, b_set)
+        kept = [(x, sc) for x, sc in zip(candidates, scores, strict=True) if sc is not None]
+        heights = self._mid_plane_offsets(mean_h, has, lo, [x for x, _ in kept], a_set, b_set)
+        accepted = [(x, float(sc), o) for (x, sc), o in zip(kept, heights, strict=True)]
         # One mid-plane offset for the layer (the median over its crossings): a single
         # crossing's ridge reading is noisy (+-2.5 mm), the layer's is not.
         offsets = [o for _, _, o in accepted if o is not None]
@@ -275,7 +295,8 @@ class GridDetector:
         self.last_bar_directions = tuple(
             _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
         )
-        height = mid_height_model(accepted, offset)
+        height = mid_height_model(accepted)
+        self.last_height_model = height
         for x0, score, _ in accepted:
             x = self._visible_half_correction(x0, surface, a_set, b_set)
             h = offset if height is None else height(x0)
@@ -364,16 +385,16 @@ class GridDetector:
         y = _cross(a.normal, oa, b.normal, ob)
         return x if y is None else y
 
-    def _mid_plane_offset(
+    def _mid_plane_offsets(
         self,
         mean_h: npt.NDArray[np.float64],
         has: npt.NDArray[np.bool_],
         lo: npt.NDArray[np.float64],
-        x: npt.NDArray[np.float64],
+        xs: list[npt.NDArray[np.float64]],
         a: BarSet,
         b: BarSet,
-    ) -> float | None:
-        """Signed offset along n from the fitted plane to the crossing's mid-plane.
+    ) -> list[float | None]:
+        """Signed offset along n from the fitted plane to each crossing's mid-plane.
 
         The fitted plane runs through the visible bar surfaces, a few mm in front of the
         crossing origin. The back bar of the crossing has its axis r_f/2 + r_b/2 below the
@@ -382,25 +403,36 @@ class GridDetector:
         8 mm bars). So the offset is the height of the lower of the two bars' ridges, read
         on their arms next to the crossing; no diameter estimate is needed.
         """
+        if not xs:
+            return []
         d = max(a.diameter_m, b.diameter_m, 0.005)
         cell = self.params.cell_m
         h, w = has.shape
+        X = np.asarray(xs, dtype=np.float64)
+        t = np.concatenate([np.linspace(1.5 * d, 4.0 * d, 8)[:, None] * [1.0, -1.0]]).ravel()
         ridges = []
         for s_ in (a, b):
-            vals = []
-            for t in np.linspace(1.5 * d, 4.0 * d, 8):
-                for sign in (1.0, -1.0):
-                    c = np.floor((x + sign * t * s_.direction - lo) / cell).astype(int)
-                    if 0 <= c[0] < w and 0 <= c[1] < h and has[c[1], c[0]]:
-                        vals.append(mean_h[c[1], c[0]])
-            if len(vals) >= 3:
-                # 90th percentile: cells at the silhouette average in side surfaces and
-                # multipath pushes steel edges back, so lower readings are biased low.
-                ridges.append(float(np.percentile(vals, 90)))
-        if len(ridges) != 2:
-            return None
-        self._ridge_gaps.append(abs(ridges[0] - ridges[1]))
-        return min(ridges)
+            pts = X[:, None, :] + t[None, :, None] * s_.direction  # (n, 16, 2)
+            c = np.floor((pts - lo) / cell).astype(int)
+            inside = (c[..., 0] >= 0) & (c[..., 0] < w) & (c[..., 1] >= 0) & (c[..., 1] < h)
+            cx, cy = np.clip(c[..., 0], 0, w - 1), np.clip(c[..., 1], 0, h - 1)
+            on = inside & has[cy, cx]
+            vals = np.where(on, mean_h[cy, cx], np.nan)
+            # 90th percentile: cells at the silhouette average in side surfaces and
+            # multipath pushes steel edges back, so lower readings are biased low.
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ridge = np.nanpercentile(vals, 90, axis=1)
+            ridges.append(np.where(on.sum(axis=1) >= 3, ridge, np.nan))
+        r_a, r_b = ridges
+        out: list[float | None] = []
+        for ra, rb in zip(r_a, r_b, strict=True):
+            if np.isfinite(ra) and np.isfinite(rb):
+                self._ridge_gaps.append(abs(float(ra) - float(rb)))
+                out.append(min(float(ra), float(rb)))
+            else:
+                out.append(None)
+        return out
 
     # -- bar directions and positions -------------------------------------------------
 
@@ -538,53 +570,79 @@ class GridDetector:
         y = _cross(a.normal, oa, b.normal, ob)
         return x if y is None else y
 
-    def _support(
+    def _supports(
         self,
         integral: npt.NDArray[np.int32],
         lo: npt.NDArray[np.float64],
-        x: npt.NDArray[np.float64],
+        xs: list[npt.NDArray[np.float64]],
         a: BarSet,
         b: BarSet,
-    ) -> float | None:
-        """Mean occupancy of the four bar arms around the crossing; None when unsupported.
-
-        All samples of a crossing are looked up at once as box sums of the occupancy's
-        integral image.
-        """
+    ) -> list[float | None]:
+        """Mean occupancy of the four bar arms around each crossing of `xs`; None where
+        unsupported: its centre empty, or fewer than three of its arms in view (and one
+        per bar) occupied along the axis and empty beside it (`arm_support`)."""
+        if not xs:
+            return []
         p = self.params
         d = max(a.diameter_m, b.diameter_m, 0.005)
-        centre = _box_any(integral, lo, p.cell_m, x[None], 1.0 * d)[0]
-        if centre != 1:
-            return None
-        steps = np.linspace(1.5 * d, max(0.025, 4.0 * d), 6)
-        # A bar is occupied along its axis and empty beside it; a filled surface (a board)
-        # is occupied beside the "bar" too and is rejected.
-        flank = 1.5 * d + 0.004
-        fractions, per_bar = [], {0: 0, 1: 0}
-        for k, s_ in enumerate((a, b)):
-            side = np.array([-s_.direction[1], s_.direction[0]])
-            for sign in (1.0, -1.0):
-                axis_pts = x + sign * steps[:, None] * s_.direction
-                known = _box_any(integral, lo, p.cell_m, axis_pts, 0.5 * d)
-                known = known[known >= 0]
-                if len(known) < 3:
-                    continue  # the arm leaves the observed area
-                beside_pts = np.concatenate(
-                    [axis_pts[2:] + flank * side, axis_pts[2:] - flank * side]
-                )
-                beside = _box_any(integral, lo, p.cell_m, beside_pts, 0.25 * d)
-                beside = beside[beside >= 0]
-                empty_beside = 1.0 - float(beside.mean()) if len(beside) else 1.0
-                frac = float(known.mean()) if empty_beside >= 0.6 else 0.0
-                fractions.append(frac)
-                if frac >= p.arm_support_min:
-                    per_bar[k] += 1
-        if len(fractions) < 2 or per_bar[0] == 0 or per_bar[1] == 0:
-            return None
-        supported = sum(f >= p.arm_support_min for f in fractions)
-        if supported < min(3, len(fractions)):
-            return None
-        return float(np.mean(fractions))
+        X = np.asarray(xs, dtype=np.float64)
+        centre = _box_any(integral, lo, p.cell_m, X, 1.0 * d) == 1
+        support = arm_support(integral, lo, p.cell_m, X, a, b, p.arm_support_min)
+        return [
+            float(f) if c and np.isfinite(f) else None for c, f in zip(centre, support, strict=True)
+        ]
+
+
+def arm_support(
+    integral: npt.NDArray[np.int32],
+    lo: npt.NDArray[np.float64],
+    cell_m: float,
+    x: npt.NDArray[np.float64],
+    a: BarSet,
+    b: BarSet,
+    arm_support_min: float,
+) -> npt.NDArray[np.float64]:
+    """Mean occupancy of the arms in view of each crossing `x` (n, 2) of bar sets `a`
+    and `b`, NaN where unsupported.
+
+    An arm is six box lookups along its bar from 1.5 to 4 diameters out; it is in view
+    when three of them fall on the raster, and counts with its occupied share when the
+    flanks beside it (1.5 diameters + 4 mm off the axis) are at least 60 % empty, else
+    with 0 (a board is occupied beside its "bars" too). A crossing needs two arms in view,
+    an occupied one (>= `arm_support_min`) on each bar and at least three occupied (or all
+    in view). All crossings are looked up at once in the occupancy's integral image."""
+    n = len(x)
+    d = max(a.diameter_m, b.diameter_m, 0.005)
+    steps = np.linspace(1.5 * d, max(0.025, 4.0 * d), 6)
+    flank = 1.5 * d + 0.004
+    fracs = np.zeros((n, 4))
+    used = np.zeros((n, 4), dtype=bool)
+    for arm, (s_, sign) in enumerate(((a, 1.0), (a, -1.0), (b, 1.0), (b, -1.0))):
+        side = np.array([-s_.direction[1], s_.direction[0]])
+        axis_pts = x[:, None, :] + sign * steps[None, :, None] * s_.direction  # (n, 6, 2)
+        known = _box_any(integral, lo, cell_m, axis_pts.reshape(-1, 2), 0.5 * d).reshape(n, -1)
+        beside_pts = np.concatenate(
+            [axis_pts[:, 2:] + flank * side, axis_pts[:, 2:] - flank * side], axis=1
+        )
+        beside = _box_any(integral, lo, cell_m, beside_pts.reshape(-1, 2), 0.25 * d)
+        beside = beside.reshape(n, -1)
+        n_known = (known >= 0).sum(axis=1)
+        known_mean = np.where(known > 0, 1.0, 0.0).sum(axis=1) / np.maximum(n_known, 1)
+        n_beside = (beside >= 0).sum(axis=1)
+        beside_mean = np.where(beside > 0, 1.0, 0.0).sum(axis=1) / np.maximum(n_beside, 1)
+        empty_beside = np.where(n_beside > 0, 1.0 - beside_mean, 1.0)
+        used[:, arm] = n_known >= 3
+        fracs[:, arm] = np.where(empty_beside >= 0.6, known_mean, 0.0)
+    ok_arm = used & (fracs >= arm_support_min)
+    n_used = used.sum(axis=1)
+    good = (
+        (n_used >= 2)
+        & ok_arm[:, :2].any(axis=1)
+        & ok_arm[:, 2:].any(axis=1)
+        & (ok_arm.sum(axis=1) >= np.minimum(3, n_used))
+    )
+    mean = np.where(used, fracs, 0.0).sum(axis=1) / np.maximum(n_used, 1)
+    return np.where(good, mean, np.nan)
 
 
 def _occupied_cells(

@@ -37,6 +37,7 @@ from perception.grid_detector import (
     _box_any,
     _direction_3d,
     _occupied_cells,
+    arm_support,
 )
 from perception.layers import TopLayer
 
@@ -162,9 +163,8 @@ def crossing_support(
 ) -> npt.NDArray[np.float64]:
     """Mean arm occupancy of every supported crossing of the two bar sets.
 
-    The test of `GridDetector._support` (centre occupied; of the four arms in view at least
-    three, and one per bar, occupied along the axis and empty beside it), done for all bar
-    pairs at once with its box lookups (`_box_any`), without the per-crossing local refit.
+    The test of `GridDetector._supports` (centre occupied; `arm_support`) for all bar
+    pairs, without the per-crossing local refit.
     """
     cell = det.params.cell_m
     oa, ob = np.meshgrid(a.offsets_m, b.offsets_m, indexing="ij")
@@ -183,36 +183,8 @@ def crossing_support(
     x = x[centre]
     if not len(x):
         return np.zeros(0)
-    steps = np.linspace(1.5 * d, max(0.025, 4.0 * d), 6)
-    flank = 1.5 * d + 0.004
-    fracs, valid = [], []
-    for s_ in (a, b):
-        side = np.array([-s_.direction[1], s_.direction[0]])
-        for sign in (1.0, -1.0):
-            axis_pts = x[:, None, :] + sign * steps[None, :, None] * s_.direction  # (n, 6, 2)
-            known = _box_any(integral, lo, cell, axis_pts.reshape(-1, 2), 0.5 * d).reshape(-1, 6)
-            n_known = (known >= 0).sum(axis=1)
-            occ_mean = np.where(known > 0, 1.0, 0.0).sum(axis=1) / np.maximum(n_known, 1)
-            beside_pts = np.concatenate(
-                [axis_pts[:, 2:] + flank * side, axis_pts[:, 2:] - flank * side], axis=1
-            )
-            beside = _box_any(integral, lo, cell, beside_pts.reshape(-1, 2), 0.25 * d).reshape(
-                len(x), -1
-            )
-            n_b = (beside >= 0).sum(axis=1)
-            beside_mean = np.where(beside > 0, 1.0, 0.0).sum(axis=1) / np.maximum(n_b, 1)
-            empty_beside = np.where(n_b > 0, 1.0 - beside_mean, 1.0)
-            fracs.append(np.where(empty_beside >= 0.6, occ_mean, 0.0))
-            valid.append(n_known >= 3)
-    f = np.stack(fracs, axis=1)  # (n, 4): a+, a-, b+, b-
-    v = np.stack(valid, axis=1)
-    ok_arm = v & (f >= det.params.arm_support_min)
-    n_valid = v.sum(axis=1)
-    per_a = ok_arm[:, :2].any(axis=1)
-    per_b = ok_arm[:, 2:].any(axis=1)
-    good = (n_valid >= 2) & per_a & per_b & (ok_arm.sum(axis=1) >= np.minimum(3, n_valid))
-    mean_f = (f * v).sum(axis=1) / np.maximum(n_valid, 1)
-    return np.asarray(mean_f[good], dtype=np.float64)
+    support = arm_support(integral, lo, cell, x, a, b, det.params.arm_support_min)
+    return np.asarray(support[np.isfinite(support)], dtype=np.float64)
 
 
 def coarse_bound(top: TopLayer, cell_m: float, params: EvidenceParams | None = None) -> float:

@@ -967,6 +967,21 @@ def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:
     return replace(top, mid_plane=mid) if isinstance(mid, Plane) else top
 
 
+#: A layer whose crossings' mid-surface heights (`GridDetector.last_height_model`), read
+#: over at least FLAT_SPAN_M both ways, bend less than FLAT_CURVATURE_PER_M (a radius
+#: over 2 m) is flat: no cylinder is fitted to it. Flat layers read under 0.4 /m (bowed
+#: bars included), the pile and column cages (radius 0.25-1.0 m) above 0.9.
+FLAT_SPAN_M = 0.25
+FLAT_CURVATURE_PER_M = 0.5
+
+
+def _reads_flat(detector: LayerDetector) -> bool:
+    model = getattr(detector, "last_height_model", None)
+    if model is None or not hasattr(model, "curvature_per_m"):
+        return False
+    return bool(model.span_m >= FLAT_SPAN_M and model.curvature_per_m < FLAT_CURVATURE_PER_M)
+
+
 def _curved_or_flat(
     cloud: Cloud,
     top: TopLayer,
@@ -979,7 +994,7 @@ def _curved_or_flat(
     """The chosen plane's layer, or the cylinder through its strip where that holds clearly
     more crossings (`perception.curved_layers`). The detector's measurements (bar diameter,
     spacing, mid-plane) stay those of the layer returned."""
-    if not params.curved:
+    if not params.curved or _reads_flat(detector):
         return top, dets
     from perception.curved_layers import cylinder_layer, more_crossings
 

@@ -44,9 +44,9 @@ def intersection_masks(
     block_px: int = 21,
     c: float = 5.0,
 ) -> list[IntersectionMask]:
-    """One mask per detection, in the same order."""
-    gray = cv2.cvtColor(top_image, cv2.COLOR_RGB2GRAY)
-    h, w = gray.shape
+    """One mask per detection, in the same order. `top_image` may be the whole colour
+    image: only its pixels in `layer_mask` are used (each box's crop is masked)."""
+    h, w = layer_mask.shape
     out = []
     for det in detections:
         x, y, bw, bh = det.box_xywh
@@ -67,7 +67,8 @@ def intersection_masks(
         pad = block_px // 2 + 1
         px0, py0 = max(0, x0 - pad), max(0, y0 - pad)
         px1, py1 = min(w, x1 + pad), min(h, y1 + pad)
-        crop = gray[py0:py1, px0:px1]
+        crop = cv2.cvtColor(np.ascontiguousarray(top_image[py0:py1, px0:px1]), cv2.COLOR_RGB2GRAY)
+        crop[~layer_mask[py0:py1, px0:px1]] = 0
         binary = cv2.adaptiveThreshold(
             crop, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, block_px, c
         )

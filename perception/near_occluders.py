@@ -83,18 +83,20 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         in_r = np.asarray(
             cv2.warpAffine(inside, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.uint8
         )
-        dep_r = np.asarray(
-            cv2.warpAffine(depth, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.float32
-        )
         length = in_r.sum(axis=0).astype(np.float64)
         frac = inv_r.sum(axis=0) / np.maximum(length, 1.0)
         full = length.max()
         band_cols = (frac >= BAND_INVALID_FRACTION) & (length >= BAND_LENGTH_FRACTION * full)
+        runs = [(c0, c1) for c0, c1 in _runs(band_cols) if min_w <= c1 - c0 <= max_w]
+        if not runs:
+            continue
+        # The depth is turned only where a band may be (most frames have none).
+        dep_r = np.asarray(
+            cv2.warpAffine(depth, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.float32
+        )
         best: UnmeasuredBand | None = None
-        for c0, c1 in _runs(band_cols):
+        for c0, c1 in runs:
             width = c1 - c0
-            if not (min_w <= width <= max_w):
-                continue
             if not _far_on_both_sides(dep_r, in_r, c0, c1, layer_distance_m):
                 continue
             col = 0.5 * (c0 + c1)

@@ -252,9 +252,7 @@ class Perception:
         lap("order")
         ordered = [dets[i] for i in ordering.order]
         bars_mask = top.bars_mask(bar_d)
-        masks = intersection_masks(
-            top.image_of(bars_mask), bars_mask, ordered, p.mask_block_px, p.mask_c
-        )
+        masks = intersection_masks(frame.color, bars_mask, ordered, p.mask_block_px, p.mask_c)
         lap("masks")
         intr = frame.intrinsics
         rays = np.array(

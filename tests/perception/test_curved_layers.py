@@ -138,12 +138,13 @@ def testmid_height_model_follows_the_crossings_readings():
     h = -0.004 + 0.05 * u**2 + rng.normal(0.0, 0.0005, 30)
     h[3] = 0.05  # a misread ridge
     accepted = [(np.array([a, b]), 1.0, float(c)) for a, b, c in zip(u, v, h, strict=True)]
-    height = mid_height_model(accepted, float(np.median(h)))
+    height = mid_height_model(accepted)
     assert height is not None
     for a in (-0.25, 0.0, 0.25):
         assert height(np.array([a, 0.1])) == pytest.approx(-0.004 + 0.05 * a * a, abs=0.0012)
     assert height(np.array([5.0, 0.0])) <= float(np.sort(h)[-2]) + 1e-9  # not extrapolated
-    assert mid_height_model(accepted[:5], 0.0) is None  # too few: the median height stands
+    assert height.curvature_per_m == pytest.approx(0.1, abs=0.02)  # h = 0.05 u^2
+    assert mid_height_model(accepted[:5]) is None  # too few: the median height stands
 
 
 def test_pile_cage_crossings_land_where_the_bars_cross():
