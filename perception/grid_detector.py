@@ -23,7 +23,7 @@ from scipy.signal import find_peaks, peak_widths
 from perception.detection_types import Detection
 from perception.layers import TopLayer
 from perception.planes import Plane
-from perception.surfaces import Surface
+from perception.surfaces import PlaneSurface, Surface
 
 #: Bar widths from profile peaks on the 2 mm grid (closed by one cell) read about 2 mm wide.
 WIDTH_BIAS_M = 0.002
@@ -290,7 +290,7 @@ class GridDetector:
             [surface.from_uvh([[x[0], x[1], o]])[0] for x, _, o in accepted if o is not None]
         ).reshape(-1, 3)
         self.last_mid_plane = (
-            self._mid_plane(top, mids, accepted, offset) if top.surface is None else None
+            self._mid_plane(top, mids, accepted, offset, grid) if top.surface is None else None
         )
         self.last_bar_directions = tuple(
             _direction_3d(surface, lo, hi, s_.direction) for s_ in sets
@@ -326,6 +326,7 @@ class GridDetector:
         pts: npt.NDArray[np.float64],
         accepted: list[tuple[npt.NDArray[np.float64], float, float | None]],
         offset: float,
+        grid: _LayerGrid,
     ) -> Plane | None:
         """The layer's mid-plane (where the crossings are tied): the plane through the
         crossings at their own mid-plane heights.
@@ -336,21 +337,32 @@ class GridDetector:
         crossing's `_mid_plane_offset`, noisy +-2.5 mm, averaged by the fit) give the layer's
         plane independent of which surface RANSAC took. Needs crossings spread over two
         dimensions (>= 6, in-plane spread >= 5 cm both ways) and a plane within 10 deg of
-        the fit; otherwise the fitted plane moved by the layer's median offset. None
+        the fit; otherwise the fitted plane moved by the layer's median offset, tilted to
+        the bars' own ridges where they read a tilt (`_ridge_tilt`: seen close up, two or
+        three bars a family, the fit through both families' surfaces tilts 2-4 deg). None
         without crossings."""
         if not accepted:
             return None
         n = top.plane.n
-        shifted = Plane(n.copy(), float(top.plane.d - offset))
+
+        def fallback() -> Plane:
+            shifted = Plane(n.copy(), float(top.plane.d - offset))
+            tilted = _ridge_tilt(grid, top.plane, self.params.cell_m)
+            if tilted is None:
+                return shifted
+            # Through the crossings' mid points where read, else the shifted plane's.
+            anchor = pts if len(pts) else (-shifted.d * shifted.n)[None]
+            return Plane(tilted, -float(np.median(anchor @ tilted)))
+
         if len(pts) < 6:
-            return shifted
+            return fallback()
         c = pts.mean(axis=0)
         _, sv, vt = np.linalg.svd(pts - c, full_matrices=False)
         if sv[1] / np.sqrt(len(pts)) < 0.05:
-            return shifted
+            return fallback()
         m = vt[2] if float(vt[2] @ n) > 0 else -vt[2]
         if np.degrees(np.arccos(min(1.0, float(m @ n)))) > 10.0:
-            return shifted
+            return fallback()
         return Plane(m, -float(m @ c))
 
     def _visible_half_correction(
@@ -643,6 +655,54 @@ def arm_support(
     )
     mean = np.where(used, fracs, 0.0).sum(axis=1) / np.maximum(n_used, 1)
     return np.where(good, mean, np.nan)
+
+
+#: The ridge tilt needs this many raster cells on each family's ridges, spanning at
+#: least RIDGE_TILT_SPAN_M along its bars, and is applied up to RIDGE_TILT_MAX_DEG.
+RIDGE_TILT_MIN_CELLS = 30
+RIDGE_TILT_SPAN_M = 0.05
+RIDGE_TILT_MAX_DEG = 6.0
+
+
+def _ridge_tilt(grid: _LayerGrid, plane: Plane, cell_m: float) -> npt.NDArray[np.float64] | None:
+    """The normal of the plane the bars' ridges lie in, from the raster of the layer
+    fitted to `plane` (cells of `cell_m`): the cells on each family's ridges (within a quarter diameter of a
+    bar's axis, clear of the other family's bars) fitted by heights h = alpha_family +
+    beta u + gamma v, one tilt (beta, gamma) and one offset per family (the two families'
+    ridges are a bar diameter apart). None where a family has too few ridge cells or the
+    tilt is implausible."""
+    a, b = grid.sets
+    rows, cols = np.nonzero(grid.has)
+    if not len(rows):
+        return None
+    uv = np.column_stack([cols, rows]) * cell_m + grid.lo + cell_m / 2
+    h = grid.mean_h[rows, cols]
+    d = max(a.diameter_m, b.diameter_m, 0.005)
+
+    def dist_to_bars(s_: BarSet) -> npt.NDArray[np.float64]:
+        off = uv @ s_.normal
+        k = np.searchsorted(s_.offsets_m, off).clip(1, len(s_.offsets_m) - 1)
+        near = np.minimum(np.abs(off - s_.offsets_m[k - 1]), np.abs(off - s_.offsets_m[k]))
+        return np.asarray(near, dtype=np.float64)
+
+    if len(a.offsets_m) < 2 or len(b.offsets_m) < 2:
+        return None
+    da, db = dist_to_bars(a), dist_to_bars(b)
+    on_a = (da < 0.25 * a.diameter_m) & (db > 1.5 * d)
+    on_b = (db < 0.25 * b.diameter_m) & (da > 1.5 * d)
+    for on, s_ in ((on_a, a), (on_b, b)):
+        if on.sum() < RIDGE_TILT_MIN_CELLS or np.ptp(uv[on] @ s_.direction) < RIDGE_TILT_SPAN_M:
+            return None
+    sel = on_a | on_b
+    A = np.column_stack([on_a[sel], on_b[sel], uv[sel, 0], uv[sel, 1]]).astype(np.float64)
+    sol = np.linalg.lstsq(A, h[sel], rcond=None)[0]
+    beta, gamma = float(sol[2]), float(sol[3])
+    _, u_axis, v_axis, n = PlaneSurface(plane).frame_at(np.zeros(2))
+    m = n - beta * u_axis - gamma * v_axis
+    m /= np.linalg.norm(m)
+    if np.degrees(np.arccos(min(1.0, float(m @ n)))) > RIDGE_TILT_MAX_DEG:
+        return None
+    return np.asarray(m, dtype=np.float64)
 
 
 def _occupied_cells(

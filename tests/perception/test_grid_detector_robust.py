@@ -231,3 +231,18 @@ def test_ridge_gap_reads_the_front_bars_diameter_on_a_thin_tof_mesh():
     assert det.last_bar_diameter_m is not None and det.last_bar_diameter_m > 0.013
     assert det.last_ridge_diameter_m is not None
     assert 0.007 <= det.last_ridge_diameter_m <= 0.0115
+
+
+def test_close_up_layer_plane_follows_the_bars_ridges():
+    """d435_near, tuning seed 101: at 0.28 m the front layer shows one crossing and two
+    bars a family; the plane fitted through both families' surfaces tilted 2.6 deg (past
+    the 2 deg layer test). Its ridges, one offset per family, give the layer's tilt."""
+    rng = condition_rng("d435_near", 101)
+    _, sim = next(iter(render_condition(draw_condition("d435_near", 2, rng), rng)))
+    found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    top, dets = found
+    assert dets and top.mid_plane is not None
+    gt = _front(sim)
+    assert np.degrees(top.plane.angle_to(gt)) > 2.0  # the cause: the surface fit's tilt
+    assert _layer_ok(top.mid_plane, gt), np.degrees(top.mid_plane.angle_to(gt))
