@@ -888,12 +888,17 @@ BARS_BIN_M = 0.0025
 BARS_RUN_FRACTION = 0.08
 #: Sparse bins the run bridges between two dense ones (m): half a 32 mm front bar.
 BARS_GAP_M = 0.016
+#: The extent is clipped to what a crossing of 32 mm bars spans about its mid-plane (m):
+#: the back bar's axis 16 mm behind, the front bar's top 32 mm in front, plus noise.
+BARS_MAX_BACK_M = 0.03
+BARS_MAX_FRONT_M = 0.045
 
 
 def bars_extent_m(heights_m: npt.NDArray[np.float64]) -> tuple[float, float] | None:
     """The depth extent (lo, hi) of a layer's bars from the heights of its points above
     its mid-plane: the run of dense bins around the densest, bridging gaps of up to
-    `BARS_GAP_M` (module constants). None without points near the plane."""
+    `BARS_GAP_M`, within what 32 mm bars span (module constants). None without points
+    near the plane."""
     h = heights_m[np.abs(heights_m) <= BARS_SEARCH_M]
     if len(h) < 50:
         return None
@@ -913,7 +918,11 @@ def bars_extent_m(heights_m: npt.NDArray[np.float64]) -> tuple[float, float] | N
         lo_k -= 1
     while hi_k < len(dense) - 1 and dense[hi_k + 1] - dense[hi_k] <= gap + 1:
         hi_k += 1
-    return float(edges[dense[lo_k]]), float(edges[dense[hi_k] + 1])
+    # No bar reaches farther than the thickest's axis behind or its top in front (a long
+    # tail of flying pixels toward the background would read as more bar).
+    lo = max(float(edges[dense[lo_k]]), -BARS_MAX_BACK_M)
+    hi = min(float(edges[dense[hi_k] + 1]), BARS_MAX_FRONT_M)
+    return lo, hi
 
 
 def _whole_bars(
@@ -927,21 +936,28 @@ def _whole_bars(
     its band: a crossing of 25-32 mm bars spans up to 50 mm of depth, and the band (twice
     `band_m` around the plane through the visible surfaces) cut off the front bar's ridge,
     so its occupancy split in two strips and its width, its centre line and the crossings
-    read wrong. The re-cut band is the layer's own depth extent round its mid-plane
-    (`bars_extent_m`); it is kept where the detector finds about as many crossings
-    (`BARS_RECUT_SLACK`)."""
+    read wrong; a plane through the visible surfaces tilted off the mid-plane leaves the
+    far side of a wide view out of its band the same way. The re-cut band is the layer's
+    own depth extent round its mid-plane (`bars_extent_m`), where the band missed more
+    than `BARS_MISSED_FRACTION` of the points in it; it is kept where the detector finds
+    about as many crossings (`BARS_RECUT_SLACK`)."""
     mid = top.mid_plane
     if mid is None or top.surface is not None or not dets:
         return top, dets
-    extent = bars_extent_m(mid.distance(cloud.sub_points))
+    heights = mid.distance(cloud.sub_points)
+    extent = bars_extent_m(heights)
     if extent is None:
         return top, dets
     lo, hi = extent
-    # The band already held: what lies within it of the mid-plane.
+    # The bars' points the band missed: past it in depth (thick bars) or, where the plane
+    # through the visible surfaces is tilted off the mid-plane, at the view's far side.
+    in_bars = (heights >= lo) & (heights <= hi)
+    in_band = np.abs(top.plane.distance(cloud.sub_points)) <= params.band_m
+    if (in_bars & ~in_band).sum() <= BARS_MISSED_FRACTION * max(int(in_bars.sum()), 1):
+        return top, dets
+    # The re-cut holds at least what the band held about the mid-plane.
     band_lo = -(top.plane.d - mid.d) - params.band_m
     band_hi = -(top.plane.d - mid.d) + params.band_m
-    if lo >= band_lo - BARS_CUT_TOL_M and hi <= band_hi + BARS_CUT_TOL_M:
-        return top, dets
     lo, hi = min(lo, band_lo), max(hi, band_hi)
     centre = Plane(mid.n.copy(), float(mid.d - 0.5 * (lo + hi)))
     state = _detector_state(detector)
@@ -958,8 +974,8 @@ def _whole_bars(
 #: band; a wrong re-cut loses the grid.
 BARS_RECUT_SLACK = 2
 BARS_RECUT_SLACK_FRACTION = 0.1
-#: The bars count as cut when their extent reaches past the band by more than this (m).
-BARS_CUT_TOL_M = 0.004
+#: The layer is re-cut when the band missed more than this share of its bars' points.
+BARS_MISSED_FRACTION = 0.03
 
 
 def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:
