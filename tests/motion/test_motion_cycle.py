@@ -104,6 +104,37 @@ def test_blended_plan_keeps_the_limits_and_stops_only_at_the_ties(
     assert plan.duration_s < stopped.duration_s
 
 
+def test_the_return_to_the_start_blends_out_of_the_last_retract(
+    setup: tuple[RobotModel, IKSolver, np.ndarray],
+) -> None:
+    """The cell's zone plans end back at the survey pose: the last retract hands over to
+    the return at speed (no stop at the last stand-off), the return ends at rest on the
+    start, limits kept; without blending it starts from rest."""
+    robot, ik, q_home = setup
+    opts = PlanOptions(**{**FAST.__dict__, "return_to_start": True})
+    plan = plan_tying(
+        robot, _grid(), q_home, cage=_cage(), ik=ik, options=opts, rng=np.random.default_rng(0)
+    )
+    *_, retract, home = plan.segments
+    assert (retract.kind, home.kind, home.intersection) == ("retract", "transit", None)
+    assert np.abs(retract.trajectory.qd_rad_s[-1]).max() > 1e-3
+    np.testing.assert_allclose(retract.trajectory.qd_rad_s[-1], home.trajectory.qd_rad_s[0])
+    np.testing.assert_allclose(home.trajectory.q_rad[-1], q_home, atol=1e-9)
+    assert np.abs(home.trajectory.qd_rad_s[-1]).max() == 0.0
+    assert limit_violations(plan.trajectory(), robot.limits) == []
+    rest = plan_tying(
+        robot,
+        _grid(),
+        q_home,
+        cage=_cage(),
+        ik=ik,
+        options=PlanOptions(**{**opts.__dict__, "blend": False}),
+        rng=np.random.default_rng(0),
+    )
+    assert np.abs(rest.segments[-1].trajectory.qd_rad_s[0]).max() == 0.0
+    assert plan.duration_s < rest.duration_s
+
+
 def test_every_move_of_the_plan_is_collision_checked(
     setup: tuple[RobotModel, IKSolver, np.ndarray],
 ) -> None:
