@@ -72,6 +72,12 @@ class PlanOptions:
     #: False stops at every stand-off.
     blend: bool = True
 
+    def transit_limits(self, limits: JointLimits) -> JointLimits:
+        """The limits transits run at: the arm's `limits` scaled by the transit scales."""
+        return limits.scaled(
+            self.transit_velocity_scale, self.transit_acceleration_scale, self.transit_jerk_scale
+        )
+
 
 @dataclass(frozen=True)
 class PlanSegment:
@@ -183,6 +189,32 @@ def blend_speed(path: LinePath, at_end: bool, limits: JointLimits) -> float:
     )
 
 
+def _leave_retract(
+    last: _Retract | None,
+    q_now: Vec,
+    sd_out: float,
+    goal: State,
+    limits: JointLimits,
+    period_s: float,
+    names: tuple[str, ...],
+    label: str,
+) -> tuple[JointTrajectory, JointTrajectory | None]:
+    """The transit under `limits` from where the arm leaves the last retract (`last`,
+    retimed to hand over at tool speed `sd_out`; at rest at `q_now` without one) to the
+    state `goal`, and that retimed retract (None without one). Raises MotionError."""
+    if last is None:
+        zero = np.zeros_like(q_now)
+        start: State = (q_now, zero, zero)
+        retract = None
+    else:
+        retract = last.path.timed(0.0, sd_out, period_s=period_s, label=last.label)
+        start = last.path.state(True, sd_out)
+    transit = joint_motion_states(
+        start, goal, limits, period_s=period_s, joint_names=names, label=label
+    )
+    return transit, retract
+
+
 def _return_home(
     last: _Retract | None,
     q_now: Vec,
@@ -198,25 +230,25 @@ def _return_home(
     move clears the cage, else from rest: ((return, retimed retract or None), None), or
     (None, the colliding pair)."""
     if last is not None:
-        sd_out = blend_speed(last.path, True, limits)
+        zero = np.zeros_like(q_start)
         try:
-            retract = last.path.timed(0.0, sd_out, period_s=period_s, label=last.label)
-            zero = np.zeros_like(q_start)
-            home = joint_motion_states(
-                last.path.state(True, sd_out),
+            home, retract = _leave_retract(
+                last,
+                q_now,
+                blend_speed(last.path, True, limits),
                 (q_start, zero, zero),
                 limits,
-                period_s=period_s,
-                joint_names=names,
-                label="return",
+                period_s,
+                names,
+                "return",
             )
         except MotionError:
             pass
         else:
-            if not limit_violations(home, limits) + limit_violations(retract, line_limits):
-                hit = check(home)
-                if hit is None:
-                    return (home, retract), None
+            assert retract is not None  # left from the last retract
+            bad = limit_violations(home, limits) + limit_violations(retract, line_limits)
+            if not bad and check(home) is None:
+                return (home, retract), None
     home = joint_motion(
         q_now, q_start, limits, period_s=period_s, joint_names=names, label="return"
     )
@@ -258,9 +290,7 @@ def plan_tying(
     )
     transit_plane = transit_cage if transit_cage is not None else cage
     coll.set_cage(cage, opt.cage_margin_m)
-    transit_limits = robot.limits.scaled(
-        opt.transit_velocity_scale, opt.transit_acceleration_scale, opt.transit_jerk_scale
-    )
+    transit_limits = opt.transit_limits(robot.limits)
     names = robot.joint_names
     period = opt.period_s
 
@@ -355,22 +385,15 @@ def plan_tying(
             rest = k == len(tries) - 1
             try:
                 approach = path.timed(sd_in, 0.0, period_s=period, label=f"approach[{i}]")
-                if last is not None:
-                    prev_retract: JointTrajectory | None = last.path.timed(
-                        0.0, sd_out, period_s=period, label=last.label
-                    )
-                    start: State = last.path.state(True, sd_out)
-                else:
-                    prev_retract = None
-                    zero = np.zeros_like(q_now)
-                    start = (q_now, zero, zero)
-                transit = joint_motion_states(
-                    start,
+                transit, prev_retract = _leave_retract(
+                    last,
+                    q_now,
+                    sd_out,
                     path.state(False, sd_in),
                     transit_limits,
-                    period_s=period,
-                    joint_names=names,
-                    label=f"transit[{i}]",
+                    period,
+                    names,
+                    f"transit[{i}]",
                 )
             except MotionError as e:
                 reason = str(e)

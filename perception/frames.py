@@ -107,6 +107,14 @@ class CameraIntrinsics:
             v = self.fy * p[:, 1] / z + self.cy
         return np.stack([u, v], axis=1)
 
+    def rays(self, pixels_uv: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Ray directions (N, 3) with z = 1 through pixels (N, 2) (u, v); `ray_directions`
+        for every pixel."""
+        c = np.asarray(pixels_uv, dtype=np.float64).reshape(-1, 2)
+        return np.column_stack(
+            [(c[:, 0] - self.cx) / self.fx, (c[:, 1] - self.cy) / self.fy, np.ones(len(c))]
+        )
+
     def ray_directions(self) -> npt.NDArray[np.float32]:
         """Per-pixel ray directions (height, width, 3) with z = 1.
 

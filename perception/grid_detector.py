@@ -11,7 +11,6 @@ the bar arms around it are occupied. Works for inclined views, rotated grids, bo
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
 import cv2
@@ -163,7 +162,6 @@ class GridDetector:
         #: few pixels wide the width in pixels reads 30 % short to 60 % long (mixed and
         #: flying pixels at the edges), the ridges within about 2.5 mm.
         self.last_ridge_diameter_m: float | None = None
-        self._ridge_gaps: list[float] = []
         #: The last layer's mid-surface height model (`mid_height_model`), None when too
         #: few crossings were read.
         self.last_height_model: MidHeightModel | None = None
@@ -249,7 +247,6 @@ class GridDetector:
 
     def detect(self, top: TopLayer) -> list[Detection]:
         p = self.params
-        self._ridge_gaps = []
         self.last_ridge_diameter_m = None
         self.last_height_model = None
         self.last_mid_plane = None
@@ -276,18 +273,23 @@ class GridDetector:
                 candidates.append(self._refine(occ, lo, x, a_set, b_set))
         scores = self._supports(integral, lo, candidates, a_set, b_set)
         kept = [(x, sc) for x, sc in zip(candidates, scores, strict=True) if sc is not None]
-        heights = self._mid_plane_offsets(mean_h, has, lo, [x for x, _ in kept], a_set, b_set)
-        accepted = [(x, float(sc), o) for (x, sc), o in zip(kept, heights, strict=True)]
+        ridges = self._ridge_heights(mean_h, has, lo, [x for x, _ in kept], a_set, b_set)
+        both = np.asarray(np.isfinite(ridges).all(axis=1), dtype=bool)
+        accepted = [
+            (x, float(sc), float(r.min()) if ok else None)
+            for (x, sc), r, ok in zip(kept, ridges, both.tolist(), strict=True)
+        ]
         # One mid-plane offset for the layer (the median over its crossings): a single
         # crossing's ridge reading is noisy (+-2.5 mm), the layer's is not.
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
-        if len(self._ridge_gaps) >= RIDGE_MIN_CROSSINGS:
-            self.last_ridge_diameter_m = float(np.median(self._ridge_gaps))
+        if both.sum() >= RIDGE_MIN_CROSSINGS:
+            gaps = np.abs(ridges[both, 0] - ridges[both, 1])
+            self.last_ridge_diameter_m = float(np.median(gaps))
         # Each crossing at its own mid-plane height (where its ridges were read).
-        mids = np.array(
-            [surface.from_uvh([[x[0], x[1], o]])[0] for x, _, o in accepted if o is not None]
+        mids = surface.from_uvh(
+            np.array([[x[0], x[1], o] for x, _, o in accepted if o is not None]).reshape(-1, 3)
         ).reshape(-1, 3)
         self.last_mid_plane = (
             self._mid_plane(top, mids, accepted, offset, grid) if top.surface is None else None
@@ -397,7 +399,7 @@ class GridDetector:
         y = _cross(a.normal, oa, b.normal, ob)
         return x if y is None else y
 
-    def _mid_plane_offsets(
+    def _ridge_heights(
         self,
         mean_h: npt.NDArray[np.float64],
         has: npt.NDArray[np.bool_],
@@ -405,45 +407,38 @@ class GridDetector:
         xs: list[npt.NDArray[np.float64]],
         a: BarSet,
         b: BarSet,
-    ) -> list[float | None]:
-        """Signed offset along n from the fitted plane to each crossing's mid-plane.
+    ) -> npt.NDArray[np.float64]:
+        """The two bars' ridge heights (n, 2) above the fitted plane at each crossing, NaN where
+        a bar's arms hold fewer than three readings.
 
         The fitted plane runs through the visible bar surfaces, a few mm in front of the
         crossing origin. The back bar of the crossing has its axis r_f/2 + r_b/2 below the
         mid-plane and its ridge r_b above its axis: with equal diameters the back bar's
         ridge is exactly on the mid-plane ((r_b - r_f)/2 off otherwise, 1 mm for 10 and
-        8 mm bars). So the offset is the height of the lower of the two bars' ridges, read
-        on their arms next to the crossing; no diameter estimate is needed.
+        8 mm bars). So the crossing's offset to its mid-plane is the height of the lower of the two
+        ridges, read on their arms next to it; no diameter estimate is needed. The gap
+        between the two is the front bar's diameter.
         """
+        out = np.full((len(xs), 2), np.nan)
         if not xs:
-            return []
+            return out
         d = max(a.diameter_m, b.diameter_m, 0.005)
         cell = self.params.cell_m
         h, w = has.shape
         X = np.asarray(xs, dtype=np.float64)
         t = np.concatenate([np.linspace(1.5 * d, 4.0 * d, 8)[:, None] * [1.0, -1.0]]).ravel()
-        ridges = []
-        for s_ in (a, b):
+        for k, s_ in enumerate((a, b)):
             pts = X[:, None, :] + t[None, :, None] * s_.direction  # (n, 16, 2)
             c = np.floor((pts - lo) / cell).astype(int)
             inside = (c[..., 0] >= 0) & (c[..., 0] < w) & (c[..., 1] >= 0) & (c[..., 1] < h)
             cx, cy = np.clip(c[..., 0], 0, w - 1), np.clip(c[..., 1], 0, h - 1)
             on = inside & has[cy, cx]
-            vals = np.where(on, mean_h[cy, cx], np.nan)
-            # 90th percentile: cells at the silhouette average in side surfaces and
-            # multipath pushes steel edges back, so lower readings are biased low.
-            with np.errstate(invalid="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                ridge = np.nanpercentile(vals, 90, axis=1)
-            ridges.append(np.where(on.sum(axis=1) >= 3, ridge, np.nan))
-        r_a, r_b = ridges
-        out: list[float | None] = []
-        for ra, rb in zip(r_a, r_b, strict=True):
-            if np.isfinite(ra) and np.isfinite(rb):
-                self._ridge_gaps.append(abs(float(ra) - float(rb)))
-                out.append(min(float(ra), float(rb)))
-            else:
-                out.append(None)
+            read = on.sum(axis=1) >= 3
+            if read.any():
+                vals = np.where(on[read], mean_h[cy[read], cx[read]], np.nan)
+                # 90th percentile: cells at the silhouette average in side surfaces and
+                # multipath pushes steel edges back, so lower readings are biased low.
+                out[read, k] = np.nanpercentile(vals, 90, axis=1)
         return out
 
     # -- bar directions and positions -------------------------------------------------
@@ -665,10 +660,10 @@ RIDGE_TILT_MAX_DEG = 6.0
 
 
 def _ridge_tilt(grid: _LayerGrid, plane: Plane, cell_m: float) -> npt.NDArray[np.float64] | None:
-    """The normal of the plane the bars' ridges lie in, from the raster of the layer
-    fitted to `plane` (cells of `cell_m`): the cells on each family's ridges (within a quarter diameter of a
-    bar's axis, clear of the other family's bars) fitted by heights h = alpha_family +
-    beta u + gamma v, one tilt (beta, gamma) and one offset per family (the two families'
+    """The normal of the plane the bars' ridges lie in, from the raster (cells of
+    `cell_m`) of the layer fitted to `plane`: the cells on each family's ridges (within a
+    quarter diameter of a bar's axis, clear of the other family's bars) fitted by heights
+    h = alpha_family + beta u + gamma v, one tilt (beta, gamma) and one offset per family (the two families'
     ridges are a bar diameter apart). None where a family has too few ridge cells or the
     tilt is implausible."""
     a, b = grid.sets

@@ -75,6 +75,20 @@ BARS_FRONT = 1.4
 BARS_MARGIN_M = 0.010
 
 
+def plane_heights(frame: RGBDFrame, plane: Plane) -> npt.NDArray[np.float32]:
+    """Each pixel's signed distance (m) from `plane` (positive toward the camera), from its
+    depth along its ray, (height, width) float32: per-column and per-row ray terms,
+    n . ray(u, v) = n_x a_u + n_y b_v + n_z, so no point is back-projected. Not finite
+    where the depth is not."""
+    intr = frame.intrinsics
+    n = plane.n.astype(np.float32)
+    a = ((np.arange(intr.width) - intr.cx) / intr.fx).astype(np.float32)
+    b = ((np.arange(intr.height) - intr.cy) / intr.fy).astype(np.float32)
+    ray_dot = (np.float32(n[0]) * a)[None, :] + (np.float32(n[1]) * b)[:, None] + np.float32(n[2])
+    with np.errstate(invalid="ignore"):
+        return np.asarray(frame.depth_m * ray_dot + np.float32(plane.d), dtype=np.float32)
+
+
 @dataclass(frozen=True)
 class TopLayer:
     """The tying layer of one frame."""
@@ -101,12 +115,8 @@ class TopLayer:
     @property
     def image(self) -> npt.NDArray[np.uint8]:
         """Colour image of the tying layer only, background removed (black)."""
-        return self.image_of(self.inlier_mask)
-
-    def image_of(self, mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.uint8]:
-        """Colour image of the (height, width) `mask`'s pixels only, the rest black."""
         img = np.zeros_like(self.frame.color)
-        img[mask] = self.frame.color[mask]
+        img[self.inlier_mask] = self.frame.color[self.inlier_mask]
         return img
 
     def bars_mask(self, bar_diameter_m: float | None) -> npt.NDArray[np.bool_]:
@@ -119,16 +129,11 @@ class TopLayer:
         mid = self.mid_plane
         if mid is None or self.surface is not None or bar_diameter_m is None:
             return self.inlier_mask
-        intr = self.frame.intrinsics
-        n = mid.n.astype(np.float32)
-        a = (np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
-        b = (np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
-        ray_dot = (n[0] * a)[None, :] + (n[1] * b)[:, None] + n[2]
-        with np.errstate(invalid="ignore"):
-            h = self.frame.depth_m * ray_dot + np.float32(mid.d)
         lo = -(BARS_BACK * bar_diameter_m + BARS_MARGIN_M)
         hi = BARS_FRONT * bar_diameter_m + BARS_MARGIN_M
-        return np.asarray(self.inlier_mask | (self.frame.valid & (h >= lo) & (h <= hi)), bool)
+        with np.errstate(invalid="ignore"):
+            h = plane_heights(self.frame, mid)
+            return np.asarray(self.inlier_mask | (self.frame.valid & (h >= lo) & (h <= hi)), bool)
 
 
 class LayerDetector(Protocol):
@@ -193,21 +198,10 @@ class Cloud:
         self.sub_points = np.stack(
             [(us - intr.cx) / intr.fx * z, (vs - intr.cy) / intr.fy * z, z], axis=1
         )
-        # Per-column and per-row ray terms: n . ray(u, v) = n_x a_u + n_y b_v + n_z.
-        self._a = (np.arange(intr.width) - intr.cx) / intr.fx
-        self._b = (np.arange(intr.height) - intr.cy) / intr.fy
 
     def layer(self, plane: Plane, band_m: float, method: str) -> TopLayer:
-        n = plane.n.astype(np.float32)
-        depth = self.frame.depth_m
-        ray_dot = (
-            (np.float32(n[0]) * self._a.astype(np.float32))[None, :]
-            + (np.float32(n[1]) * self._b.astype(np.float32))[:, None]
-            + np.float32(n[2])
-        )
         with np.errstate(invalid="ignore"):
-            dist = depth * ray_dot + np.float32(plane.d)
-            mask = self.frame.valid & (np.abs(dist) <= band_m)
+            mask = self.frame.valid & (np.abs(plane_heights(self.frame, plane)) <= band_m)
         points, idx = self.frame.points(mask)
         return TopLayer(self.frame, plane, mask, points, idx, method)
 
@@ -805,6 +799,7 @@ def _curved_from_strips(
     # evidence the periodicity gives a plane.
     curved_floor = replace(evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity)
     best: tuple[TopLayer, list[Detection]] | None = None
+    best_state: dict[str, object] = {}
     for seed in seeds:
         directions = [np.asarray(a) for a in seed.evidence.bar_directions]
         surface = _best_cylinder(cloud, seed.plane, directions, params, rng)
@@ -819,8 +814,10 @@ def _curved_from_strips(
             continue
         layer, dets = _refined_cylinder(cloud, layer, detector, params)
         if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
-            best = (layer, dets)
+            best, best_state = (layer, dets), _detector_state(detector)
     if best is not None:
+        # The detector's measurements are the returned layer's, not the last seed's.
+        _restore_detector(detector, best_state)
         assert isinstance(best[0].surface, CylinderSurface)
         search.notes.append(
             f"curved layer: no plane is a grid, but a cylinder of radius "

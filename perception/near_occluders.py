@@ -181,10 +181,7 @@ def bands_in_front(
         on = (u >= 0) & (u < w) & (v >= 0) & (v < h)
         if not on.any():
             continue
-        rays = np.column_stack(
-            [(u[on] - intr.cx) / intr.fx, (v[on] - intr.cy) / intr.fy, np.ones(int(on.sum()))]
-        )
-        z = surface.ray_intersection(rays)[:, 2]
+        z = surface.ray_intersection(intr.rays(np.column_stack([u[on], v[on]])))[:, 2]
         z = z[np.isfinite(z) & (z > 0)]
         if z.size and float(np.median(z)) < nearest - UNDER_RANGE_MARGIN_M:
             continue

@@ -66,15 +66,7 @@ def plane_coordinates(
 ) -> npt.NDArray[np.float64]:
     """(u, v) in metres on the plane of each pixel's ray: u along image x, v image-up; on a
     curved layer's surface, its own (u, v) (a cylinder unrolled)."""
-    c = np.asarray(centers_px, dtype=np.float64).reshape(-1, 2)
-    rays = np.stack(
-        [
-            (c[:, 0] - intrinsics.cx) / intrinsics.fx,
-            (c[:, 1] - intrinsics.cy) / intrinsics.fy,
-            np.ones(len(c)),
-        ],
-        axis=1,
-    )
+    rays = intrinsics.rays(centers_px)
     if not isinstance(plane, Plane):
         return plane.to_uvh(plane.ray_intersection(rays))[:, :2]
     pts = plane.ray_intersection(rays)

@@ -255,12 +255,7 @@ class Perception:
         masks = intersection_masks(frame.color, bars_mask, ordered, p.mask_block_px, p.mask_c)
         lap("masks")
         intr = frame.intrinsics
-        rays = np.array(
-            [
-                [(d.center_px[0] - intr.cx) / intr.fx, (d.center_px[1] - intr.cy) / intr.fy, 1.0]
-                for d in ordered
-            ]
-        )
+        rays = intr.rays([d.center_px for d in ordered])
         # Each crossing where its ray meets the layer's mid-plane (where the bars touch),
         # not the plane through the visible surfaces: off the optical axis, a few mm of
         # depth between the two is as much again sideways.
@@ -277,8 +272,8 @@ class Perception:
             dist = _layer_distance_m(top)
             # The narrower reading says how thin the bars are (a wide one may be the edges'
             # flying pixels).
-            narrow = min(d for d in (bar_d, ridge_d) if d) if (bar_d or ridge_d) else None
-            width_px = narrow * frame.intrinsics.fx / dist if narrow and dist > 0 else None
+            readings = [d for d in (bar_d, ridge_d) if d]
+            width_px = min(readings) * intr.fx / dist if readings and dist > 0 else None
             self.pose_stage(frame, top, items, BarMeasurement(bar_d, spacing, ridge_d, width_px))
             lap("pose")
         return PerceptionResult(
@@ -297,12 +292,7 @@ def layer_obliquity_deg(
 ) -> float:
     """How obliquely the layer is seen (deg): the angle between its normal (toward the
     camera) and the mean viewing ray through the detected crossings `centers_px` (n, 2)."""
-    c = np.asarray(centers_px, dtype=np.float64).reshape(-1, 2)
-    rays = np.column_stack(
-        [(c[:, 0] - intrinsics.cx) / intrinsics.fx, (c[:, 1] - intrinsics.cy) / intrinsics.fy]
-    )
-    rays = np.column_stack([rays, np.ones(len(c))])
-    mean = rays.mean(axis=0)
+    mean = intrinsics.rays(centers_px).mean(axis=0)
     mean /= np.linalg.norm(mean)
     n = np.asarray(plane.n, dtype=np.float64)
     cos = float(np.clip(abs(n @ -mean), 0.0, 1.0))

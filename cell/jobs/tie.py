@@ -270,11 +270,7 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
         cell.robot,
         [z.poses[k] for k in z.todo],
         q_start,
-        cell.robot.limits.scaled(
-            opts.transit_velocity_scale,
-            opts.transit_acceleration_scale,
-            opts.transit_jerk_scale,
-        ),
+        opts.transit_limits(cell.robot.limits),
         ik=cell.ik,
         standoff_m=opts.standoff_m,
         rng=np.random.default_rng(z.zone),

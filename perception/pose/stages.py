@@ -65,10 +65,14 @@ LAYER_MIN_POINTS = 12
 ROW_SPACING_HINT_M = 0.15
 
 
+def nearest_standard(diameter_m: float) -> float:
+    """The standard bar diameter nearest to `diameter_m`."""
+    return min(STANDARD_DIAMETERS_M, key=lambda s: abs(s - diameter_m))
+
+
 def snap_diameter(estimate_m: float) -> float:
     """The standard diameter nearest to a bar-width estimate corrected for its bias."""
-    d = estimate_m - WIDTH_ESTIMATE_BIAS_M
-    return min(STANDARD_DIAMETERS_M, key=lambda s: abs(s - d))
+    return nearest_standard(estimate_m - WIDTH_ESTIMATE_BIAS_M)
 
 
 def local_plane(top: TopLayer, item: PerceivedIntersection) -> Plane:
@@ -151,7 +155,7 @@ class IntersectionPoseStage:
         d = snap_diameter(est) if est is not None else DEFAULT_DIAMETER_M
         ridge = bars.ridge_diameter_m
         if ridge is not None and bars.width_px is not None and bars.width_px < RIDGE_BELOW_PX:
-            d = min(d, min(STANDARD_DIAMETERS_M, key=lambda s: abs(s - ridge)))
+            d = min(d, nearest_standard(ridge))
         return d
 
     def __call__(

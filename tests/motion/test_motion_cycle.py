@@ -9,6 +9,7 @@ import threading
 
 import numpy as np
 import pytest
+from tests_motion_layout import CAGE_X_M, CAGE_Z_M, R_CAGE
 
 from drivers.sim.clock import HandOverClock
 from drivers.sim.twins.arm import SimArm, SimArmConfig
@@ -22,9 +23,6 @@ from motion.trajectory import limit_violations
 from motion.types import JointTrajectory
 from rebar_common.se3 import make_T
 
-R_CAGE = np.stack([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]], axis=1)
-CAGE_X_M = 0.90
-CAGE_Z_M = 0.95
 FAST = PlanOptions(
     standoff_m=0.06,
     transit_velocity_scale=0.9,
@@ -46,16 +44,6 @@ def _grid(rows: int = 2, cols: int = 3, pitch_m: float = 0.15) -> list[np.ndarra
 
 def _cage(offset_m: float = 0.0) -> CagePlane:
     return CagePlane.from_base_T_cage(make_T(R_CAGE, (CAGE_X_M - offset_m, 0.0, CAGE_Z_M)))
-
-
-@pytest.fixture(scope="module")
-def setup(ur10e_mounted: RobotModel) -> tuple[RobotModel, IKSolver, np.ndarray]:
-    robot = ur10e_mounted
-    ik = IKSolver(robot)
-    R_tool = np.stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
-    seed = np.array([np.pi, -2.0, -1.9, -2.4, -np.pi / 2, 0.0])
-    q_home = ik.solve_or_raise(make_T(R_tool, (CAGE_X_M - 0.35, 0.0, 0.95)), seed).q_rad
-    return robot, ik, q_home
 
 
 @pytest.fixture(scope="module")

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from tests_motion_layout import CAGE_X_M, CAGE_Z_M, R_CAGE
 
 from motion.collision import CagePlane, CollisionChecker, sample_indices
 from motion.errors import MotionInputError, PoseError
@@ -10,11 +11,6 @@ from motion.model import RobotModel
 from motion.plan import PlanOptions, plan_tying
 from motion.trajectory import limit_violations
 from rebar_common.se3 import make_T
-
-# Cage frame in the base: x = -base y, y = base z (up), z = -base x (toward the robot).
-R_CAGE = np.stack([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]], axis=1)
-CAGE_X_M = 0.90
-CAGE_Z_M = 0.95
 
 
 def _grid(rows: int = 2, cols: int = 3, pitch_m: float = 0.15) -> list[np.ndarray]:
@@ -26,16 +22,6 @@ def _grid(rows: int = 2, cols: int = 3, pitch_m: float = 0.15) -> list[np.ndarra
             p = np.array([CAGE_X_M, -x_c, CAGE_Z_M + y_c])
             out.append(make_T(R_CAGE, p))
     return out
-
-
-@pytest.fixture(scope="module")
-def setup(ur10e_mounted: RobotModel) -> tuple[RobotModel, IKSolver, np.ndarray]:
-    robot = ur10e_mounted
-    ik = IKSolver(robot)
-    R_tool = np.stack([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]], axis=1)
-    seed = np.array([np.pi, -2.0, -1.9, -2.4, -np.pi / 2, 0.0])
-    q_home = ik.solve_or_raise(make_T(R_tool, (CAGE_X_M - 0.35, 0.0, 0.95)), seed).q_rad
-    return robot, ik, q_home
 
 
 def _cage() -> CagePlane:
