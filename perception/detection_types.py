@@ -13,12 +13,17 @@ class Detection:
     center_px: (u, v) of the crossing (not necessarily the box centre for a grid detector).
     score: confidence in [0, 1].
     class_id: the model's class index (0 for a single-class model and `GridDetector`).
+    ridge_mid_cam: the crossing's origin (camera frame, m) at the height its two bars'
+    ridges read there (`GridDetector`: the midpoint of the bars' common perpendicular),
+    None where they were not read or the detector reads no depth. A second measurement
+    of the crossing's height, independent of the pose estimator's fit.
     """
 
     box_xywh: tuple[float, float, float, float]
     score: float
     center_px: tuple[float, float]
     class_id: int = 0
+    ridge_mid_cam: tuple[float, float, float] | None = None
 
     def to_json(self) -> dict[str, object]:
         return {

@@ -299,7 +299,7 @@ class GridDetector:
         )
         height = mid_height_model(accepted)
         self.last_height_model = height
-        for x0, score, _ in accepted:
+        for x0, score, ridge_h in accepted:
             x = self._visible_half_correction(x0, surface, a_set, b_set)
             h = offset if height is None else height(x0)
             p3 = surface.from_uvh([[x[0], x[1], h]])[0]
@@ -317,8 +317,17 @@ class GridDetector:
                 continue
             side = float(max(p.min_box_px, p.box_bar_diameters * dpx))
             box = (float(uv[0] - side / 2), float(uv[1] - side / 2), side, side)
+            read = None
+            if ridge_h is not None:
+                q = surface.from_uvh([[x[0], x[1], ridge_h]])[0]
+                read = (float(q[0]), float(q[1]), float(q[2]))
             dets.append(
-                Detection(box_xywh=box, score=score, center_px=(float(uv[0]), float(uv[1])))
+                Detection(
+                    box_xywh=box,
+                    score=score,
+                    center_px=(float(uv[0]), float(uv[1])),
+                    ridge_mid_cam=read,
+                )
             )
         return dets
 

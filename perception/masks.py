@@ -4,6 +4,13 @@ T(x, y) = mean over the neighbourhood Omega of I - C (cv2.adaptiveThreshold, MEA
 grey top-layer image inside the box; pixels above T are foreground. The background of the
 top-layer image is already removed, so the result is AND-ed with the layer mask (a black
 background would otherwise pass `0 > 0 - C`). The component under the crossing is kept.
+
+Where the crossing's component holds fewer than `min_px` pixels, the mask is the layer
+mask in the box instead: on a far or low-resolution view (a 512 x 424 ToF past 1.1 m) a
+bar is a line one or two pixels wide, broken wherever an edge pixel flew off, and the
+component under the centre is a speck of a few pixels, too few for the pose stage. The
+layer mask (the bars' depth band) holds only the layer's own pixels, so within the box it
+is the two bars.
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ def intersection_masks(
     detections: list[Detection],
     block_px: int = 21,
     c: float = 5.0,
+    min_px: int = 0,
 ) -> list[IntersectionMask]:
     """One mask per detection, in the same order. `top_image` may be the whole colour
     image: only its pixels in `layer_mask` are used (each box's crop is masked)."""
@@ -74,11 +82,12 @@ def intersection_masks(
         )
         fg = (binary > 0) & layer_mask[py0:py1, px0:px1]
         fg = fg[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
-        out.append(
-            IntersectionMask(
-                x0, y0, x1, y1, _component_at(fg, det.center_px[0] - x0, det.center_px[1] - y0)
-            )
-        )
+        u, v = det.center_px[0] - x0, det.center_px[1] - y0
+        mask = _component_at(fg, u, v)
+        if mask.sum() < min_px:
+            # Not its component: a far bar's valid core is a broken line of single pixels.
+            mask = np.array(layer_mask[y0:y1, x0:x1])
+        out.append(IntersectionMask(x0, y0, x1, y1, mask))
     return out
 
 

@@ -40,6 +40,9 @@ class PerceptionParams:
     row_threshold_px: float = 50.0
     mask_block_px: int = 21
     mask_c: float = 5.0
+    #: A thresholded mask under this many pixels is replaced by the layer mask's component
+    #: (`intersection_masks`): the pose stage needs a dozen depth points.
+    mask_min_px: int = 12
     layer: LayerParams = field(default_factory=LayerParams)
     seed: int = 0  # RANSAC draws: every frame starts from this seed, so results are repeatable
     #: A layer seen more obliquely than this (the angle between its normal and the viewing
@@ -252,7 +255,9 @@ class Perception:
         lap("order")
         ordered = [dets[i] for i in ordering.order]
         bars_mask = top.bars_mask(bar_d)
-        masks = intersection_masks(frame.color, bars_mask, ordered, p.mask_block_px, p.mask_c)
+        masks = intersection_masks(
+            frame.color, bars_mask, ordered, p.mask_block_px, p.mask_c, p.mask_min_px
+        )
         lap("masks")
         intr = frame.intrinsics
         rays = intr.rays([d.center_px for d in ordered])

@@ -283,6 +283,7 @@ class FuzzyPoseStage:
             if tilt > MAX_TILT_DEG:
                 item.cam_T_obj = None
                 item.pose_info = {**item.pose_info, "rejected_tilt_deg": round(tilt, 1)}
+        onto_detected_crossing(top, items)
         missing = [i for i in items if i.cam_T_obj is None]
         if missing:
             before = [dict(i.pose_info) for i in missing]
@@ -290,6 +291,38 @@ class FuzzyPoseStage:
             for item, info in zip(missing, before, strict=True):
                 item.pose_info = {**info, **item.pose_info, "fallback": "plane", "source": "plane"}
         onto_mid_surface(top, items)
+        heights_from_two_readings(top, items)
+
+
+def onto_detected_crossing(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
+    """On a flat layer, place each estimator pose where the detector put its crossing
+    (`point_cam`) within the pose's own plane: the pose keeps its rotation and its height
+    along z, its in-plane position is the detector's.
+
+    The detector places a crossing where two bars meet, each bar found from its whole
+    length in the layer's raster (hundreds of pixels) and refined locally; the estimator
+    fits its model to the few dozen masked pixels around the crossing, and on a far or
+    low-resolution view (a 512 x 424 ToF past 1.1 m: 3-4 mm a pixel, flying pixels at
+    every bar edge) slides 3-8 mm along the bars. Measured on the tuning seeds, the
+    detector's in-plane error is at or below the estimator's on every flat condition
+    (ToF 1.7 vs 3.2 mm, D435 at 1.5-2 m 0.7 vs 1.4 mm, median). A curved layer's crossing
+    point sits on the fitted cylinder, whose radius is a few per cent off, and is left as
+    it is."""
+    if top.surface is not None:
+        return
+    for it in items:
+        T = it.cam_T_obj
+        if T is None or it.pose_info.get("source") != "estimator":
+            continue
+        z = T[:3, 2]
+        p = np.asarray(it.point_cam, dtype=np.float64)
+        moved = T.copy()
+        moved[:3, 3] = p + float((T[:3, 3] - p) @ z) * z
+        it.cam_T_obj = moved
+        it.pose_info = {
+            **it.pose_info,
+            "in_plane_shift_mm": round(float(np.linalg.norm(moved[:3, 3] - T[:3, 3])) * 1e3, 2),
+        }
 
 
 def onto_mid_surface(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
@@ -325,6 +358,71 @@ def onto_mid_surface(top: TopLayer, items: Sequence[PerceivedIntersection]) -> N
             moved[:3, 3] = T[:3, 3] - (bias / float(T[:3, 2] @ mid.n)) * T[:3, 2]
             it.cam_T_obj = moved
             it.pose_info = {**it.pose_info, "layer_depth_bias_mm": round(bias * 1e3, 2)}
+
+
+#: Fewest crossings with both height readings for `heights_from_two_readings` to weigh
+#: them: their covariance from fewer is noise.
+HEIGHT_MIN_CROSSINGS = 5
+
+
+def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
+    """Each estimator pose's height above a flat layer's mid-plane, as the best linear
+    predictor from the two independent readings of it: the estimator's (the pose's own
+    height along its z) and the detector's (`Detection.ridge_mid_cam`, from the bars'
+    ridges on the arms next to the crossing).
+
+    A layer's crossings are not all at one height (bars bow by up to 25 mm, so a
+    crossing is off the plane by a few mm), and each reading adds its own noise: on a
+    far or low-resolution view the estimator's reaches 2 mm, its tail past 6 mm, where
+    the true spread is about 1 mm. The two readings share only the true heights, so their
+    covariance over the layer is the true heights' variance tau^2 and each reading's own
+    variance beyond it is its noise; the heights are then predicted from both,
+    w = [tau^2, tau^2] S^-1 (S the readings' covariance), the layer's median height the
+    origin. A bowed layer (tau^2 large) keeps its bow; a noisy far one is drawn onto its
+    mid-plane. Only estimator poses on a flat layer with the detector's mid-plane, where
+    at least `HEIGHT_MIN_CROSSINGS` crossings carry both readings, are moved."""
+    mid = top.mid_plane
+    if top.surface is not None or mid is None:
+        return
+    poses = [
+        it
+        for it in items
+        if it.cam_T_obj is not None
+        and it.pose_info.get("source") == "estimator"
+        and abs(float(it.cam_T_obj[:3, 2] @ mid.n)) >= 0.5
+    ]
+    both = [it for it in poses if it.detection.ridge_mid_cam is not None]
+    if len(both) < HEIGHT_MIN_CROSSINGS:
+        return
+    h = mid.distance(np.array([_pose(it)[:3, 3] for it in both]))
+    g = mid.distance(np.array([it.detection.ridge_mid_cam for it in both]))
+    h0, g0 = float(np.median(h)), float(np.median(g))
+    hc, gc = h - h0, g - g0
+    tau2 = max(0.0, float(np.mean(hc * gc)))
+    cov = np.array([[np.mean(hc * hc), tau2], [tau2, np.mean(gc * gc)]])
+    if np.linalg.det(cov) <= 1e-18:
+        return
+    w = np.clip(np.array([tau2, tau2]) @ np.linalg.inv(cov), 0.0, 1.0)
+    # A crossing without the ridge reading: the predictor from its own reading alone.
+    w_own = min(1.0, tau2 / float(cov[0, 0]))
+    for it in poses:
+        T = _pose(it)
+        hi = float(mid.distance(T[:3, 3][None])[0]) - h0
+        ridge = it.detection.ridge_mid_cam
+        if ridge is None:
+            target, weights = h0 + w_own * hi, [w_own, 0.0]
+        else:
+            gi = float(mid.distance(np.asarray(ridge)[None])[0]) - g0
+            target, weights = h0 + float(w[0] * hi + w[1] * gi), [float(w[0]), float(w[1])]
+        moved = T.copy()
+        moved[:3, 3] = T[:3, 3] + ((target - (h0 + hi)) / float(T[:3, 2] @ mid.n)) * T[:3, 2]
+        it.cam_T_obj = moved
+        it.pose_info = {**it.pose_info, "height_weights": [round(x, 3) for x in weights]}
+
+
+def _pose(item: PerceivedIntersection) -> npt.NDArray[np.float64]:
+    assert item.cam_T_obj is not None
+    return item.cam_T_obj
 
 
 class ReferencePoseStage:

@@ -159,6 +159,22 @@ def test_masks_keep_the_crossing_component_only():
     assert not full[20, 20], "the removed background must stay background"
 
 
+def test_a_crossing_broken_into_specks_takes_the_layer_mask_in_its_box():
+    """A far crossing: two bars one pixel wide, broken every other pixel (flying edge
+    pixels), so the component under the centre is a speck. Under `min_px` the mask is the
+    layer mask in the box; without the floor it stays the speck."""
+    img = np.zeros((60, 60, 3), np.uint8)
+    layer = np.zeros((60, 60), bool)
+    layer[30, 10:50:2] = True
+    layer[10:50:2, 30] = True
+    img[layer] = 120
+    det = Detection(box_xywh=(8.0, 8.0, 44.0, 44.0), score=1.0, center_px=(30.0, 30.0))
+    (speck,) = intersection_masks(img, layer, [det], block_px=21, c=5.0)
+    assert speck.pixel_count < 12
+    (m,) = intersection_masks(img, layer, [det], block_px=21, c=5.0, min_px=12)
+    np.testing.assert_array_equal(m.full(60, 60), layer)
+
+
 def test_pose_stage_fills_cam_T_obj(viewpoint):
     from perception.detection_metrics import match_centres
 

@@ -159,3 +159,25 @@ def test_the_estimator_covers_far_tof_and_thick_bar_frames(
         gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
         good += adds(result.intersections[i].cam_T_obj, gt, pts) <= 0.1 * model.diameter_m  # type: ignore[arg-type]
     assert good >= 0.9 * len(posed), (good, len(posed))
+
+
+@pytest.mark.timeout(60)
+def test_far_tof_poses_land_on_their_crossings() -> None:
+    """A 512 x 424 ToF at 1.4 m (3.8 mm a pixel): the bars are broken lines a pixel or
+    two wide, the estimator's fit slides along them and its heights scatter by 2 mm with a
+    tail past the 6 mm threshold. Placed on the detector's crossing point and with their
+    heights fused with the ridges' reading, 98 % of the poses (estimator or plane) land
+    within 0.1 d (131 of 132; the estimator's own positions: 125)."""
+    frame, _ = _condition_frame("tof_512x424", _cage(0.010, 0.15), 1.4, 7, 1.0)
+    result, pairs = _run(frame)
+    assert len(pairs) >= 60, len(pairs)
+    model = intersection_model(0.010, 0.010)
+    pts = model.vertices[::5]
+    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
+    good = 0
+    for i, j in pairs:
+        gt = frame.targets[j].cam_T_obj.copy()
+        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
+        T = result.intersections[i].cam_T_obj
+        good += T is not None and adds(T, gt, pts) <= 0.1 * model.diameter_m
+    assert good >= 0.98 * len(pairs), (good, len(pairs))

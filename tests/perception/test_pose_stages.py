@@ -15,6 +15,8 @@ from perception.pose.stages import (
     MAX_TILT_DEG,
     FuzzyPoseStage,
     IntersectionPoseStage,
+    heights_from_two_readings,
+    onto_detected_crossing,
     onto_mid_surface,
     snap_diameter,
 )
@@ -122,3 +124,107 @@ def test_the_layers_depth_bias_is_taken_out_against_its_mid_plane() -> None:
     before = items[0].cam_T_obj.copy()  # type: ignore[union-attr]
     onto_mid_surface(curved, items)
     np.testing.assert_array_equal(items[0].cam_T_obj, before)
+
+
+def _layer_items(
+    rng: np.random.Generator, true_h: np.ndarray, est_sd_m: float, ridge_sd_m: float
+) -> tuple[list[PerceivedIntersection], np.ndarray]:
+    """Estimator poses on the mid-plane z = 0.8 (normal -z) at heights `true_h` plus the
+    estimator's noise, each with a ridge reading of the same height plus its own."""
+    flip = np.diag([1.0, -1.0, -1.0])
+    items = []
+    for k, h in enumerate(true_h):
+        x, y = 0.15 * (k % 6), 0.15 * (k // 6)
+        ridge = (x, y, 0.8 - float(h + rng.normal(0.0, ridge_sd_m)))
+        it = PerceivedIntersection(
+            k,
+            SimpleNamespace(ridge_mid_cam=ridge),
+            None,
+            np.array([x, y, 0.8]),  # type: ignore[arg-type]
+        )
+        T = np.eye(4)
+        T[:3, :3] = flip
+        T[:3, 3] = [x, y, 0.8 - float(h + rng.normal(0.0, est_sd_m))]
+        it.cam_T_obj, it.pose_info = T, {"source": "estimator"}
+        items.append(it)
+    return items, true_h
+
+
+def _height_errors(items: list[PerceivedIntersection], true_h: np.ndarray) -> np.ndarray:
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)
+    got = np.array([mid.distance(it.cam_T_obj[:3, 3][None])[0] for it in items])  # type: ignore[index]
+    return np.asarray(got - true_h)
+
+
+def test_noisy_heights_on_a_flat_layer_are_drawn_onto_its_mid_plane() -> None:
+    """A far view: the crossings lie on the plane, the estimator reads them +-2 mm, the
+    ridges +-2.5 mm, independently. The readings share nothing, so the fused heights are
+    pulled onto the plane: the error shrinks to well under half."""
+    rng = np.random.default_rng(3)
+    items, true_h = _layer_items(rng, np.zeros(36), 0.002, 0.0025)
+    before = _height_errors(items, true_h)
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)
+    top: Any = SimpleNamespace(plane=mid, surface=None, mid_plane=mid)
+    heights_from_two_readings(top, items)
+    after = _height_errors(items, true_h)
+    assert np.sqrt(np.mean(after**2)) < 0.4 * np.sqrt(np.mean(before**2))
+    assert all(it.pose_info["height_weights"][0] < 0.5 for it in items)
+
+
+def test_a_bowed_layer_keeps_its_heights() -> None:
+    """A bowed layer: heights spread +-6 mm, read to +-0.7 mm by both. The readings
+    agree on the spread, so it is kept: the errors stay at the readings' noise, far under
+    the bow."""
+    rng = np.random.default_rng(4)
+    true_h = rng.uniform(-0.006, 0.006, 36)
+    items, _ = _layer_items(rng, true_h, 0.0007, 0.0007)
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)
+    top: Any = SimpleNamespace(plane=mid, surface=None, mid_plane=mid)
+    heights_from_two_readings(top, items)
+    after = _height_errors(items, true_h)
+    assert np.sqrt(np.mean(after**2)) < 0.0008
+    assert np.abs(after).max() < 0.002
+
+
+def test_height_fusion_needs_enough_readings_and_a_flat_layer() -> None:
+    rng = np.random.default_rng(5)
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)
+    few, _ = _layer_items(rng, np.zeros(4), 0.002, 0.002)
+    curved, _ = _layer_items(rng, np.zeros(12), 0.002, 0.002)
+    for items, top in (
+        (few, SimpleNamespace(plane=mid, surface=None, mid_plane=mid)),
+        (curved, SimpleNamespace(plane=mid, surface=object(), mid_plane=mid)),
+        (curved, SimpleNamespace(plane=mid, surface=None, mid_plane=None)),
+    ):
+        before = [it.cam_T_obj.copy() for it in items]  # type: ignore[union-attr]
+        heights_from_two_readings(top, items)  # type: ignore[arg-type]
+        for it, T in zip(items, before, strict=True):
+            np.testing.assert_array_equal(it.cam_T_obj, T)
+
+
+def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
+    """The estimator's pose slid 5 mm along the bar: it moves onto the detector's crossing
+    point within its own plane, keeping its rotation and its height; a plane pose and a
+    curved layer's pose are left alone."""
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)
+    R = np.diag([1.0, -1.0, -1.0]) @ _rot_x(3.0)
+    it = _item(0, 0.1)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = it.point_cam + np.array([0.005, 0.0, -0.002])
+    it.cam_T_obj, it.pose_info = T.copy(), {"source": "estimator"}
+    plane_item = _item(1, 0.3)
+    plane_item.cam_T_obj, plane_item.pose_info = T.copy(), {"source": "plane"}
+    onto_detected_crossing(SimpleNamespace(surface=None, mid_plane=mid), [it, plane_item])  # type: ignore[arg-type]
+    moved = it.cam_T_obj
+    assert moved is not None
+    np.testing.assert_array_equal(moved[:3, :3], R)
+    z = R[:, 2]
+    d = moved[:3, 3] - it.point_cam
+    assert np.linalg.norm(d - (d @ z) * z) < 1e-12  # on the crossing's line along z
+    assert abs((moved[:3, 3] - T[:3, 3]) @ z) < 1e-12  # its height along z kept
+    np.testing.assert_array_equal(plane_item.cam_T_obj, T)
+    curved = _item(2, 0.5)
+    curved.cam_T_obj, curved.pose_info = T.copy(), {"source": "estimator"}
+    onto_detected_crossing(SimpleNamespace(surface=object(), mid_plane=None), [curved])  # type: ignore[arg-type]
+    np.testing.assert_array_equal(curved.cam_T_obj, T)
