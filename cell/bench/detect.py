@@ -191,9 +191,9 @@ def evaluate_frame(
     """Scores of one perception result against the simulator's ground truth.
 
     `min_range_m`: the camera's minimum range. Crossings nearer are don't-care; a frame
-    whose front layer lies wholly nearer (none of its crossings counted, some in view)
-    has its layer right when perception reports none: the layer behind must not be
-    tied through it."""
+    whose front layer lies nearer (none of its crossings counted, some in view nearer)
+    has its layer right when perception reports none, or the front layer itself (part of
+    it may be in range): the layer behind must not be tied through it."""
     from perception.detection_metrics import match_centres
     from perception.order import boustrophedon_from_grid
     from perception.planes import Plane
@@ -209,16 +209,13 @@ def evaluate_frame(
         [2.0 * radius(t) for t in dc],
     )
     n, d = sim_frame.planes_cam["front"]
-    layer_ok = False
     curved = getattr(getattr(scene, "cage", None), "wrap", None) is not None
     under_range = (
         min_range_m > 0.0
         and not gt
         and any(float(t.cam_T_obj[2, 3]) < min_range_m for t in sim_frame.targets)
     )
-    if under_range:
-        layer_ok = result.layer is None and not result.intersections
-    elif curved:
+    if curved:
         layer_ok = curved_layer_ok(result, gt)
     elif result.plane is not None:
         gt_plane = Plane.make(n, d)
@@ -230,6 +227,11 @@ def evaluate_frame(
         layer_ok = (
             np.degrees(chosen.angle_to(gt_plane)) <= 2.0 and abs(chosen.d - gt_plane.d) <= 0.015
         )
+    else:
+        layer_ok = False
+    if under_range and not layer_ok:
+        # Nothing to tie in range: refusing the frame is right too; a layer behind is not.
+        layer_ok = result.layer is None and not result.intersections
     order_ok = False
     if not m.false_positives and not m.missed and preds:
         # Each prediction's GT target (counted or don't-care), in predicted order.

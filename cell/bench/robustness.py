@@ -14,9 +14,10 @@ Per condition:
   (`cell.bench.detect.evaluate_frame`: centre within max(5 px, half the projected bar
   diameter), counted GT visible >= 50 % and its arms in view, don't-care band);
 - `layer_correct_rate`: frames whose chosen plane is the GT front layer (<= 2 deg, <= 15 mm
-  in d, as `bench detect`); a frame whose front layer lies wholly nearer than the camera's
-  minimum range (the condition's `DepthNoise.min_range_m`: no depth there) is right when
-  perception reports no layer, and its crossings are don't-care, as are single crossings
+  in d, as `bench detect`); a frame whose front layer lies nearer than the camera's minimum
+  range (the condition's `DepthNoise.min_range_m`: no depth there; none of its crossings
+  counted) is right when perception reports no layer or the front layer itself, and its
+  crossings are don't-care, as are single crossings
   nearer than that range;
 - `pose_coverage`: share of the true-positive crossings whose pose came from the estimator
   (a `cam_T_obj` without the plane fallback of `FuzzyPoseStage`);

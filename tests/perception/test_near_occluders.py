@@ -113,3 +113,19 @@ def test_perception_refuses_the_layer_behind_unmeasured_bars(under_range_frame):
     tied_through = no_check.run(sim.rgbd)
     ev2 = evaluate_frame(tied_through, sim, scene, cs.noise.min_range_m)
     assert tied_through.intersections and not ev2["layer_ok"] and ev2["fp"] > 0
+
+
+def test_a_front_layer_partly_in_range_is_scored_right_when_found_or_refused():
+    """d435_near, tuning seed 110: of the front layer's crossings one is under the 0.28 m
+    range and the rest are not counted (arms out of view), so none is counted. Perception
+    finds the front layer itself (within 2 deg and 15 mm); that is right, as refusing the
+    frame would be."""
+    rng = condition_rng("d435_near", 110)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0
+    refused = type(result)(None, [], {}, ["refused"])
+    assert evaluate_frame(refused, sim, scene, cs.noise.min_range_m)["layer_ok"]
