@@ -162,6 +162,10 @@ class GridDetector:
         #: few pixels wide the width in pixels reads 30 % short to 60 % long (mixed and
         #: flying pixels at the edges), the ridges within about 2.5 mm.
         self.last_ridge_diameter_m: float | None = None
+        #: The two bar families' widths (m), the family in front first: the one whose
+        #: ridges read higher at most crossings (its top stands its diameter above the
+        #: back bar's). None without RIDGE_MIN_CROSSINGS crossings read on both bars.
+        self.last_front_back_widths_m: tuple[float, float] | None = None
         #: The last layer's mid-surface height model (`mid_height_model`), None when too
         #: few crossings were read.
         self.last_height_model: MidHeightModel | None = None
@@ -248,6 +252,7 @@ class GridDetector:
     def detect(self, top: TopLayer) -> list[Detection]:
         p = self.params
         self.last_ridge_diameter_m = None
+        self.last_front_back_widths_m = None
         self.last_height_model = None
         self.last_mid_plane = None
         self.last_bar_directions = ()
@@ -287,6 +292,9 @@ class GridDetector:
         if both.sum() >= RIDGE_MIN_CROSSINGS:
             gaps = np.abs(ridges[both, 0] - ridges[both, 1])
             self.last_ridge_diameter_m = float(np.median(gaps))
+            a_front = float(np.median(ridges[both, 0] - ridges[both, 1])) > 0.0
+            front, back = (a_set, b_set) if a_front else (b_set, a_set)
+            self.last_front_back_widths_m = (front.diameter_m, back.diameter_m)
         # Each crossing at its own mid-plane height (where its ridges were read).
         mids = surface.from_uvh(
             np.array([[x[0], x[1], o] for x, _, o in accepted if o is not None]).reshape(-1, 3)

@@ -129,6 +129,9 @@ class BarMeasurement:
     #: the layer's median distance); None where not measured.
     ridge_diameter_m: float | None = None
     width_px: float | None = None
+    #: The front and the back family's bar widths (m) where the detector read which
+    #: family lies in front (`GridDetector.last_front_back_widths_m`), else None.
+    front_back_widths_m: tuple[float, float] | None = None
 
 
 #: A pose stage fills `cam_T_obj` and `pose_info` of the items, given the frame, the tying
@@ -279,7 +282,9 @@ class Perception:
             # flying pixels).
             readings = [d for d in (bar_d, ridge_d) if d]
             width_px = min(readings) * intr.fx / dist if readings and dist > 0 else None
-            self.pose_stage(frame, top, items, BarMeasurement(bar_d, spacing, ridge_d, width_px))
+            widths = getattr(self.detector, "last_front_back_widths_m", None)
+            bars = BarMeasurement(bar_d, spacing, ridge_d, width_px, widths)
+            self.pose_stage(frame, top, items, bars)
             lap("pose")
         return PerceptionResult(
             top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing, search

@@ -50,6 +50,9 @@ WIDTH_ESTIMATE_BIAS_M = 0.002
 #: Bars narrower than this in the image (px) have their model diameter capped by the one
 #: read in depth from the ridges (`IntersectionPoseStage.diameter`).
 RIDGE_BELOW_PX = 5.0
+#: The front and back bars get their own model diameters only this many standard sizes
+#: apart (`IntersectionPoseStage.diameters`); closer, one model of the mean fits both.
+SPLIT_MIN_STEPS = 2
 #: The bar diameter used when neither the caller nor the pipeline's measurement gives one.
 DEFAULT_DIAMETER_M = 0.010
 #: Largest angle between an estimated intersection z axis and the layer normal that the
@@ -128,14 +131,20 @@ class IntersectionPoseStage:
     def __init__(self, bar_diameter_m: float | None = None, config: PoseConfig | None = None):
         self.bar_diameter_m = bar_diameter_m
         self.config = config or PoseConfig(min_points=LAYER_MIN_POINTS)
-        self._estimators: dict[float, FuzzyOrientedEstimator] = {}
+        self._estimators: dict[tuple[float, float], FuzzyOrientedEstimator] = {}
 
-    def estimator(self, diameter_m: float) -> FuzzyOrientedEstimator:
-        """The (cached) estimator of a crossing of two bars of `diameter_m`: the
-        layer-aligned variant of the fuzzy estimator (`LayerAlignedEstimator`)."""
-        key = round(diameter_m, 4)
+    def estimator(
+        self, diameter_m: float, back_diameter_m: float | None = None
+    ) -> FuzzyOrientedEstimator:
+        """The (cached) estimator of a crossing of two bars of `diameter_m` (the front
+        bar, along the model's x; the back bar `back_diameter_m`, the same when None):
+        the layer-aligned variant of the fuzzy estimator (`LayerAlignedEstimator`)."""
+        key = (
+            round(diameter_m, 4),
+            round(diameter_m if back_diameter_m is None else back_diameter_m, 4),
+        )
         if key not in self._estimators:
-            model = intersection_model(key, key, x_front=True)
+            model = intersection_model(key[0], key[1], x_front=True)
             self._estimators[key] = LayerAlignedEstimator(model, self.config)
         return self._estimators[key]
 
@@ -158,6 +167,31 @@ class IntersectionPoseStage:
             d = min(d, nearest_standard(ridge))
         return d
 
+    def diameters(self, bars: BarMeasurement) -> tuple[float, float]:
+        """The model's front and back bar diameters.
+
+        A pile cage's 12 mm hoops on 25 mm longitudinal bars: one model of their mean
+        (18 mm) fails the render-and-compare gate on a third of the crossings. Where the
+        detector read which family lies in front, each family's width is snapped to its
+        standard size (the per-family widths read within about 1 mm of the bars', without
+        the mean's closing bias), and the two are used where the back bar is at least
+        `SPLIT_MIN_STEPS` standard sizes the thicker and the front one agrees, within one
+        size, with the front bar's diameter read in depth from the ridges (a hoop's width
+        read 8 mm for a 20 mm bar must not make the model). A back bar reading thinner
+        is not split: the front bars and their shadows hide part of it, so it reads short
+        (7-12 mm for 25 mm bars), never long. Elsewhere, and on bars under
+        `RIDGE_BELOW_PX` wide, `diameter` for both."""
+        d = self.diameter(bars)
+        widths, ridge = bars.front_back_widths_m, bars.ridge_diameter_m
+        resolved = bars.width_px is not None and bars.width_px >= RIDGE_BELOW_PX
+        if self.bar_diameter_m is not None or widths is None or ridge is None or not resolved:
+            return d, d
+        front, back = (STANDARD_DIAMETERS_M.index(nearest_standard(w)) for w in widths)
+        agrees = abs(front - STANDARD_DIAMETERS_M.index(nearest_standard(ridge))) <= 1
+        if back - front < SPLIT_MIN_STEPS or not agrees:
+            return d, d
+        return STANDARD_DIAMETERS_M[front], STANDARD_DIAMETERS_M[back]
+
     def __call__(
         self,
         frame: RGBDFrame,
@@ -165,8 +199,8 @@ class IntersectionPoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement,
     ) -> None:
-        d = self.diameter(bars)
-        _estimate_items(self.estimator(d), frame, top, items, design_frame=True)
+        front, back = self.diameters(bars)
+        _estimate_items(self.estimator(front, back), frame, top, items, design_frame=True)
 
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:

@@ -15,7 +15,7 @@ from drivers.sim.scene import SceneSpec, build_scene
 from perception.camera_presets import camera_preset
 from perception.metrics import adds
 from perception.models import intersection_model
-from perception.pipeline import Perception, PerceptionResult
+from perception.pipeline import BarMeasurement, Perception, PerceptionResult
 from perception.pose.fuzzy import design_intersection_frame
 from perception.pose.stages import FuzzyPoseStage
 
@@ -181,3 +181,38 @@ def test_far_tof_poses_land_on_their_crossings() -> None:
         T = result.intersections[i].cam_T_obj
         good += T is not None and adds(T, gt, pts) <= 0.1 * model.diameter_m
     assert good >= 0.98 * len(pairs), (good, len(pairs))
+
+
+@pytest.mark.timeout(60)
+def test_thin_front_bars_on_thick_back_bars_get_a_model_of_both() -> None:
+    """12 mm bars in front of 25 mm ones (a pile cage's hoops on its longitudinal bars,
+    here flat): the detector reads which family lies in front and each one's width, the
+    pose stage models the crossing as 12 on 25 mm, and every pose lands within 0.1 d."""
+    lay = LayerSpec(0.012, 0.025, (0.15,), (0.15,))
+    spec = SceneSpec(cage=CageSpec(front=lay, back=lay, layer_gap_m=0.25))
+    frame, _ = _condition_frame("d435_far", spec, 0.9, 7, 1.0)
+    stage = FuzzyPoseStage()
+    perception = Perception(pose_stage=stage)
+    result = perception.run(frame.rgbd)
+    widths = perception.detector.last_front_back_widths_m  # type: ignore[attr-defined]
+    assert widths is not None
+    np.testing.assert_allclose(widths, (0.012, 0.025), atol=0.003)
+    assert stage.fuzzy.diameters(  # type: ignore[attr-defined]
+        BarMeasurement(result.bar_diameter_m, None, 0.012, 9.0, widths)
+    ) == (0.012, 0.025)
+    model = intersection_model(0.012, 0.025)
+    pts = model.vertices[::5]
+    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
+    good = total = 0
+    for it in result.intersections:
+        c = np.asarray(it.detection.center_px)
+        d = [np.hypot(*(c - np.asarray(t.center_px))) for t in frame.targets]
+        j = int(np.argmin(d))
+        if d[j] >= 10.0:
+            continue
+        total += 1
+        gt = frame.targets[j].cam_T_obj.copy()
+        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
+        ok = it.pose_info["source"] == "estimator" and it.cam_T_obj is not None
+        good += ok and adds(it.cam_T_obj, gt, pts) <= 0.1 * model.diameter_m
+    assert total >= 20 and good == total, (good, total)

@@ -228,3 +228,26 @@ def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
     curved.cam_T_obj, curved.pose_info = T.copy(), {"source": "estimator"}
     onto_detected_crossing(SimpleNamespace(surface=object(), mid_plane=None), [curved])  # type: ignore[arg-type]
     np.testing.assert_array_equal(curved.cam_T_obj, T)
+
+
+def test_front_and_back_bars_get_their_own_diameters_where_read_apart() -> None:
+    """12 mm hoops on 25 mm longitudinal bars: the model takes both where the back bar
+    reads thicker by two standard sizes and the ridges confirm the front bar; a back bar
+    reading thinner (partly hidden), a front width the ridges contradict, bars one size
+    apart, unresolved bars or a given diameter keep one model of the mean."""
+    stage = IntersectionPoseStage()
+
+    def bars(front: float, back: float, ridge: float | None, width_px: float = 9.0) -> Any:
+        return BarMeasurement(0.5 * (front + back), 0.15, ridge, width_px, (front, back))
+
+    def one_model(b: BarMeasurement) -> bool:
+        return stage.diameters(b) == (stage.diameter(b),) * 2
+
+    assert stage.diameters(bars(0.0121, 0.0246, 0.0135)) == (0.012, 0.025)
+    assert one_model(bars(0.0246, 0.0121, 0.0135))  # the back bar reads thin: hidden
+    assert one_model(bars(0.0079, 0.0235, 0.020))  # the ridges say the front bar is 20 mm
+    assert one_model(bars(0.0121, 0.0246, None))
+    assert one_model(bars(0.016, 0.020, 0.016))  # one standard size apart
+    assert one_model(bars(0.0121, 0.0246, 0.0135, width_px=3.0))
+    assert one_model(BarMeasurement(0.016, 0.15, 0.016, 9.0))  # front and back not read
+    assert IntersectionPoseStage(0.016).diameters(bars(0.0121, 0.0246, 0.0135)) == (0.016, 0.016)
