@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -285,10 +285,34 @@ class Perception:
             widths = getattr(self.detector, "last_front_back_widths_m", None)
             bars = BarMeasurement(bar_d, spacing, ridge_d, width_px, widths)
             self.pose_stage(frame, top, items, bars)
+            if top.surface is None:
+                _centres_from_poses(items, intr)
             lap("pose")
         return PerceptionResult(
             top.plane, items, timings, diagnostics, top, ordering, bar_d, spacing, search
         )
+
+
+def _centres_from_poses(items: list[PerceivedIntersection], intr: CameraIntrinsics) -> None:
+    """Each posed crossing's pixel (`detection.center_px`, its box moved with it) where
+    its pose's origin projects; the detector's pixel is kept as `pose_info["detector_px"]`.
+
+    The detector projects each crossing from the layer's smooth height model, and a bar
+    bowed 12-25 mm puts the crossing up to 9 mm off it: seen 40 deg off the optical axis
+    that is 5-7 px in the image. The pose stage's height, from the estimator's and the
+    ridges' readings together (`heights_from_two_readings`), follows the bow. Flat layers
+    only: on a curved one the estimator's pose keeps its own in-plane position, a few mm
+    off the detector's (and 5 % more of its pixels fall outside the match radius)."""
+    for it in items:
+        T = it.cam_T_obj
+        if T is None or T[2, 3] <= 0.0:
+            continue
+        u, v = (float(c) for c in intr.project(T[:3, 3][None])[0])
+        d = it.detection
+        du, dv = u - d.center_px[0], v - d.center_px[1]
+        x, y, w, h = d.box_xywh
+        it.detection = replace(d, center_px=(u, v), box_xywh=(x + du, y + dv, w, h))
+        it.pose_info = {**it.pose_info, "detector_px": [round(c, 2) for c in d.center_px]}
 
 
 def _layer_distance_m(top: TopLayer) -> float:

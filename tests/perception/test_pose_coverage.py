@@ -216,3 +216,26 @@ def test_thin_front_bars_on_thick_back_bars_get_a_model_of_both() -> None:
         ok = it.pose_info["source"] == "estimator" and it.cam_T_obj is not None
         good += ok and adds(it.cam_T_obj, gt, pts) <= 0.1 * model.diameter_m
     assert total >= 20 and good == total, (good, total)
+
+
+@pytest.mark.timeout(60)
+def test_bowed_bars_crossings_are_reported_where_their_poses_are() -> None:
+    """bent, tuning seed 103: bars bowed 12-25 mm put crossings up to 9 mm off the layer's
+    smooth height model, and the detector's projection of them 5-7 px off at the image's
+    sides (5 false and 5 missed at the 5 px match radius). Each crossing's pixel is where
+    its pose projects (the heights from the estimator's and the ridges' readings): none
+    false, none missed, and the detector's own pixel kept in `pose_info`."""
+    from cell.bench.detect import evaluate_frame
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("bent", 103)
+    cs = draw_condition("bent", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception(pose_stage=FuzzyPoseStage()).run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["tp"] >= 30 and ev["fp"] == 0 and ev["fn"] == 0, ev
+    moved = [
+        np.hypot(*(np.subtract(it.detection.center_px, it.pose_info["detector_px"])))
+        for it in result.intersections
+    ]
+    assert max(moved) > 3.0  # some crossings did move off the detector's pixel
