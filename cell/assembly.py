@@ -198,12 +198,14 @@ def build_cell(
         rng = np.random.default_rng(config.sim.seed)
         spec = SceneSpec(
             cage=CageSpec(
-                width_m=SIM_CAGE_WIDTH_M if cage_width_m is None else cage_width_m,
+                width_m=cage_width_m or config.sim.cage_width_m or SIM_CAGE_WIDTH_M,
                 height_m=1.2,
             ),
             cage_center_height_m=CAGE_CENTRE_HEIGHT_M,
         )
         scene = build_scene(spec, rng)
+        if start_pose is None:
+            start_pose = config.sim.start_pose
         if start_pose is None:
             dx, dy, yaw = START_OFFSET
             start_pose = (CAGE_DISTANCE_M - standoff + dx, dy, yaw)

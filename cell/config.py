@@ -228,6 +228,36 @@ class SimConfig(_Strict):
     time_scale: float = Field(
         default=0.0, ge=0, description="0 = as fast as possible, 1 = real time"
     )
+    #: The simulated base's true start pose in the world (x_m, y_m, yaw_rad); None: in
+    #: front of the cage's middle (`cell.assembly.START_OFFSET`). A site bench places each
+    #: cell in front of its first zone (the sim world is the site frame there).
+    start_pose: tuple[float, float, float] | None = None
+    #: The simulated cage's width (m); None: `cell.assembly.SIM_CAGE_WIDTH_M`.
+    cage_width_m: float | None = Field(default=None, gt=0.3, le=100.0)
+
+
+class SiteCellConfig(_Strict):
+    """The cell as one robot of a site (`cell.site`, docs/site.md): which site's
+    coordinator may lease it zones, where it starts in the site frame and how far along the
+    cage it can drive. Without `site_id` the cell takes no zone leases."""
+
+    site_id: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_\-]+$")
+    #: The base's start pose in the site frame: x_m, y_m (along the cage), yaw_rad.
+    site_T_base_start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: The span along the cage (site frame y, m) the base can drive to: [low, high].
+    reach_y_m: tuple[float, float] = (-1e3, 1e3)
+    #: How long a lease must still run, at least, for the cell to start a tie (s, wall): a
+    #: tie started is finished before the lease can have run out.
+    lease_guard_s: float = Field(default=3.0, ge=0.0, le=600.0)
+    #: How long the cell waits for the site's ledger to acknowledge a tie record (s).
+    ledger_timeout_s: float = Field(default=1.0, gt=0.0, le=60.0)
+
+    @model_validator(mode="after")
+    def _reach_ordered(self) -> SiteCellConfig:
+        lo, hi = self.reach_y_m
+        if not lo <= hi:
+            raise ValueError(f"site.reach_y_m [{lo}, {hi}]: low above high")
+        return self
 
 
 class JobsConfig(_Strict):
@@ -266,6 +296,7 @@ class CellConfig(_Strict):
     sim: SimConfig = Field(default_factory=SimConfig)
     jobs: JobsConfig = Field(default_factory=JobsConfig)
     live: LiveConfig = Field(default_factory=LiveConfig)
+    site: SiteCellConfig = Field(default_factory=SiteCellConfig)
     journal_path: Path = Path("runs/journal.sqlite")
 
     @model_validator(mode="after")

@@ -87,11 +87,44 @@ class CageJobSpec(_Request):
     order_method: Literal["plane", "pixel"] = "plane"
 
 
-JobSpec = Annotated[DockSpec | TieSpec | CageJobSpec, Field(discriminator="kind")]
-_SPEC_ADAPTER: TypeAdapter[DockSpec | TieSpec | CageJobSpec] = TypeAdapter(JobSpec)
+class PriorTie(_Request):
+    """A crossing of a site zone that a cell already tied or started (the site's ledger):
+    never tied again. `position_m`: y along the cage in the site frame, x and z in the
+    frame of the base docked in front of the zone (`ZoneJobSpec`)."""
+
+    position_m: list[float] = Field(min_length=3, max_length=3)
+    status: Literal["started", "ok", "jam", "no_wire", "timeout", "fault", "aborted"]
 
 
-def parse_job_spec(data: Any) -> DockSpec | TieSpec | CageJobSpec:
+class ZoneJobSpec(_Request):
+    """One zone of a site's cage, under a lease of the site's coordinator (`cell.site`):
+    drive along the cage to face the zone, dock, tie its band; the lease (`site_id`,
+    `zone_id`, `epoch`) is checked before every tie and the job stops when it is not held."""
+
+    kind: Literal["zone"]
+    site_id: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
+    zone_id: str = Field(min_length=1, max_length=200)
+    epoch: int = Field(ge=1)
+    #: The zone's centre along the cage (site frame y, m) and its width (m).
+    centre_y_m: float = Field(ge=-1e4, le=1e4)
+    width_m: float = Field(gt=0.05, le=3.0)
+    #: The band is widened by this on each side so that a column on a zone's edge is in
+    #: one of the two zones; what the neighbour tied is in `prior` and left out.
+    seam_m: float = Field(default=0.05, ge=0.0, le=0.5)
+    prior: list[PriorTie] = Field(default_factory=list, max_length=5000)
+    standoff_m: float | None = Field(default=None, gt=0.2, le=3.0)
+    heading_tol_rad: float = Field(default=0.5 * 3.141592653589793 / 180.0, gt=0, le=0.2)
+    distance_tol_m: float = Field(default=0.010, gt=0, le=0.2)
+    max_iterations: int = Field(default=8, ge=1, le=50)
+    max_count: int | None = Field(default=None, ge=1, le=1000)
+    order_method: Literal["plane", "pixel"] = "plane"
+
+
+JobSpec = Annotated[DockSpec | TieSpec | CageJobSpec | ZoneJobSpec, Field(discriminator="kind")]
+_SPEC_ADAPTER: TypeAdapter[DockSpec | TieSpec | CageJobSpec | ZoneJobSpec] = TypeAdapter(JobSpec)
+
+
+def parse_job_spec(data: Any) -> DockSpec | TieSpec | CageJobSpec | ZoneJobSpec:
     """Validate a job spec (a dict or JSON text), strictly; a bad one raises `JobError`
     naming the field and what was wrong."""
     try:
@@ -136,7 +169,7 @@ _EXPECTED = {
     "list_type": "expected a JSON array",
     "extra_forbidden": "unknown field",
     "missing": "required field missing",
-    "union_tag_not_found": "required field missing (one of 'dock', 'tie', 'cage')",
+    "union_tag_not_found": "required field missing (one of 'dock', 'tie', 'cage', 'zone')",
 }
 
 
@@ -164,7 +197,9 @@ def describe_errors(err: ValidationError, *, tagged: bool = False, limit: int = 
             what = f"expected {e.get('ctx', {}).get('expected', 'one of the listed values')}"
         elif kind == "union_tag_invalid":
             where = "kind"
-            what = f"expected one of {e.get('ctx', {}).get('expected_tags', 'dock, tie, cage')}"
+            what = (
+                f"expected one of {e.get('ctx', {}).get('expected_tags', 'dock, tie, cage, zone')}"
+            )
         elif kind == "union_tag_not_found":
             where = "kind"
             what = _EXPECTED[kind]
@@ -236,11 +271,14 @@ class JobResults(_Msg):
     #: Crossings a cage zone saw at its seam that the zone before had tied already
     #: (matched through odometry), left out so nothing is tied twice.
     tied_in_other_zone: int = 0
+    #: A zone job: its start and end on the cell's clock (the sim clock in simulation, s),
+    #: what a site measures the cell's speed by.
+    clock_span_s: list[float] = Field(default_factory=list)
 
 
 class JobRecord(_Msg):
     job_id: str
-    kind: Literal["dock", "tie", "cage"]
+    kind: Literal["dock", "tie", "cage", "zone"]
     spec: dict[str, Any]
     state: JobState
     reason: str | None = None
@@ -328,6 +366,7 @@ EXPORTED: dict[str, type[BaseModel] | TypeAdapter[Any]] = {
     "dock_spec": DockSpec,
     "tie_spec": TieSpec,
     "cage_spec": CageJobSpec,
+    "zone_spec": ZoneJobSpec,
     "job_record": JobRecord,
     "job_list": JobList,
     "job_event": JobEvent,
@@ -342,7 +381,8 @@ def _json_schema(model: type[BaseModel] | TypeAdapter[Any]) -> dict[str, Any]:
         schema = dict(model.json_schema())
         schema.update(
             title="JobSpec",
-            description="A job spec: one of DockSpec, TieSpec, CageJobSpec, chosen by `kind`.",
+            description="A job spec: one of DockSpec, TieSpec, CageJobSpec, ZoneJobSpec, "
+            "chosen by `kind`.",
         )
         return schema
     return model.model_json_schema()

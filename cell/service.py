@@ -11,6 +11,11 @@
 | `events/jobs/<job_id>`       | publisher         | `JobEvent`                                   |
 | `state`                      | publisher (10 Hz) | `CellState`                                  |
 | `alive`                      | liveliness token  | present while the service runs               |
+| `api/lease`                  | queryable         | `LeaseRequest` -> `LeaseStatus` (site cells)  |
+| `api/site`                   | queryable         | -> `CellSiteInfo` (site cells)               |
+
+A cell with `site.site_id` set is one robot of a site (`cell.site`, docs/site.md): it takes
+zone leases from its site's coordinator and runs `zone` jobs under them.
 
 Queries on `api/**` are dispatched by the route table `CellService._routes` (key pattern ->
 handler; a `<name>` chunk matches one key chunk and is passed to the handler as `name`); a
@@ -55,6 +60,7 @@ from cell.schemas import (
     JobRecord,
     parse_estop_request,
 )
+from cell.site.link import SiteLink
 from perception.frames import CameraIntrinsics
 from rebar_common.errors import CellError, InputError, JobError
 
@@ -263,6 +269,10 @@ class CellService:
         #: The live Foxglove view (`[live]`), while the service runs with it on.
         self.live: Any = None
         self.runner = JobRunner(cell, self.journal, publish=self._put, on_zone=on_zone)
+        self.site: SiteLink | None = None
+        if config.site.site_id is not None:
+            self.site = SiteLink(config.cell_id, config.site, self.journal, self._ask)
+            self.runner.site = self.site
         #: The API (DESIGN §5): key pattern below the cell's prefix -> handler.
         self._routes: tuple[Route, ...] = (
             Route("api/jobs", self._jobs),
@@ -270,6 +280,8 @@ class CellService:
             Route("api/jobs/<job_id>/cancel", self._job_cancel),
             Route("api/estop", self._estop, check=parse_estop_request),
             Route("api/state", self._state),
+            Route("api/lease", self._lease),
+            Route("api/site", self._site),
         )
 
     # -- lifecycle -----------------------------------------------------------------------
@@ -520,6 +532,23 @@ class CellService:
     def _state(self, data: Any) -> dict[str, Any]:
         return self.runner.cell_state().model_dump(mode="json")
 
+    def _lease(self, data: Any) -> dict[str, Any]:
+        if self.site is None:
+            raise NotFound("this cell is not part of a site (site.site_id is not set)")
+        return self.site.lease_api(data)
+
+    def _site(self, data: Any) -> dict[str, Any]:
+        if self.site is None:
+            raise NotFound("this cell is not part of a site (site.site_id is not set)")
+        return self.site.info()
+
+    def _ask(self, key: str, payload: str, timeout_s: float) -> dict[str, Any]:
+        """One query of another party on the session (the site's ledger)."""
+        s = self._session
+        if s is None:
+            raise ServiceError("the cell service is not running")
+        return ask(s, key, payload, timeout_s)
+
     def _job(self, job_id: str) -> JobRecord:
         try:
             return self.runner.get(job_id)
@@ -538,6 +567,31 @@ class RemoteError(CellError):
         super().__init__(f"{code}: {message}")
         self.code = code
         self.remote_message = message
+
+
+def ask(
+    session: zenoh.Session, key: str, payload: bytes | str | None, timeout_s: float
+) -> dict[str, Any]:
+    """One query, the first reply: its body, or `RemoteError` for an error reply;
+    `ServiceError` when nothing answers within `timeout_s`."""
+    kwargs: dict[str, Any] = {"timeout": timeout_s}
+    if payload is not None:
+        kwargs["payload"] = payload
+    for reply in session.get(key, **kwargs):
+        if reply.ok is not None:
+            return dict(json.loads(reply.ok.payload.to_bytes()))
+        err = reply.err
+        if err is None:  # a reply is either ok or an error; never both missing
+            raise ServiceError(f"an empty reply from {key}")
+        raw = err.payload.to_bytes()
+        try:
+            body = json.loads(raw)["error"]
+            raise RemoteError(str(body["code"]), str(body["message"]))
+        except (ValueError, KeyError, TypeError):
+            raise RemoteError("error", raw.decode("utf-8", "replace")) from None
+    raise ServiceError(
+        f"no answer from {key} within {timeout_s} s (is the service running and reachable?)"
+    )
 
 
 class CellClient:
@@ -569,26 +623,7 @@ class CellClient:
     def request(self, suffix: str, payload: bytes | str | None = None) -> dict[str, Any]:
         """One query; the service's error reply becomes `RemoteError`; no answer within the
         timeout is `ServiceError`."""
-        kwargs: dict[str, Any] = {"timeout": self.timeout_s}
-        if payload is not None:
-            kwargs["payload"] = payload
-        replies = self.session.get(f"{self.prefix}/{suffix}", **kwargs)
-        for reply in replies:
-            if reply.ok is not None:
-                return dict(json.loads(reply.ok.payload.to_bytes()))
-            err = reply.err
-            if err is None:  # a reply is either ok or an error; never both missing
-                raise ServiceError(f"an empty reply from {self.prefix}/{suffix}")
-            raw = err.payload.to_bytes()
-            try:
-                body = json.loads(raw)["error"]
-                raise RemoteError(str(body["code"]), str(body["message"]))
-            except (ValueError, KeyError, TypeError):
-                raise RemoteError("error", raw.decode("utf-8", "replace")) from None
-        raise ServiceError(
-            f"no answer from {self.prefix}/{suffix} within {self.timeout_s} s (is the service "
-            "running and reachable?)"
-        )
+        return ask(self.session, f"{self.prefix}/{suffix}", payload, self.timeout_s)
 
     def submit(self, spec: dict[str, Any]) -> dict[str, Any]:
         return self.request("api/jobs", json.dumps(spec))

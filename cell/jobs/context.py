@@ -91,6 +91,11 @@ class JobContext:
     on_zone: Callable[[str, Any], None] | None = None
     #: Odometry resets the base servo saw in this job (`odometry_jump`).
     odometry_resets: int = 0
+    #: A site zone job (`cell.jobs.site_zone`): called with (journal order, position in the
+    #: cage frame) before every tie, after the last abort check; raises to stop the zone.
+    tie_gate: Callable[[int, F64], None] | None = None
+    #: ... and with (journal order, position, result) after every tie was journalled.
+    tie_done: Callable[[int, F64, str], None] | None = None
 
     @property
     def rec(self) -> JobRecord:

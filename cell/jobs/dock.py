@@ -16,7 +16,7 @@ import numpy as np
 
 from cell.jobs.context import CAGE_FRONT_M, JobContext
 from cell.jobs.states import Aborted, DockPhase
-from cell.schemas import CageJobSpec, DockingResult, DockSpec, JobState
+from cell.schemas import CageJobSpec, DockingResult, DockSpec, JobState, ZoneJobSpec
 from motion.base_sweep import BaseLeg
 from motion.collision import CagePlane
 from perception.docking import estimate_docking
@@ -25,7 +25,7 @@ from rebar_common.errors import JobError
 log = logging.getLogger(__name__)
 
 
-def dock(ctx: JobContext, spec: DockSpec | CageJobSpec, zone: int) -> None:
+def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int) -> None:
     ctx.check()
     ctx.machine.transition(JobState.DOCKING)
     standoff = spec.standoff_m if spec.standoff_m is not None else ctx.cell.standoff_m

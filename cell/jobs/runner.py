@@ -39,6 +39,7 @@ from cell.jobs.context import JobContext, RobotState, save_sim_state
 from cell.jobs.dock import dock
 from cell.jobs.move import move_along
 from cell.jobs.records import MoveRecord
+from cell.jobs.site_zone import ZoneLink, site_zone
 from cell.jobs.states import Aborted, AbortFlags, IllegalTransition, JobMachine
 from cell.jobs.tie import ZoneOutcome, check_cage_tied, recount, results_from_rows, tie_zone
 from cell.jobs.zones import zone_width_for
@@ -54,6 +55,7 @@ from cell.schemas import (
     JobRecord,
     JobState,
     TieSpec,
+    ZoneJobSpec,
     parse_job_spec,
 )
 from rebar_common.errors import CellError, DriverError, JobError
@@ -120,6 +122,8 @@ class JobRunner:
         self._thread: threading.Thread | None = None
         self._resumed: set[str] = set()
         self._robot = RobotState()
+        #: The cell's link to its site (`cell.site.link`): zone jobs need it.
+        self.site: ZoneLink | None = None
         self._load_journal()
 
     # -- start-up ------------------------------------------------------------------------
@@ -155,6 +159,11 @@ class JobRunner:
 
     def submit(self, spec_data: Any) -> JobRecord:
         spec = parse_job_spec(spec_data)
+        if isinstance(spec, ZoneJobSpec):
+            if self.site is None:
+                raise JobError("a zone job needs the cell to be part of a site (site.site_id)")
+            # A zone job comes with its lease: refused here, before it is queued, without one.
+            self.site.check_lease(spec)
         limits = self.cell.config.jobs
         with self._wake:
             if self._flags.estop.is_set():
@@ -480,7 +489,7 @@ class JobRunner:
         # The base may have been moved since the last job: the cage is perceived anew.
         self._robot.cage_front = None
         params = self.cell.perception.params
-        if isinstance(spec, (TieSpec, CageJobSpec)):
+        if isinstance(spec, (TieSpec, CageJobSpec, ZoneJobSpec)):
             params = dataclasses.replace(params, order_method=spec.order_method)
         ctx = JobContext(
             cell=self.cell,
@@ -501,6 +510,10 @@ class JobRunner:
             dock(ctx, spec, 0)
         elif isinstance(spec, TieSpec):
             tie_zone(ctx, 0, spec.max_count, band_m=None)
+        elif isinstance(spec, ZoneJobSpec):
+            if self.site is None:
+                raise JobError("a zone job needs the cell to be part of a site (site.site_id)")
+            site_zone(ctx, spec, self.site)
         else:
             _cage(ctx, spec)
 

@@ -39,8 +39,9 @@ _ENDS = frozenset({S.FAILED, S.CANCELLED})
 TRANSITIONS: Mapping[JobState, frozenset[JobState]] = {
     # dock and cage jobs dock first; a tie job perceives the zone in front of it.
     S.QUEUED: frozenset({S.DOCKING, S.PERCEIVING}) | _ENDS,
-    # A dock job ends docked; a cage job perceives its zone once docked.
-    S.DOCKING: frozenset({S.PERCEIVING, S.DONE}) | _ENDS,
+    # A dock job ends docked; a cage job perceives its zone once docked; a site zone job
+    # docks where it stands (the cage surface for the clearance checks), then drives.
+    S.DOCKING: frozenset({S.PERCEIVING, S.DONE, S.MOVING}) | _ENDS,
     S.PERCEIVING: frozenset({S.PLANNING}) | _ENDS,
     S.PLANNING: frozenset({S.TYING}) | _ENDS,
     # A tie job (and a cage job's last zone) ends after tying; a cage job moves on.

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +32,7 @@ from cell.jobs.registration import (
     journal_orders,
     match_prior,
     predicted_pose,
+    register,
     register_seam,
     select_in_cage,
     untied_in_bands,
@@ -111,6 +113,11 @@ class _Zone:
         return np.asarray(self.cage_T_base[:3, :3] @ p_base + self.cage_T_base[:3, 3])
 
 
+#: Journal orders of the crossings other cells of a site tied (`adopt_prior`): far above
+#: any perception order.
+PRIOR_ORDER_BASE = 1_000_000
+
+
 def tie_zone(
     ctx: JobContext,
     zone: int,
@@ -118,11 +125,16 @@ def tie_zone(
     band_m: float | None,
     seam_side: float = 0.0,
     lateral_m: float = 0.0,
+    prior_cage_m: Sequence[tuple[F64, str]] = (),
 ) -> None:
     """Tie one zone (`band_m` None: everything in view, a `tie` job); `lateral_m` is the
     shift along the cage from one zone to the next (zone k's band is centred k times it
-    along the cage frame's y)."""
+    along the cage frame's y). `prior_cage_m`: crossings another cell of the site tied or
+    started here (position in this job's cage frame as predicted, status), never tied
+    again (`adopt_prior`)."""
     z = _perceive(ctx, zone, band_m, seam_side, lateral_m)
+    if prior_cage_m:
+        adopt_prior(ctx, z, prior_cage_m)
     _match_journal(ctx, z, max_count)
     plan, order_of, pos_of = _plan(ctx, z)
     _tie_all(ctx, z, plan, order_of, pos_of)
@@ -244,6 +256,38 @@ def _match_journal(ctx: JobContext, z: _Zone, max_count: int | None) -> None:
             rec.results.intersections.append(result_from_row(row, b_T_c))
         recount(rec)
         ctx.save()
+
+
+def adopt_prior(ctx: JobContext, z: _Zone, prior_cage_m: Sequence[tuple[F64, str]]) -> None:
+    """Journal what other cells tied or started in this zone as this zone's own rows, so
+    that the resume path (`_match_journal`) leaves them out, now and after any restart.
+
+    Their positions come from another robot's docking and odometry: registered onto this
+    capture's crossings first (`register_seam`; the median offset of the pairs where too
+    few are shared to register, none where none pair up). Done once per job."""
+    rows = ctx.journal.ties(ctx.job_id, z.zone)
+    if any(row.order >= PRIOR_ORDER_BASE for row in rows):
+        return
+    before = np.asarray([p for p, _ in prior_cage_m], dtype=np.float64).reshape(-1, 3)
+    now = np.asarray([z.in_cage(T[:3, 3]) for T in z.poses], dtype=np.float64).reshape(-1, 3)
+    try:
+        shift = register_seam(now, before)  # now + shift lies on before
+    except SeamUnregistered:
+        shift = -register(now, before)  # register: now - before
+    for k, (p, status) in enumerate(prior_cage_m):
+        q = np.asarray(p, dtype=np.float64) - shift
+        order = PRIOR_ORDER_BASE + k
+        ctx.journal.tie_started(ctx.job_id, z.zone, order, (q[0], q[1], q[2]))
+        if status != "started":
+            note = TieOutcome(None, "tied by another cell of the site", {}).to_json()
+            ctx.journal.tie_finished(ctx.job_id, z.zone, order, status, note)
+    log.info(
+        "job %s zone %d: %d crossings tied or started by other cells (registered by %s m)",
+        ctx.job_id,
+        z.zone,
+        len(prior_cage_m),
+        np.round(shift, 4).tolist(),
+    )
 
 
 # -- planning --------------------------------------------------------------------------
@@ -395,6 +439,8 @@ def _tie_one(ctx: JobContext, z: _Zone, order: int, pos: F64, timings: dict[str,
     jord = z.jord.get(order, order)
     # Journalled in the cage frame: what every zone, after any restart, matches against.
     pc = z.in_cage(pos)
+    if ctx.tie_gate is not None:  # a site zone: the lease, then the site's ledger
+        ctx.tie_gate(jord, pc)
     ctx.journal.tie_started(ctx.job_id, zone, jord, (pc[0], pc[1], pc[2]))
     t0 = cell.now_s()
     result = cell.tool.tie(stop_generation=generation)
@@ -411,6 +457,8 @@ def _tie_one(ctx: JobContext, z: _Zone, order: int, pos: F64, timings: dict[str,
     )
     outcome = TieOutcome(ir.base_T_tcp, ir.message, ir.timings_s)
     ctx.journal.tie_finished(ctx.job_id, zone, jord, ir.tie, outcome.to_json())
+    if ctx.tie_done is not None:
+        ctx.tie_done(jord, pc, ir.tie)
     with ctx.machine.lock:
         rec.results.intersections.append(ir)
         recount(rec)
