@@ -23,13 +23,14 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from cell.jobs.context import JobContext
+from cell.jobs.context import CAGE_FRONT_M, JobContext
 from cell.jobs.dock import dock
 from cell.jobs.move import move_along
 from cell.jobs.records import MoveRecord
 from cell.jobs.states import Aborted
 from cell.jobs.tie import tie_zone
 from cell.schemas import JobState, ZoneJobSpec
+from motion.collision import CagePlane
 from rebar_common.errors import CellError
 
 log = logging.getLogger(__name__)
@@ -99,7 +100,10 @@ def site_zone(ctx: JobContext, spec: ZoneJobSpec, link: ZoneLink) -> None:
         if abs(lateral) > TRAVEL_MIN_M or moving:
             log.info("job %s: to zone %s, %.3f m along the cage", ctx.job_id, spec.zone_id, lateral)
             if not moving:
-                dock(ctx, spec, 0)  # the cage surface for the clearance checks of the drive
+                # Docked, the cage's front is where the dock put it: the surface the drive
+                # along the cage is clearance-checked against.
+                dock(ctx, spec, 0)
+                ctx.robot.cage_front = docked_front(ctx, spec)
             ctx.check()
             ctx.machine.transition(JobState.MOVING)
             move_along(ctx, 0, lateral)
@@ -123,6 +127,14 @@ def site_zone(ctx: JobContext, spec: ZoneJobSpec, link: ZoneLink) -> None:
     with lock:
         rec.results.clock_span_s = [rec.results.clock_span_s[0], ctx.cell.now_s()]
         ctx.save()
+
+
+def docked_front(ctx: JobContext, spec: ZoneJobSpec) -> CagePlane:
+    """The cage's front surface in the base frame of a base docked `standoff` from the
+    front layer, facing it: the bars' front CAGE_FRONT_M before the layer, normal toward
+    the robot."""
+    standoff = spec.standoff_m if spec.standoff_m is not None else ctx.cell.standoff_m
+    return CagePlane(np.array([standoff - CAGE_FRONT_M, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]))
 
 
 def _lease_or_abort(link: ZoneLink, spec: ZoneJobSpec) -> None:

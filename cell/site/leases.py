@@ -85,9 +85,9 @@ class LeaseTable:
                 f"lease for site {req.site_id!r}, but this cell works for site "
                 f"{self.site_id!r} (site.site_id)"
             )
-        if req.action is LeaseAction.GRANT:
+        if req.action == LeaseAction.GRANT:
             return self.grant(req.zone_id, req.epoch, req.ttl_s)
-        if req.action is LeaseAction.RENEW:
+        if req.action == LeaseAction.RENEW:
             return self.renew(req.zone_id, req.epoch, req.ttl_s)
         self.release(req.zone_id, req.epoch)
         return None

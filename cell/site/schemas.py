@@ -110,7 +110,7 @@ class LeaseRequest(_Request):
     site_id: str = Field(pattern=ID_PATTERN)
     zone_id: str = Field(min_length=1, max_length=200)
     epoch: int = Field(ge=1)
-    action: LeaseAction
+    action: Literal["grant", "renew", "release"]
     #: How long the lease runs from the moment the cell receives it (s, the cell's clock).
     ttl_s: float = Field(default=10.0, gt=0.0, le=3600.0)
 
@@ -192,6 +192,8 @@ class ZoneAssignment(_Msg):
     y0_m: float
     y1_m: float
     state: ZoneState = ZoneState.PENDING
+    #: The cell whose block the zone is in (`planner.plan_blocks`), by measured speed.
+    planned_cell: str | None = None
     cell_id: str | None = None
     epoch: int = 0
     cell_job_id: str | None = None
