@@ -13,7 +13,9 @@ One module per command group, each exposing `register(app)` for its group:
 | `cell.cli.teach`    | `teach`                                          |
 | `cell.cli.sim`      | `sim generate`, `sim view`                       |
 | `cell.cli.ursim`    | `sim ursim`                                      |
+| `cell.cli.site`     | `site serve`, `site router`, `site submit`, `site status` |
 | `cell.bench.*`      | `bench sim`, `plan`, `cycle`, `detect`, `docking`, `pose` |
+| `cell.site.bench`   | `bench site`                                     |
 
 `main` is the console script (`rebar-cell = "cell.cli:main"`); `python -m cell.cli` runs
 the same.
@@ -60,6 +62,7 @@ BENCH_MODULES: list[str] = [
     "cell.bench.docking",
     "cell.bench.pose",
     "cell.bench.robustness",
+    "cell.site.bench",
 ]
 TOP_MODULES = [
     "cell.demo",
@@ -69,6 +72,7 @@ TOP_MODULES = [
     "cell.cli.service",
     "cell.cli.train",
     "cell.cli.teach",
+    "cell.cli.site",
 ]
 
 
