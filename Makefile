@@ -46,7 +46,7 @@ test: venv
 lint: venv
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy drivers motion rebar_common perception cell/jobs
+	$(BIN)/mypy drivers motion rebar_common perception cell/jobs cell/site
 
 format: venv
 	$(BIN)/ruff format .

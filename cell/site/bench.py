@@ -191,6 +191,9 @@ def run_site_bench(
         own_tmp = tempfile.TemporaryDirectory(prefix="bench-site-")
         workdir = Path(own_tmp.name)
     workdir.mkdir(parents=True, exist_ok=True)
+    # A bench starts from empty journals (a coordinator would resume an earlier run's job).
+    for stale in [*workdir.glob("*.sqlite*"), *workdir.glob("*.log")]:
+        stale.unlink()
     ep = free_tcp_endpoint()
     # Where each cell starts: in front of the first zone of its block.
     starts = plan_blocks(layout, [CellPlace(f"c{k}", float(k), (-1e3, 1e3)) for k in range(cells)])
@@ -219,6 +222,11 @@ def run_site_bench(
         (workdir / f"{cid}.toml").write_text(_toml(cfg))
     events: list[dict[str, Any]] = []
     session = None
+
+    def on_term(_sig: int, _frame: Any) -> None:
+        raise SystemExit(143)  # the processes are stopped on the way out
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         procs.start("router", ["site", "router", "--listen", ep])
         _wait_port(ep, 60.0)
@@ -286,7 +294,7 @@ def run_site_bench(
         ties = _ask(session, f"{prefix}/api/ties", timeout_s=10.0)["ties"]
     finally:
         if session is not None:
-            session.close()
+            session.close()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped
         procs.stop_all()
     res = _figures(rec, ties, layout, list(start_y.items()), min_separation_m, lease_ttl_s, killed)
     res.update(
@@ -382,12 +390,8 @@ def _figures(
 ) -> dict[str, Any]:
     ok = [t for t in ties if t["status"] == "ok"]
     zones = {z["zone_key"]: z for z in rec["zones"]}
-    # Each zone's duration on the clock of the cell that finished it.
-    dur = {
-        k: z["clock_span_s"][1] - z["clock_span_s"][0]
-        for k, z in zones.items()
-        if len(z["clock_span_s"]) == 2
-    }
+    # Each zone's duration: the clock seconds of every zone job of it that ended.
+    dur = {k: float(z["spent_s"]) for k, z in zones.items()}
     ties_of_zone = {
         k: sum(1 for t in ok if t["zone_key"] == k and t["cell_id"] == z["cell_id"])
         for k, z in zones.items()
@@ -475,23 +479,23 @@ def replay_schedule(
             if cid in active or (kill and cid == kill[0] and killed_zone is not None):
                 continue
             others = [o for c, o in places.items() if c != cid]
-            key = next_zone(p, pending, others, min_separation_m, owners)
-            if key is None:
+            chosen = next_zone(p, pending, others, min_separation_m, owners)
+            if chosen is None:
                 continue
-            z = pending.pop(key)
-            took = dur_s.get(key, 0.0)
+            z = pending.pop(chosen)
+            took = dur_s.get(chosen, 0.0)
             started = sum(1 for o in order if o["cell"] == cid)
             if kill and cid == kill[0] and killed_zone is None and started == kill[3]:
                 took = kill[1]
-                killed_zone = (key, t + took + lease_ttl_s)
+                killed_zone = (chosen, t + took + lease_ttl_s)
                 ties[cid] += kill[2]
             else:
-                ties[cid] += ties_of_zone.get(key, 0)
+                ties[cid] += ties_of_zone.get(chosen, 0)
             busy[cid] += took
             p.occupied = hull(p.y_m, z)
             p.y_m, p.busy = z.centre_y_m, True
-            active[cid] = (key, t + took)
-            order.append({"zone": key, "cell": cid, "start_s": t, "end_s": t + took})
+            active[cid] = (chosen, t + took)
+            order.append({"zone": chosen, "cell": cid, "start_s": t, "end_s": t + took})
         nxt = [end for _k, end in active.values()]
         if killed_zone is not None:
             nxt.append(killed_zone[1])

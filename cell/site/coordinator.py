@@ -541,7 +541,7 @@ class SiteCoordinator:
                 if cell is None or not cell.alive:
                     continue  # a dropped cell keeps its lease until it runs out
             try:
-                self._lease(lease.cell_id, lease.zone_key, lease.epoch, LeaseAction.RENEW)
+                self._lease(lease.cell_id, lease.zone_key, lease.epoch, "renew")
                 self.book.confirmed(lease.cell_id, lease.zone_key, lease.epoch, self._clock())
             except RemoteError as err:
                 # Not held any more (the cell restarted, or it ran out): it will not tie
@@ -605,10 +605,12 @@ class SiteCoordinator:
         span = list(rec.get("results", {}).get("clock_span_s", []))
         with self._lock:
             z.clock_span_s = [float(v) for v in span]
+            if len(span) == 2:
+                z.spent_s += float(span[1]) - float(span[0])
             cell_id = z.cell_id
         assert cell_id is not None
         try:
-            self._lease(cell_id, z.zone_key, z.epoch, LeaseAction.RELEASE)
+            self._lease(cell_id, z.zone_key, z.epoch, "release")
         except CellError as err:
             log.warning("release of %s at %s: %s", z.zone_key, cell_id, err)
         with self._lock:
@@ -795,7 +797,7 @@ class SiteCoordinator:
     ) -> bool:
         """Grant the lease and submit the zone job; on a failure the zone goes back."""
         try:
-            self._lease(cell.cell_id, z.zone_key, z.epoch, LeaseAction.GRANT)
+            self._lease(cell.cell_id, z.zone_key, z.epoch, "grant")
             self.book.confirmed(cell.cell_id, z.zone_key, z.epoch, self._clock())
             spec = {
                 "kind": "zone",
@@ -814,7 +816,7 @@ class SiteCoordinator:
         except CellError as err:
             log.warning("zone %s to %s: %s", z.zone_key, cell.cell_id, err)
             try:
-                self._lease(cell.cell_id, z.zone_key, z.epoch, LeaseAction.RELEASE)
+                self._lease(cell.cell_id, z.zone_key, z.epoch, "release")
             except CellError:
                 pass
             with self._lock:

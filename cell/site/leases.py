@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from cell.site.schemas import LeaseAction, LeaseRequest
+from cell.site.schemas import LeaseRequest
 from rebar_common.errors import JobError
 
 
@@ -85,9 +85,9 @@ class LeaseTable:
                 f"lease for site {req.site_id!r}, but this cell works for site "
                 f"{self.site_id!r} (site.site_id)"
             )
-        if req.action == LeaseAction.GRANT:
+        if req.action == "grant":
             return self.grant(req.zone_id, req.epoch, req.ttl_s)
-        if req.action == LeaseAction.RENEW:
+        if req.action == "renew":
             return self.renew(req.zone_id, req.epoch, req.ttl_s)
         self.release(req.zone_id, req.epoch)
         return None

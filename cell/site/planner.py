@@ -9,8 +9,8 @@ A cell with nothing left in its block takes, within its corridor (between its ne
 a zone nobody owns any more (its cell dropped out and its lease ran out) or the nearest
 pending zone of a neighbour whose remaining work, at its speed, outlasts this one zone at
 this cell's speed. Every choice keeps `min_separation_m` between the stretch the cell
-sweeps (from where it stands to the far end of the zone) and what every other present cell
-occupies (its zone and its way there, or where it stands).
+sweeps (from where it stands to the far end of the zone) and what every other cell at work
+occupies (its zone and its way there); an idle cell is an obstacle the sweep may not enter.
 """
 
 from __future__ import annotations
@@ -21,9 +21,6 @@ from dataclasses import dataclass, field
 
 from cell.site.schemas import CageGeometry
 from rebar_common.errors import InputError
-
-#: Where an idle robot stands, about its position along the cage (m each side).
-IDLE_HALF_M = 0.45
 
 
 class OverlappingZones(InputError):
@@ -78,7 +75,10 @@ def hull(y_m: float, zone: Zone) -> tuple[float, float]:
 
 
 def idle_occupied(y_m: float) -> tuple[float, float]:
-    return (y_m - IDLE_HALF_M, y_m + IDLE_HALF_M)
+    """A robot that has not worked yet occupies where it stands (a robot's footprint is
+    narrower than a zone, so its neighbour may work the next zone); one that has, the zone
+    it finished."""
+    return (y_m, y_m)
 
 
 def check_cages(cages: Sequence[CageGeometry]) -> None:
@@ -150,7 +150,19 @@ def plan_blocks(zones: Sequence[Zone], cells: Sequence[CellPlace]) -> dict[str, 
 def separated(
     sweep: tuple[float, float], others: Iterable[CellPlace], min_separation_m: float
 ) -> bool:
-    return all(gap_m(sweep, o.occupied) >= min_separation_m - 1e-9 for o in others)
+    """`min_separation_m` from every cell at work; an idle cell is only an obstacle: the
+    sweep may touch where it stands but not reach into it (else two idle cells either side
+    of the last zones would each wait for the other)."""
+    return all(
+        gap_m(sweep, o.occupied) >= (min_separation_m if o.busy else 0.0) - 1e-9
+        and not _inside(sweep, o.occupied)
+        for o in others
+    )
+
+
+def _inside(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Whether the intervals overlap by more than a millimetre."""
+    return min(a[1], b[1]) - max(a[0], b[0]) > 1e-3
 
 
 def next_zone(

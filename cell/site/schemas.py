@@ -98,10 +98,8 @@ class CellSiteInfo(_Msg):
     reach_y_m: list[float]
 
 
-class LeaseAction(StrEnum):
-    GRANT = "grant"
-    RENEW = "renew"
-    RELEASE = "release"
+#: What a lease request does.
+LeaseAction = Literal["grant", "renew", "release"]
 
 
 class LeaseRequest(_Request):
@@ -110,7 +108,7 @@ class LeaseRequest(_Request):
     site_id: str = Field(pattern=ID_PATTERN)
     zone_id: str = Field(min_length=1, max_length=200)
     epoch: int = Field(ge=1)
-    action: Literal["grant", "renew", "release"]
+    action: LeaseAction
     #: How long the lease runs from the moment the cell receives it (s, the cell's clock).
     ttl_s: float = Field(default=10.0, gt=0.0, le=3600.0)
 
@@ -204,6 +202,8 @@ class ZoneAssignment(_Msg):
     reason: str | None = None
     #: The zone job's span on its cell's clock (sim s in simulation): [start, end].
     clock_span_s: list[float] = Field(default_factory=list)
+    #: The clock seconds every zone job of the zone took that ended (failed ones too).
+    spent_s: float = 0.0
     assigned_s: float | None = None
     finished_s: float | None = None
 

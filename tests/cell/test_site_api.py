@@ -14,7 +14,7 @@ import pytest
 from cell.service import RemoteError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from site_helpers import W, Site, cage
+from site_helpers import Site, W, cage
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -38,7 +38,7 @@ def test_an_expired_lease_cannot_tie_and_is_never_revived() -> None:
     table.grant("c/z0", 1, ttl_s=5.0)
     clock.t += 4.0
     # 1 s left, a tie needs 2: refused before the tie starts.
-    with pytest.raises(LeaseLost, match="1.00 s of lease left, a tie needs 2.00 s"):
+    with pytest.raises(LeaseLost, match=r"1\.00 s of lease left, a tie needs 2\.00 s"):
         table.check("c/z0", 1, guard_s=2.0)
     clock.t += 2.0
     with pytest.raises(LeaseLost):

@@ -78,7 +78,7 @@ def test_next_zone_keeps_the_separation_and_the_corridor() -> None:
     a = place("a", zs["c/z00"].centre_y_m, block=["c/z00", "c/z01", "c/z02"])
     b = place("b", zs["c/z03"].centre_y_m, block=["c/z03", "c/z04", "c/z05"])
     # b works in z03: a may not take z02 (touching), but z01 is one zone width away.
-    b.occupied = (zs["c/z03"].y0_m, zs["c/z03"].y1_m)
+    b.occupied, b.busy = (zs["c/z03"].y0_m, zs["c/z03"].y1_m), True
     owners = {k: ("a" if k < "c/z03" else "b") for k in zs}
     pending = {k: z for k, z in zs.items() if k not in ("c/z00", "c/z03")}
     assert next_zone(a, pending, [b], 1.0, owners) is None  # z01 is 0.85 m from z03
@@ -90,7 +90,7 @@ def test_orphans_of_a_dropped_cell_go_to_a_cell_in_whose_corridor_they_lie() -> 
     zs = {z.key: z for z in zones(6)}
     a = place("a", zs["c/z00"].centre_y_m, block=["c/z00", "c/z01"])
     c = place("c", zs["c/z05"].centre_y_m, block=["c/z04", "c/z05"])
-    c.occupied = (zs["c/z05"].y0_m, zs["c/z05"].y1_m)
+    c.occupied, c.busy = (zs["c/z05"].y0_m, zs["c/z05"].y1_m), True
     # b (z02-z03) is gone: its zones are orphans. a's own block is done.
     owners = {"c/z02": None, "c/z03": None, "c/z04": "c", "c/z05": "c"}
     pending = {k: zs[k] for k in ("c/z02", "c/z03", "c/z04")}
@@ -107,7 +107,7 @@ def test_an_idle_cell_steals_from_a_slower_neighbour_only_when_it_pays() -> None
     b = place(
         "b", zs["c/z07"].centre_y_m, s_per_zone=100.0, block=["c/z04", "c/z05", "c/z06", "c/z07"]
     )
-    b.occupied = (zs["c/z07"].y0_m, zs["c/z07"].y1_m)
+    b.occupied, b.busy = (zs["c/z07"].y0_m, zs["c/z07"].y1_m), True
     owners = {k: "b" for k in ("c/z04", "c/z05", "c/z06", "c/z07")}
     pending = {k: zs[k] for k in ("c/z04", "c/z05")}
     assert next_zone(a, pending, [b], 0.5, owners) == "c/z04"
@@ -115,3 +115,21 @@ def test_an_idle_cell_steals_from_a_slower_neighbour_only_when_it_pays() -> None
     b_fast.occupied = b.occupied
     one = {"c/z04": zs["c/z04"]}
     assert next_zone(a, one, [b_fast], 0.5, owners) is None  # b does it sooner itself
+
+
+def test_idle_cells_on_both_sides_of_the_last_zones_do_not_wait_for_each_other() -> None:
+    """Two idle cells with the last two zones between them closer than the separation:
+    one takes its zone (the other is idle: an obstacle, not at work)."""
+    zs = {z.key: z for z in zones(8)}
+    a = place("a", zs["c/z04"].centre_y_m)
+    a.occupied = (zs["c/z04"].y0_m, zs["c/z04"].y1_m)
+    c = place("c", zs["c/z07"].centre_y_m)
+    c.occupied = (zs["c/z07"].y0_m, zs["c/z07"].y1_m)
+    pending = {k: zs[k] for k in ("c/z05", "c/z06")}
+    owners: dict[str, str | None] = {"c/z05": None, "c/z06": None}
+    assert next_zone(a, pending, [c], 1.5, owners) == "c/z05"
+    # ... and while a works in z05, c waits (z06 touches z05).
+    a.busy, a.occupied = True, (zs["c/z05"].y0_m, zs["c/z05"].y1_m)
+    assert next_zone(c, {"c/z06": zs["c/z06"]}, [a], 1.5, owners) is None
+    a.busy = False
+    assert next_zone(c, {"c/z06": zs["c/z06"]}, [a], 1.5, owners) == "c/z06"
