@@ -1,8 +1,8 @@
 """Every message of the site API (`rebar/site/<site_id>/...`), of the cells' lease API
 (`rebar/<cell_id>/api/lease`, `api/site`) and the coordinator's `site.toml`, as pydantic
 models, with the cell API's conventions (`cell.schemas`): requests strict, errors as
-`{"error": {"code", "message"}}`, JSON Schemas exported to `docs/schemas/site_*.schema.json`
-(`python -m cell.site.schemas`; `tests/cell/test_site_schemas.py` checks the committed ones).
+`{"error": {"code", "message"}}`, JSON Schemas exported to `docs/schemas/site/`
+(`python -m cell.site.schemas`; `tests/cell/test_site_schemas.py` checks them).
 
 Frames: the site frame is the site's one fixed frame; a cage's zones are intervals along
 its y axis (`y0_m` < `y1_m`, the cage's front facing the robots' docking line).
@@ -299,7 +299,10 @@ def site_config_from_dict(data: dict[str, Any], source: str = "<dict>") -> SiteC
         cfg = SiteConfig.model_validate(data)
     except ValidationError as err:
         raise ConfigError(f"invalid site config {source}: {describe_errors(err)}") from None
-    check_cages(cfg.cages)
+    try:
+        check_cages(cfg.cages)
+    except InputError as err:
+        raise ConfigError(f"invalid site config {source}: {err}") from None
     return cfg
 
 
@@ -346,6 +349,8 @@ def export_schemas(out_dir: Path) -> list[Path]:
     return written
 
 
-if __name__ == "__main__":  # python -m cell.site.schemas -> docs/schemas/site_*.schema.json
-    for p in export_schemas(Path(__file__).resolve().parents[2] / "docs" / "schemas"):
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "docs" / "schemas" / "site"
+
+if __name__ == "__main__":  # python -m cell.site.schemas -> docs/schemas/site/
+    for p in export_schemas(SCHEMA_DIR):
         print(p)

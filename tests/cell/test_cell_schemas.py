@@ -77,7 +77,7 @@ def test_error_payload_shape() -> None:
         ({"kind": "tie", "max_count": True}, "max_count: expected a JSON integer, got true"),
         ({"kind": "tie", "max_count": 2.0}, "max_count: expected a JSON integer, got 2.0"),
         ({"kind": "dock", "standoff_m": "1"}, 'standoff_m: expected a JSON number, got "1"'),
-        ({"kind": "nope"}, "kind: expected one of 'dock', 'tie', 'cage', got \"nope\""),
+        ({"kind": "nope"}, "kind: expected one of 'dock', 'tie', 'cage', 'zone', got \"nope\""),
         ({}, "kind: required field missing"),
     ],
 )
