@@ -326,6 +326,8 @@ class CellService:
 
     def close(self) -> None:
         self._stop.set()
+        if self.site is not None:
+            self.site.stopping.set()
         self.runner.shutdown()
         if self._state_thread is not None:
             self._state_thread.join(2.0)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -68,6 +69,8 @@ class SiteLink:
             on_epochs=lambda e: journal.set_value("site_epochs", e),
         )
         self._outbox: list[TieRecord] = []
+        #: Set when the service stops: a zone holding for the ledger stops holding.
+        self.stopping = threading.Event()
 
     # -- the API of the cell for its site --------------------------------------------------
 
@@ -133,7 +136,8 @@ class SiteLink:
                         err,
                     )
                 ctx.check()
-                time.sleep(HOLD_RETRY_S)
+                if self.stopping.wait(HOLD_RETRY_S):
+                    raise LeaseGone("the cell service is stopping") from None
                 continue
             except CellError as err:
                 raise LeaseGone(f"the site's ledger refused the tie: {err}") from None

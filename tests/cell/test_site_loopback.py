@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from cell.config import config_from_dict
-from cell.service import CellService, ask, free_tcp_endpoint, session_config
+from cell.service import CellService, ServiceError, ask, free_tcp_endpoint, session_config
 from cell.site.bench import REPO, _toml, cell_config, count_double_ties, zone_layout
 from cell.site.coordinator import SiteCoordinator
 from cell.site.schemas import site_config_from_dict
@@ -184,3 +184,37 @@ def test_a_cell_killed_mid_zone_is_taken_over_without_tying_twice(
     take = next(j for j in b.runner.list() if j.kind == "zone" and j.spec["zone_id"] == "cage/z00")
     assert len(take.spec["prior"]) >= len(by_a)
     assert sum(1 for i in take.results.intersections if i.tie == "ok") >= len(by_a)
+
+
+def test_a_router_restart_holds_the_cells_and_they_resume(
+    loop_site: Callable[..., LoopSite],
+) -> None:
+    """The router goes away mid-job and comes back on the same endpoint within the lease:
+    the cells finish the tie under way, hold before the next (the ledger is out of reach),
+    and go on; nothing is reassigned, nothing tied twice."""
+    site = loop_site(3, ttl_s=15.0)
+    site.cell("a", 0)
+    site.cell("b", 2)
+    site.known(2)
+    job = site.ask("api/jobs", {"cages": ["cage"]})
+    ledger = site.coordinator.journal
+    _wait(lambda: sum(1 for r in ledger.ties() if r.status == "ok") >= 3, "three ties", 90.0)
+    site.router.close()
+    n_down = sum(1 for r in ledger.ties() if r.status == "started")
+    time.sleep(1.5)
+    # No tie starts while the site's ledger is out of reach: at most the one under way.
+    assert sum(1 for r in ledger.ties() if r.status == "started") <= n_down + 2
+    site.router = zenoh.open(session_config("router", [site.ep], []))
+
+    def ended() -> bool:
+        try:  # the sessions reconnect to the router in their own time
+            return site.ask(f"api/jobs/{job['job_id']}")["state"] != "running"
+        except ServiceError:
+            return False
+
+    _wait(ended, "the job", 120.0)
+    rec = site.ask(f"api/jobs/{job['job_id']}")
+    assert rec["state"] == "done" and rec["reassignments"] == 0, rec
+    ties = site.ask("api/ties")["ties"]
+    assert count_double_ties(ties) == 0
+    assert all(t["status"] != "started" for t in ties)  # every result delivered after all
