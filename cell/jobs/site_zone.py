@@ -82,6 +82,17 @@ def site_zone(ctx: JobContext, spec: ZoneJobSpec, link: ZoneLink) -> None:
         if not rec.results.clock_span_s:
             rec.results.clock_span_s = [t0, t0]
         ctx.save()
+    try:
+        _run(ctx, spec, link)
+    finally:
+        # Also when the zone stops: the site counts the clock time of every attempt.
+        with lock:
+            rec.results.clock_span_s = [rec.results.clock_span_s[0], ctx.cell.now_s()]
+            ctx.save()
+
+
+def _run(ctx: JobContext, spec: ZoneJobSpec, link: ZoneLink) -> None:
+    rec, lock = ctx.rec, ctx.machine.lock
     _lease_or_abort(link, spec)
 
     def gate(order: int, p_cage: F64) -> None:
@@ -124,9 +135,6 @@ def site_zone(ctx: JobContext, spec: ZoneJobSpec, link: ZoneLink) -> None:
         )
         with lock:
             rec.results.zones_done = 1
-    with lock:
-        rec.results.clock_span_s = [rec.results.clock_span_s[0], ctx.cell.now_s()]
-        ctx.save()
 
 
 def docked_front(ctx: JobContext, spec: ZoneJobSpec) -> CagePlane:

@@ -351,7 +351,7 @@ def _natural_width(seed: int) -> float:
 
 
 def _mid_zone(session: Any, prefix: str, rec: dict[str, Any], cell_id: str) -> bool:
-    """Whether the cell holds a zone in which it has tied already."""
+    """Whether the cell is tying in the zone it holds and has tied two crossings there."""
     held = [
         z["zone_key"]
         for z in rec.get("zones", [])
@@ -361,11 +361,11 @@ def _mid_zone(session: Any, prefix: str, rec: dict[str, Any], cell_id: str) -> b
         return False
     try:
         ties = _ask(session, f"{prefix}/api/ties", timeout_s=2.0)["ties"]
+        state = _ask(session, f"rebar/{cell_id}/api/state", timeout_s=2.0)
     except Exception:
         return False
-    return any(
-        t["zone_key"] == held[0] and t["cell_id"] == cell_id and t["status"] == "ok" for t in ties
-    )
+    mine = [t for t in ties if t["zone_key"] == held[0] and t["cell_id"] == cell_id]
+    return state.get("job_state") == "tying" and sum(t["status"] == "ok" for t in mine) >= 2
 
 
 def count_double_ties(ties: list[dict[str, Any]]) -> int:

@@ -482,12 +482,17 @@ class SiteCoordinator:
             return TieAck(accepted=True, zone_id=rec.zone_id, epoch=rec.epoch)
 
     def _zone(self, zone_key: str) -> ZoneAssignment | None:
-        for job in self.jobs.values():
-            if job.state is not SiteJobState.RUNNING:
-                continue
-            for z in job.zones:
-                if z.zone_key == zone_key:
-                    return z
+        found = self._job_zone(zone_key)
+        return None if found is None else found[1]
+
+    def _job_zone(self, zone_key: str) -> tuple[SiteJobRecord, ZoneAssignment] | None:
+        with self._lock:
+            for job in self.jobs.values():
+                if job.state is not SiteJobState.RUNNING:
+                    continue
+                for z in job.zones:
+                    if z.zone_key == zone_key:
+                        return job, z
         return None
 
     # -- the loop --------------------------------------------------------------------------
@@ -544,10 +549,15 @@ class SiteCoordinator:
                 self._lease(lease.cell_id, lease.zone_key, lease.epoch, "renew")
                 self.book.confirmed(lease.cell_id, lease.zone_key, lease.epoch, self._clock())
             except RemoteError as err:
-                # Not held any more (the cell restarted, or it ran out): it will not tie
-                # there again; the zone is taken back when its job ends or the lease runs out.
+                # Not held (it ran out, the cell restarted, or the grant never reached it
+                # before a restart of the coordinator): the cell checks its lease before
+                # every tie, so it ties there no more. The zone goes back at once; where
+                # the cell stands nobody else enters (the planner's obstacle rule).
                 log.warning("renewal of %s at %s refused: %s", lease.zone_key, lease.cell_id, err)
                 lease.renew_at_s = lease.expires_s
+                found = self._job_zone(lease.zone_key)
+                if found is not None and found[1].cell_id == lease.cell_id:
+                    self._zone_back(*found, f"{lease.cell_id}: renewal refused: {err.code}")
             except ServiceError:
                 lease.renew_at_s = self._clock() + self.config.period_s * 3
 

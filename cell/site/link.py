@@ -69,6 +69,8 @@ class SiteLink:
             on_epochs=lambda e: journal.set_value("site_epochs", e),
         )
         self._outbox: list[TieRecord] = []
+        # The runner's thread and the API's (a zone job's submit) both send the outbox.
+        self._outbox_lock = threading.Lock()
         #: Set when the service stops: a zone holding for the ledger stops holding.
         self.stopping = threading.Event()
 
@@ -153,7 +155,9 @@ class SiteLink:
     def after_tie(
         self, spec: ZoneJobSpec, ctx: JobContext, order: int, pos_site: F64, status: str
     ) -> None:
-        self._outbox.append(self._record(spec, ctx, order, pos_site, status, truth=True))
+        rec = self._record(spec, ctx, order, pos_site, status, truth=True)
+        with self._outbox_lock:
+            self._outbox.append(rec)
         self._flush()
 
     # -- records ---------------------------------------------------------------------------
@@ -197,14 +201,15 @@ class SiteLink:
             raise _Unreachable(str(err)) from None
 
     def _flush(self) -> None:
-        while self._outbox:
-            try:
-                self._send(self._outbox[0])
-            except _Unreachable:
-                return
-            except CellError as err:  # refused (a stale epoch): the ledger keeps `started`
-                log.warning("tie record refused by the site's ledger: %s", err)
-            self._outbox.pop(0)
+        with self._outbox_lock:
+            while self._outbox:
+                try:
+                    self._send(self._outbox[0])
+                except _Unreachable:
+                    return
+                except CellError as err:  # refused: the ledger keeps `started`
+                    log.warning("tie record refused by the site's ledger: %s", err)
+                self._outbox.pop(0)
 
 
 class _Unreachable(CellError):

@@ -45,6 +45,8 @@ class FakeCell:
         self.leases: list[dict[str, Any]] = []
         self.jobs: dict[str, dict[str, Any]] = {}
         self.jobs_state = "tying"
+        #: Answer renewals with lease_not_held (a cell that lost its leases in a restart).
+        self.refuse_renew = False
         self.lock = threading.Lock()
         self.session = zenoh.open(session_config("peer", [], [connect]))
         self._q = self.session.declare_queryable(f"rebar/{cell_id}/api/**", self._on_query)
@@ -61,6 +63,11 @@ class FakeCell:
             elif key.endswith("/api/lease"):
                 req = json.loads(q.payload.to_bytes()) if q.payload else {}
                 self.leases.append(req)
+                if self.refuse_renew and req["action"] == "renew":
+                    err = {"error": {"code": "lease_not_held", "message": "not held"}}
+                    q.reply_err(json.dumps(err))
+                    q.drop()
+                    return
                 body = {"cell_id": self.cell_id, "site_id": req["site_id"], "zone_id": req["zone_id"],
                         "epoch": req["epoch"], "held": True, "remaining_s": req["ttl_s"]}  # fmt: skip
             elif key.endswith("/api/jobs") and q.payload is not None:

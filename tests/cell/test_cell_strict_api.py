@@ -208,8 +208,16 @@ def _schema(name: str) -> dict[str, Any]:
 def test_job_spec_schema_is_a_oneof_over_the_kinds() -> None:
     schema = _schema("job_spec")
     jsonschema.Draft202012Validator.check_schema(schema)
-    assert len(schema["oneOf"]) == 3
-    for good in ({"kind": "tie"}, {"kind": "dock"}, {"kind": "cage", "zones": 2}):
+    assert len(schema["oneOf"]) == 4
+    zone = {
+        "kind": "zone",
+        "site_id": "s",
+        "zone_id": "c/z0",
+        "epoch": 1,
+        "centre_y_m": 0.0,
+        "width_m": 0.8,
+    }
+    for good in ({"kind": "tie"}, {"kind": "dock"}, {"kind": "cage", "zones": 2}, zone):
         jsonschema.validate(good, schema)
     for bad in (
         {"kind": "tie", "max_count": "2"},

@@ -126,3 +126,21 @@ def test_the_coordinator_resumes_its_jobs_after_a_restart(site: Site) -> None:
     )
     grants = [(r["zone_id"], r["epoch"]) for r in a.leases if r["action"] == "grant"]
     assert grants == [("c/z0", 1), ("c/z1", 1)]
+
+
+def test_a_refused_renewal_takes_the_zone_back_at_once_under_a_new_epoch(tmp_path: Path) -> None:
+    site = Site(tmp_path, lease_ttl_s=3.0)  # renewed after 1 s, run out after 3 s
+    try:
+        a = site.cell("a", 0.5 * W)
+        a.refuse_renew = True  # the cell lost its lease (a restart): it ties there no more
+        site.start_coordinator()
+        site.known(1)
+        job = site.ask("api/jobs", {"zones": ["c/z0"]})
+        site.wait(lambda: len(a.jobs) == 1, "z0 handed over")
+        # Back at the refused renewal, well before the lease would have run out.
+        site.wait(lambda: len(a.jobs) == 2, "z0 handed over again", 2.5)
+        assert [s["epoch"] for s in a.jobs.values()] == [1, 2]
+        rec = site.ask(f"api/jobs/{job['job_id']}")
+        assert rec["zones"][0]["history"] == ["a"] and rec["reassignments"] == 1
+    finally:
+        site.close()
