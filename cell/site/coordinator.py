@@ -571,6 +571,7 @@ class SiteCoordinator:
                 for z in job.zones
                 if z.state is ZoneState.ASSIGNED and z.cell_id is not None
             ]
+        self._follow_attempts(now)
         for job, z in todo:
             assert z.cell_id is not None
             cell = self.cells.get(z.cell_id)
@@ -586,11 +587,38 @@ class SiteCoordinator:
                     rec = self._ask(f"rebar/{z.cell_id}/api/jobs/{z.cell_job_id}", None)
             except RemoteError as err:
                 if err.code == "not_found":
-                    self._zone_back(job, z, f"its job is gone from {z.cell_id}")
+                    self._zone_back(job, z, f"its job is gone from {z.cell_id}", job_ended=True)
                 continue
             except ServiceError:
                 continue
             self._on_cell_job(job, z, rec)
+
+    def _follow_attempts(self, now: float) -> None:
+        """The clock time of attempts taken back before their job ended (a refused
+        renewal, a lapsed lease): added to the zone's `spent_s` once they end."""
+        with self._lock:
+            todo = [
+                (z, attempt)
+                for job in self.jobs.values()
+                for z in job.zones
+                for attempt in z.open_attempts
+            ]
+        for z, attempt in todo:
+            cell_id, job_id = attempt
+            cell = self.cells.get(cell_id)
+            if cell is None or not cell.alive:
+                continue
+            try:
+                rec = self._ask(f"rebar/{cell_id}/api/jobs/{job_id}", None)
+            except CellError:
+                continue
+            if rec.get("state") not in ("done", "failed", "cancelled"):
+                continue
+            span = list(rec.get("results", {}).get("clock_span_s", []))
+            with self._lock:
+                if len(span) == 2:
+                    z.spent_s += float(span[1]) - float(span[0])
+                z.open_attempts.remove(attempt)
 
     def _find_zone_job(self, z: ZoneAssignment) -> dict[str, Any] | None:
         """After a restart between the grant and the submit's answer: the cell's zone job
@@ -636,7 +664,7 @@ class SiteCoordinator:
                 self._measure(cell_id, z, rec)
                 self._save(job, "zone", z, f"zone {z.zone_key} done by {cell_id}")
             else:
-                self._zone_back(job, z, f"{cell_id}: {rec.get('reason')}")
+                self._zone_back(job, z, f"{cell_id}: {rec.get('reason')}", job_ended=True)
 
     def _measure(self, cell_id: str, z: ZoneAssignment, rec: dict[str, Any]) -> None:
         """The cell's speed: its clock's seconds for a zone (and per tie), from zones it
@@ -660,11 +688,16 @@ class SiteCoordinator:
         self._speeds[cell_id] = cell.s_per_zone
         self.journal.put_value("speeds", self._speeds)
 
-    def _zone_back(self, job: SiteJobRecord, z: ZoneAssignment, why: str) -> None:
+    def _zone_back(
+        self, job: SiteJobRecord, z: ZoneAssignment, why: str, job_ended: bool = False
+    ) -> None:
         """The zone goes back to the pool (or fails, after max_attempts)."""
         with self._lock:
             if z.cell_id is not None:
                 z.history.append(z.cell_id)
+                if z.cell_job_id is not None and not job_ended:
+                    # Taken back before its job ended: its clock time is fetched later.
+                    z.open_attempts.append([z.cell_id, z.cell_job_id])
                 cell = self.cells.get(z.cell_id)
                 if cell is not None and cell.zone_key == z.zone_key:
                     cell.zone_key = None

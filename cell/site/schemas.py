@@ -204,6 +204,9 @@ class ZoneAssignment(_Msg):
     clock_span_s: list[float] = Field(default_factory=list)
     #: The clock seconds every zone job of the zone took that ended (failed ones too).
     spent_s: float = 0.0
+    #: Earlier attempts taken back before their job ended: [cell_id, job_id], followed to
+    #: their end for their clock time.
+    open_attempts: list[list[str]] = Field(default_factory=list)
     assigned_s: float | None = None
     finished_s: float | None = None
 
