@@ -10,4 +10,5 @@
 | `coordinator` | `SiteCoordinator`: discovery, leases, assignment, failover, the API     |
 | `router`      | a zenoh router as a Python session in router mode                       |
 | `bench`       | `rebar-cell bench site`: cells, router and coordinator as processes     |
+| `figures`     | the bench's figures: double ties, the sim-clock schedule                 |
 """

@@ -19,6 +19,12 @@ epoch, grant the lease, submit the zone job with what the ledger says is tied or
 around it. Everything is journalled (`SiteJournal`) before it acts, so a restarted
 coordinator picks its jobs up: a lease it may have renewed just before it stopped is
 assumed to run a whole ttl from the restart, and renewed at once.
+
+Over 500 lines on purpose: the loop's steps, the API's submit and the ledger share one lock
+and the zones' invariants (a zone is assigned to one cell under its newest epoch, journalled
+before the grant leaves; a `started` is acknowledged only under that epoch), so they stay
+in one class; the choices are the planner's (`cell.site.planner`), the leases' arithmetic
+the lease book's (`cell.site.leases`).
 """
 
 from __future__ import annotations
@@ -809,7 +815,7 @@ class SiteCoordinator:
             with self._lock:
                 me = places[cell.cell_id]
                 others = [p for cid, p in places.items() if cid != cell.cell_id]
-                key = next_zone(me, pending, others, self.config.min_separation_m, owners)
+                key = next_zone(me, pending, others, self.config.working_gap_m, owners)
                 if key is None:
                     continue
                 job, z = zone_of[key]

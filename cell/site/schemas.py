@@ -271,6 +271,10 @@ class SiteZenoh(BaseModel):
     config_file: Path | None = None
 
 
+#: Between two zones' widened bands when they are worked at the same time (m).
+SEAM_CLEARANCE_M = 0.02
+
+
 class SiteConfig(BaseModel):
     """`site.toml` of `rebar-cell site serve` (every key in deploy/site.example.toml)."""
 
@@ -293,6 +297,13 @@ class SiteConfig(BaseModel):
     request_timeout_s: float = Field(default=2.0, gt=0.0, le=60.0)
     cages: list[CageGeometry] = Field(default_factory=list)
     zenoh: SiteZenoh = Field(default_factory=SiteZenoh)
+
+    @property
+    def working_gap_m(self) -> float:
+        """The least gap between two zones worked at the same time: `min_separation_m`,
+        and never less than the two zones' widened bands need not to overlap (each reaches
+        `seam_m` past its edge: a seam column in both, tied by both at once)."""
+        return max(self.min_separation_m, 2.0 * self.seam_m + SEAM_CLEARANCE_M)
 
 
 def site_config_from_dict(data: dict[str, Any], source: str = "<dict>") -> SiteConfig:

@@ -5,6 +5,7 @@ cells in front of the real coordinator."""
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -142,5 +143,26 @@ def test_a_refused_renewal_takes_the_zone_back_at_once_under_a_new_epoch(tmp_pat
         assert [s["epoch"] for s in a.jobs.values()] == [1, 2]
         rec = site.ask(f"api/jobs/{job['job_id']}")
         assert rec["zones"][0]["history"] == ["a"] and rec["reassignments"] == 1
+    finally:
+        site.close()
+
+
+def test_adjacent_zones_are_never_worked_at_once_whatever_the_separation(tmp_path: Path) -> None:
+    """Each zone's band reaches seam_m past its edges: two neighbours worked at once would
+    both tie the column on their seam. So min_separation_m 0 still keeps them apart."""
+    site = Site(tmp_path, min_separation_m=0.0)
+    try:
+        a, b = site.cell("a", 0.5 * W), site.cell("b", 1.5 * W)
+        assert site.config.working_gap_m == pytest.approx(0.12)
+        site.start_coordinator()
+        site.known(2)
+        job = site.ask("api/jobs", {"zones": ["c/z0", "c/z1"]})
+        assert [z["planned_cell"] for z in job["zones"]] == ["a", "b"]
+        site.wait(lambda: len(a.jobs) + len(b.jobs) == 1, "one zone handed over")
+        time.sleep(1.0)  # several loop periods: the neighbour's zone stays pending
+        assert len(a.jobs) + len(b.jobs) == 1
+        first, second = (a, b) if a.jobs else (b, a)
+        first.jobs_state = "done"
+        site.wait(lambda: len(second.jobs) == 1, "the other zone once the first is done")
     finally:
         site.close()

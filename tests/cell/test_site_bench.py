@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from cell.site.bench import _toml, count_double_ties, replay_schedule, zone_layout
+from cell.site.bench import _toml, zone_layout
+from cell.site.figures import count_double_ties, replay_schedule
 
 pytestmark = pytest.mark.timeout(10)
 

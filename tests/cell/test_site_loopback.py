@@ -20,8 +20,9 @@ import zenoh
 
 from cell.config import config_from_dict
 from cell.service import CellService, ServiceError, ask, free_tcp_endpoint, session_config
-from cell.site.bench import REPO, _toml, cell_config, count_double_ties, zone_layout
+from cell.site.bench import REPO, _toml, cell_config, zone_layout
 from cell.site.coordinator import SiteCoordinator
+from cell.site.figures import count_double_ties
 from cell.site.schemas import site_config_from_dict
 
 pytestmark = pytest.mark.timeout(180)
