@@ -96,6 +96,8 @@ def _run(ctx: JobContext, spec: ZoneJobSpec, link: ZoneLink) -> None:
     _lease_or_abort(link, spec)
 
     def gate(order: int, p_cage: F64) -> None:
+        # TiedElsewhere (the ledger holds the crossing tied by another job) goes through:
+        # the tie step reports the crossing skipped and the zone goes on.
         try:
             link.before_tie(spec, ctx, order, cage_to_site(spec, p_cage))
         except LeaseGone as err:

@@ -46,7 +46,7 @@ from motion.plan import PlanOptions, TyingPlan, plan_tying
 from motion.sequence import choose_s_variant
 from motion.types import JointTrajectory
 from perception.pipeline import PerceivedIntersection, PerceptionResult
-from rebar_common.errors import JobError
+from rebar_common.errors import CellError, JobError
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +116,13 @@ class _Zone:
 #: Journal orders of the crossings other cells of a site tied (`adopt_prior`): far above
 #: any perception order.
 PRIOR_ORDER_BASE = 1_000_000
+
+
+class TiedElsewhere(CellError):
+    """A site zone's gate: the site's ledger holds this crossing tied or started by another
+    zone job. It is reported skipped, not tied, and the zone goes on."""
+
+    code = "tied_elsewhere"
 
 
 def tie_zone(
@@ -440,7 +447,21 @@ def _tie_one(ctx: JobContext, z: _Zone, order: int, pos: F64, timings: dict[str,
     # Journalled in the cage frame: what every zone, after any restart, matches against.
     pc = z.in_cage(pos)
     if ctx.tie_gate is not None:  # a site zone: the lease, then the site's ledger
-        ctx.tie_gate(jord, pc)
+        try:
+            ctx.tie_gate(jord, pc)
+        except TiedElsewhere as err:
+            ir = IntersectionResult(
+                zone=zone,
+                order=order,
+                position_base_m=[float(v) for v in pos],
+                tie="skipped",
+                message=f"tied_elsewhere: {err}",
+            )
+            with ctx.machine.lock:
+                rec.results.intersections.append(ir)
+                ctx.save()
+                ctx.emit("intersection", intersection=ir)
+            return
     ctx.journal.tie_started(ctx.job_id, zone, jord, (pc[0], pc[1], pc[2]))
     t0 = cell.now_s()
     result = cell.tool.tie(stop_generation=generation)

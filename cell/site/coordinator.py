@@ -39,8 +39,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import zenoh
 
+from cell.jobs.registration import MATCH_TOL_M, STARTED_KEEPOUT_M
+from cell.jobs.tie import TiedElsewhere
 from cell.schemas import ErrorReply
 from cell.service import (
     JSON,
@@ -482,10 +485,28 @@ class SiteCoordinator:
                         f"tie in zone {rec.zone_id!r} under epoch {rec.epoch}: its lease has run "
                         "out at the coordinator"
                     )
+                self._check_not_tied(rec)
             self.journal.record_tie(rec.zone_id, rec)
             if zone is not None and rec.status == "ok":
                 zone.tied = sum(1 for r in self.journal.ties(rec.zone_id) if r.status == "ok")
             return TieAck(accepted=True, zone_id=rec.zone_id, epoch=rec.epoch)
+
+    def _check_not_tied(self, rec: TieRecord) -> None:
+        """The ledger's last word on a crossing: a `started` is refused (`TiedElsewhere`)
+        where another zone job's record lies within MATCH_TOL_M (STARTED_KEEPOUT_M of a
+        `started` one), in the site frame as the cells reckon it. The zone job's `prior`
+        should have left it out; this is for what a registration or a seam missed."""
+        p = np.asarray(rec.position_m, dtype=np.float64)
+        for r in self.journal.ties():
+            if r.job_id == rec.job_id and r.cell_id == rec.cell_id:
+                continue
+            tol = STARTED_KEEPOUT_M if r.status == "started" else MATCH_TOL_M
+            d = float(np.linalg.norm(np.asarray(r.position_m) - p))
+            if d <= tol and r.status in ("started", "ok"):
+                raise TiedElsewhere(
+                    f"crossing at {np.round(p, 3).tolist()} m (site frame) is {r.status} by "
+                    f"{r.cell_id} (zone {r.zone_key}, job {r.job_id}) {d:.3f} m away"
+                )
 
     def _zone(self, zone_key: str) -> ZoneAssignment | None:
         found = self._job_zone(zone_key)

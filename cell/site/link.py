@@ -7,7 +7,9 @@
 1. checks the lease: held under the job's epoch with `site.lease_guard_s` left, else the
    zone stops (`LeaseGone`);
 2. sends the site's ledger (`rebar/site/<site_id>/api/ties`) the tie `started` and waits for
-   its acknowledgement: nothing is tied that the site does not know may be tied. While the
+   its acknowledgement: nothing is tied that the site does not know may be tied. A crossing
+   the ledger holds tied or started by another zone job is refused (`TiedElsewhere`) and
+   reported skipped. While the
    ledger is out of reach (a router restarting, the coordinator restarting) the cell holds
    where it is, checking the lease and the e-stop, and goes on when the ledger answers; a
    refusal (a stale epoch: the zone has moved on) stops the zone.
@@ -33,6 +35,7 @@ import numpy.typing as npt
 from cell.config import SiteCellConfig
 from cell.jobs.context import JobContext
 from cell.jobs.site_zone import LeaseGone
+from cell.jobs.tie import TiedElsewhere
 from cell.journal import Journal
 from cell.schemas import ZoneJobSpec
 from cell.site.leases import LeaseError, LeaseTable
@@ -122,6 +125,8 @@ class SiteLink:
         self._flush()
 
     def before_tie(self, spec: ZoneJobSpec, ctx: JobContext, order: int, pos_site: F64) -> None:
+        from cell.service import RemoteError
+
         rec = self._record(spec, ctx, order, pos_site, "started")
         held_since: float | None = None
         while True:
@@ -141,6 +146,10 @@ class SiteLink:
                 if self.stopping.wait(HOLD_RETRY_S):
                     raise LeaseGone("the cell service is stopping") from None
                 continue
+            except RemoteError as err:
+                if err.code == TiedElsewhere.code:
+                    raise TiedElsewhere(err.remote_message) from None
+                raise LeaseGone(f"the site's ledger refused the tie: {err}") from None
             except CellError as err:
                 raise LeaseGone(f"the site's ledger refused the tie: {err}") from None
             if held_since is not None:

@@ -102,6 +102,14 @@ def test_the_ledger_fences_off_stale_epochs_and_a_dropped_cell_zone_moves_on(sit
     with pytest.raises(RemoteError) as err:
         site.ask("api/ties", {**tie, "order": 3})
     assert err.value.code == "stale_epoch" and "epoch 2" in err.value.remote_message
+    # b's own start at a's tied crossing (its registration missed it) is refused there;
+    # one a bar spacing away is not.
+    b_job = next(j for j, s in b.jobs.items() if s["zone_id"] == "c/z0")
+    mine = {**tie, "cell_id": "b", "epoch": 2, "job_id": b_job, "order": 7}
+    with pytest.raises(RemoteError) as err:
+        site.ask("api/ties", {**mine, "position_m": [1.1, 0.32, 1.0]})
+    assert err.value.code == "tied_elsewhere" and "ok by a" in err.value.remote_message
+    assert site.ask("api/ties", {**mine, "position_m": [1.1, 0.15, 1.0]})["accepted"]
     rec = site.ask(f"api/jobs/{job['job_id']}")
     z0 = next(z for z in rec["zones"] if z["zone_key"] == "c/z0")
     assert z0["history"] == ["a"] and z0["cell_id"] == "b" and rec["reassignments"] == 1

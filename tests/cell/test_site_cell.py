@@ -22,7 +22,9 @@ SITE = {"site_id": "s", "site_T_base_start": [0.4, 0.0, 0.0], "lease_guard_s": 0
 class FakeLedger:
     """Acknowledges every tie record on rebar/site/s/api/ties and keeps them."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, refuse_every: int = 0) -> None:
+        #: Refuse every n-th `started` as tied elsewhere (0: none).
+        self.refuse_every = refuse_every
         self.records: list[dict[str, Any]] = []
         self.cv = threading.Condition()
         self._q = session.declare_queryable("rebar/site/s/api/ties", self._on)
@@ -32,6 +34,12 @@ class FakeLedger:
         with self.cv:
             self.records.append(rec)
             self.cv.notify_all()
+            n = sum(r["status"] == "started" for r in self.records)
+        if rec["status"] == "started" and self.refuse_every and n % self.refuse_every == 0:
+            err = {"error": {"code": "tied_elsewhere", "message": "tied by x (zone c/z9)"}}
+            q.reply_err(json.dumps(err))
+            q.drop()
+            return
         q.reply(
             q.key_expr,
             json.dumps(
@@ -143,3 +151,22 @@ def test_a_lease_run_out_stops_the_zone(make_service: Any) -> None:
     rec = svc.runner.wait(job, 60.0)
     assert rec.state == "failed" and rec.reason is not None and "lease_lost" in rec.reason
     assert all(r["epoch"] == 1 for r in ledger.records)
+
+
+def test_a_crossing_the_ledger_holds_tied_elsewhere_is_skipped_and_the_zone_goes_on(
+    make_service: Any,
+) -> None:
+    svc, client = make_service(site=SITE)
+    ledger = FakeLedger(client.session, refuse_every=3)
+    lease(client, "grant", 1)
+    job = client.submit(zone_spec(1))["job_id"]
+    rec = svc.runner.wait(job, 60.0)
+    assert rec.state == "done", rec.reason
+    skipped = [i for i in rec.results.intersections if i.tie == "skipped"]
+    tied = [i for i in rec.results.intersections if i.tie == "ok"]
+    started = [r for r in ledger.records if r["status"] == "started"]
+    assert len(skipped) == len(started) // 3 >= 1
+    assert all(i.message.startswith("tied_elsewhere") for i in skipped)
+    assert len(tied) == len(started) - len(skipped)
+    # The cell journalled none of the refused ones (nothing to resume or report as tied).
+    assert len(svc.journal.ties(job)) == len(tied)
