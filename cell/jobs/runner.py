@@ -440,6 +440,12 @@ class JobRunner:
                 if self._stopping:
                     return
                 job_id = self._queue[0]
+                if self._flags.estop.is_set():
+                    # Engaged while the job before this one was ending, before the e-stop
+                    # thread reached the queue: the queue is cancelled, not run into it.
+                    self._queue.popleft()
+                    self._machine(self._jobs[job_id]).finish(JobState.CANCELLED, "estop")
+                    continue
                 self._current = job_id
                 rec = self._jobs[job_id]
                 resumed = job_id in self._resumed

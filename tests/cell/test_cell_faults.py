@@ -88,6 +88,25 @@ def test_estop_mid_job(make_service: Any, job_watch: Any, path: str) -> None:
     assert svc.cell.tool.ties_done == ties + 1
 
 
+def test_a_queued_job_is_cancelled_when_the_estop_lands_before_the_queue_is(
+    make_service: Any, job_watch: Any
+) -> None:
+    """The e-stop flag is set on the request's thread and the queue is cancelled on the
+    e-stop thread after the devices are stopped; the running job may end in between.
+    The job after it must not be started into the e-stop (it ended `failed`): the worker
+    cancels it. Here only the flag is set, as in that window."""
+    svc, client, watch = _service(make_service, job_watch)
+    job = client.submit({"kind": "tie"})
+    waiting = client.submit({"kind": "dock"})
+    watch.wait_ties(job["job_id"], 1)
+    svc.runner.engage_estop()
+    rec = client.follow(job["job_id"], 10.0)
+    assert rec["state"] == "failed" and rec["reason"] == "estop"
+    w = client.follow(waiting["job_id"], 10.0)
+    assert w["state"] == "cancelled" and w["reason"] == "estop", w
+    svc.runner.stop_for_estop()
+
+
 def test_estop_during_a_tie_aborts_the_tool(make_service: Any, job_watch: Any) -> None:
     svc, client, watch = _service(make_service, job_watch)
     tool = svc.cell.tool
