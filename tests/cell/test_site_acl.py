@@ -104,7 +104,9 @@ def test_only_the_coordinator_leases_zones_and_takes_site_jobs(
     assert _answers(cell_b, "rebar/a/api/lease") is not acl
     # Nobody but the coordinator can serve the site's API.
     rogue = cell_b.declare_queryable("rebar/site/s2/api/**", _answer("rogue"))
-    assert _answers(fleet, "rebar/site/s2/api/state") is not acl
+    # Waited for: without the ACL the new queryable's declaration reaches the fleet
+    # through the router a moment later (a race on a loaded machine).
+    assert wait_for(lambda: _answers(fleet, "rebar/site/s2/api/state"), 5.0) is not acl
     rogue.undeclare()
     for d in decl:
         d.undeclare()
