@@ -397,9 +397,14 @@ def schema_texts() -> dict[str, str]:
 
 
 def export_schemas(out_dir: Path) -> list[Path]:
+    return write_texts(schema_texts(), out_dir)
+
+
+def write_texts(texts: dict[str, str], out_dir: Path) -> list[Path]:
+    """Write each file name -> text of `texts` into `out_dir` (made if missing)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, text in schema_texts().items():
+    for name, text in texts.items():
         p = out_dir / name
         p.write_text(text, encoding="utf-8")
         written.append(p)

@@ -157,6 +157,16 @@ def _no_constant(name: str) -> Any:
     raise ValueError(f"{name} is not JSON")
 
 
+def undeclare_all(declarations: Sequence[Any]) -> None:
+    """Undeclare each zenoh declaration (queryable, subscriber, publisher, token) in turn;
+    one that fails (its session already gone) does not keep the others declared."""
+    for d in declarations:
+        try:
+            d.undeclare()
+        except Exception:
+            pass
+
+
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     """A `tcp/<host>:<port>` endpoint on a port that is free right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -336,18 +346,10 @@ class CellService:
             self.live = None
         self._pool.shutdown(wait=True, cancel_futures=True)
         self._estop_pool.shutdown(wait=True, cancel_futures=True)
-        for d in reversed(self._decls):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+        undeclare_all(list(reversed(self._decls)))
         self._decls.clear()
         with self._pub_lock:
-            for p in self._publishers.values():
-                try:
-                    p.undeclare()
-                except Exception:
-                    pass
+            undeclare_all(list(self._publishers.values()))
             self._publishers.clear()
         if self._session is not None:
             self._session.close()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped

@@ -56,6 +56,7 @@ from cell.service import (
     find_route,
     json_depth,
     session_config,
+    undeclare_all,
 )
 from cell.site.journal import SiteJournal
 from cell.site.leases import LeaseBook, StaleEpoch
@@ -207,11 +208,7 @@ class SiteCoordinator:
         if self._thread is not None:
             self._thread.join(5.0)
         self._pool.shutdown(wait=True, cancel_futures=True)
-        for d in reversed(self._decls):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+        undeclare_all(list(reversed(self._decls)))
         self._decls.clear()
         if self._session is not None:
             self._session.close()  # type: ignore[no-untyped-call]  # zenoh's stub is untyped

@@ -18,7 +18,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from cell.schemas import describe_errors
+from cell.schemas import describe_errors, write_texts
 from rebar_common.errors import ConfigError, InputError
 
 ID_PATTERN = r"^[A-Za-z0-9_\-]+$"
@@ -354,13 +354,7 @@ def schema_texts() -> dict[str, str]:
 
 
 def export_schemas(out_dir: Path) -> list[Path]:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, text in schema_texts().items():
-        p = out_dir / name
-        p.write_text(text, encoding="utf-8")
-        written.append(p)
-    return written
+    return write_texts(schema_texts(), out_dir)
 
 
 SCHEMA_DIR = Path(__file__).resolve().parents[2] / "docs" / "schemas" / "site"

@@ -42,6 +42,11 @@ def _frame(orientation: str, incl_deg: float, roll_deg: float, seed: int) -> Sim
 
 def _run(frame: SimFrame) -> tuple[PerceptionResult, list[tuple[int, int]]]:
     result = Perception(pose_stage=FuzzyPoseStage()).run(frame.rgbd)
+    return result, _pairs(result, frame)
+
+
+def _pairs(result: PerceptionResult, frame: SimFrame) -> list[tuple[int, int]]:
+    """(intersection, target) of each detection within 10 px of its nearest target."""
     pairs = []
     for i, it in enumerate(result.intersections):
         c = np.asarray(it.detection.center_px)
@@ -49,7 +54,24 @@ def _run(frame: SimFrame) -> tuple[PerceptionResult, list[tuple[int, int]]]:
         j = int(np.argmin(d))
         if d[j] < 10.0:
             pairs.append((i, j))
-    return result, pairs
+    return pairs
+
+
+def _within_tenth_d(
+    result: PerceptionResult, frame: SimFrame, pairs: list[tuple[int, int]], d_x: float, d_y: float
+) -> int:
+    """How many of the matched `pairs` carry a pose within 0.1 d (ADD-S) of their target
+    (the GT in the DESIGN §3 frame, model of d_x on d_y bars)."""
+    model = intersection_model(d_x, d_y)
+    pts = model.vertices[::5]
+    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
+    good = 0
+    for i, j in pairs:
+        T = result.intersections[i].cam_T_obj
+        gt = frame.targets[j].cam_T_obj.copy()
+        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
+        good += T is not None and adds(T, gt, pts) <= 0.1 * model.diameter_m
+    return good
 
 
 def _design_x(frame: SimFrame, j: int, n: np.ndarray) -> np.ndarray:
@@ -150,14 +172,7 @@ def test_the_estimator_covers_far_tof_and_thick_bar_frames(
     assert len(pairs) >= 6, len(pairs)
     posed = [(i, j) for i, j in pairs if result.intersections[i].pose_info["source"] == "estimator"]
     assert len(posed) >= 0.9 * len(pairs), (len(posed), len(pairs))
-    model = intersection_model(d, d)
-    pts = model.vertices[::5]
-    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
-    good = 0
-    for i, j in posed:
-        gt = frame.targets[j].cam_T_obj.copy()
-        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
-        good += adds(result.intersections[i].cam_T_obj, gt, pts) <= 0.1 * model.diameter_m  # type: ignore[arg-type]
+    good = _within_tenth_d(result, frame, posed, d, d)
     assert good >= 0.9 * len(posed), (good, len(posed))
 
 
@@ -171,15 +186,7 @@ def test_far_tof_poses_land_on_their_crossings() -> None:
     frame, _ = _condition_frame("tof_512x424", _cage(0.010, 0.15), 1.4, 7, 1.0)
     result, pairs = _run(frame)
     assert len(pairs) >= 60, len(pairs)
-    model = intersection_model(0.010, 0.010)
-    pts = model.vertices[::5]
-    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
-    good = 0
-    for i, j in pairs:
-        gt = frame.targets[j].cam_T_obj.copy()
-        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
-        T = result.intersections[i].cam_T_obj
-        good += T is not None and adds(T, gt, pts) <= 0.1 * model.diameter_m
+    good = _within_tenth_d(result, frame, pairs, 0.010, 0.010)
     assert good >= 0.98 * len(pairs), (good, len(pairs))
 
 
@@ -200,22 +207,10 @@ def test_thin_front_bars_on_thick_back_bars_get_a_model_of_both() -> None:
     assert stage.fuzzy.diameters(  # type: ignore[attr-defined]
         BarMeasurement(result.bar_diameter_m, None, 0.012, 9.0, widths)
     ) == (0.012, 0.025)
-    model = intersection_model(0.012, 0.025)
-    pts = model.vertices[::5]
-    n = np.asarray(result.plane.n)  # type: ignore[union-attr]
-    good = total = 0
-    for it in result.intersections:
-        c = np.asarray(it.detection.center_px)
-        d = [np.hypot(*(c - np.asarray(t.center_px))) for t in frame.targets]
-        j = int(np.argmin(d))
-        if d[j] >= 10.0:
-            continue
-        total += 1
-        gt = frame.targets[j].cam_T_obj.copy()
-        gt[:3, :3] = design_intersection_frame(gt[:3, :3], n)
-        ok = it.pose_info["source"] == "estimator" and it.cam_T_obj is not None
-        good += ok and adds(it.cam_T_obj, gt, pts) <= 0.1 * model.diameter_m
-    assert total >= 20 and good == total, (good, total)
+    pairs = _pairs(result, frame)
+    assert len(pairs) >= 20
+    assert all(result.intersections[i].pose_info["source"] == "estimator" for i, _ in pairs)
+    assert _within_tenth_d(result, frame, pairs, 0.012, 0.025) == len(pairs)
 
 
 @pytest.mark.timeout(60)
