@@ -40,8 +40,8 @@ class PerceptionParams:
     row_threshold_px: float = 50.0
     mask_block_px: int = 21
     mask_c: float = 5.0
-    #: A thresholded mask under this many pixels is replaced by the layer mask's component
-    #: (`intersection_masks`): the pose stage needs a dozen depth points.
+    #: A crossing's mask component under this many pixels is replaced by the layer mask in
+    #: its box (`intersection_masks`): the pose stage needs a dozen depth points.
     mask_min_px: int = 12
     layer: LayerParams = field(default_factory=LayerParams)
     seed: int = 0  # RANSAC draws: every frame starts from this seed, so results are repeatable
@@ -302,7 +302,8 @@ def _centres_from_poses(items: list[PerceivedIntersection], intr: CameraIntrinsi
     that is 5-7 px in the image. The pose stage's height, from the estimator's and the
     ridges' readings together (`heights_from_two_readings`), follows the bow. Flat layers
     only: on a curved one the estimator's pose keeps its own in-plane position, a few mm
-    off the detector's (and 5 % more of its pixels fall outside the match radius)."""
+    off the detector's (and 5 % more of its pixels fall outside the match radius). Any
+    pose stage: the crossing is reported where its pose is."""
     for it in items:
         T = it.cam_T_obj
         if T is None or T[2, 3] <= 0.0:

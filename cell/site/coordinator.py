@@ -585,16 +585,20 @@ class SiteCoordinator:
             except ServiceError:
                 lease.renew_at_s = self._clock() + self.config.period_s * 3
 
-    def _follow(self) -> None:
-        now = self._clock()
+    def _assigned(self, keep: Callable[[Any], bool]) -> list[tuple[Any, Any]]:
+        """(job, zone) of the running jobs' assigned zones that `keep` selects."""
         with self._lock:
-            todo = [
+            return [
                 (job, z)
                 for job in self.jobs.values()
                 if job.state is SiteJobState.RUNNING
                 for z in job.zones
-                if z.state is ZoneState.ASSIGNED and z.cell_id is not None
+                if z.state is ZoneState.ASSIGNED and keep(z)
             ]
+
+    def _follow(self) -> None:
+        now = self._clock()
+        todo = self._assigned(lambda z: z.cell_id is not None)
         self._follow_attempts(now)
         for job, z in todo:
             assert z.cell_id is not None
@@ -738,14 +742,7 @@ class SiteCoordinator:
 
     def _take_back(self) -> None:
         """Zones whose lease ran out (their cell dropped off, or could not be renewed)."""
-        with self._lock:
-            todo = [
-                (job, z)
-                for job in self.jobs.values()
-                if job.state is SiteJobState.RUNNING
-                for z in job.zones
-                if z.state is ZoneState.ASSIGNED and self.book.expired(z.zone_key)
-            ]
+        todo = self._assigned(lambda z: self.book.expired(z.zone_key))
         for job, z in todo:
             cell = self.cells.get(z.cell_id or "")
             if cell is not None and cell.alive:

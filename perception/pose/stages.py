@@ -388,9 +388,7 @@ def onto_mid_surface(top: TopLayer, items: Sequence[PerceivedIntersection]) -> N
             continue
         bias = float(np.median(mid.distance(np.array([T[:3, 3] for _, T in group]))))
         for it, T in group:
-            moved = T.copy()
-            moved[:3, 3] = T[:3, 3] - (bias / float(T[:3, 2] @ mid.n)) * T[:3, 2]
-            it.cam_T_obj = moved
+            it.cam_T_obj = _raised(T, -bias, mid.n)
             it.pose_info = {**it.pose_info, "layer_depth_bias_mm": round(bias * 1e3, 2)}
 
 
@@ -448,10 +446,16 @@ def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersecti
         else:
             gi = float(mid.distance(np.asarray(ridge)[None])[0]) - g0
             target, weights = h0 + float(w[0] * hi + w[1] * gi), [float(w[0]), float(w[1])]
-        moved = T.copy()
-        moved[:3, 3] = T[:3, 3] + ((target - (h0 + hi)) / float(T[:3, 2] @ mid.n)) * T[:3, 2]
-        it.cam_T_obj = moved
+        it.cam_T_obj = _raised(T, target - (h0 + hi), mid.n)
         it.pose_info = {**it.pose_info, "height_weights": [round(x, 3) for x in weights]}
+
+
+def _raised(T: F64, dh_m: float, n: F64) -> F64:
+    """Pose `T` moved along its own z so that its height above a plane of normal `n`
+    changes by `dh_m`."""
+    moved = T.copy()
+    moved[:3, 3] = T[:3, 3] + (dh_m / float(T[:3, 2] @ n)) * T[:3, 2]
+    return moved
 
 
 def _pose(item: PerceivedIntersection) -> npt.NDArray[np.float64]:
