@@ -41,6 +41,17 @@ class GridParams:
     # (at 0.03 the 28-32 mm bars of a heavy cage were dropped and the layer lost a family).
     max_bar_width_m: float = 0.04
     arm_support_min: float = 0.5  # fraction of an arm's samples that must be occupied
+    # A crossing refused on its short arms is tried again on long ones, reaching this share
+    # of the spacing, at this lower share occupied: on a 512 x 424 ToF at 1.5-1.8 m bars
+    # are 1-2 px wide and every second sample along them is missing or flying, so six
+    # samples at 0.5 refused a fifth of the crossings; over 15-24 samples a bar that is
+    # there reads its own fill (0.4-0.9 there), one that is not reads the stray pixels'.
+    # 0: no second try.
+    sparse_arm_support_min: float = 0.3
+    sparse_arm_reach_spacing: float = 0.4
+    # A crossing whose centre is empty is kept when all four short arms are in view and
+    # three of them are occupied (`_supports`); False: an empty centre refuses it.
+    hollow_centre: bool = True
     box_bar_diameters: float = 6.0  # box side in bar diameters
     min_box_px: float = 16.0
     max_grid_cells: int = 2_000_000
@@ -74,6 +85,9 @@ class _LayerGrid:
     mean_h: npt.NDArray[np.float64]
     has: npt.NDArray[np.bool_]
 
+
+#: The bar-angle search moves its +-2 deg window at most this many times (8 deg in all).
+ANGLE_SEARCH_STEPS = 4
 
 #: The ridge-gap diameter needs this many crossings with both ridges read.
 RIDGE_MIN_CROSSINGS = 8
@@ -505,8 +519,26 @@ class GridDetector:
         return prof, lo, n
 
     def _refine_angle(self, cells: npt.NDArray[np.float64], theta0: float) -> float:
+        """The angle of the sharpest projection profile (largest sum of squared bin counts)
+        near `theta0`: the best of +-2 deg in 0.2 deg steps, searched again about the best
+        while it lies on the window's edge (up to `ANGLE_SEARCH_STEPS` windows).
+
+        The gradient histogram that gives `theta0` is biased toward the raster's axes where
+        bars are a cell or two wide (their edges are staircases): on a 512 x 424 ToF at
+        1.5 m it read bars 3.2 deg off, the one window stopped at its edge 1.2 deg short,
+        and the crossings at the ends of 1.8 m bars were 20-38 mm off their bars, so their
+        arms missed them.
+        """
+        theta = theta0
+        for _ in range(ANGLE_SEARCH_STEPS):
+            theta, edge = self._sharpest_angle(cells, theta)
+            if not edge:
+                break
+        return theta
+
+    def _sharpest_angle(self, cells: npt.NDArray[np.float64], theta0: float) -> tuple[float, bool]:
         """The angle within +-2 deg of `theta0` (0.2 deg steps) with the sharpest projection
-        profile (largest sum of squared bin counts).
+        profile, and whether it is on the window's edge.
 
         All 21 profiles are binned with one `bincount` (they were 21 `_profile` calls, most
         of the bar search's time on small rasters); the offsets and bins are computed with
@@ -516,7 +548,7 @@ class GridDetector:
         sub = cells[:: max(1, len(cells) // 40000)]
         thetas = [theta0 + dt for dt in np.deg2rad(np.arange(-2.0, 2.01, 0.2))]
         if not len(sub):
-            return theta0
+            return theta0, False
         cell = self.params.cell_m
         bins = np.empty((len(thetas), len(sub)), dtype=np.int64)
         width = 0
@@ -529,7 +561,9 @@ class GridDetector:
         prof = np.bincount(bins.ravel(), minlength=len(thetas) * width).reshape(len(thetas), -1)
         scores = (prof * prof).sum(axis=1)
         best = int(np.argmax(scores))
-        return float(thetas[best]) if scores[best] > 0 else theta0
+        if scores[best] <= 0:
+            return theta0, False
+        return float(thetas[best]), best in (0, len(thetas) - 1)
 
     def _bars_along(self, cells: npt.NDArray[np.float64], theta: float) -> BarSet | None:
         p = self.params
@@ -603,8 +637,10 @@ class GridDetector:
         b: BarSet,
     ) -> list[float | None]:
         """Mean occupancy of the four bar arms around each crossing of `xs`; None where
-        unsupported: its centre empty, or fewer than three of its arms in view (and one
-        per bar) occupied along the axis and empty beside it (`arm_support`)."""
+        unsupported: fewer than three of its arms in view (and one per bar) occupied along
+        the axis and empty beside it (`arm_support`), on short arms or else on long ones
+        (`GridParams.sparse_arm_support_min`); or its centre empty and not all four short
+        arms in view with three occupied (`GridParams.hollow_centre`)."""
         if not xs:
             return []
         p = self.params
@@ -612,6 +648,28 @@ class GridDetector:
         X = np.asarray(xs, dtype=np.float64)
         centre = _box_any(integral, lo, p.cell_m, X, 1.0 * d) == 1
         support = arm_support(integral, lo, p.cell_m, X, a, b, p.arm_support_min)
+        spacing = self.last_spacing_m
+        weak = ~np.isfinite(support)
+        if p.sparse_arm_support_min > 0 and spacing is not None and weak.any():
+            support[weak] = arm_support(
+                integral,
+                lo,
+                p.cell_m,
+                X[weak],
+                a,
+                b,
+                p.sparse_arm_support_min,
+                reach_m=p.sparse_arm_reach_spacing * spacing,
+            )
+        hollow = ~centre
+        if p.hollow_centre and hollow.any():
+            # Multipath pushes a ToF's depth at a crossing (a concave corner) out of the
+            # layer's band, so its centre reads empty on the raster; its four arms, all in
+            # view, say whether the bars cross there.
+            support[hollow] = arm_support(
+                integral, lo, p.cell_m, X[hollow], a, b, p.arm_support_min, all_in_view=True
+            )
+            centre[:] = True
         return [
             float(f) if c and np.isfinite(f) else None for c, f in zip(centre, support, strict=True)
         ]
@@ -625,21 +683,33 @@ def arm_support(
     a: BarSet,
     b: BarSet,
     arm_support_min: float,
+    reach_m: float | None = None,
+    all_in_view: bool = False,
 ) -> npt.NDArray[np.float64]:
     """Mean occupancy of the arms in view of each crossing `x` (n, 2) of bar sets `a`
     and `b`, NaN where unsupported.
 
-    An arm is six box lookups along its bar from 1.5 to 4 diameters out; it is in view
+    An arm is six box lookups along its bar from 1.5 to 4 diameters out (or, with
+    `reach_m`, out to `reach_m`, one lookup per diameter, 6 to 24 of them); it is in view
     when three of them fall on the raster, and counts with its occupied share when the
     flanks beside it (1.5 diameters + 4 mm off the axis) are at least 60 % empty, else
     with 0 (a board is occupied beside its "bars" too). A crossing needs two arms in view,
-    an occupied one (>= `arm_support_min`) on each bar and at least three occupied (or all
-    in view). All crossings are looked up at once in the occupancy's integral image."""
+    an occupied one (>= `arm_support_min`; long arms: that much above their flanks'
+    share) on each bar and at least three occupied (or all
+    in view; with `all_in_view`, all four in view and three occupied). All crossings are
+    looked up at once in the occupancy's integral image."""
     n = len(x)
     d = max(a.diameter_m, b.diameter_m, 0.005)
-    steps = np.linspace(1.5 * d, max(0.025, 4.0 * d), 6)
+    end = max(0.025, 4.0 * d)
+    n_steps = 6
+    long_arms = reach_m is not None and reach_m > end
+    if reach_m is not None and long_arms:
+        end = reach_m
+        n_steps = int(np.clip(round((end - 1.5 * d) / d), 6, 24))
+    steps = np.linspace(1.5 * d, end, n_steps)
     flank = 1.5 * d + 0.004
     fracs = np.zeros((n, 4))
+    contrast = np.zeros((n, 4))
     used = np.zeros((n, 4), dtype=bool)
     for arm, (s_, sign) in enumerate(((a, 1.0), (a, -1.0), (b, 1.0), (b, -1.0))):
         side = np.array([-s_.direction[1], s_.direction[0]])
@@ -648,7 +718,10 @@ def arm_support(
         beside_pts = np.concatenate(
             [axis_pts[:, 2:] + flank * side, axis_pts[:, 2:] - flank * side], axis=1
         )
-        beside = _box_any(integral, lo, cell_m, beside_pts.reshape(-1, 2), 0.25 * d)
+        # Long arms look beside them with boxes of the arm's own size, so that stray pixels
+        # fill both alike.
+        beside_r = 0.5 * d if long_arms else 0.25 * d
+        beside = _box_any(integral, lo, cell_m, beside_pts.reshape(-1, 2), beside_r)
         beside = beside.reshape(n, -1)
         n_known = (known >= 0).sum(axis=1)
         known_mean = np.where(known > 0, 1.0, 0.0).sum(axis=1) / np.maximum(n_known, 1)
@@ -657,7 +730,10 @@ def arm_support(
         empty_beside = np.where(n_beside > 0, 1.0 - beside_mean, 1.0)
         used[:, arm] = n_known >= 3
         fracs[:, arm] = np.where(empty_beside >= 0.6, known_mean, 0.0)
-    ok_arm = used & (fracs >= arm_support_min)
+        # Long arms at a low share: stray pixels fill an arm's boxes as often as its
+        # flanks', a bar fills its own only, so the arm must read that much above them.
+        contrast[:, arm] = fracs[:, arm] - (beside_mean if long_arms else 0.0)
+    ok_arm = used & (contrast >= arm_support_min)
     n_used = used.sum(axis=1)
     good = (
         (n_used >= 2)
@@ -665,6 +741,8 @@ def arm_support(
         & ok_arm[:, 2:].any(axis=1)
         & (ok_arm.sum(axis=1) >= np.minimum(3, n_used))
     )
+    if all_in_view:
+        good &= (n_used == 4) & (ok_arm.sum(axis=1) >= 3)
     mean = np.where(used, fracs, 0.0).sum(axis=1) / np.maximum(n_used, 1)
     return np.where(good, mean, np.nan)
 

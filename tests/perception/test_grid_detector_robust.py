@@ -222,13 +222,12 @@ def test_thick_front_bar_is_held_whole():
 
 
 def test_ridge_gap_reads_the_front_bars_diameter_on_a_thin_tof_mesh():
-    """tof_512x424, tuning seed 101: 10 / 8 mm bars about 4 px wide read 15 mm wide (their
-    edges' flying pixels inside the band); the gap between the two bars' ridges reads the
-    front bar's diameter in depth."""
+    """tof_512x424, tuning seed 101: 10 / 8 mm bars about 4 px wide read 5-21 mm wide in
+    the raster (flying pixels at their edges, a family's angle a degree off); the gap
+    between the two bars' ridges reads the front bar's diameter in depth."""
     _, sim = _frame("tof_512x424", 101, 1)
     found = segment_semantic(sim.rgbd, det := GridDetector(), np.random.default_rng(0))
     assert found is not None
-    assert det.last_bar_diameter_m is not None and det.last_bar_diameter_m > 0.013
     assert det.last_ridge_diameter_m is not None
     assert 0.007 <= det.last_ridge_diameter_m <= 0.0115
 
@@ -246,3 +245,130 @@ def test_close_up_layer_plane_follows_the_bars_ridges():
     gt = _front(sim)
     assert np.degrees(top.plane.angle_to(gt)) > 2.0  # the cause: the surface fit's tilt
     assert _layer_ok(top.mid_plane, gt), np.degrees(top.mid_plane.angle_to(gt))
+
+
+# -- far, sparse ToF meshes: bar angles, sparse arms, hollow centres ----------------------
+
+
+def _mesh_raster(ring_cells: tuple[int, int] | None = None) -> np.ndarray:
+    """A 0.6 m raster (2 mm cells) of 4 + 4 bars 6 px wide, 150 mm apart, 12 mm thick;
+    with `ring_cells` (r0, r1), every arm emptied from r0 to r1 cells out of its crossing
+    (the dropouts of a sparse far view around the crossings)."""
+    occ = np.zeros((300, 300), np.uint8)
+    offs = (50, 125, 200, 275)
+    for o in offs:
+        occ[:, o - 3 : o + 3] = 1
+        occ[o - 3 : o + 3, :] = 1
+    if ring_cells is not None:
+        r0, r1 = ring_cells
+        for oa in offs:
+            for ob in offs:
+                for lo_, hi_ in ((oa + r0, oa + r1 + 1), (max(0, oa - r1), oa - r0 + 1)):
+                    occ[lo_:hi_, ob - 3 : ob + 3] = 0
+                for lo_, hi_ in ((ob + r0, ob + r1 + 1), (max(0, ob - r1), ob - r0 + 1)):
+                    occ[oa - 3 : oa + 3, lo_:hi_] = 0
+    return occ
+
+
+def _mesh_sets() -> tuple:
+    from perception.grid_detector import BarSet
+
+    offs = (np.array([50, 125, 200, 275]) + 0.5) * 0.002
+    a = BarSet(np.array([1.0, 0.0]), np.array([0.0, 1.0]), offs, 0.012)
+    b = BarSet(np.array([0.0, 1.0]), np.array([1.0, 0.0]), offs, 0.012)
+    return a, b
+
+
+def _crossings(a, b) -> np.ndarray:
+    return np.array([[ob, oa] for oa in a.offsets_m for ob in b.offsets_m])
+
+
+def test_bar_angle_search_follows_the_sharpest_profile_past_its_first_window():
+    """The gradient histogram read bars of a far ToF mesh 3.2 deg off; one +-2 deg window
+    stopped on its edge 1.2 deg short. The search moves its window until the best angle is
+    inside it."""
+    rng = np.random.default_rng(4)
+    theta = np.deg2rad(12.0)
+    t = rng.uniform(-0.5, 0.5, 20_000)
+    off = rng.choice([-0.3, -0.15, 0.0, 0.15, 0.3], 20_000) + rng.normal(0, 0.002, 20_000)
+    d, n = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
+    cells = t[:, None] * d + off[:, None] * n
+    det = GridDetector()
+    found = det._refine_angle(cells, theta + np.deg2rad(3.2))
+    assert abs(np.degrees(found - theta)) <= 0.21
+    # From inside the first window nothing changes: one window, the best angle.
+    assert abs(np.degrees(det._refine_angle(cells, theta + np.deg2rad(1.0)) - theta)) <= 0.21
+
+
+def test_sparse_bars_are_supported_on_long_arms_and_stray_pixels_are_not():
+    """Bars emptied 12-44 mm around every crossing: the six short samples (to 4 d, at 0.5)
+    refuse them all; the long arms (to 0.4 x spacing, at 0.3 above their flanks) reach the
+    bars beyond and keep every crossing with its arms in view. Stray pixels (0.5-8 % of the
+    cells: a long arm's boxes filled a fifth of the time to always) make at most one of
+    16 crossings."""
+    import cv2
+
+    from perception.grid_detector import GridParams, arm_support
+
+    a, b = _mesh_sets()
+    x = _crossings(a, b)
+    lo = np.zeros(2)
+    occ = _mesh_raster((6, 22))
+    integral = np.asarray(cv2.integral(occ), dtype=np.int32)
+    assert not np.isfinite(arm_support(integral, lo, 0.002, x, a, b, 0.5)).any()
+    long_ = np.isfinite(arm_support(integral, lo, 0.002, x, a, b, 0.3, reach_m=0.06))
+    assert long_[(x < 0.5).all(axis=1)].all()  # the others have arms off the raster
+    for seed, density in enumerate((0.005, 0.01, 0.02, 0.08)):
+        stray = (np.random.default_rng(seed).random(occ.shape) < density).astype(np.uint8)
+        integral_s = np.asarray(cv2.integral(stray), dtype=np.int32)
+        noise = arm_support(integral_s, lo, 0.002, x, a, b, 0.3, reach_m=0.06)
+        assert np.isfinite(noise).sum() <= 1, density  # the short arms at 0.5: 2-16 of 16
+    # The detector tries the long arms where the short ones refuse; 0 turns that off.
+    det = GridDetector(GridParams(cell_m=0.002))
+    det.last_spacing_m = 0.15
+    assert [s is not None for s in det._supports(integral, lo, list(x), a, b)] == list(long_)
+    det.params = GridParams(cell_m=0.002, sparse_arm_support_min=0.0)
+    assert all(s is None for s in det._supports(integral, lo, list(x), a, b))
+
+
+def test_hollow_centre_needs_all_four_arms():
+    """Multipath empties a ToF crossing's centre: kept when its four arms are in view and
+    three occupied, refused at the raster's edge where only two are in view."""
+    import cv2
+
+    from perception.grid_detector import GridParams
+
+    a, b = _mesh_sets()
+    occ = _mesh_raster()
+    for o in (50, 125, 200, 275):
+        for p in (50, 125, 200, 275):
+            occ[o - 7 : o + 8, p - 7 : p + 8] = 0  # past the centre box (1 d)
+    integral = np.asarray(cv2.integral(occ), dtype=np.int32)
+    lo = np.zeros(2)
+    det = GridDetector(GridParams(cell_m=0.002))
+    det.last_spacing_m = 0.15
+    inner = [np.array([0.25, 0.25]), np.array([0.4, 0.1])]
+    assert all(s is not None for s in det._supports(integral, lo, inner, a, b))
+    # Cut to 0.58 m, the corner crossing's outer arms leave the raster: two in view.
+    cut = np.asarray(cv2.integral(np.ascontiguousarray(occ[:290, :290])), dtype=np.int32)
+    corner = [np.array([0.551, 0.551])]
+    assert det._supports(cut, lo, corner, a, b) == [None]
+    occ[270:282, 270:282] = 1  # its centre filled, the same two arms hold it
+    cut = np.asarray(cv2.integral(np.ascontiguousarray(occ[:290, :290])), dtype=np.int32)
+    assert det._supports(cut, lo, corner, a, b) != [None]
+    det.params = GridParams(cell_m=0.002, hollow_centre=False)
+    assert det._supports(integral, lo, inner, a, b) == [None, None]
+
+
+@pytest.mark.parametrize(("seed", "index", "missed_before"), [(106, 0, 20), (111, 0, 27)])
+def test_far_sparse_tof_mesh_keeps_its_crossings(seed, index, missed_before):
+    """tof_512x424 tuning frames at 1.4-1.8 m with 8 mm bars: the bar angle 1.2 deg off
+    (106/0) and sparse arms (111/0) missed 20 and 27 crossings; now at most 3, none false."""
+    from cell.bench.detect import evaluate_frame
+
+    rng = condition_rng("tof_512x424", seed)
+    cs = draw_condition("tof_512x424", 2, rng)  # as `bench robustness --frames 2` draws
+    scene, sim = list(render_condition(cs, rng))[index]
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0
+    assert ev["fn"] <= 3, (ev, f"{missed_before} missed before")
