@@ -217,6 +217,9 @@ def evaluate_frame(
     )
     if curved:
         layer_ok = curved_layer_ok(result, gt)
+        if under_range and not layer_ok:
+            # The front surface itself, part of it in range, as for a flat layer below.
+            layer_ok = curved_layer_ok(result, split_targets(sim_frame, scene, 0.0).counted)
     elif result.plane is not None:
         gt_plane = Plane.make(n, d)
         # The GT plane is the layer's mid-plane (its crossings): compared with the layer's

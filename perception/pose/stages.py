@@ -21,7 +21,7 @@ and spacing, None where not measured), it fills each item's `cam_T_obj` and `pos
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -329,7 +329,7 @@ class FuzzyPoseStage:
 
 
 def onto_detected_crossing(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
-    """On a flat layer, place each estimator pose where the detector put its crossing
+    """Place each estimator pose where the detector put its crossing
     (`point_cam`) within the pose's own plane: the pose keeps its rotation and its height
     along z, its in-plane position is the detector's.
 
@@ -339,17 +339,22 @@ def onto_detected_crossing(top: TopLayer, items: Sequence[PerceivedIntersection]
     low-resolution view (a 512 x 424 ToF past 1.1 m: 3-4 mm a pixel, flying pixels at
     every bar edge) slides 3-8 mm along the bars. Measured on the tuning seeds, the
     detector's in-plane error is at or below the estimator's on every flat condition
-    (ToF 1.7 vs 3.2 mm, D435 at 1.5-2 m 0.7 vs 1.4 mm, median). A curved layer's crossing
-    point sits on the fitted cylinder, whose radius is a few per cent off, and is left as
-    it is."""
-    if top.surface is not None:
-        return
+    (ToF 1.7 vs 3.2 mm, D435 at 1.5-2 m 0.7 vs 1.4 mm, median).
+
+    On a curved layer the detector's crossing is its point at the crossing's (u, v) on the
+    surface (`Detection.ridge_mid_cam`, where its ridges were read; else `point_cam`, the
+    pixel's ray on the surface): a radius a few per cent off moves it along the normal,
+    which the pose's own height replaces, not along the surface. On the cylinder tuning
+    seeds 105-114 it took the estimator poses within 0.1 d from 97.6 to 100 % (D435) and
+    from 94.2 to 100 % (512 x 424 ToF, lateral error p90 7.9 -> 4.7 mm)."""
     for it in items:
         T = it.cam_T_obj
         if T is None or it.pose_info.get("source") != "estimator":
             continue
         z = T[:3, 2]
         p = np.asarray(it.point_cam, dtype=np.float64)
+        if top.surface is not None and it.detection.ridge_mid_cam is not None:
+            p = np.asarray(it.detection.ridge_mid_cam, dtype=np.float64)
         moved = T.copy()
         moved[:3, 3] = p + float((T[:3, 3] - p) @ z) * z
         it.cam_T_obj = moved
@@ -372,9 +377,14 @@ def onto_mid_surface(top: TopLayer, items: Sequence[PerceivedIntersection]) -> N
     crossing's height read from its two ridges) gives it, as the median height of the
     poses above it, for the estimator's poses and the plane poses apart. Each pose keeps
     its own height relative to the others (a bowed layer's crossings are not on one
-    plane). A layer without the detector's mid-plane, or a curved one, is left as it is."""
+    plane). A flat layer without the detector's mid-plane is left as it is; a curved one
+    takes its bias from the ridge readings (`_curved_depth_bias`: on the 512 x 424 ToF
+    cylinder tuning seeds the estimator's poses sat 5.9 mm behind, in the median)."""
     mid = top.mid_plane
-    if top.surface is not None or mid is None:
+    if top.surface is not None:
+        _curved_depth_bias(top, items)
+        return
+    if mid is None:
         return
     for source in ("estimator", "plane"):
         group = [
@@ -398,7 +408,7 @@ HEIGHT_MIN_CROSSINGS = 5
 
 
 def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
-    """Each estimator pose's height above a flat layer's mid-plane, as the best linear
+    """Each estimator pose's height above its layer (a flat one's mid-plane), as the best linear
     predictor from the two independent readings of it: the estimator's (the pose's own
     height along its z) and the detector's (`Detection.ridge_mid_cam`, from the bars'
     ridges on the arms next to the crossing).
@@ -411,23 +421,25 @@ def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersecti
     variance beyond it is its noise; the heights are then predicted from both,
     w = [tau^2, tau^2] S^-1 (S the readings' covariance), the layer's median height the
     origin. A bowed layer (tau^2 large) keeps its bow; a noisy far one is drawn onto its
-    mid-plane. Only estimator poses on a flat layer with the detector's mid-plane, where
-    at least `HEIGHT_MIN_CROSSINGS` crossings carry both readings, are moved."""
-    mid = top.mid_plane
-    if top.surface is not None or mid is None:
+    mid-plane. On a curved layer the heights are above its surface, along its local
+    normal (`_layer_heights`). Only estimator poses on a curved layer or a flat one with
+    the detector's mid-plane, where at least `HEIGHT_MIN_CROSSINGS` crossings carry both
+    readings, are moved."""
+    heights = _layer_heights(top)
+    if heights is None:
         return
     poses = [
         it
         for it in items
         if it.cam_T_obj is not None
         and it.pose_info.get("source") == "estimator"
-        and abs(float(it.cam_T_obj[:3, 2] @ mid.n)) >= 0.5
+        and abs(float(it.cam_T_obj[:3, 2] @ heights(it.cam_T_obj[:3, 3][None])[1][0])) >= 0.5
     ]
     both = [it for it in poses if it.detection.ridge_mid_cam is not None]
     if len(both) < HEIGHT_MIN_CROSSINGS:
         return
-    h = mid.distance(np.array([_pose(it)[:3, 3] for it in both]))
-    g = mid.distance(np.array([it.detection.ridge_mid_cam for it in both]))
+    h = heights(np.array([_pose(it)[:3, 3] for it in both]))[0]
+    g = heights(np.array([it.detection.ridge_mid_cam for it in both]))[0]
     h0, g0 = float(np.median(h)), float(np.median(g))
     hc, gc = h - h0, g - g0
     tau2 = max(0.0, float(np.mean(hc * gc)))
@@ -439,15 +451,65 @@ def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersecti
     w_own = min(1.0, tau2 / float(cov[0, 0]))
     for it in poses:
         T = _pose(it)
-        hi = float(mid.distance(T[:3, 3][None])[0]) - h0
+        h_t, n_t = heights(T[:3, 3][None])
+        hi = float(h_t[0]) - h0
         ridge = it.detection.ridge_mid_cam
         if ridge is None:
             target, weights = h0 + w_own * hi, [w_own, 0.0]
         else:
-            gi = float(mid.distance(np.asarray(ridge)[None])[0]) - g0
+            gi = float(heights(np.asarray(ridge)[None])[0][0]) - g0
             target, weights = h0 + float(w[0] * hi + w[1] * gi), [float(w[0]), float(w[1])]
-        it.cam_T_obj = _raised(T, target - (h0 + hi), mid.n)
+        it.cam_T_obj = _raised(T, target - (h0 + hi), n_t[0])
         it.pose_info = {**it.pose_info, "height_weights": [round(x, 3) for x in weights]}
+
+
+def _layer_heights(
+    top: TopLayer,
+) -> Callable[[F64], tuple[F64, F64]] | None:
+    """Heights (N,) of camera-frame points (N, 3) above a layer and its normals (N, 3)
+    there: a flat layer's mid-plane, a curved layer's surface (its h, the local normal);
+    None for a flat layer without the detector's mid-plane."""
+    surface, mid = top.surface, top.mid_plane
+    if surface is not None:
+        curved = surface
+
+        def on_surface(pts: F64) -> tuple[F64, F64]:
+            uvh = curved.to_uvh(pts)
+            normals = np.array([curved.frame_at(uv)[3] for uv in uvh[:, :2]])
+            return uvh[:, 2], normals.reshape(-1, 3)
+
+        return on_surface
+    if mid is None:
+        return None
+    plane = mid
+
+    def on_plane(pts: F64) -> tuple[F64, F64]:
+        return plane.distance(pts), np.tile(plane.n, (len(pts), 1))
+
+    return on_plane
+
+
+def _curved_depth_bias(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
+    """`onto_mid_surface` on a curved layer: the estimator poses moved along their z by
+    the median of their heights above the layer's surface less the median of the
+    detector's ridge readings there (the mid-surface's height above the fitted one)."""
+    heights = _layer_heights(top)
+    assert heights is not None
+    poses = [
+        it for it in items if it.cam_T_obj is not None and it.pose_info.get("source") == "estimator"
+    ]
+    ridges = [it.detection.ridge_mid_cam for it in items if it.detection.ridge_mid_cam is not None]
+    if not poses or len(ridges) < HEIGHT_MIN_CROSSINGS:
+        return
+    g0 = float(np.median(heights(np.array(ridges, dtype=np.float64))[0]))
+    h, n = heights(np.array([_pose(it)[:3, 3] for it in poses]))
+    bias = float(np.median(h)) - g0
+    for it, n_i in zip(poses, n, strict=True):
+        T = _pose(it)
+        if abs(float(T[:3, 2] @ n_i)) < 0.5:
+            continue
+        it.cam_T_obj = _raised(T, -bias, n_i)
+        it.pose_info = {**it.pose_info, "layer_depth_bias_mm": round(bias * 1e3, 2)}
 
 
 def _raised(T: F64, dh_m: float, n: F64) -> F64:

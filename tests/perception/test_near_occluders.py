@@ -129,3 +129,24 @@ def test_a_front_layer_partly_in_range_is_scored_right_when_found_or_refused():
     assert ev["layer_ok"] and ev["fp"] == 0
     refused = type(result)(None, [], {}, ["refused"])
     assert evaluate_frame(refused, sim, scene, cs.noise.min_range_m)["layer_ok"]
+
+
+def test_a_curved_front_partly_in_range_is_scored_right_when_found_or_refused():
+    """cylinder_tof, tuning seed 114 frame 0: the column cage's near side is under the ToF's
+    0.5 m range and no crossing is counted. Perception finds the cylinder itself; that is
+    right, as refusing would be; a cylinder 10 cm farther out (through the cage's far
+    side) is not."""
+    from dataclasses import replace
+
+    rng = condition_rng("cylinder_tof", 114)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and result.layer.surface is not None
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] == 0
+    refused = type(result)(None, [], {}, ["refused"])
+    assert evaluate_frame(refused, sim, scene, cs.noise.min_range_m)["layer_ok"]
+    far = replace(result.layer, surface=result.layer.surface.shifted(-0.1))
+    wrong = replace(result, layer=far)
+    assert not evaluate_frame(wrong, sim, scene, cs.noise.min_range_m)["layer_ok"]

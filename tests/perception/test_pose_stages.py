@@ -95,7 +95,7 @@ def test_thin_bars_model_is_capped_by_the_ridge_diameter() -> None:
 def test_the_layers_depth_bias_is_taken_out_against_its_mid_plane() -> None:
     """Poses all 4 mm in front of the mid-plane (a model too thin for the bars), on a
     layer bowed by +-3 mm: they move back by the shared 4 mm and keep their own heights;
-    the plane poses' own bias is taken apart; a curved layer is left alone."""
+    the plane poses' own bias is taken apart."""
     mid = Plane.make([0.0, 0.0, -1.0], 0.8)  # the mid-plane at z = 0.8, normal -z
     bow = np.array([-3.0, -1.0, 0.0, 1.0, 3.0]) * 1e-3
     flip = np.diag([1.0, -1.0, -1.0])  # object z along the layer normal
@@ -119,11 +119,6 @@ def test_the_layers_depth_bias_is_taken_out_against_its_mid_plane() -> None:
     np.testing.assert_allclose(heights, bow, atol=1e-12)
     assert items[0].pose_info["layer_depth_bias_mm"] == 4.0
     assert abs(mid.distance(plane_item.cam_T_obj[:3, 3][None])[0]) < 1e-12  # type: ignore[index]
-
-    curved: Any = SimpleNamespace(plane=mid, surface=object(), mid_plane=mid)
-    before = items[0].cam_T_obj.copy()  # type: ignore[union-attr]
-    onto_mid_surface(curved, items)
-    np.testing.assert_array_equal(items[0].cam_T_obj, before)
 
 
 def _layer_items(
@@ -186,15 +181,14 @@ def test_a_bowed_layer_keeps_its_heights() -> None:
     assert np.abs(after).max() < 0.002
 
 
-def test_height_fusion_needs_enough_readings_and_a_flat_layer() -> None:
+def test_height_fusion_needs_enough_readings_and_a_mid_plane() -> None:
     rng = np.random.default_rng(5)
     mid = Plane.make([0.0, 0.0, -1.0], 0.8)
     few, _ = _layer_items(rng, np.zeros(4), 0.002, 0.002)
-    curved, _ = _layer_items(rng, np.zeros(12), 0.002, 0.002)
+    enough, _ = _layer_items(rng, np.zeros(12), 0.002, 0.002)
     for items, top in (
         (few, SimpleNamespace(plane=mid, surface=None, mid_plane=mid)),
-        (curved, SimpleNamespace(plane=mid, surface=object(), mid_plane=mid)),
-        (curved, SimpleNamespace(plane=mid, surface=None, mid_plane=None)),
+        (enough, SimpleNamespace(plane=mid, surface=None, mid_plane=None)),
     ):
         before = [it.cam_T_obj.copy() for it in items]  # type: ignore[union-attr]
         heights_from_two_readings(top, items)  # type: ignore[arg-type]
@@ -204,8 +198,8 @@ def test_height_fusion_needs_enough_readings_and_a_flat_layer() -> None:
 
 def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
     """The estimator's pose slid 5 mm along the bar: it moves onto the detector's crossing
-    point within its own plane, keeping its rotation and its height; a plane pose and a
-    curved layer's pose are left alone."""
+    point within its own plane, keeping its rotation and its height; a plane pose is left
+    alone."""
     mid = Plane.make([0.0, 0.0, -1.0], 0.8)
     R = np.diag([1.0, -1.0, -1.0]) @ _rot_x(3.0)
     it = _item(0, 0.1)
@@ -224,10 +218,59 @@ def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
     assert np.linalg.norm(d - (d @ z) * z) < 1e-12  # on the crossing's line along z
     assert abs((moved[:3, 3] - T[:3, 3]) @ z) < 1e-12  # its height along z kept
     np.testing.assert_array_equal(plane_item.cam_T_obj, T)
-    curved = _item(2, 0.5)
-    curved.cam_T_obj, curved.pose_info = T.copy(), {"source": "estimator"}
-    onto_detected_crossing(SimpleNamespace(surface=object(), mid_plane=None), [curved])  # type: ignore[arg-type]
-    np.testing.assert_array_equal(curved.cam_T_obj, T)
+
+
+def test_poses_on_a_curved_layer_take_its_ridges_heights_and_the_detected_crossings() -> None:
+    """A column cage (radius 0.5 m, axis vertical, front at 0.8 m): the fitted surface runs
+    through the visible bars, the mid-surface 3 mm behind it. The estimator's poses sit
+    5 mm in front of the mid-surface (+-2 mm) and 4 mm off along the hoops; the ridges read
+    the mid-surface +-2.5 mm at the detector's crossings. The three stages move the poses
+    onto the mid-surface (bias out, heights drawn in along each local normal) and onto the
+    detector's crossing within each pose's own tangent plane."""
+    from perception.surfaces import CylinderSurface
+
+    rng = np.random.default_rng(6)
+    surface = CylinderSurface.facing_camera([0.0, 0.0, 1.3], [0.0, 1.0, 0.0], 0.5)
+    top: Any = SimpleNamespace(plane=None, surface=surface, mid_plane=None)
+    items, true_pts = [], []
+    for k in range(24):
+        u, v = -0.3 + 0.12 * (k % 6), -0.2 + 0.13 * (k // 6)
+        true_p = surface.from_uvh([[u, v, -0.003]])[0]
+        ridge = surface.from_uvh([[u, v, -0.003 + rng.normal(0.0, 0.0025)]])[0]
+        p0, u_axis, v_axis, n = surface.frame_at([u, v])
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([u_axis, np.cross(n, u_axis), n])
+        T[:3, 3] = surface.from_uvh([[u + 0.004, v, 0.002 + rng.normal(0.0, 0.002)]])[0]
+        it = PerceivedIntersection(
+            k,
+            SimpleNamespace(ridge_mid_cam=tuple(ridge)),  # type: ignore[arg-type]
+            None,  # type: ignore[arg-type]
+            surface.ray_intersection((true_p / np.linalg.norm(true_p))[None])[0],
+        )
+        it.cam_T_obj, it.pose_info = T, {"source": "estimator"}
+        items.append(it)
+        true_pts.append(true_p)
+    truth = np.array(true_pts)
+
+    def errors() -> tuple[np.ndarray, np.ndarray]:
+        got = np.array([it.cam_T_obj[:3, 3] for it in items])  # type: ignore[index]
+        dh = surface.to_uvh(got)[:, 2] - surface.to_uvh(truth)[:, 2]
+        lateral = np.linalg.norm(surface.to_uvh(got)[:, :2] - surface.to_uvh(truth)[:, :2], axis=1)
+        return dh, lateral
+
+    dh0, lat0 = errors()
+    onto_detected_crossing(top, items)
+    onto_mid_surface(top, items)
+    heights_from_two_readings(top, items)
+    dh, lateral = errors()
+    assert abs(np.median(dh0)) > 0.004 and np.median(lat0) > 0.0035
+    assert abs(np.median(dh)) < 0.001
+    assert np.sqrt(np.mean(dh**2)) < 0.5 * np.sqrt(np.mean(dh0**2))
+    assert lateral.max() < 0.001  # on the ridges' (u, v), to the height's parallax
+    for it in items:
+        R = it.cam_T_obj[:3, :3]  # type: ignore[index]
+        n = surface.frame_at(surface.to_uvh(it.cam_T_obj[:3, 3][None])[0, :2])[3]  # type: ignore[index]
+        assert R[:, 2] @ n > 0.999  # still along the local normal
 
 
 def test_front_and_back_bars_get_their_own_diameters_where_read_apart() -> None:
