@@ -237,7 +237,7 @@ def test_poses_on_a_curved_layer_take_its_ridges_heights_and_the_detected_crossi
         u, v = -0.3 + 0.12 * (k % 6), -0.2 + 0.13 * (k // 6)
         true_p = surface.from_uvh([[u, v, -0.003]])[0]
         ridge = surface.from_uvh([[u, v, -0.003 + rng.normal(0.0, 0.0025)]])[0]
-        p0, u_axis, v_axis, n = surface.frame_at([u, v])
+        _, u_axis, _, n = surface.frame_at([u, v])
         T = np.eye(4)
         T[:3, :3] = np.column_stack([u_axis, np.cross(n, u_axis), n])
         T[:3, 3] = surface.from_uvh([[u + 0.004, v, 0.002 + rng.normal(0.0, 0.002)]])[0]
