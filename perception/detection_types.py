@@ -14,7 +14,8 @@ class Detection:
     score: confidence in [0, 1].
     class_id: the model's class index (0 for a single-class model and `GridDetector`).
     ridge_mid_cam: the crossing's origin (camera frame, m) at the height its two bars'
-    ridges read there (`GridDetector`: the midpoint of the bars' common perpendicular),
+    ridges read there (`GridDetector`: the midpoint of the bars' common perpendicular,
+    the mean of the ridges less half the layer's ridge gap: `_crossing_mid_readings`),
     None where they were not read or the detector reads no depth. A second measurement
     of the crossing's height, independent of the pose estimator's fit.
     """

@@ -321,7 +321,8 @@ class GridDetector:
         )
         height = mid_height_model(accepted)
         self.last_height_model = height
-        for x0, score, ridge_h in accepted:
+        readings = _crossing_mid_readings(ridges, both, self.last_ridge_diameter_m)
+        for (x0, score, _), reading in zip(accepted, readings, strict=True):
             x = self._visible_half_correction(x0, surface, a_set, b_set)
             h = offset if height is None else height(x0)
             p3 = surface.from_uvh([[x[0], x[1], h]])[0]
@@ -340,8 +341,8 @@ class GridDetector:
             side = float(max(p.min_box_px, p.box_bar_diameters * dpx))
             box = (float(uv[0] - side / 2), float(uv[1] - side / 2), side, side)
             read = None
-            if ridge_h is not None:
-                q = surface.from_uvh([[x[0], x[1], ridge_h]])[0]
+            if reading is not None:
+                q = surface.from_uvh([[x[0], x[1], reading]])[0]
                 read = (float(q[0]), float(q[1]), float(q[2]))
             dets.append(
                 Detection(
@@ -673,6 +674,32 @@ class GridDetector:
         return [
             float(f) if c and np.isfinite(f) else None for c, f in zip(centre, support, strict=True)
         ]
+
+
+def _crossing_mid_readings(
+    ridges: npt.NDArray[np.float64],
+    both: npt.NDArray[np.bool_],
+    gap_m: float | None,
+) -> list[float | None]:
+    """Each crossing's own reading of its mid-surface height (`Detection.ridge_mid_cam`):
+    the mean of its two bars' ridges less half the layer's median ridge gap `gap_m`
+    (the front bar's diameter); the lower ridge where the layer has no gap read.
+
+    The crossing's origin is midway between its two bars' axes, each a radius below its
+    ridge, so the mean of the ridges less a diameter's half is it whether the bars touch
+    or not. The lower ridge is it only where they touch: bars bowed 12-25 mm each their
+    own way stand up to 10 mm apart or into each other at a crossing, and there it read
+    the back bar's top, up to half the gap off. With touching bars the two agree (to
+    the two bars' noise averaged)."""
+    out: list[float | None] = []
+    for r, ok in zip(ridges, both.tolist(), strict=True):
+        if not ok:
+            out.append(None)
+        elif gap_m is None:
+            out.append(float(r.min()))
+        else:
+            out.append(float(r.mean()) - 0.5 * gap_m)
+    return out
 
 
 def arm_support(

@@ -372,3 +372,19 @@ def test_far_sparse_tof_mesh_keeps_its_crossings(seed, index, missed_before):
     ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0
     assert ev["fn"] <= 3, (ev, f"{missed_before} missed before")
+
+
+def test_a_crossings_mid_reading_holds_whether_its_bars_touch_or_not():
+    """12 mm bars, the crossing's origin (midway between the axes) at height 0: touching,
+    the back ridge is at 0 and the front one at 12 mm; bowed 8 mm apart, at -4 and 16 mm;
+    pressed 6 mm into each other, at 3 and 9 mm. The mean less half the layer's gap reads
+    0 for all three; the lower ridge read 0, -4 and 3 mm. Without a gap read, the lower
+    ridge; without both ridges, nothing."""
+    from perception.grid_detector import _crossing_mid_readings
+
+    ridges = np.array([[0.0, 0.012], [0.016, -0.004], [0.003, 0.009], [0.001, np.nan]])
+    both = np.isfinite(ridges).all(axis=1)
+    got = _crossing_mid_readings(ridges, both, 0.012)
+    np.testing.assert_allclose(got[:3], [0.0, 0.0, 0.0], atol=1e-12)
+    assert got[3] is None
+    assert _crossing_mid_readings(ridges, both, None)[:3] == [0.0, -0.004, 0.003]
