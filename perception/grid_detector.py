@@ -11,6 +11,7 @@ the bar arms around it are occupied. Works for inclined views, rotated grids, bo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import cv2
@@ -52,6 +53,10 @@ class GridParams:
     # A crossing whose centre is empty is kept when all four short arms are in view and
     # three of them are occupied (`_supports`); False: an empty centre refuses it.
     hollow_centre: bool = True
+    # An arm sample whose pixel shows depth this much nearer than the layer (m) is hidden by
+    # something in front (a pipe, a plate, the tool), so it neither supports nor refuses
+    # the crossing: the arm is out of view, as past the image's edge. 0: no occlusion test.
+    occluded_margin_m: float = 0.04
     box_bar_diameters: float = 6.0  # box side in bar diameters
     min_box_px: float = 16.0
     max_grid_cells: int = 2_000_000
@@ -290,7 +295,8 @@ class GridDetector:
                 if x is None or not ((lo < x) & (x < hi)).all():
                     continue
                 candidates.append(self._refine(occ, lo, x, a_set, b_set))
-        scores = self._supports(integral, lo, candidates, a_set, b_set)
+        hidden = _occlusion_test(top, surface, p.occluded_margin_m)
+        scores = self._supports(integral, lo, candidates, a_set, b_set, hidden)
         kept = [(x, sc) for x, sc in zip(candidates, scores, strict=True) if sc is not None]
         ridges = self._ridge_heights(mean_h, has, lo, [x for x, _ in kept], a_set, b_set)
         both = np.asarray(np.isfinite(ridges).all(axis=1), dtype=bool)
@@ -636,19 +642,21 @@ class GridDetector:
         xs: list[npt.NDArray[np.float64]],
         a: BarSet,
         b: BarSet,
+        hidden: Occlusion | None = None,
     ) -> list[float | None]:
         """Mean occupancy of the four bar arms around each crossing of `xs`; None where
         unsupported: fewer than three of its arms in view (and one per bar) occupied along
         the axis and empty beside it (`arm_support`), on short arms or else on long ones
         (`GridParams.sparse_arm_support_min`); or its centre empty and not all four short
-        arms in view with three occupied (`GridParams.hollow_centre`)."""
+        arms in view with three occupied (`GridParams.hollow_centre`). Arm samples
+        `hidden` (behind something in front of the layer) are out of view."""
         if not xs:
             return []
         p = self.params
         d = max(a.diameter_m, b.diameter_m, 0.005)
         X = np.asarray(xs, dtype=np.float64)
         centre = _box_any(integral, lo, p.cell_m, X, 1.0 * d) == 1
-        support = arm_support(integral, lo, p.cell_m, X, a, b, p.arm_support_min)
+        support = arm_support(integral, lo, p.cell_m, X, a, b, p.arm_support_min, hidden=hidden)
         spacing = self.last_spacing_m
         weak = ~np.isfinite(support)
         if p.sparse_arm_support_min > 0 and spacing is not None and weak.any():
@@ -661,6 +669,7 @@ class GridDetector:
                 b,
                 p.sparse_arm_support_min,
                 reach_m=p.sparse_arm_reach_spacing * spacing,
+                hidden=hidden,
             )
         hollow = ~centre
         if p.hollow_centre and hollow.any():
@@ -668,12 +677,51 @@ class GridDetector:
             # layer's band, so its centre reads empty on the raster; its four arms, all in
             # view, say whether the bars cross there.
             support[hollow] = arm_support(
-                integral, lo, p.cell_m, X[hollow], a, b, p.arm_support_min, all_in_view=True
+                integral,
+                lo,
+                p.cell_m,
+                X[hollow],
+                a,
+                b,
+                p.arm_support_min,
+                all_in_view=True,
+                hidden=hidden,
             )
             centre[:] = True
         return [
             float(f) if c and np.isfinite(f) else None for c, f in zip(centre, support, strict=True)
         ]
+
+
+#: Which (u, v) points of a layer's surface are hidden behind something in front of it.
+Occlusion = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.bool_]]
+
+
+def _occlusion_test(top: TopLayer, surface: Surface, margin_m: float) -> Occlusion | None:
+    """The points (N, 2) in (u, v) on the layer's `surface` whose pixels show valid depth
+    more than `margin_m` nearer than the surface there: hidden by something in front.
+    None with `margin_m` <= 0 or no frame."""
+    frame = getattr(top, "frame", None)
+    if margin_m <= 0 or frame is None:
+        return None
+    intr = frame.intrinsics
+    h, w = frame.shape
+
+    def hidden(uv: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        pts = surface.from_uvh(np.column_stack([uv, np.zeros(len(uv))]))
+        out = np.zeros(len(uv), dtype=bool)
+        front = pts[:, 2] > 1e-3
+        if not front.any():
+            return out
+        px = np.rint(intr.project(pts[front])).astype(np.int64)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+        idx = np.flatnonzero(front)[inside]
+        r, c = px[inside, 1], px[inside, 0]
+        seen = frame.valid[r, c] & (frame.depth_m[r, c] < pts[idx, 2] - margin_m)
+        out[idx] = seen
+        return out
+
+    return hidden
 
 
 def _crossing_mid_readings(
@@ -712,6 +760,7 @@ def arm_support(
     arm_support_min: float,
     reach_m: float | None = None,
     all_in_view: bool = False,
+    hidden: Occlusion | None = None,
 ) -> npt.NDArray[np.float64]:
     """Mean occupancy of the arms in view of each crossing `x` (n, 2) of bar sets `a`
     and `b`, NaN where unsupported.
@@ -723,7 +772,8 @@ def arm_support(
     with 0 (a board is occupied beside its "bars" too). A crossing needs two arms in view,
     an occupied one (>= `arm_support_min`; long arms: that much above their flanks'
     share) on each bar and at least three occupied (or all
-    in view; with `all_in_view`, all four in view and three occupied). All crossings are
+    in view; with `all_in_view`, all four in view and three occupied). Samples `hidden`
+    says are behind something in front count as off the raster. All crossings are
     looked up at once in the occupancy's integral image."""
     n = len(x)
     d = max(a.diameter_m, b.diameter_m, 0.005)
@@ -742,6 +792,8 @@ def arm_support(
         side = np.array([-s_.direction[1], s_.direction[0]])
         axis_pts = x[:, None, :] + sign * steps[None, :, None] * s_.direction  # (n, 6, 2)
         known = _box_any(integral, lo, cell_m, axis_pts.reshape(-1, 2), 0.5 * d).reshape(n, -1)
+        if hidden is not None:
+            known = np.where(hidden(axis_pts.reshape(-1, 2)).reshape(n, -1), -1, known)
         beside_pts = np.concatenate(
             [axis_pts[:, 2:] + flank * side, axis_pts[:, 2:] - flank * side], axis=1
         )

@@ -1,6 +1,8 @@
 """GridDetector and the layer choice off the presets (issue 16): one frame per fixed cause,
 rendered from the robustness conditions (`drivers.sim.conditions`, tuning seeds >= 100)."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -388,3 +390,65 @@ def test_a_crossings_mid_reading_holds_whether_its_bars_touch_or_not():
     np.testing.assert_allclose(got[:3], [0.0, 0.0, 0.0], atol=1e-12)
     assert got[3] is None
     assert _crossing_mid_readings(ridges, both, None)[:3] == [0.0, -0.004, 0.003]
+
+
+def test_arms_hidden_behind_an_occluder_are_out_of_view_not_empty():
+    """A pipe in front of the layer hides two arms of a crossing: read as empty, the
+    crossing had two of four arms occupied and was refused; hidden, the two in view hold
+    it, as at the image's edge. Arms that are truly empty still refuse it."""
+    import cv2
+
+    from perception.grid_detector import GridParams
+
+    a, b = _mesh_sets()
+    occ = _mesh_raster()
+    occ[128:, 122:128] = 0  # below the crossing at (0.251, 0.251): its vertical bar gone
+    occ[122:128, 128:] = 0  # and right of it, its horizontal one
+    integral = np.asarray(cv2.integral(occ), dtype=np.int32)
+    lo = np.zeros(2)
+    det = GridDetector(GridParams(cell_m=0.002))
+    det.last_spacing_m = 0.15
+    x = [np.array([0.251, 0.251])]
+
+    def pipe(uv: np.ndarray) -> np.ndarray:
+        return (uv[:, 0] > 0.256) | (uv[:, 1] > 0.256)
+
+    assert det._supports(integral, lo, x, a, b) == [None]
+    assert det._supports(integral, lo, x, a, b, hidden=pipe) != [None]
+    assert det._supports(integral, lo, x, a, b, hidden=lambda uv: np.zeros(len(uv), bool)) == [None]
+
+
+def test_occlusion_test_reads_depth_nearer_than_the_layer():
+    """A layer at 0.8 m: a pipe at 0.5 m hides it; the layer itself, a wall behind it and
+    invalid depth do not."""
+    from perception.frames import CameraIntrinsics, RGBDFrame
+    from perception.grid_detector import _occlusion_test
+    from perception.surfaces import PlaneSurface
+
+    intr = CameraIntrinsics(fx=500.0, fy=500.0, cx=160.0, cy=120.0, width=320, height=240)
+    depth = np.full((240, 320), 0.8, np.float32)
+    depth[:, :80] = 0.5  # the pipe, left
+    depth[:, 240:] = 1.2  # through a gap to the wall, right
+    depth[:40, 80:240] = 0.0  # no depth, top
+    frame = RGBDFrame(np.zeros((240, 320, 3), np.uint8), depth, intr)
+    plane = Plane.make([0.0, 0.0, -1.0], 0.8)
+    surface = PlaneSurface(plane)
+    top = SimpleNamespace(frame=frame)
+    hidden = _occlusion_test(top, surface, 0.04)  # type: ignore[arg-type]
+    assert hidden is not None
+    pts = np.array([[-0.2, 0.0, 0.8], [0.0, 0.0, 0.8], [0.2, 0.0, 0.8], [0.0, -0.18, 0.8]])
+    uv = surface.to_uvh(pts)[:, :2]
+    assert hidden(uv).tolist() == [True, False, False, False]
+    assert _occlusion_test(top, surface, 0.0) is None  # type: ignore[arg-type]
+
+
+def test_crossings_next_to_a_pipe_in_front_are_kept():
+    """occ_pipe, tuning seed 105 frame 0: a pipe across the view hid two arms of two
+    crossings, which were refused; their two arms in view hold them now."""
+    from cell.bench.detect import evaluate_frame
+
+    rng = condition_rng("occ_pipe", 105)
+    cs = draw_condition("occ_pipe", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0, ev
