@@ -25,11 +25,14 @@ import numpy as np
 import numpy.typing as npt
 
 from perception.frames import RGBDFrame
-from perception.surfaces import Surface
+from perception.surfaces import PlaneSurface, Surface
 
 #: The invalid-depth mask is tested at 1/DOWNSAMPLE of the frame's resolution.
 DOWNSAMPLE = 4
 ANGLE_STEP_DEG = 5.0
+#: A coarse angle with a run of columns this invalid is searched again in these steps.
+NOMINATE_FRACTION = 0.4
+FINE_STEP_DEG = 1.0
 #: A band column is this invalid over its length in the image...
 BAND_INVALID_FRACTION = 0.8
 #: ...and the column spans this share of the image's extent along the band.
@@ -74,26 +77,36 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
     max_w = BAND_MAX_WIDTH_FRACTION * min(hs, ws)
     found: list[UnmeasuredBand] = []
     centre = (ws / 2.0, hs / 2.0)
-    for angle in np.arange(0.0, 180.0, ANGLE_STEP_DEG):
-        # Turn the image so the direction `angle` runs down the columns.
+    size = int(np.ceil(np.hypot(hs, ws)))
+
+    def turned(
+        img: npt.NDArray[np.integer | np.floating], angle: float
+    ) -> npt.NDArray[np.integer | np.floating]:
+        """`img` turned so that the direction `angle` runs down the columns."""
+        return np.asarray(cv2.warpAffine(img, turn(angle), (size, size), flags=cv2.INTER_NEAREST))
+
+    def turn(angle: float) -> npt.NDArray[np.float64]:
         M = np.asarray(cv2.getRotationMatrix2D(centre, 90.0 - float(angle), 1.0), np.float64)
-        size = int(np.ceil(np.hypot(hs, ws)))
         M[:, 2] += np.array([size / 2.0 - centre[0], size / 2.0 - centre[1]])
-        inv_r = np.asarray(cv2.warpAffine(invalid, M, (size, size), flags=cv2.INTER_NEAREST))
-        in_r = np.asarray(
-            cv2.warpAffine(inside, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.uint8
-        )
-        length = in_r.sum(axis=0).astype(np.float64)
-        frac = inv_r.sum(axis=0) / np.maximum(length, 1.0)
+        return M
+
+    def columns(angle: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Each column's invalid share and its length inside the image, at `angle`."""
+        length = turned(inside, angle).sum(axis=0).astype(np.float64)
+        frac = turned(invalid, angle).sum(axis=0) / np.maximum(length, 1.0)
+        return np.asarray(frac, dtype=np.float64), length
+
+    def band_at(angle: float) -> UnmeasuredBand | None:
+        frac, length = columns(angle)
         full = length.max()
         band_cols = (frac >= BAND_INVALID_FRACTION) & (length >= BAND_LENGTH_FRACTION * full)
         runs = [(c0, c1) for c0, c1 in _runs(band_cols) if min_w <= c1 - c0 <= max_w]
         if not runs:
-            continue
+            return None
         # The depth is turned only where a band may be (most frames have none).
-        dep_r = np.asarray(
-            cv2.warpAffine(depth, M, (size, size), flags=cv2.INTER_NEAREST), dtype=np.float32
-        )
+        M = turn(angle)
+        dep_r = np.asarray(turned(depth, angle), dtype=np.float32)
+        in_r = np.asarray(turned(inside, angle), dtype=np.uint8)
         best: UnmeasuredBand | None = None
         for c0, c1 in runs:
             width = c1 - c0
@@ -112,9 +125,37 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
             )
             if best is None or band.width_px > best.width_px:
                 best = band
-        if best is not None:
-            found.append(best)
+        return best
+
+    for coarse in np.arange(0.0, 180.0, ANGLE_STEP_DEG):
+        # A band a few degrees off the coarse angle drifts across its columns along the
+        # image (2.5 deg: 31 px over 720 rows, more than a bar at the minimum range is
+        # wide), so no column reads it invalid enough: angles with a looser candidate are
+        # searched at `FINE_STEP_DEG` about it.
+        frac, length = columns(float(coarse))
+        loose = (frac >= NOMINATE_FRACTION) & (length >= BAND_LENGTH_FRACTION * length.max())
+        if not any(min_w <= c1 - c0 for c0, c1 in _runs(loose)):
+            continue
+        reach = FINE_STEP_DEG * np.floor(0.5 * ANGLE_STEP_DEG / FINE_STEP_DEG)
+        fine = np.arange(coarse - reach, coarse + reach + 1e-9, FINE_STEP_DEG)
+        bands = [b for b in (band_at(float(a) % 180.0) for a in fine) if b is not None]
+        if bands:
+            found.append(max(bands, key=lambda b: b.width_px))
+    # Neighbouring coarse angles may find one band twice: the widest of those within a
+    # coarse step of each other.
+    found.sort(key=lambda b: -b.width_px)
+    kept: list[UnmeasuredBand] = []
+    for b in found:
+        if all(_angle_apart(b.angle_deg, k.angle_deg) > ANGLE_STEP_DEG for k in kept):
+            kept.append(b)
+    found = sorted(kept, key=lambda b: b.angle_deg)
     return found
+
+
+def _angle_apart(a_deg: float, b_deg: float) -> float:
+    """The angle between two image directions (deg, modulo 180)."""
+    d = abs(a_deg - b_deg) % 180.0
+    return min(d, 180.0 - d)
 
 
 def _runs(mask: npt.NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -152,6 +193,11 @@ def _far_on_both_sides(
 #: measured point, less this (m), is that layer passing under the camera's range (a layer
 #: seen at an angle, its near side too close), not a bar in front of it.
 UNDER_RANGE_MARGIN_M = 0.01
+#: ... on a curved layer, none: a cylinder fitted to the measured flanks of a column cage
+#: whose near side is under the range reads its radius 10-25 % long, so the surface along
+#: that side's band lies less than a centimetre nearer than the flanks' nearest point
+#: (cylinder_tof tuning seed 112: 0.494 m on the band, 0.501 m the nearest measured).
+UNDER_RANGE_MARGIN_CURVED_M = 0.0
 #: The layer's nearest measured point: this low percentile of its points' depths.
 NEAREST_PERCENTILE = 1.0
 
@@ -170,6 +216,8 @@ def bands_in_front(
     if not bands:
         return []
     nearest = float(np.percentile(z_layer, NEAREST_PERCENTILE))
+    flat = isinstance(surface, PlaneSurface)
+    margin = UNDER_RANGE_MARGIN_M if flat else UNDER_RANGE_MARGIN_CURVED_M
     intr = frame.intrinsics
     h, w = frame.shape
     out = []
@@ -183,7 +231,7 @@ def bands_in_front(
             continue
         z = surface.ray_intersection(intr.rays(np.column_stack([u[on], v[on]])))[:, 2]
         z = z[np.isfinite(z) & (z > 0)]
-        if z.size and float(np.median(z)) < nearest - UNDER_RANGE_MARGIN_M:
+        if z.size and float(np.median(z)) < nearest - margin:
             continue
         out.append(b)
     return out

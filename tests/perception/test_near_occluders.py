@@ -46,6 +46,20 @@ def test_bars_under_range_are_found_across_the_view():
     assert len(bands_in_front(_frame(depth), surface, _layer_points(0.55))) >= 2
 
 
+def test_bars_under_range_between_the_coarse_angles_are_found():
+    """A vertical bar 32 px wide turned 2.6 deg (a yawed, rolled cage at 0.26 m, d435_near
+    tuning seed 126): at the 5 deg steps it drifts 33 px across its columns over the
+    image's height, so no column read it invalid enough and the layer behind was tied
+    through it. The angles about a coarse candidate are searched in 1 deg steps."""
+    depth = _wall(1.5)
+    rows, cols = np.mgrid[0 : INTR.height, 0 : INTR.width]
+    centre = 640.0 + np.tan(np.deg2rad(2.6)) * (rows - 360.0)
+    depth[np.abs(cols - centre) < 16.0] = 0.0
+    bands = unmeasured_bands(_frame(depth), 0.55)
+    assert len(bands) == 1 and abs(abs(bands[0].angle_deg - 90.0) - 2.6) <= 1.0
+    assert 24.0 <= bands[0].width_px <= 40.0
+
+
 def test_speckle_shadows_and_board_edges_are_not_bars():
     depth = _wall(1.5)
     rng = np.random.default_rng(2)
@@ -150,3 +164,32 @@ def test_a_curved_front_partly_in_range_is_scored_right_when_found_or_refused():
     far = replace(result.layer, surface=result.layer.surface.shifted(-0.1))
     wrong = replace(result, layer=far)
     assert not evaluate_frame(wrong, sim, scene, cs.noise.min_range_m)["layer_ok"]
+
+
+def test_a_front_grid_seen_close_up_is_chosen_by_its_score_per_view():
+    """d435_near, tuning seed 129 frame 0: the front layer at 0.33 m is a grid of four
+    crossings, a third of the back layer's score at 0.62 m (under the 0.35 the outer rule
+    asks); per unit of view it is the same mesh. It is chosen, and its one counted
+    crossing found; before, the back layer won and was refused for the bars in front."""
+    rng = condition_rng("d435_near", 129)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["tp"] == 1 and ev["fp"] == 0
+    assert result.layer_search is not None and result.layer_search.chosen == 0
+
+
+def test_a_column_cages_near_side_under_range_is_not_its_own_occluder():
+    """cylinder_tof, tuning seed 112 frame 0: a 0.38 m column cage whose near side is under
+    the ToF's 0.5 m range. The cylinder fitted to its flanks reads 0.47 m, so along the
+    band its surface lies only 7 mm nearer than the flanks' nearest point; a flat layer's
+    1 cm margin called the band bars in front and refused the cage. On a curved layer the
+    band is the layer itself wherever its surface there is nearer than its points."""
+    rng = condition_rng("cylinder_tof", 112)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert not any("bars in front without depth" in d for d in result.diagnostics)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["tp"] == 1 and ev["fp"] == 0
