@@ -481,13 +481,13 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
 
     - that is a grid itself, with an outer score (`_outer_score`) of at least `front_ratio`
       of the best grid's; or
-    - a grid or below the floor, carrying the grid's bars (`_same_bars`) and spanning the
-      view (`OUTER_MIN_VIEW_SPAN`), with an outer score per unit of view of at least
+    - below the floor, carrying the grid's bars (`_same_bars`) and spanning the view
+      (`OUTER_MIN_VIEW_SPAN`), with an outer score per unit of view of at least
       `front_ratio` of the grid's: the same mesh seen nearer fills the image with fewer
-      crossings, by the square of the distance ratio (d435_near tuning seed 129: a front
-      grid at 0.33 m read 0.33 of the back one's at 0.62 m, and the back one was refused
-      for the bars in front). Grids are not compared per unit of view alone: a small frame
-      of pipes close in front (a tool) would then outrank the cage.
+      crossings, by the square of the distance ratio. Grids are not compared per unit of
+      view: a small frame of pipes close in front (a tool) would then outrank the cage
+      (tried for a front grid at 0.33 m that read 0.33 of the back one's, d435_near
+      tuning seed 129: the pipe-and-box frame of test_layer_choice's clutter_d435 won).
     """
     grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
     if not grids:
@@ -502,8 +502,8 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
     def is_outer(c: LayerCandidate) -> bool:
         if c.distance_m >= b.distance_m or c.plane.angle_to(b.plane) > max_angle:
             return False
-        if c.evidence.is_grid and _outer_score(c) >= params.front_ratio * _outer_score(b):
-            return True
+        if c.evidence.is_grid:
+            return _outer_score(c) >= params.front_ratio * _outer_score(b)
         return (
             _same_bars(c, b, params.band_m)
             and max(c.view_span) >= OUTER_MIN_VIEW_SPAN

@@ -329,9 +329,9 @@ class FuzzyPoseStage:
 
 
 def onto_detected_crossing(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
-    """Place each estimator pose where the detector put its crossing
-    (`point_cam`) within the pose's own plane: the pose keeps its rotation and its height
-    along z, its in-plane position is the detector's.
+    """Place each estimator pose where the detector put its crossing within the pose's
+    own plane: the pose keeps its rotation and its height along z, its in-plane position
+    is the detector's.
 
     The detector places a crossing where two bars meet, each bar found from its whole
     length in the layer's raster (hundreds of pixels) and refined locally; the estimator
@@ -341,19 +341,22 @@ def onto_detected_crossing(top: TopLayer, items: Sequence[PerceivedIntersection]
     detector's in-plane error is at or below the estimator's on every flat condition
     (ToF 1.7 vs 3.2 mm, D435 at 1.5-2 m 0.7 vs 1.4 mm, median).
 
-    On a curved layer the detector's crossing is its point at the crossing's (u, v) on the
-    surface (`Detection.ridge_mid_cam`, where its ridges were read; else `point_cam`, the
-    pixel's ray on the surface): a radius a few per cent off moves it along the normal,
-    which the pose's own height replaces, not along the surface. On the cylinder tuning
-    seeds 105-114 it took the estimator poses within 0.1 d from 97.6 to 100 % (D435) and
-    from 94.2 to 100 % (512 x 424 ToF, lateral error p90 7.9 -> 4.7 mm)."""
+    The detector's crossing is its point at the crossing's (u, v) on the layer's surface
+    (`Detection.ridge_mid_cam`, where its ridges were read; else `point_cam`, its pixel's
+    ray on the mid-plane or the surface). The ray's point is off in the plane wherever
+    the crossing is off the plane (bars bowed 12-25 mm, seen at 40 deg: 6-7 mm); the
+    (u, v) point is off only along the normal, which the pose's own height replaces, as is
+    a cylinder's whose radius is a few per cent off. Tuning seeds 115-124: the lateral
+    error's p90 went from 2.6 to 1.0 mm on bent layers, 1.8 to 1.3 mm at 1.3-2 m; on the
+    cylinder tuning seeds 105-114 the estimator poses within 0.1 d went from 97.6 to 100 %
+    (D435) and from 94.2 to 100 % (512 x 424 ToF)."""
     for it in items:
         T = it.cam_T_obj
         if T is None or it.pose_info.get("source") != "estimator":
             continue
         z = T[:3, 2]
         p = np.asarray(it.point_cam, dtype=np.float64)
-        if top.surface is not None and it.detection.ridge_mid_cam is not None:
+        if it.detection.ridge_mid_cam is not None:
             p = np.asarray(it.detection.ridge_mid_cam, dtype=np.float64)
         moved = T.copy()
         moved[:3, 3] = p + float((T[:3, 3] - p) @ z) * z

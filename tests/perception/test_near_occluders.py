@@ -166,20 +166,6 @@ def test_a_curved_front_partly_in_range_is_scored_right_when_found_or_refused():
     assert not evaluate_frame(wrong, sim, scene, cs.noise.min_range_m)["layer_ok"]
 
 
-def test_a_front_grid_seen_close_up_is_chosen_by_its_score_per_view():
-    """d435_near, tuning seed 129 frame 0: the front layer at 0.33 m is a grid of four
-    crossings, a third of the back layer's score at 0.62 m (under the 0.35 the outer rule
-    asks); per unit of view it is the same mesh. It is chosen, and its one counted
-    crossing found; before, the back layer won and was refused for the bars in front."""
-    rng = condition_rng("d435_near", 129)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
-    result = Perception().run(sim.rgbd)
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-    assert ev["layer_ok"] and ev["tp"] == 1 and ev["fp"] == 0
-    assert result.layer_search is not None and result.layer_search.chosen == 0
-
-
 def test_a_column_cages_near_side_under_range_is_not_its_own_occluder():
     """cylinder_tof, tuning seed 112 frame 0: a 0.38 m column cage whose near side is under
     the ToF's 0.5 m range. The cylinder fitted to its flanks reads 0.47 m, so along the

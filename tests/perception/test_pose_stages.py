@@ -199,10 +199,12 @@ def test_height_fusion_needs_enough_readings_and_a_mid_plane() -> None:
 def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
     """The estimator's pose slid 5 mm along the bar: it moves onto the detector's crossing
     point within its own plane, keeping its rotation and its height; a plane pose is left
-    alone."""
+    alone. The detector's point is its (u, v) reading where it has one (a crossing 8 mm
+    off the plane, whose pixel's ray met the plane 6 mm aside), else the ray's point."""
     mid = Plane.make([0.0, 0.0, -1.0], 0.8)
     R = np.diag([1.0, -1.0, -1.0]) @ _rot_x(3.0)
     it = _item(0, 0.1)
+    it.detection = SimpleNamespace(ridge_mid_cam=None)  # type: ignore[assignment]
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = it.point_cam + np.array([0.005, 0.0, -0.002])
@@ -218,6 +220,15 @@ def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
     assert np.linalg.norm(d - (d @ z) * z) < 1e-12  # on the crossing's line along z
     assert abs((moved[:3, 3] - T[:3, 3]) @ z) < 1e-12  # its height along z kept
     np.testing.assert_array_equal(plane_item.cam_T_obj, T)
+    read = _item(2, 0.5)
+    reading = read.point_cam + np.array([-0.006, 0.0, -0.008])
+    read.detection = SimpleNamespace(ridge_mid_cam=tuple(reading))  # type: ignore[assignment]
+    T2 = T.copy()
+    T2[:3, 3] = read.point_cam + np.array([0.005, 0.0, -0.002])
+    read.cam_T_obj, read.pose_info = T2.copy(), {"source": "estimator"}
+    onto_detected_crossing(SimpleNamespace(surface=None, mid_plane=mid), [read])  # type: ignore[arg-type]
+    d = read.cam_T_obj[:3, 3] - reading  # type: ignore[index]
+    assert np.linalg.norm(d - (d @ z) * z) < 1e-12  # on the reading's line along z
 
 
 def test_poses_on_a_curved_layer_take_its_ridges_heights_and_the_detected_crossings() -> None:
