@@ -91,6 +91,12 @@ class _LayerGrid:
     has: npt.NDArray[np.bool_]
 
 
+#: The second bar family is the sharpest of up to this many gradient-histogram peaks of
+#: at least this share of the best one (`GridDetector._second_family`).
+SECOND_FAMILY_PEAKS = 3
+SECOND_FAMILY_REL = 0.3
+SECOND_FAMILY_SHARPER = 1.5
+
 #: The bar-angle search moves its +-2 deg window at most this many times (8 deg in all).
 ANGLE_SEARCH_STEPS = 4
 
@@ -502,9 +508,12 @@ class GridDetector:
         if masked[g2] <= 0:
             return None
         sets = []
-        for g in (g1, g2):
-            # The gradient is across the bar: the bar direction is 90 deg away.
-            theta = self._refine_angle(cells, np.deg2rad(g + 90.0))
+        # The gradient is across the bar: the bar direction is 90 deg away.
+        thetas = [
+            self._refine_angle(cells, np.deg2rad(g1 + 90.0)),
+            self._second_family(cells, masked, g2),
+        ]
+        for theta in thetas:
             s = self._bars_along(cells, theta)
             if s is None or len(s.offsets_m) == 0:
                 return None
@@ -512,6 +521,42 @@ class GridDetector:
         # Set A: the bars closer to the plane's u axis (image x), so rows run along them.
         sets.sort(key=lambda s: -abs(s.direction[0]))
         return sets[0], sets[1]
+
+    def _second_family(
+        self, cells: npt.NDArray[np.float64], masked: npt.NDArray[np.float64], g2: int
+    ) -> float:
+        """The second bar direction: the gradient histogram's best peak far enough from the
+        first family (`masked`, its best `g2`), unless another of its peaks of at least
+        `SECOND_FAMILY_REL` of it (up to `SECOND_FAMILY_PEAKS`) has a profile
+        `SECOND_FAMILY_SHARPER` times sharper at its refined angle. On a 512 x 424 ToF at
+        1.4 m the sampling's staircases gave a peak 64 deg off the real bars that
+        outweighed theirs; their profile was 2.7 times the sharper. On a plane cut through
+        a column cage the hoops' profiles blur, and peaks up to 1.2 times sharper were
+        spurious."""
+        n = len(masked)
+        peaks = [
+            k
+            for k in range(n)
+            if masked[k] >= SECOND_FAMILY_REL * masked[g2]
+            and masked[k] >= masked[(k - 1) % n]
+            and masked[k] >= masked[(k + 1) % n]
+        ]
+        peaks = sorted(peaks, key=lambda k: -masked[k])[:SECOND_FAMILY_PEAKS]
+        if g2 not in peaks:
+            peaks = [g2, *peaks[: SECOND_FAMILY_PEAKS - 1]]
+        sub = cells[:: max(1, len(cells) // 40000)]
+        first = self._refine_angle(cells, np.deg2rad(g2 + 90.0))
+        prof, _, _ = self._profile(sub, first)
+        best_theta, best_score = first, SECOND_FAMILY_SHARPER * float((prof * prof).sum())
+        for k in peaks:
+            if k == g2:
+                continue
+            theta = self._refine_angle(cells, np.deg2rad(k + 90.0))
+            prof, _, _ = self._profile(sub, theta)
+            score = float((prof * prof).sum())
+            if score > best_score:
+                best_theta, best_score = theta, score
+        return best_theta
 
     def _profile(
         self, cells: npt.NDArray[np.float64], theta: float

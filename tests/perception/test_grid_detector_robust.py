@@ -362,10 +362,14 @@ def test_hollow_centre_needs_all_four_arms():
     assert det._supports(integral, lo, inner, a, b) == [None, None]
 
 
-@pytest.mark.parametrize(("seed", "index", "missed_before"), [(106, 0, 20), (111, 0, 27)])
+@pytest.mark.parametrize(
+    ("seed", "index", "missed_before"), [(106, 0, 20), (111, 0, 27), (143, 0, 116)]
+)
 def test_far_sparse_tof_mesh_keeps_its_crossings(seed, index, missed_before):
     """tof_512x424 tuning frames at 1.4-1.8 m with 8 mm bars: the bar angle 1.2 deg off
-    (106/0) and sparse arms (111/0) missed 20 and 27 crossings; now at most 3, none false."""
+    (106/0), sparse arms (111/0) and a second family taken 64 deg off the real one from a
+    spurious gradient-histogram peak (143/0: 36 false crossings) missed 20, 27 and 116
+    crossings; now at most 3, none false."""
     from cell.bench.detect import evaluate_frame
 
     rng = condition_rng("tof_512x424", seed)
