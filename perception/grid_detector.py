@@ -511,7 +511,7 @@ class GridDetector:
         # The gradient is across the bar: the bar direction is 90 deg away.
         thetas = [
             self._refine_angle(cells, np.deg2rad(g1 + 90.0)),
-            self._second_family(cells, masked, g2),
+            self._second_family(cells, masked, g2, g1),
         ]
         for theta in thetas:
             s = self._bars_along(cells, theta)
@@ -523,16 +523,17 @@ class GridDetector:
         return sets[0], sets[1]
 
     def _second_family(
-        self, cells: npt.NDArray[np.float64], masked: npt.NDArray[np.float64], g2: int
+        self, cells: npt.NDArray[np.float64], masked: npt.NDArray[np.float64], g2: int, g1: int
     ) -> float:
         """The second bar direction: the gradient histogram's best peak far enough from the
-        first family (`masked`, its best `g2`), unless another of its peaks of at least
-        `SECOND_FAMILY_REL` of it (up to `SECOND_FAMILY_PEAKS`) has a profile
-        `SECOND_FAMILY_SHARPER` times sharper at its refined angle. On a 512 x 424 ToF at
-        1.4 m the sampling's staircases gave a peak 64 deg off the real bars that
-        outweighed theirs; their profile was 2.7 times the sharper. On a plane cut through
-        a column cage the hoops' profiles blur, and peaks up to 1.2 times sharper were
-        spurious."""
+        first family (`masked`, its best `g2`; the first family's peak `g1`), unless another
+        of its peaks of at least `SECOND_FAMILY_REL` of it (up to `SECOND_FAMILY_PEAKS`),
+        nearer square to the first family, has a profile `SECOND_FAMILY_SHARPER` times
+        sharper at its refined angle. On a 512 x 424 ToF at 1.4 m the sampling's staircases
+        gave a peak 27 deg from the first family that outweighed the real bars' at 90 deg;
+        their profile was 2.7 times the sharper. On a plane cut through a column cage the
+        hoops' profiles blur, and a peak 19 deg from the first family read 1.5 times
+        sharper than the real one square to it (cylinder_tof tuning seed 112)."""
         n = len(masked)
         peaks = [
             k
@@ -548,8 +549,13 @@ class GridDetector:
         first = self._refine_angle(cells, np.deg2rad(g2 + 90.0))
         prof, _, _ = self._profile(sub, first)
         best_theta, best_score = first, SECOND_FAMILY_SHARPER * float((prof * prof).sum())
+
+        def off_square(k: int) -> float:
+            apart = abs(((k - g1) + 90) % 180 - 90)
+            return abs(90.0 - apart)
+
         for k in peaks:
-            if k == g2:
+            if k == g2 or off_square(k) >= off_square(g2):
                 continue
             theta = self._refine_angle(cells, np.deg2rad(k + 90.0))
             prof, _, _ = self._profile(sub, theta)
