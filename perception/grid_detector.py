@@ -723,25 +723,26 @@ class GridDetector:
                 hidden=hidden,
             )
         hollow = ~centre
-        if p.hollow_centre and hollow.any():
+        if hollow.any():
             # Multipath pushes a ToF's depth at a crossing (a concave corner) out of the
             # layer's band, so its centre reads empty on the raster; its four arms, all in
             # view, say whether the bars cross there.
-            support[hollow] = arm_support(
-                integral,
-                lo,
-                p.cell_m,
-                X[hollow],
-                a,
-                b,
-                p.arm_support_min,
-                all_in_view=True,
-                hidden=hidden,
+            support[hollow] = (
+                arm_support(
+                    integral,
+                    lo,
+                    p.cell_m,
+                    X[hollow],
+                    a,
+                    b,
+                    p.arm_support_min,
+                    all_in_view=True,
+                    hidden=hidden,
+                )
+                if p.hollow_centre
+                else np.nan
             )
-            centre[:] = True
-        return [
-            float(f) if c and np.isfinite(f) else None for c, f in zip(centre, support, strict=True)
-        ]
+        return [float(f) if np.isfinite(f) else None for f in support]
 
 
 #: Which (u, v) points of a layer's surface are hidden behind something in front of it.

@@ -90,14 +90,18 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         M[:, 2] += np.array([size / 2.0 - centre[0], size / 2.0 - centre[1]])
         return M
 
-    def columns(angle: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Each column's invalid share and its length inside the image, at `angle`."""
-        length = turned(inside, angle).sum(axis=0).astype(np.float64)
+    def columns(
+        angle: float,
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.uint8]]:
+        """Each column's invalid share and its length inside the image at `angle`, and the
+        image's extent turned."""
+        in_r = np.asarray(turned(inside, angle), dtype=np.uint8)
+        length = in_r.sum(axis=0).astype(np.float64)
         frac = turned(invalid, angle).sum(axis=0) / np.maximum(length, 1.0)
-        return np.asarray(frac, dtype=np.float64), length
+        return np.asarray(frac, dtype=np.float64), length, in_r
 
     def band_at(angle: float) -> UnmeasuredBand | None:
-        frac, length = columns(angle)
+        frac, length, in_r = columns(angle)
         full = length.max()
         band_cols = (frac >= BAND_INVALID_FRACTION) & (length >= BAND_LENGTH_FRACTION * full)
         runs = [(c0, c1) for c0, c1 in _runs(band_cols) if min_w <= c1 - c0 <= max_w]
@@ -106,7 +110,6 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         # The depth is turned only where a band may be (most frames have none).
         M = turn(angle)
         dep_r = np.asarray(turned(depth, angle), dtype=np.float32)
-        in_r = np.asarray(turned(inside, angle), dtype=np.uint8)
         best: UnmeasuredBand | None = None
         for c0, c1 in runs:
             width = c1 - c0
@@ -132,7 +135,7 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         # image (2.5 deg: 31 px over 720 rows, more than a bar at the minimum range is
         # wide), so no column reads it invalid enough: angles with a looser candidate are
         # searched at `FINE_STEP_DEG` about it.
-        frac, length = columns(float(coarse))
+        frac, length, _ = columns(float(coarse))
         loose = (frac >= NOMINATE_FRACTION) & (length >= BAND_LENGTH_FRACTION * length.max())
         if not any(min_w <= c1 - c0 for c0, c1 in _runs(loose)):
             continue
