@@ -275,6 +275,11 @@ class JobRunner:
             )
         with self._lock:
             busy = self._current
+            # A job whose record is terminal has wound down (its safe stop comes first);
+            # the worker clears `_current` just after publishing it, and a client that saw
+            # the record end and released at once was refused in between.
+            if busy is not None and self._jobs[busy].state in TERMINAL_STATES:
+                busy = None
         if busy is not None:
             raise EstopReleaseRefused(
                 f"job {busy} is still stopping: release once it has ended (cell state "

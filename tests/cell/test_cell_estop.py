@@ -243,3 +243,26 @@ def test_cell_state_carries_joint_velocities(make_service: Any) -> None:
     assert len(state.joint_positions_rad) == 6
     world.set_arm_state(q, np.zeros(6), world.clock.now_s())
     assert client.state()["joint_velocities_rad_s"] == [0.0] * 6
+
+
+def test_a_release_right_after_the_job_record_ends_is_not_refused(
+    make_service: Any, job_watch: Any
+) -> None:
+    """The worker publishes a job's end, then clears its current job: a client that saw
+    the record end and released at once was refused "still stopping" in between (a CI
+    run on a loaded machine hit it). That window, held open: the record terminal, the
+    job still the runner's current one; the release goes through."""
+    svc, client, watch = _service(make_service, job_watch)
+    runner = svc.runner
+    job = client.submit({"kind": "tie"})
+    watch.wait_ties(job["job_id"], 1)
+    runner.set_estop(True)
+    rec = client.follow(job["job_id"], 30.0)
+    assert rec["state"] == "failed" and rec["reason"] == "estop"
+    with runner._lock:
+        runner._current = job["job_id"]  # the window before the worker clears it
+    try:
+        assert not runner.set_estop(False).estop
+    finally:
+        with runner._lock:
+            runner._current = None
