@@ -257,27 +257,18 @@ def run_site_bench(
                     procs.kill(cid)
                     killed = cid
                     events.append({"t_s": t, "event": f"killed {cid}"})
-            if (
-                restart_coordinator_at_s is not None
-                and not coordinator_restarted
-                and t >= restart_coordinator_at_s
-            ):
-                procs.kill("coordinator")
-                events.append({"t_s": t, "event": "killed the coordinator"})
-                time.sleep(1.0)
-                procs.start(
-                    "coordinator", ["site", "serve", "--config", str(workdir / "site.toml")]
+            if _due(restart_coordinator_at_s, coordinator_restarted, t):
+                _restart(
+                    procs,
+                    events,
+                    t,
+                    "coordinator",
+                    1.0,
+                    ["site", "serve", "--config", str(workdir / "site.toml")],
                 )
                 coordinator_restarted = True
-            if (
-                restart_router_at_s is not None
-                and not router_restarted
-                and t >= restart_router_at_s
-            ):
-                procs.kill("router")
-                events.append({"t_s": t, "event": "killed the router"})
-                time.sleep(2.0)
-                procs.start("router", ["site", "router", "--listen", ep])
+            if _due(restart_router_at_s, router_restarted, t):
+                _restart(procs, events, t, "router", 2.0, ["site", "router", "--listen", ep])
                 _wait_port(ep, 60.0)
                 router_restarted = True
             try:
@@ -316,6 +307,26 @@ def run_site_bench(
     if own_tmp is not None:
         own_tmp.cleanup()
     return res
+
+
+def _due(at_s: float | None, done: bool, t_s: float) -> bool:
+    """Whether a one-off fault scheduled `at_s` after the submit is due at `t_s`."""
+    return at_s is not None and not done and t_s >= at_s
+
+
+def _restart(
+    procs: _Procs,
+    events: list[dict[str, Any]],
+    t_s: float,
+    name: str,
+    pause_s: float,
+    argv: list[str],
+) -> None:
+    """Kill process `name`, log it, and start it again with `argv` after `pause_s`."""
+    procs.kill(name)
+    events.append({"t_s": t_s, "event": f"killed the {name}"})
+    time.sleep(pause_s)
+    procs.start(name, argv)
 
 
 def _wait_port(endpoint: str, timeout_s: float) -> None:
