@@ -984,10 +984,15 @@ def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:
 
 #: A layer whose crossings' mid-surface heights (`GridDetector.last_height_model`), read
 #: over at least FLAT_SPAN_M both ways, bend less than FLAT_CURVATURE_PER_M (a radius
-#: over 2 m) is flat: no cylinder is fitted to it. Flat layers read under 0.4 /m (bowed
-#: bars included), the pile and column cages (radius 0.25-1.0 m) above 0.9.
+#: over 4 m) is flat: no cylinder is fitted to it. Flat layers read under 0.1 /m, bowed
+#: bars up to 0.65. A column cage read through the strip a plane cuts from it reads well
+#: under its 1 / radius: the crossings toward the strip's edges leave the plane's band
+#: and read their heights part-clipped (a 0.93 m cage read 0.42 /m, cylinder_tof tuning
+#: seed 202, at the former 0.5 tied as a plane: 19 of 46 crossings). Where a cylinder is
+#: tried on a bowed flat layer, `more_crossings` keeps the plane unless it holds clearly
+#: more crossings.
 FLAT_SPAN_M = 0.25
-FLAT_CURVATURE_PER_M = 0.5
+FLAT_CURVATURE_PER_M = 0.25
 
 
 def _reads_flat(detector: LayerDetector) -> bool:

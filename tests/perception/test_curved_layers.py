@@ -156,3 +156,18 @@ def test_pile_cage_crossings_land_where_the_bars_cross():
     result = Perception().run(sim.rgbd)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["tp"] >= 20 and ev["fp"] == 0 and ev["fn"] <= 1, ev
+
+
+def test_a_large_column_cage_read_through_a_strip_is_tied_as_a_cylinder() -> None:
+    """cylinder_tof, tuning seed 202 frame 0: a 0.93 m column cage on a 512x424 ToF. The
+    plane cuts a strip from it whose crossings read a curvature of 0.42 /m (their heights
+    at the strip's edges part-clipped by the band), under half its 1 / radius; read as flat,
+    the plane was tied alone: 19 of 46 crossings."""
+    rng = condition_rng("cylinder_tof", 202)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0
+    assert ev["tp"] >= 0.95 * (ev["tp"] + ev["fn"])
