@@ -204,6 +204,9 @@ class GridDetector:
         #: The last layer's crossings on its mid-surface (camera frame), in the raster's
         #: order; a curved layer is refitted through them.
         self.last_crossings_cam: list[npt.NDArray[np.float64]] = []
+        #: The last layer's two bar families on its surface's (u, v): direction, offsets
+        #: and width (`BarSet`); () when no grid was read.
+        self.last_bar_sets: tuple[BarSet, ...] = ()
 
     def measure_bars(self, top: TopLayer) -> tuple[float | None, float | None]:
         """The layer's bar diameter and smallest spacing (m), without finding the crossings:
@@ -282,10 +285,12 @@ class GridDetector:
         self.last_mid_plane = None
         self.last_bar_directions = ()
         self.last_crossings_cam = []
+        self.last_bar_sets = ()
         grid = self._layer_grid(top)
         if grid is None:
             return []
         sets = grid.sets
+        self.last_bar_sets = sets
         surface = grid.surface
         lo, hi, occ, mean_h, has = grid.lo, grid.hi, grid.occ, grid.mean_h, grid.has
         a_set, b_set = sets

@@ -18,7 +18,9 @@ The test runs on the invalid-depth mask cut down `DOWNSAMPLE` times, turned thro
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -26,6 +28,9 @@ import numpy.typing as npt
 
 from perception.frames import RGBDFrame
 from perception.surfaces import PlaneSurface, Surface
+
+if TYPE_CHECKING:
+    from perception.grid_detector import BarSet
 
 #: The invalid-depth mask is tested at 1/DOWNSAMPLE of the frame's resolution.
 DOWNSAMPLE = 4
@@ -205,13 +210,104 @@ UNDER_RANGE_MARGIN_CURVED_M = 0.0
 NEAREST_PERCENTILE = 1.0
 
 
+def _centre_line_px(band: UnmeasuredBand, frame: RGBDFrame) -> npt.NDArray[np.float64]:
+    """Up to 64 pixels (N, 2) along the band's centre line, inside the image."""
+    h, w = frame.shape
+    a = np.deg2rad(band.angle_deg)
+    t = np.linspace(-np.hypot(h, w) / 2, np.hypot(h, w) / 2, 64)
+    u = band.centre_px[0] + t * np.cos(a)
+    v = band.centre_px[1] + t * np.sin(a)
+    on = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return np.column_stack([u[on], v[on]])
+
+
+#: A band is the tying layer's own front bar passing under the range (`own_bar`) when it
+#: runs along one of the layer's bar families (within OWN_BAR_ANGLE_DEG on the surface)
+#: at a place the family's spacing puts a bar (within OWN_BAR_LATTICE_FRACTION of a
+#: spacing, at most OWN_BAR_MAX_SPACINGS from a bar read), as wide as that family's bars
+#: at the layer's depth (OWN_BAR_WIDTH_RATIO of the width expected), and the layer's
+#: front face along it lies no farther than OWN_BAR_DEPTH_TOL_M behind the layer's
+#: nearest measured point, which is itself the nearest depth the frame measures (within
+#: OWN_BAR_NEAREST_TOL_M): the layer reaches the camera's range there.
+OWN_BAR_ANGLE_DEG = 6.0
+OWN_BAR_LATTICE_FRACTION = 0.2
+OWN_BAR_MAX_SPACINGS = 2
+OWN_BAR_WIDTH_RATIO = (0.5, 1.25)
+OWN_BAR_DEPTH_TOL_M = 0.002
+OWN_BAR_NEAREST_TOL_M = 0.005
+#: The layer's front face: this percentile of its points' heights above its surface.
+FRONT_FACE_PERCENTILE = 95.0
+
+
+def own_bar(
+    frame: RGBDFrame,
+    surface: Surface,
+    band: UnmeasuredBand,
+    bar_sets: Sequence[BarSet],
+    front_m: float,
+    nearest_m: float,
+    frame_nearest_m: float,
+) -> bool:
+    """Whether `band` is the layer's own front bar under the camera's range, not a bar in
+    front of it (the module constants above). A camera close to a layer seen slightly
+    turned has the layer's nearest front bar just under its range (d435_near tuning seed
+    207: a bar at 0.273-0.281 m, the D435's range 0.28 m), its crossings in view behind.
+
+    A bar of an outer layer fully under the range in front of a layer seen square on meets
+    the depth test as well; it is told apart by its width (an outer layer 10 cm or more
+    in front, at 0.4 m or less, reads 1.3 times wider or more than the layer's own bars)
+    and by where it lies (the layer's spacing would put a bar there by chance)."""
+    if not bar_sets or nearest_m > frame_nearest_m + OWN_BAR_NEAREST_TOL_M:
+        return False
+    intr = frame.intrinsics
+    p = surface.ray_intersection(intr.rays(_centre_line_px(band, frame)))
+    p = p[np.isfinite(p).all(axis=1) & (p[:, 2] > 0)]
+    if len(p) < 8:
+        return False
+    uvh = surface.to_uvh(p)
+    uvh[:, 2] = front_m
+    z_front = float(np.median(surface.from_uvh(uvh)[:, 2]))
+    if z_front > nearest_m + OWN_BAR_DEPTH_TOL_M:
+        return False
+    uv = uvh[:, :2] - uvh[:, :2].mean(axis=0)
+    direction = np.linalg.svd(uv, full_matrices=False)[2][0]
+    for bars in bar_sets:
+        if len(bars.offsets_m) < 2:
+            continue
+        cos = abs(float(direction @ bars.direction))
+        if np.degrees(np.arccos(min(1.0, cos))) > OWN_BAR_ANGLE_DEG:
+            continue
+        offsets = np.sort(bars.offsets_m)
+        spacing = float(np.percentile(np.diff(offsets), 10))
+        if spacing <= 0.0:
+            continue
+        o = float(np.median(uvh[:, :2] @ bars.normal))
+        nearest_bar = offsets[np.argmin(np.abs(offsets - o))]
+        k = (o - nearest_bar) / spacing
+        if abs(k) > OWN_BAR_MAX_SPACINGS + OWN_BAR_LATTICE_FRACTION:
+            continue
+        if abs(k - round(k)) > OWN_BAR_LATTICE_FRACTION:
+            continue
+        # The widest family's width: a family seen as two or three bars can read half its
+        # width (d435_near tuning seed 203: 4.5 mm for 10 mm bars), seldom more.
+        expected_px = intr.fx * max(s_.diameter_m for s_ in bar_sets) / z_front
+        lo, hi = OWN_BAR_WIDTH_RATIO
+        if lo <= band.width_px / max(expected_px, 1e-6) <= hi:
+            return True
+    return False
+
+
 def bands_in_front(
-    frame: RGBDFrame, surface: Surface, layer_points_cam: npt.NDArray[np.float64]
+    frame: RGBDFrame,
+    surface: Surface,
+    layer_points_cam: npt.NDArray[np.float64],
+    bar_sets: Sequence[BarSet] = (),
 ) -> list[UnmeasuredBand]:
     """The `unmeasured_bands` that lie in front of the layer on `surface` whose measured
     points are `layer_points_cam` (N, 3): those along which the layer, were it there,
     would have been measured (its depth on the band's centre line, in the median, within
-    what it shows elsewhere)."""
+    what it shows elsewhere), and that are not its own front bar under the range
+    (`own_bar`, with the layer's `bar_sets` on `surface`)."""
     if not len(layer_points_cam):
         return []
     z_layer = layer_points_cam[:: max(1, len(layer_points_cam) // 5000), 2]
@@ -222,19 +318,24 @@ def bands_in_front(
     flat = isinstance(surface, PlaneSurface)
     margin = UNDER_RANGE_MARGIN_M if flat else UNDER_RANGE_MARGIN_CURVED_M
     intr = frame.intrinsics
-    h, w = frame.shape
     out = []
     for b in bands:
-        a = np.deg2rad(b.angle_deg)
-        t = np.linspace(-np.hypot(h, w) / 2, np.hypot(h, w) / 2, 64)
-        u = b.centre_px[0] + t * np.cos(a)
-        v = b.centre_px[1] + t * np.sin(a)
-        on = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        if not on.any():
+        line = _centre_line_px(b, frame)
+        if not len(line):
             continue
-        z = surface.ray_intersection(intr.rays(np.column_stack([u[on], v[on]])))[:, 2]
+        z = surface.ray_intersection(intr.rays(line))[:, 2]
         z = z[np.isfinite(z) & (z > 0)]
         if z.size and float(np.median(z)) < nearest - margin:
             continue
         out.append(b)
+    if out and bar_sets:
+        pts = layer_points_cam[:: max(1, len(layer_points_cam) // 5000)]
+        front_m = float(np.percentile(surface.to_uvh(pts)[:, 2], FRONT_FACE_PERCENTILE))
+        valid = frame.depth_m[::4, ::4][frame.valid[::4, ::4]]
+        frame_nearest = float(np.percentile(valid, 0.1)) if valid.size else nearest
+        out = [
+            b
+            for b in out
+            if not own_bar(frame, surface, b, bar_sets, front_m, nearest, frame_nearest)
+        ]
     return out

@@ -226,7 +226,8 @@ class Perception:
             )
 
         if p.check_unmeasured_bars:
-            in_front = bands_in_front(frame, top.layer_surface, top.points_cam)
+            bar_sets = getattr(self.detector, "last_bar_sets", ())
+            in_front = bands_in_front(frame, top.layer_surface, top.points_cam, bar_sets)
             if in_front:
                 diagnostics.append(
                     f"bars in front without depth: {len(in_front)} band(s) of invalid depth "

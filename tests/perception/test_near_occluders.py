@@ -179,3 +179,45 @@ def test_a_column_cages_near_side_under_range_is_not_its_own_occluder():
     assert not any("bars in front without depth" in d for d in result.diagnostics)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["tp"] == 1 and ev["fp"] == 0
+
+
+@pytest.mark.parametrize(("seed", "frame"), [(207, 0), (203, 1)])
+def test_the_layers_own_front_bar_under_range_is_not_a_bar_in_front(seed: int, frame: int):
+    """d435_near tuning seeds 207 and 203: the camera 0.29 m from the front layer, whose
+    nearest front bar lies at 0.273-0.281 m, partly under the D435's 0.28 m: a band of
+    invalid depth along one of the layer's own bars, at its place in the grid and as wide
+    as its bars. The layer reaches the camera's range there (its nearest point is the
+    frame's), so it is tied, not refused as lying behind bars in front."""
+    rng = condition_rng("d435_near", seed)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any("bars in front without depth" in d for d in result.diagnostics)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 2
+
+
+def test_an_outer_layer_under_range_is_not_taken_for_the_layers_own_bar(under_range_frame):
+    """The seed-111 frame (the front layer under range, the back one square on at 0.47 m):
+    its bands miss the own-bar depth test by only 6 and 15 mm. Where depth could not tell
+    them apart at all, one still runs off the back layer's grid and the other reads twice
+    as wide as the back layer's bars."""
+    from perception.grid_detector import GridDetector
+    from perception.layers import segment_semantic
+    from perception.near_occluders import FRONT_FACE_PERCENTILE, own_bar
+
+    sim = under_range_frame[2]
+    det = GridDetector()
+    found = segment_semantic(sim.rgbd, det, np.random.default_rng(0))
+    assert found is not None
+    top, _ = found
+    surface = top.layer_surface
+    bands = bands_in_front(sim.rgbd, surface, top.points_cam, det.last_bar_sets)
+    assert len(bands) >= 2
+    pts = top.points_cam
+    front = float(np.percentile(surface.to_uvh(pts)[:, 2], FRONT_FACE_PERCENTILE))
+    nearest = float(np.percentile(pts[:, 2], 1.0))
+    for b in bands:
+        assert not own_bar(sim.rgbd, surface, b, det.last_bar_sets, front, nearest, nearest)
+        # The layer's nearest point put behind every band: the depth test passes.
+        assert not own_bar(sim.rgbd, surface, b, det.last_bar_sets, front, 1.0, 1.0)
