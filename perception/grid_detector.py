@@ -198,6 +198,9 @@ class GridDetector:
         #: The last layer's mid-plane through its crossings (`_mid_plane`), None when the
         #: last `detect` found no crossing.
         self.last_mid_plane: Plane | None = None
+        #: Whether that mid-plane was fitted through its crossings (six or more, spread
+        #: both ways), not tilted from the fitted plane (`_mid_plane`'s fallback).
+        self.last_mid_plane_fitted = False
         #: The last layer's two bar directions (camera frame, at the layer's centre): set A
         #: (rows) first. A cylinder fit tries each as the axis.
         self.last_bar_directions: tuple[npt.NDArray[np.float64], ...] = ()
@@ -283,6 +286,7 @@ class GridDetector:
         self.last_front_back_widths_m = None
         self.last_height_model = None
         self.last_mid_plane = None
+        self.last_mid_plane_fitted = False
         self.last_bar_directions = ()
         self.last_crossings_cam = []
         self.last_bar_sets = ()
@@ -414,6 +418,7 @@ class GridDetector:
         m = vt[2] if float(vt[2] @ n) > 0 else -vt[2]
         if np.degrees(np.arccos(min(1.0, float(m @ n)))) > 10.0:
             return fallback()
+        self.last_mid_plane_fitted = True
         return Plane(m, -float(m @ c))
 
     def _visible_half_correction(

@@ -761,7 +761,51 @@ def _chosen(
     top, dets = _curved_or_flat(
         cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
     )
-    return _whole_bars(cloud, top, dets, detector, params)
+    top, dets = _whole_bars(cloud, top, dets, detector, params)
+    return _parallel_tilt(top, detector, search), dets
+
+
+#: A flat layer whose mid-plane could not be fitted through its crossings (fewer than six,
+#: or not spread both ways: a close view) takes the normal of a grid behind it within
+#: PARALLEL_MAX_DEG of its own.
+PARALLEL_MAX_DEG = 6.0
+
+
+def _parallel_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) -> TopLayer:
+    """The chosen layer tilted to the normal of the grid behind it where its own tilt is
+    poorly read: a cage's layers are tied parallel, and a layer seen close up shows two or
+    three bars a family, whose fit tilts 2-5 deg (d435_near tuning seeds 233, 239 and 243
+    at 0.28 m: 2.4, 2.2 and 4.6 deg) where the plane through the grid behind, spanning
+    more of the view, reads within 0.5-0.8 deg. Its plane and mid-plane keep their offsets through
+    the layer's points and crossings; its band and detections are not re-cut."""
+    if top.surface is not None or getattr(detector, "last_mid_plane_fitted", True):
+        return top
+    chosen = search.chosen
+    n = top.plane.n
+    behind = [
+        c
+        for i, c in enumerate(search.scored)
+        if i != chosen
+        and c.evidence.is_grid
+        and c.plane.d > top.plane.d
+        and np.degrees(np.arccos(min(1.0, abs(float(c.plane.n @ n))))) <= PARALLEL_MAX_DEG
+    ]
+    if not behind:
+        return top
+    grid = max(behind, key=lambda c: c.evidence.crossings)
+    m = grid.plane.n if float(grid.plane.n @ n) > 0 else -grid.plane.n
+    plane = Plane(m.copy(), -float(np.median(top.points_cam @ m)))
+    mid = top.mid_plane
+    if mid is not None:
+        crossings = getattr(detector, "last_crossings_cam", [])
+        anchor = np.asarray(crossings) if len(crossings) else (-mid.d * mid.n)[None]
+        mid = Plane(m.copy(), -float(np.median(anchor @ m)))
+    search.notes.append(
+        f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
+        f"of the grid behind it at {grid.distance_m:.2f} m "
+        f"({np.degrees(np.arccos(min(1.0, float(m @ n)))):.1f} deg from its own)"
+    )
+    return replace(top, plane=plane, mid_plane=mid)
 
 
 #: Strips (candidates with two bar families but below the grid floor) tried as the seed

@@ -232,7 +232,7 @@ def _centre_line_px(band: UnmeasuredBand, frame: RGBDFrame) -> npt.NDArray[np.fl
 OWN_BAR_ANGLE_DEG = 6.0
 OWN_BAR_LATTICE_FRACTION = 0.2
 OWN_BAR_MAX_SPACINGS = 2
-OWN_BAR_WIDTH_RATIO = (0.5, 1.25)
+OWN_BAR_WIDTH_RATIO = (0.3, 1.25)
 OWN_BAR_DEPTH_TOL_M = 0.002
 OWN_BAR_NEAREST_TOL_M = 0.005
 #: The layer's front face: this percentile of its points' heights above its surface.

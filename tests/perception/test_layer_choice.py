@@ -280,3 +280,28 @@ def test_skipped_candidates_are_scored_when_the_winner_gives_too_few_detections(
     assert search.scored and all(c.sample is None for c in search.scored)
     assert not any(c.evidence.reason.startswith("not scored") for c in search.scored)
     assert len(search.candidates) == sum(c.evidence.is_grid for c in search.scored)
+
+
+@pytest.mark.parametrize(("seed", "frame"), [(233, 1), (243, 1)])
+def test_a_close_layer_takes_the_tilt_of_the_parallel_grid_behind(seed: int, frame: int):
+    """d435_near tuning seeds 233 and 243: the front layer 0.26-0.28 m away shows two
+    crossings, and the fit through its few bars tilts 2.4 and 4.6 deg off; the grid behind
+    reads within 0.5 deg. The chosen layer takes that grid's normal (its offset its own),
+    and the grid behind is not what it becomes: it stays the front layer, at its depth."""
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from perception.pipeline import Perception
+
+    rng = condition_rng("d435_near", seed)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and result.layer.mid_plane is not None
+    assert any(n.startswith("tilt:") for n in result.layer_search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
+    n_front, d_front = sim.planes_cam["front"]
+    assert abs(result.layer.mid_plane.d - d_front) < 0.01
+    # Without the grid behind to lean on, the layer's own fit is off by more than 2 deg.
+    search = result.layer_search
+    own_n = search.scored[search.chosen].plane.n
+    assert np.degrees(np.arccos(min(1.0, abs(float(own_n @ n_front))))) > 2.0
