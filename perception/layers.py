@@ -466,6 +466,16 @@ def _same_bars(c: LayerCandidate, grid: LayerCandidate, band_m: float) -> bool:
 OUTER_MIN_VIEW_SPAN = 0.6
 
 
+#: A nearer grid that scores under `front_ratio` of the best is still its outer layer,
+#: compared per unit of view like a layer below the floor, where it carries the grid's
+#: bars and spans at least this share of the view both ways: a cage's front layer seen
+#: from 0.3-0.8 m fills the view (0.92-0.95 both ways on the tuning frames) and shows
+#: four to six crossings against the back layer's 13-21 (d435_near tuning seed 250,
+#: bars_20_32mm 248: 0.32-0.34 of its score, tied through); a tool's frame of pipes in
+#: front covers a patch of it (0.50-0.74).
+OUTER_GRID_MIN_VIEW_SPAN = 0.8
+
+
 def _view_span(layer: TopLayer) -> tuple[float, float]:
     if len(layer.pixel_idx) < 10:
         return (0.0, 0.0)
@@ -481,13 +491,13 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
 
     - that is a grid itself, with an outer score (`_outer_score`) of at least `front_ratio`
       of the best grid's; or
-    - below the floor, carrying the grid's bars (`_same_bars`) and spanning the view
-      (`OUTER_MIN_VIEW_SPAN`), with an outer score per unit of view of at least
+    - below the floor, or a grid below that score filling the view both ways
+      (`OUTER_GRID_MIN_VIEW_SPAN`), carrying the grid's bars (`_same_bars`) and spanning
+      the view (`OUTER_MIN_VIEW_SPAN`), with an outer score per unit of view of at least
       `front_ratio` of the grid's: the same mesh seen nearer fills the image with fewer
-      crossings, by the square of the distance ratio. Grids are not compared per unit of
-      view: a small frame of pipes close in front (a tool) would then outrank the cage
-      (tried for a front grid at 0.33 m that read 0.33 of the back one's, d435_near
-      tuning seed 129: the pipe-and-box frame of test_layer_choice's clutter_d435 won).
+      crossings, by the square of the distance ratio. A grid that covers only a patch of
+      the view is not compared per unit of view: a small frame of pipes close in front
+      (a tool) would then outrank the cage (test_layer_choice's clutter_d435).
     """
     grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
     if not grids:
@@ -503,10 +513,14 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
         if c.distance_m >= b.distance_m or c.plane.angle_to(b.plane) > max_angle:
             return False
         if c.evidence.is_grid:
-            return _outer_score(c) >= params.front_ratio * _outer_score(b)
+            if _outer_score(c) >= params.front_ratio * _outer_score(b):
+                return True
+            span_ok = min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
+        else:
+            span_ok = max(c.view_span) >= OUTER_MIN_VIEW_SPAN
         return (
-            _same_bars(c, b, params.band_m)
-            and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
+            span_ok
+            and _same_bars(c, b, params.band_m)
             and per_view(c) >= params.front_ratio * per_view(b)
         )
 

@@ -305,3 +305,28 @@ def test_a_close_layer_takes_the_tilt_of_the_parallel_grid_behind(seed: int, fra
     search = result.layer_search
     own_n = search.scored[search.chosen].plane.n
     assert np.degrees(np.arccos(min(1.0, abs(float(own_n @ n_front))))) > 2.0
+
+
+@pytest.mark.parametrize(
+    ("condition", "seed", "frame"), [("d435_near", 250, 0), ("bars_20_32mm", 248, 1)]
+)
+def test_a_front_grid_filling_the_view_is_the_outer_layer_however_few_its_crossings(
+    condition: str, seed: int, frame: int
+):
+    """Tuning frames where the front layer (0.34 and 0.78 m away) is a grid of four and six
+    crossings filling the view and the back one shows 13 and 21: the front scored 0.32-0.34
+    of the back (under `front_ratio`), and the back layer was tied through it (11 and 18
+    false crossings). Compared per unit of view, as the same mesh seen nearer, it is the
+    outer layer."""
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng(condition, seed)
+    cs = draw_condition(condition, 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 2
+    search = result.layer_search
+    won = search.scored[search.chosen]
+    behind = [c for c in search.scored if c.evidence.is_grid and c.distance_m > won.distance_m]
+    assert behind and won.evidence.score < 0.35 * max(c.evidence.score for c in behind)
