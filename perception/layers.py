@@ -732,7 +732,8 @@ def segment_semantic(
         # the layer behind it is never tied through it.
         if len(dets) >= params.min_detections or i == outer:
             search.chosen = i
-            return _chosen(cloud, top, dets, detector, params, rng, search)
+            found = _chosen(cloud, top, dets, detector, params, rng, search)
+            return _refuse_behind_strip(found, search, params, evidence_params)
         if fallback is None:
             fallback = (i, top, dets)
             fallback_state = _detector_state(detector)
@@ -749,7 +750,8 @@ def segment_semantic(
                 # (it was the best grid while the rest were unscored): that one is tied.
                 search.chosen = outer
                 _restore_detector(detector, fallback_state)
-                return _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
+                found = _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
+                return _refuse_behind_strip(found, search, params, evidence_params)
     if fallback is None:
         return _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
     # The grid evidence stands even where the detector finds few crossings (a box-only
@@ -876,6 +878,8 @@ def _curved_from_strips(
         if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
             best, best_state = (layer, dets), _detector_state(detector)
     if best is not None:
+        if _refuse_behind_strip(best, search, params, evidence_params) is None:
+            return None
         # The detector's measurements are the returned layer's, not the last seed's.
         _restore_detector(detector, best_state)
         assert isinstance(best[0].surface, CylinderSurface)
@@ -884,6 +888,55 @@ def _curved_from_strips(
             f"{best[0].surface.radius_m:.3f} m through a strip is, with {len(best[1])} crossings"
         )
     return best
+
+
+def _strip_in_front(
+    layer: TopLayer,
+    scored: list[LayerCandidate],
+    params: LayerParams,
+    evidence_params: EvidenceParams,
+) -> LayerCandidate | None:
+    """The nearest candidate with two bar families at a grid's angle and
+    `OUTER_MIN_CROSSINGS` crossings that lies in front of the curved `layer` (by two bands:
+    the candidate's median distance against the layer's nearest points', their 2nd
+    percentile; a cage's own near strip lies at its nearest points). The planes through a column cage's near side
+    are strips below the floor at angles to each other; the cage's far side, seen through
+    its gaps, can read as a grid behind them, and a cylinder through it held 14 crossings,
+    all false (cylinder_tof tuning seed 258: the cage's front at 0.59 m, the cylinder's
+    surface at 1.0 m)."""
+    if layer.surface is None or not len(layer.points_cam):
+        return None
+    lo, hi = evidence_params.family_angle_deg
+    dist = float(np.percentile(np.linalg.norm(layer.points_cam[::7], axis=1), 2.0))
+    ahead = [
+        c
+        for c in scored
+        if len(c.evidence.bar_directions) == 2
+        and lo <= c.evidence.angle_deg <= hi
+        and c.evidence.crossings >= OUTER_MIN_CROSSINGS
+        and c.distance_m < dist - 2.0 * params.band_m
+    ]
+    return min(ahead, key=lambda c: c.distance_m) if ahead else None
+
+
+def _refuse_behind_strip(
+    found: tuple[TopLayer, list[Detection]],
+    search: LayerSearch,
+    params: LayerParams,
+    evidence_params: EvidenceParams,
+) -> tuple[TopLayer, list[Detection]] | None:
+    """`found`, or None where it is a curved layer behind a strip of the cage's bars
+    (`_strip_in_front`): the outer layer is the tying layer, and the layer behind would be
+    tied through it."""
+    in_front = _strip_in_front(found[0], search.scored, params, evidence_params)
+    if in_front is None:
+        return found
+    search.notes.append(
+        f"curved layer refused: a strip with two bar families at {in_front.distance_m:.2f} m "
+        "lies in front of the curved layer found behind it, which is not tied through it"
+    )
+    search.chosen = None
+    return None
 
 
 def _best_cylinder(

@@ -171,3 +171,19 @@ def test_a_large_column_cage_read_through_a_strip_is_tied_as_a_cylinder() -> Non
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0
     assert ev["tp"] >= 0.95 * (ev["tp"] + ev["fn"])
+
+
+def test_a_cylinder_behind_the_cages_near_strips_is_refused() -> None:
+    """cylinder_tof, tuning seed 258 frame 0: the planes through the column cage's near
+    side (0.59 and 0.72 m) are strips with two bar families below the grid floor, and no
+    cylinder through them holds; the cage's far side, seen through its gaps, reads as a
+    grid at 1.8 m, and the cylinder through it (its surface at 1.0 m) held 14 crossings,
+    all false. A curved layer behind a strip carrying the cage's bars is not tied."""
+    rng = condition_rng("cylinder_tof", 258)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert result.intersections == [] and result.layer is None
+    assert result.diagnostics[0].startswith("curved layer refused: a strip")
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["fp"] == 0

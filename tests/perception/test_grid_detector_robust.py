@@ -234,17 +234,28 @@ def test_ridge_gap_reads_the_front_bars_diameter_on_a_thin_tof_mesh():
     assert 0.007 <= det.last_ridge_diameter_m <= 0.0115
 
 
-def test_close_up_layer_plane_follows_the_bars_ridges():
+def test_close_up_layer_plane_follows_the_bars_ridges(monkeypatch):
     """d435_near, tuning seed 101: at 0.28 m the front layer shows one crossing and two
     bars a family; the plane fitted through both families' surfaces tilted 2.6 deg (past
-    the 2 deg layer test). Its ridges, one offset per family, give the layer's tilt."""
+    the 2 deg layer test). Its ridges, one offset per family, give the layer's tilt; with
+    the grid behind it to lean on (`_parallel_tilt`), its plane takes that grid's tilt as
+    well."""
+    import perception.layers as layers_mod
+
     rng = condition_rng("d435_near", 101)
     _, sim = next(iter(render_condition(draw_condition("d435_near", 2, rng), rng)))
+    gt = _front(sim)
     found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
     assert found is not None
     top, dets = found
     assert dets and top.mid_plane is not None
-    gt = _front(sim)
+    assert _layer_ok(top.plane, gt) and _layer_ok(top.mid_plane, gt)
+    # The ridges alone, the grid behind not leant on.
+    monkeypatch.setattr(layers_mod, "PARALLEL_MAX_DEG", 0.0)
+    found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    top, dets = found
+    assert dets and top.mid_plane is not None
     assert np.degrees(top.plane.angle_to(gt)) > 2.0  # the cause: the surface fit's tilt
     assert _layer_ok(top.mid_plane, gt), np.degrees(top.mid_plane.angle_to(gt))
 
