@@ -193,7 +193,10 @@ def evaluate_frame(
     `min_range_m`: the camera's minimum range. Crossings nearer are don't-care; a frame
     whose front layer lies nearer (none of its crossings counted, some in view nearer)
     has its layer right when perception reports none, or the front layer itself (part of
-    it may be in range): the layer behind must not be tied through it."""
+    it may be in range): the layer behind must not be tied through it. A frame whose front
+    layer shows no crossing counted for any other reason (a board or plate hides all but
+    a strip of it, or its crossings' arms leave the view) has nothing to tie: reporting
+    none is right there too, and a layer behind is wrong."""
     from perception.detection_metrics import match_centres
     from perception.order import boustrophedon_from_grid
     from perception.planes import Plane
@@ -232,8 +235,9 @@ def evaluate_frame(
         )
     else:
         layer_ok = False
-    if under_range and not layer_ok:
-        # Nothing to tie in range: refusing the frame is right too; a layer behind is not.
+    if not gt and not layer_ok:
+        # Nothing to tie (under the range, hidden or out of view): refusing the frame is
+        # right too; a layer behind is not.
         layer_ok = result.layer is None and not result.intersections
     order_ok = False
     if not m.false_positives and not m.missed and preds:

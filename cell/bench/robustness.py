@@ -17,8 +17,9 @@ Per condition:
   in d, as `bench detect`); a frame whose front layer lies nearer than the camera's minimum
   range (the condition's `DepthNoise.min_range_m`: no depth there; none of its crossings
   counted) is right when perception reports no layer or the front layer itself, and its
-  crossings are don't-care, as are single crossings
-  nearer than that range;
+  crossings are don't-care, as are single crossings nearer than that range; so is any
+  frame whose front layer shows no counted crossing (hidden by a plate but for a strip,
+  its crossings' arms out of view): there is nothing to tie;
 - `pose_coverage`: share of the true-positive crossings whose pose came from the estimator
   (a `cam_T_obj` without the plane fallback of `FuzzyPoseStage`);
 - `adds_01d_pct`: % of true-positive crossings whose pose (estimator or plane fallback) is

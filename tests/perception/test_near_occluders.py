@@ -221,3 +221,28 @@ def test_an_outer_layer_under_range_is_not_taken_for_the_layers_own_bar(under_ra
         assert not own_bar(sim.rgbd, surface, b, det.last_bar_sets, front, nearest, nearest)
         # The layer's nearest point put behind every band: the depth test passes.
         assert not own_bar(sim.rgbd, surface, b, det.last_bar_sets, front, 1.0, 1.0)
+
+
+def test_a_front_layer_with_nothing_to_tie_is_scored_right_when_refused():
+    """occ_plate, tuning seed 261 frame 1: a plate 0.5 m away hides all but a strip of the
+    front layer and no crossing of it is counted. Nothing is to be tied: perception's
+    refusal ("no cage in view") scores right, as finding the front layer would; the layer
+    behind does not."""
+    from perception.pipeline import PerceptionResult
+
+    rng = condition_rng("occ_plate", 261)
+    cs = draw_condition("occ_plate", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[1]
+    result = Perception().run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["tp"] == ev["fn"] == ev["fp"] == 0
+    assert result.layer is None and ev["layer_ok"]
+    n, d = sim.planes_cam["back"]
+
+    class _Layer:
+        mid_plane = None
+
+    behind = PerceptionResult(Plane.make(n, d), [], {}, [], _Layer())
+    assert not evaluate_frame(behind, sim, scene, cs.noise.min_range_m)["layer_ok"]
+    front = PerceptionResult(Plane.make(*sim.planes_cam["front"]), [], {}, [], _Layer())
+    assert evaluate_frame(front, sim, scene, cs.noise.min_range_m)["layer_ok"]
