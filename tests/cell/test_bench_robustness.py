@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict
 
@@ -120,33 +119,69 @@ def test_tof_amplitude_and_concave_effects():
     assert np.median(err) < 0.01
 
 
-def _preset_hash(preset: str, seed: int) -> str:
+def _preset_fingerprint(preset: str, seed: int) -> list[list[float]]:
+    """Per frame of the preset: its targets' count and the sums of their poses' absolute
+    translations and rotations, the share of valid depth, the 5th / 50th / 95th
+    percentiles of valid depth (m) and the mean of each colour channel."""
     intr = camera_preset("d435").scaled(SCALE)
     rng = np.random.default_rng(seed)
-    h = hashlib.sha256()
+    out = []
     for g in preset_groups(preset, 1, rng):
         scenes = GroupScenes(g, intr)
         for fs in g.frames:
             sim = render(scenes.scene_for(fs), fs.world_T_cam, intr, rng, lighting=fs.lighting)
-            h.update(sim.rgbd.color.tobytes())
-            h.update(sim.rgbd.depth_m.tobytes())
-            for t in sim.targets:
-                h.update(np.round(t.cam_T_obj, 9).tobytes())
-    return h.hexdigest()
+            z = sim.rgbd.depth_m
+            valid = z > 0
+            poses = np.array([t.cam_T_obj for t in sim.targets])
+            out.append(
+                [
+                    float(len(sim.targets)),
+                    float(np.abs(poses[:, :3, 3]).sum()),
+                    float(np.abs(poses[:, :3, :3]).sum()),
+                    float(valid.mean()),
+                    *np.percentile(z[valid], [5, 50, 95]).tolist(),
+                    *sim.rgbd.color.reshape(-1, 3).mean(axis=0).tolist(),
+                ]
+            )
+    return out
 
 
 # Renders of today's presets, pinned when the robustness conditions were added (checked
-# byte-identical against the code before them with `sim generate` on every file).
+# byte-identical against the code before them with `sim generate` on every file). They
+# were pinned as a hash of the bytes until the CI machine changed: another CPU's float
+# paths (open3d's ray casts, numpy's SIMD) move depths in their last bits, and a few
+# pixels at noise thresholds with them (the hashes of 71a8b86 failed on an AMD EPYC with
+# the code unchanged). So the fingerprint is what a change to the presets would move:
+# the targets' poses, the valid share, the depth distribution and the colour, read back
+# here (AMD EPYC, 2026-12-23) with the preset code as it was pinned.
 PINNED = {
-    "viewpoint": "84955546bad0f050f688fac56d3925b53908f81f2d24d524c7c3811e126c93af",
-    "occlusion": "4e1b199bd248e4a3b0e11c411952041ad4b184acf23fbd8d030ad6dace79f81b",
-    "random": "d953a07baee1326febd9a39cbbf0d81c8e485c9f01b83622dc744980e73c65cd",
+    "viewpoint": [
+        "34 40.8515876 125.023819 0.8789757 0.8090342 2.2701159 3.2045229"
+        " 83.3983507 76.2332986 68.7961806",
+    ],
+    "occlusion": [
+        "36 43.5992942 125.0089587 0.8953472 0.4152676 2.1784033 2.6071763"
+        " 114.612691 106.0994792 97.2386806",
+        "40 51.3416614 133.6373942 0.8981771 0.5923836 2.3592284 2.5520592"
+        " 93.7882292 89.1716146 83.5880035",
+        "20 19.006514 61.7696412 0.9446701 0.385908 0.3892429 2.185741"
+        " 114.6719097 111.1551736 105.9478646",
+    ],
+    "random": [
+        "38 44.323882 167.05783 0.9277257 0.2954385 1.6274703 2.2209003"
+        " 94.0305556 88.0602431 81.6360417",
+    ],
 }
+#: Tolerances of the fingerprint's columns (see `_preset_fingerprint`).
+FINGERPRINT_ATOL = [0, 1e-6, 1e-6, 1e-3, 1e-4, 1e-4, 1e-4, 0.05, 0.05, 0.05]
 
 
 @pytest.mark.parametrize("preset", list(PINNED))
 def test_presets_unchanged(preset):
-    assert _preset_hash(preset, 5) == PINNED[preset]
+    got = np.array(_preset_fingerprint(preset, 5))
+    want = np.array([[float(v) for v in row.split()] for row in PINNED[preset]])
+    assert got.shape == want.shape
+    assert (np.abs(got - want) <= np.array(FINGERPRINT_ATOL)).all(), (got - want).tolist()
 
 
 def test_stereo_noise_record_unchanged():
