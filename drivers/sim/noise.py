@@ -214,7 +214,11 @@ def apply_depth_noise(
         if noise.graze_max_p > 0:
             c = cos_incidence.reshape(-1)[hit_idx]
             g = np.clip((np.float32(noise.graze_cos0) - c) / np.float32(noise.graze_cos0), 0.0, 1.0)
-            p_drop = 1.0 - (1.0 - p_drop) * (1.0 - np.float32(noise.graze_max_p) * g * g)
+            # float32 throughout (NEP 50); newer numpy stubs read the Python floats as float64.
+            p_drop = np.asarray(
+                1.0 - (1.0 - p_drop) * (1.0 - np.float32(noise.graze_max_p) * g * g),
+                dtype=np.float32,
+            )
         at_risk = p_drop > 1e-4
         idx = hit_idx[at_risk]
         u = correlated_uniform(shape, noise.dropout_corr_px, rng).reshape(-1)[idx]

@@ -182,7 +182,8 @@ class _BarTable:
             nx, nz = nrm[:, 0].copy(), nrm[:, 2].copy()
             nrm[:, 0] = c * nx + s * nz
             nrm[:, 2] = -s * nx + c * nz
-        return (nrm @ out_R_cage.T.astype(np.float32)).astype(np.float32)
+        out: npt.NDArray[np.float32] = (nrm @ out_R_cage.T.astype(np.float32)).astype(np.float32)
+        return out
 
 
 COLOUR_MODES = ("rgb", "amplitude", "none")
