@@ -74,8 +74,16 @@ class GridParams:
 class BarSet:
     direction: npt.NDArray[np.float64]  # unit 2-D direction of the bars in plane coords
     normal: npt.NDArray[np.float64]  # unit 2-D normal (offset axis)
-    offsets_m: npt.NDArray[np.float64]
+    offsets_m: npt.NDArray[np.float64]  # ascending
     diameter_m: float
+
+    @property
+    def spacing_m(self) -> float | None:
+        """The family's smallest spacing: the 10th percentile of the gaps between its
+        bars (grids may mix 100 and 200 mm); None with fewer than two bars."""
+        if len(self.offsets_m) < 2:
+            return None
+        return float(np.percentile(np.diff(self.offsets_m), 10))
 
 
 @dataclass(frozen=True)
@@ -225,8 +233,8 @@ class GridDetector:
     def _set_bar_stats(self, sets: tuple[BarSet, BarSet]) -> None:
         a_set, b_set = sets
         self.last_bar_diameter_m = 0.5 * (a_set.diameter_m + b_set.diameter_m)
-        # The smallest spacing (grids may mix 100 and 200 mm); rows are split at half of it.
-        spacings = [np.percentile(np.diff(s.offsets_m), 10) for s in sets if len(s.offsets_m) > 1]
+        # The smallest spacing of either family; rows are split at half of it.
+        spacings = [s.spacing_m for s in sets if s.spacing_m is not None]
         self.last_spacing_m = float(np.min(spacings)) if spacings else None
 
     def _layer_grid(self, top: TopLayer) -> _LayerGrid | None:

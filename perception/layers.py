@@ -179,6 +179,8 @@ class LayerSearch:
     #: when no candidate is a grid).
     scored: list[LayerCandidate] = field(default_factory=list)
     chosen: int | None = None
+    #: Why the layer found was not tied, where it was refused (`_refuse_behind_strip`).
+    refusal: str | None = None
 
 
 class Cloud:
@@ -698,14 +700,30 @@ def segment_semantic(
 
     Candidates are scored by grid evidence (`perception.layer_evidence`); the detector runs
     on the winner, and on the next grids by score while it finds fewer than
-    `min_detections` there. Returns None when no candidate is a grid (no cage in view);
-    `search.scored` holds every candidate's evidence and `search.chosen` the winner.
+    `min_detections` there. Returns None when no candidate is a grid (no cage in view), or
+    when the layer found is a curved one behind a strip of the cage's bars
+    (`_refuse_behind_strip`, `search.refusal`); `search.scored` holds every candidate's
+    evidence and `search.chosen` the winner.
     """
     from perception.layer_evidence import EvidenceParams
 
     params = params or LayerParams()
     evidence_params = evidence_params or EvidenceParams()
     search = search if search is not None else LayerSearch()
+    found = _semantic_choice(frame, detector, rng, params, search, evidence_params)
+    return None if found is None else _refuse_behind_strip(found, search, params, evidence_params)
+
+
+def _semantic_choice(
+    frame: RGBDFrame,
+    detector: LayerDetector,
+    rng: np.random.Generator,
+    params: LayerParams,
+    search: LayerSearch,
+    evidence_params: EvidenceParams,
+) -> tuple[TopLayer, list[Detection]] | None:
+    """`segment_semantic`'s choice, before a curved layer is checked against the strips
+    in front of it."""
     cloud = Cloud(frame, params.stride_px)
     if len(cloud.sub_points) < 50:
         search.notes.append("too few valid depth points")
@@ -732,8 +750,7 @@ def segment_semantic(
         # the layer behind it is never tied through it.
         if len(dets) >= params.min_detections or i == outer:
             search.chosen = i
-            found = _chosen(cloud, top, dets, detector, params, rng, search)
-            return _refuse_behind_strip(found, search, params, evidence_params)
+            return _chosen(cloud, top, dets, detector, params, rng, search)
         if fallback is None:
             fallback = (i, top, dets)
             fallback_state = _detector_state(detector)
@@ -750,8 +767,7 @@ def segment_semantic(
                 # (it was the best grid while the rest were unscored): that one is tied.
                 search.chosen = outer
                 _restore_detector(detector, fallback_state)
-                found = _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
-                return _refuse_behind_strip(found, search, params, evidence_params)
+                return _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
     if fallback is None:
         return _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
     # The grid evidence stands even where the detector finds few crossings (a box-only
@@ -804,7 +820,7 @@ def _parallel_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) 
         if i != chosen
         and c.evidence.is_grid
         and c.plane.d > top.plane.d
-        and np.degrees(np.arccos(min(1.0, abs(float(c.plane.n @ n))))) <= PARALLEL_MAX_DEG
+        and np.degrees(c.plane.angle_to(top.plane)) <= PARALLEL_MAX_DEG
     ]
     if not behind:
         return top
@@ -819,7 +835,7 @@ def _parallel_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) 
     search.notes.append(
         f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
         f"of the grid behind it at {grid.distance_m:.2f} m "
-        f"({np.degrees(np.arccos(min(1.0, float(m @ n)))):.1f} deg from its own)"
+        f"({np.degrees(plane.angle_to(top.plane)):.1f} deg from its own)"
     )
     return replace(top, plane=plane, mid_plane=mid)
 
@@ -847,13 +863,8 @@ def _curved_from_strips(
     from perception.curved_layers import cylinder_layer
     from perception.layer_evidence import grid_evidence, thin
 
-    lo, hi = evidence_params.family_angle_deg
     seeds = sorted(
-        (
-            c
-            for c in scored
-            if len(c.evidence.bar_directions) == 2 and lo <= c.evidence.angle_deg <= hi
-        ),
+        (c for c in scored if _two_families(c, evidence_params)),
         key=lambda c: c.distance_m,
     )[:MAX_CURVE_SEEDS]
     # Half the periodicity floor: a close view of a pile cage holds three bars a family,
@@ -878,8 +889,6 @@ def _curved_from_strips(
         if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
             best, best_state = (layer, dets), _detector_state(detector)
     if best is not None:
-        if _refuse_behind_strip(best, search, params, evidence_params) is None:
-            return None
         # The detector's measurements are the returned layer's, not the last seed's.
         _restore_detector(detector, best_state)
         assert isinstance(best[0].surface, CylinderSurface)
@@ -906,17 +915,21 @@ def _strip_in_front(
     surface at 1.0 m)."""
     if layer.surface is None or not len(layer.points_cam):
         return None
-    lo, hi = evidence_params.family_angle_deg
     dist = float(np.percentile(np.linalg.norm(layer.points_cam[::7], axis=1), 2.0))
     ahead = [
         c
         for c in scored
-        if len(c.evidence.bar_directions) == 2
-        and lo <= c.evidence.angle_deg <= hi
+        if _two_families(c, evidence_params)
         and c.evidence.crossings >= OUTER_MIN_CROSSINGS
         and c.distance_m < dist - 2.0 * params.band_m
     ]
     return min(ahead, key=lambda c: c.distance_m) if ahead else None
+
+
+def _two_families(c: LayerCandidate, evidence_params: EvidenceParams) -> bool:
+    """Whether the candidate shows two bar families at a grid's angle to each other."""
+    lo, hi = evidence_params.family_angle_deg
+    return len(c.evidence.bar_directions) == 2 and lo <= c.evidence.angle_deg <= hi
 
 
 def _refuse_behind_strip(
@@ -931,10 +944,11 @@ def _refuse_behind_strip(
     in_front = _strip_in_front(found[0], search.scored, params, evidence_params)
     if in_front is None:
         return found
-    search.notes.append(
+    search.refusal = (
         f"curved layer refused: a strip with two bar families at {in_front.distance_m:.2f} m "
         "lies in front of the curved layer found behind it, which is not tied through it"
     )
+    search.notes.append(search.refusal)
     search.chosen = None
     return None
 

@@ -269,30 +269,25 @@ def own_bar(
     z_front = float(np.median(surface.from_uvh(uvh)[:, 2]))
     if z_front > nearest_m + OWN_BAR_DEPTH_TOL_M:
         return False
+    # The widest family's width: a family seen as two or three bars can read half its
+    # width (d435_near tuning seed 203: 4.5 mm for 10 mm bars), seldom more.
+    expected_px = intr.fx * max(s_.diameter_m for s_ in bar_sets) / z_front
+    lo, hi = OWN_BAR_WIDTH_RATIO
+    if not lo <= band.width_px / max(expected_px, 1e-6) <= hi:
+        return False
     uv = uvh[:, :2] - uvh[:, :2].mean(axis=0)
     direction = np.linalg.svd(uv, full_matrices=False)[2][0]
     for bars in bar_sets:
-        if len(bars.offsets_m) < 2:
+        spacing = bars.spacing_m
+        if spacing is None or spacing <= 0.0:
             continue
         cos = abs(float(direction @ bars.direction))
         if np.degrees(np.arccos(min(1.0, cos))) > OWN_BAR_ANGLE_DEG:
             continue
-        offsets = np.sort(bars.offsets_m)
-        spacing = float(np.percentile(np.diff(offsets), 10))
-        if spacing <= 0.0:
-            continue
         o = float(np.median(uvh[:, :2] @ bars.normal))
-        nearest_bar = offsets[np.argmin(np.abs(offsets - o))]
-        k = (o - nearest_bar) / spacing
-        if abs(k) > OWN_BAR_MAX_SPACINGS + OWN_BAR_LATTICE_FRACTION:
-            continue
-        if abs(k - round(k)) > OWN_BAR_LATTICE_FRACTION:
-            continue
-        # The widest family's width: a family seen as two or three bars can read half its
-        # width (d435_near tuning seed 203: 4.5 mm for 10 mm bars), seldom more.
-        expected_px = intr.fx * max(s_.diameter_m for s_ in bar_sets) / z_front
-        lo, hi = OWN_BAR_WIDTH_RATIO
-        if lo <= band.width_px / max(expected_px, 1e-6) <= hi:
+        k = (o - bars.offsets_m[np.argmin(np.abs(bars.offsets_m - o))]) / spacing
+        reach = OWN_BAR_MAX_SPACINGS + OWN_BAR_LATTICE_FRACTION
+        if abs(k) <= reach and abs(k - round(k)) <= OWN_BAR_LATTICE_FRACTION:
             return True
     return False
 
@@ -310,7 +305,8 @@ def bands_in_front(
     (`own_bar`, with the layer's `bar_sets` on `surface`)."""
     if not len(layer_points_cam):
         return []
-    z_layer = layer_points_cam[:: max(1, len(layer_points_cam) // 5000), 2]
+    sub = layer_points_cam[:: max(1, len(layer_points_cam) // 5000)]
+    z_layer = sub[:, 2]
     bands = unmeasured_bands(frame, float(np.median(z_layer)))
     if not bands:
         return []
@@ -329,8 +325,7 @@ def bands_in_front(
             continue
         out.append(b)
     if out and bar_sets:
-        pts = layer_points_cam[:: max(1, len(layer_points_cam) // 5000)]
-        front_m = float(np.percentile(surface.to_uvh(pts)[:, 2], FRONT_FACE_PERCENTILE))
+        front_m = float(np.percentile(surface.to_uvh(sub)[:, 2], FRONT_FACE_PERCENTILE))
         valid = frame.depth_m[::4, ::4][frame.valid[::4, ::4]]
         frame_nearest = float(np.percentile(valid, 0.1)) if valid.size else nearest
         out = [

@@ -195,12 +195,9 @@ class Perception:
             lap("layer+detect")
             diagnostics += _layer_choice_lines(search)
             if found is None:
-                refused = [n for n in search.notes if n.startswith("curved layer refused")]
                 diagnostics.insert(
                     0,
-                    refused[0]
-                    if refused
-                    else "no cage in view: no candidate plane looks like a rebar grid",
+                    search.refusal or "no cage in view: no candidate plane looks like a rebar grid",
                 )
                 diagnostics += search.notes
                 return PerceptionResult(None, [], timings, diagnostics, layer_search=search)
