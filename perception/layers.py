@@ -769,7 +769,10 @@ def _semantic_choice(
                 _restore_detector(detector, fallback_state)
                 return _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
     if fallback is None:
-        return _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
+        curved = _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
+        if curved is not None:
+            return curved
+        return _paired_layers(cloud, scored, detector, params, rng, evidence_params, search)
     # The grid evidence stands even where the detector finds few crossings (a box-only
     # detector on an unfamiliar view): the best grid is still the tying layer.
     search.chosen = fallback[0]
@@ -793,8 +796,79 @@ def _chosen(
     top, dets = _curved_or_flat(
         cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
     )
+    if top.surface is None:
+        top, dets = _cylinder_in_front(cloud, top, dets, detector, params, rng, search)
     top, dets = _whole_bars(cloud, top, dets, detector, params)
     return _parallel_tilt(top, detector, search), dets
+
+
+#: Strips in front of a flat winner tried as the near side of a column cage, nearest first.
+MAX_FRONT_STRIPS = 2
+
+
+def _cylinder_in_front(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+    rng: np.random.Generator,
+    search: LayerSearch,
+) -> tuple[TopLayer, list[Detection]]:
+    """The flat winner, or the column cage in front of it: a grid nearer than the winner's
+    nearest points by two bands, not parallel to it (beyond `front_parallel_deg`; the
+    layers of a flat cage are parallel, and the outer-layer rule has them) and carrying
+    one of its bar families (`_shares_a_family`: the cage's longitudinal bars) is tried
+    as the seed of a cylinder (`_curved_or_flat`); the cylinder is tied where it holds
+    `min_detections` and its layer passes the grid floor (`_curved_is_grid`).
+
+    Why: the plane a RANSAC cut takes through a column cage's far side, seen through the
+    gaps of its near side, can outscore the near side's strip. A 0.26 m cage at 0.7 m was
+    tied through its near side: its far side tilted 19 deg, 16 false crossings and none of
+    the 7 in front (cylinder tuning seed 300). Strips below the floor are not tried: the
+    tool's jaws at 0.29 m (two crossings, 50 deg to the cage) seeded a 1 m cylinder
+    through the cage with 7 crossings (occ_jaw tuning seed 302), and a pipe across the
+    cage one of 6, 4 of them false (occ_pipe 314)."""
+    if not params.curved or not len(top.points_cam):
+        return top, dets
+    from perception.layer_evidence import EvidenceParams
+
+    evidence_params = EvidenceParams()
+    winner = search.scored[search.chosen] if search.chosen is not None else None
+    near = float(np.percentile(np.linalg.norm(top.points_cam[::7], axis=1), 2.0))
+    max_angle = np.deg2rad(params.front_parallel_deg)
+    strips = sorted(
+        (
+            c
+            for c in search.scored
+            if c.evidence.is_grid
+            and c.distance_m < near - 2.0 * params.band_m
+            and c.plane.angle_to(top.plane) > max_angle
+            and _shares_a_family(c, winner)
+        ),
+        key=lambda c: c.distance_m,
+    )[:MAX_FRONT_STRIPS]
+    state = _detector_state(detector)
+    for c in strips:
+        strip = cloud.layer(c.plane, params.band_m, "semantic")
+        strip_dets = detector.detect(strip)
+        curved, curved_dets = _curved_or_flat(
+            cloud, _with_mid_plane(strip, detector), strip_dets, detector, params, rng, search
+        )
+        if (
+            curved.surface is not None
+            and len(curved_dets) >= params.min_detections
+            and _curved_is_grid(cloud, curved, params, rng, evidence_params)
+        ):
+            search.notes.append(
+                f"column cage in front: the strip at {c.distance_m:.2f} m, "
+                f"{np.degrees(c.plane.angle_to(top.plane)):.0f} deg to the plane chosen "
+                f"behind it, is the near side of a cylinder with {len(curved_dets)} crossings"
+            )
+            search.chosen = next(i for i, x in enumerate(search.scored) if x is c)
+            return curved, curved_dets
+        _restore_detector(detector, state)
+    return top, dets
 
 
 #: A flat layer whose mid-plane could not be fitted through its crossings (fewer than six,
@@ -861,16 +935,11 @@ def _curved_from_strips(
     if not params.curved:
         return None
     from perception.curved_layers import cylinder_layer
-    from perception.layer_evidence import grid_evidence, thin
 
     seeds = sorted(
         (c for c in scored if _two_families(c, evidence_params)),
         key=lambda c: c.distance_m,
     )[:MAX_CURVE_SEEDS]
-    # Half the periodicity floor: a close view of a pile cage holds three bars a family,
-    # too few periods for the full floor; the circle through the points is the structural
-    # evidence the periodicity gives a plane.
-    curved_floor = replace(evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity)
     best: tuple[TopLayer, list[Detection]] | None = None
     best_state: dict[str, object] = {}
     for seed in seeds:
@@ -879,11 +948,7 @@ def _curved_from_strips(
         if surface is None:
             continue
         layer = cylinder_layer(cloud.frame, surface, params.band_m)
-        sub = cloud.subsample(layer)
-        if len(sub.points_cam) * params.stride_px**2 < params.min_layer_points:
-            continue
-        sample, cell_m = thin(sub, params.stride_px, evidence_params, rng)
-        if not grid_evidence(sample, cell_m, curved_floor).is_grid:
+        if not _curved_is_grid(cloud, layer, params, rng, evidence_params):
             continue
         layer, dets = _refined_cylinder(cloud, layer, detector, params)
         if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
@@ -897,6 +962,106 @@ def _curved_from_strips(
             f"{best[0].surface.radius_m:.3f} m through a strip is, with {len(best[1])} crossings"
         )
     return best
+
+
+#: Two candidates below the floor whose planes lie at most this far apart (m) can be the
+#: two layers of one cage (layer gaps are 0.1-0.3 m).
+PAIR_MAX_GAP_M = 0.5
+
+
+def _paired_layers(
+    cloud: Cloud,
+    scored: list[LayerCandidate],
+    detector: LayerDetector,
+    params: LayerParams,
+    rng: np.random.Generator,
+    evidence_params: EvidenceParams,
+    search: LayerSearch,
+) -> tuple[TopLayer, list[Detection]] | None:
+    """Where no candidate is a grid: the nearer of two parallel candidates that carry the
+    same two bar families (`_same_bars`), both spanning the view (`OUTER_MIN_VIEW_SPAN`),
+    mostly on their bars (`min_coverage`), of rebar width, within `PAIR_MAX_GAP_M`.
+
+    Why: seen from 0.3 m, a 200 mm mesh shows two bars a family and two or three crossings
+    in each layer: too few for the floor (`min_crossings`, periodicity), so the frame read
+    as no cage (d435_near tuning seed 304: both layers at three crossings, support 0.96 and
+    1.00). One such layer is no proof of a cage; two parallel layers with the same bars
+    one behind the other are a cage's structure, which a board, a tool or a pipe does not
+    repeat. The nearer is the outer layer, tied where the detector finds
+    `OUTER_MIN_CROSSINGS` crossings."""
+
+    def sparse_layer(c: LayerCandidate) -> bool:
+        ev = c.evidence
+        return (
+            not ev.is_grid
+            and _two_families(c, evidence_params)
+            and ev.crossings >= OUTER_MIN_CROSSINGS
+            and ev.coverage >= evidence_params.min_coverage
+            and "bar width" not in ev.reason
+            and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
+        )
+
+    sparse = sorted((c for c in scored if sparse_layer(c)), key=lambda c: c.distance_m)
+    max_angle = np.deg2rad(params.front_parallel_deg)
+    for k, near in enumerate(sparse):
+        partner = next(
+            (
+                far
+                for far in sparse[k + 1 :]
+                if far.plane.angle_to(near.plane) <= max_angle
+                and abs(far.plane.d - near.plane.d) <= PAIR_MAX_GAP_M
+                and _same_bars(near, far, params.band_m)
+            ),
+            None,
+        )
+        if partner is None:
+            continue
+        top = cloud.layer(near.plane, params.band_m, "semantic")
+        state = _detector_state(detector)
+        dets = detector.detect(top)
+        if len(dets) < OUTER_MIN_CROSSINGS:
+            _restore_detector(detector, state)
+            continue
+        search.chosen = next(i for i, x in enumerate(scored) if x is near)
+        search.notes.append(
+            f"paired layers: no plane is a grid, but the layers at {near.distance_m:.2f} and "
+            f"{partner.distance_m:.2f} m carry the same two bar families; the nearer is tied "
+            f"({len(dets)} crossings)"
+        )
+        return _chosen(cloud, top, dets, detector, params, rng, search)
+    return None
+
+
+def _shares_a_family(c: LayerCandidate, other: LayerCandidate | None) -> bool:
+    """Whether `c` carries one of `other`'s two bar families (within
+    `OUTER_FAMILY_TOL_DEG`): a column cage's longitudinal bars, in every strip of it."""
+    if other is None or len(c.evidence.bar_directions) != 2:
+        return False
+    if len(other.evidence.bar_directions) != 2:
+        return False
+    mine = np.asarray(c.evidence.bar_directions)
+    theirs = np.asarray(other.evidence.bar_directions)
+    return bool(np.abs(mine @ theirs.T).max() >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG)))
+
+
+def _curved_is_grid(
+    cloud: Cloud,
+    layer: TopLayer,
+    params: LayerParams,
+    rng: np.random.Generator,
+    evidence_params: EvidenceParams,
+) -> bool:
+    """Whether a cylinder's layer passes the grid floor, at half its periodicity: a close
+    view of a pile cage holds three bars a family, too few periods for the full floor; the
+    circle through the points is the structural evidence the periodicity gives a plane."""
+    from perception.layer_evidence import grid_evidence, thin
+
+    sub = cloud.subsample(layer)
+    if len(sub.points_cam) * params.stride_px**2 < params.min_layer_points:
+        return False
+    curved_floor = replace(evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity)
+    sample, cell_m = thin(sub, params.stride_px, evidence_params, rng)
+    return grid_evidence(sample, cell_m, curved_floor).is_grid
 
 
 def _strip_in_front(

@@ -187,3 +187,39 @@ def test_a_cylinder_behind_the_cages_near_strips_is_refused() -> None:
     assert result.diagnostics[0].startswith("curved layer refused: a strip")
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["fp"] == 0
+
+
+def test_a_column_cage_in_front_of_its_far_side_plane_is_tied_as_a_cylinder() -> None:
+    """cylinder, tuning seed 300 frame 1: a 0.26 m column cage 0.7 m away. A plane cut
+    through its far side, seen through its near side and tilted 19 deg to it, outscored
+    the near side's strip: 16 false crossings and none of the 7 in front. The strip in
+    front seeds a cylinder that holds them."""
+    rng = condition_rng("cylinder", 300)
+    cs = draw_condition("cylinder", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[1]
+    result = Perception().run(sim.rgbd)
+    assert any(n.startswith("column cage in front:") for n in result.layer_search.notes)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] <= 1 and ev["tp"] >= 6
+
+
+@pytest.mark.parametrize(
+    ("condition", "seed", "frame"), [("occ_jaw", 302, 0), ("occ_pipe", 314, 1)]
+)
+def test_clutter_at_an_angle_in_front_of_a_flat_cage_seeds_no_column_cage(
+    condition: str, seed: int, frame: int
+) -> None:
+    """Tuning frames with the tool's jaws (0.29 m, two crossings, 50 deg to the cage) and
+    a pipe in front of a flat cage: tried as the near side of a column cage, they seeded
+    cylinders through the cage (7 crossings; 6 with 4 false), and the jaws' frame was then
+    refused whole as a curved layer behind a strip. Only a grid carrying one of the
+    winner's bar families is tried."""
+    rng = condition_rng(condition, seed)
+    cs = draw_condition(condition, 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any(n.startswith("column cage in front:") for n in result.layer_search.notes)
+    assert result.layer is not None and result.layer.surface is None
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
