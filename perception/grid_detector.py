@@ -121,7 +121,8 @@ HEIGHT_MODEL_MIN_CROSSINGS = 8
 class MidHeightModel:
     """The mid-surface height above a layer's surface, h(u, v) = c . (1, du, dv, du^2,
     du dv, dv^2) about (u0, v0), clamped to the heights read [lo_m, hi_m]; `span_m` is
-    the smaller extent of the readings along u and v."""
+    the smaller extent of the readings along u and v, `rows_across` the rows they form
+    across their narrower direction (`rows_across`)."""
 
     coef: npt.NDArray[np.float64]
     u0: float
@@ -129,6 +130,7 @@ class MidHeightModel:
     lo_m: float
     hi_m: float
     span_m: float
+    rows_across: int = 0
 
     def __call__(self, x: npt.NDArray[np.float64]) -> float:
         du, dv = float(x[0]) - self.u0, float(x[1]) - self.v0
@@ -176,7 +178,26 @@ def mid_height_model(
             return None
     # Beyond the crossings read, the model is not extrapolated past their range of heights.
     span = min(float(np.ptp(u[keep])), float(np.ptp(v[keep])))
-    return MidHeightModel(coef, u0, v0, float(h[keep].min()), float(h[keep].max()), span)
+    n_rows = rows_across(np.column_stack([u[keep], v[keep]]))
+    return MidHeightModel(coef, u0, v0, float(h[keep].min()), float(h[keep].max()), span, n_rows)
+
+
+#: Crossings whose positions across the readings' narrower direction lie this close (m)
+#: are one row: a bar's crossings jitter by millimetres, bars lie 50 mm apart or more.
+ROW_GAP_M = 0.025
+
+
+def rows_across(uv: npt.NDArray[np.float64]) -> int:
+    """How many rows the crossings at `uv` (n, 2) form across their narrower principal
+    direction. A bend across them is read only through three rows or more: the crossings
+    of a strip cut from a column cage lie on two longitudinal bars (its height fit read
+    0.07 /m where the cage's 0.47 m radius bends it 2.1 /m), however long the strip."""
+    if len(uv) < 2:
+        return len(uv)
+    centred = uv - uv.mean(axis=0)
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    across = np.sort(centred @ vecs[:, 0])
+    return 1 + int((np.diff(across) > ROW_GAP_M).sum())
 
 
 class GridDetector:

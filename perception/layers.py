@@ -1283,13 +1283,21 @@ def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:
 #: more crossings.
 FLAT_SPAN_M = 0.25
 FLAT_CURVATURE_PER_M = 0.25
+#: ... and through at least this many rows of crossings across their narrower direction
+#: (`grid_detector.rows_across`): through two, no bend is read (a strip of a 0.47 m column
+#: cage on two longitudinal bars read 0.07 /m; cylinder_tof tuning seed 318).
+FLAT_MIN_ROWS = 3
 
 
 def _reads_flat(detector: LayerDetector) -> bool:
     model = getattr(detector, "last_height_model", None)
     if model is None or not hasattr(model, "curvature_per_m"):
         return False
-    return bool(model.span_m >= FLAT_SPAN_M and model.curvature_per_m < FLAT_CURVATURE_PER_M)
+    return bool(
+        model.span_m >= FLAT_SPAN_M
+        and model.rows_across >= FLAT_MIN_ROWS
+        and model.curvature_per_m < FLAT_CURVATURE_PER_M
+    )
 
 
 def _curved_or_flat(

@@ -147,6 +147,36 @@ def testmid_height_model_follows_the_crossings_readings():
     assert mid_height_model(accepted[:5]) is None  # too few: the median height stands
 
 
+def test_rows_across_counts_the_bars_a_bend_is_read_through():
+    """A strip's crossings on two longitudinal bars, slanted in (u, v): two rows, however
+    long; a patch of a 3 x 4 mesh, turned any way: three or more."""
+    from perception.grid_detector import rows_across
+
+    rng = np.random.default_rng(1)
+    v = np.linspace(-0.25, 0.35, 4)
+    two = np.concatenate([np.column_stack([b - 0.05 * v, v]) for b in (-0.1, 0.05)])
+    assert rows_across(two + rng.normal(0.0, 0.003, two.shape)) == 2
+    uu, vv = np.meshgrid([0.0, 0.15, 0.3], [0.0, 0.15, 0.3, 0.45])
+    mesh = np.column_stack([uu.ravel(), vv.ravel()])
+    for angle in (0.0, 0.4, np.pi / 4):
+        c, s = np.cos(angle), np.sin(angle)
+        turned = mesh @ np.array([[c, -s], [s, c]]).T
+        assert rows_across(turned + rng.normal(0.0, 0.003, turned.shape)) >= 3
+
+
+def test_a_column_cage_strip_on_two_bars_is_tried_as_a_cylinder() -> None:
+    """cylinder_tof, tuning seed 318 frame 1: a 0.47 m column cage; the plane's strip
+    holds 8 crossings on two longitudinal bars, whose height fit read 0.07 /m (flat), so
+    no cylinder was tried: 4 of its 10 crossings tied."""
+    rng = condition_rng("cylinder_tof", 318)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[1]
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 9
+
+
 def test_pile_cage_crossings_land_where_the_bars_cross():
     """cylinder_tof, tuning seed 104: a cylinder fitted 9 % small put the crossings toward
     the far side 6-8 px off (5 false, 5 missed) at the layer's one median height."""
