@@ -406,8 +406,14 @@ def onto_mid_surface(top: TopLayer, items: Sequence[PerceivedIntersection]) -> N
 
 
 #: Fewest crossings with both height readings for `heights_from_two_readings` to weigh
-#: them: their covariance from fewer is noise.
+#: them by their own covariance: their covariance from fewer is noise.
 HEIGHT_MIN_CROSSINGS = 5
+#: With fewer, these stand in for it (m): the true heights' spread about the layer's
+#: median and each reading's noise, as measured on the tuning layers (a close view's few
+#: crossings are near each other, where bows hardly part them).
+HEIGHT_SPREAD_PRIOR_M = 0.001
+ESTIMATOR_HEIGHT_NOISE_PRIOR_M = 0.002
+RIDGE_HEIGHT_NOISE_PRIOR_M = 0.0025
 
 
 def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersection]) -> None:
@@ -426,8 +432,11 @@ def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersecti
     origin. A bowed layer (tau^2 large) keeps its bow; a noisy far one is drawn onto its
     mid-plane. On a curved layer the heights are above its surface, along its local
     normal (`_layer_heights`). Only estimator poses on a curved layer or a flat one with
-    the detector's mid-plane, where at least `HEIGHT_MIN_CROSSINGS` crossings carry both
-    readings, are moved."""
+    the detector's mid-plane are moved. Where fewer than `HEIGHT_MIN_CROSSINGS` crossings
+    carry both readings, their covariance is noise, and the variances measured on the
+    tuning layers stand in for it (`HEIGHT_SPREAD_PRIOR_M` and the readings' noise): seen
+    from 0.3 m, a crossing of two the estimator put 11 mm in front of the mid-plane its
+    ridges read (18 px off in the image; d435_near tuning seed 305) kept that height."""
     heights = _layer_heights(top)
     if heights is None:
         return
@@ -439,14 +448,25 @@ def heights_from_two_readings(top: TopLayer, items: Sequence[PerceivedIntersecti
         and abs(float(it.cam_T_obj[:3, 2] @ heights(it.cam_T_obj[:3, 3][None])[1][0])) >= 0.5
     ]
     both = [it for it in poses if it.detection.ridge_mid_cam is not None]
-    if len(both) < HEIGHT_MIN_CROSSINGS:
+    if not both:
         return
     h = heights(np.array([_pose(it)[:3, 3] for it in both]))[0]
     g = heights(np.array([it.detection.ridge_mid_cam for it in both]))[0]
     h0, g0 = float(np.median(h)), float(np.median(g))
     hc, gc = h - h0, g - g0
-    tau2 = max(0.0, float(np.mean(hc * gc)))
-    cov = np.array([[np.mean(hc * hc), tau2], [tau2, np.mean(gc * gc)]])
+    if len(both) >= HEIGHT_MIN_CROSSINGS:
+        tau2 = max(0.0, float(np.mean(hc * gc)))
+        cov = np.array([[np.mean(hc * hc), tau2], [tau2, np.mean(gc * gc)]])
+    else:
+        # Too few crossings for their covariance: the variances measured on the tuning
+        # layers stand in for it.
+        tau2 = HEIGHT_SPREAD_PRIOR_M**2
+        cov = np.array(
+            [
+                [tau2 + ESTIMATOR_HEIGHT_NOISE_PRIOR_M**2, tau2],
+                [tau2, tau2 + RIDGE_HEIGHT_NOISE_PRIOR_M**2],
+            ]
+        )
     if np.linalg.det(cov) <= 1e-18:
         return
     w = np.clip(np.array([tau2, tau2]) @ np.linalg.inv(cov), 0.0, 1.0)

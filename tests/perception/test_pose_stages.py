@@ -181,19 +181,35 @@ def test_a_bowed_layer_keeps_its_heights() -> None:
     assert np.abs(after).max() < 0.002
 
 
-def test_height_fusion_needs_enough_readings_and_a_mid_plane() -> None:
+def test_height_fusion_needs_a_mid_plane() -> None:
     rng = np.random.default_rng(5)
     mid = Plane.make([0.0, 0.0, -1.0], 0.8)
-    few, _ = _layer_items(rng, np.zeros(4), 0.002, 0.002)
-    enough, _ = _layer_items(rng, np.zeros(12), 0.002, 0.002)
-    for items, top in (
-        (few, SimpleNamespace(plane=mid, surface=None, mid_plane=mid)),
-        (enough, SimpleNamespace(plane=mid, surface=None, mid_plane=None)),
-    ):
-        before = [it.cam_T_obj.copy() for it in items]  # type: ignore[union-attr]
-        heights_from_two_readings(top, items)  # type: ignore[arg-type]
-        for it, T in zip(items, before, strict=True):
-            np.testing.assert_array_equal(it.cam_T_obj, T)
+    items, _ = _layer_items(rng, np.zeros(12), 0.002, 0.002)
+    top = SimpleNamespace(plane=mid, surface=None, mid_plane=None)
+    before = [it.cam_T_obj.copy() for it in items]  # type: ignore[union-attr]
+    heights_from_two_readings(top, items)  # type: ignore[arg-type]
+    for it, T in zip(items, before, strict=True):
+        np.testing.assert_array_equal(it.cam_T_obj, T)
+
+
+def test_a_close_views_few_heights_are_fused_with_the_measured_variances() -> None:
+    """Two crossings on the mid-plane (a close view): the estimator put one 11 mm in
+    front, the ridges read both on the plane. Too few for their own covariance, the
+    tuning layers' variances weigh them: after the layer's depth bias (the pipeline's
+    order), both end within 3 mm of the plane, where the bias alone left them 5.5 mm
+    off."""
+    mid = Plane.make([0.0, 0.0, -1.0], 0.8)
+    items, true_h = _layer_items(np.random.default_rng(6), np.zeros(2), 0.0, 0.0)
+    T = items[1].cam_T_obj
+    assert T is not None
+    T[2, 3] -= 0.011
+    top: Any = SimpleNamespace(plane=mid, surface=None, mid_plane=mid)
+    onto_mid_surface(top, items)
+    assert np.abs(_height_errors(items, true_h)).min() > 0.005
+    heights_from_two_readings(top, items)
+    after = _height_errors(items, true_h)
+    assert np.abs(after).max() < 0.003
+    assert all(0.0 < it.pose_info["height_weights"][0] < 0.5 for it in items)
 
 
 def test_estimator_poses_take_the_detected_crossing_in_their_plane() -> None:
