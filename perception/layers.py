@@ -790,7 +790,8 @@ def _chosen(
     search: LayerSearch,
 ) -> tuple[TopLayer, list[Detection]]:
     """The chosen plane's layer as it is tied: with its mid-plane, the cylinder through
-    it where that holds clearly more (`_curved_or_flat`), its bars held whole
+    it where that holds clearly more (`_curved_or_flat`) or the column cage in front of
+    it (`_cylinder_in_front`), its bars held whole
     (`_whole_bars`) after the cylinder test: a curved layer seen as a plane has a deep
     extent, and a re-cut to it would hold the crossings the cylinder is chosen for."""
     top, dets = _curved_or_flat(
@@ -849,6 +850,7 @@ def _cylinder_in_front(
         key=lambda c: c.distance_m,
     )[:MAX_FRONT_STRIPS]
     state = _detector_state(detector)
+    n_notes = len(search.notes)
     for c in strips:
         strip = cloud.layer(c.plane, params.band_m, "semantic")
         strip_dets = detector.detect(strip)
@@ -867,6 +869,8 @@ def _cylinder_in_front(
             )
             search.chosen = next(i for i, x in enumerate(search.scored) if x is c)
             return curved, curved_dets
+        # A cylinder not taken leaves no note of it.
+        del search.notes[n_notes:]
         _restore_detector(detector, state)
     return top, dets
 
