@@ -7,10 +7,9 @@ frame's strided depth subsample, and measured with the grid detector's own machi
 - `families`: the share of the raster's gradient energy within `family_tol_deg` of the two
   bar families' normals, 0 unless the families are 60-120 deg apart (a mesh seen from any
   side; a rectangle's outline or one pipe has one direction or no narrow bars);
-- `periodicity`: per family, the peak of the normalised autocorrelation of the square root
-  of its top-hat projection profile (each bar weighed nearer to once, not by its visible
-  length) at a lag within the bar-spacing range (0.05-0.4 m); the weaker family's value
-  (a board's plateau or a lone edge has none);
+- `periodicity`: per family, the peak of the normalised autocorrelation of its top-hat
+  projection profile at a lag within the bar-spacing range (0.05-0.4 m); the weaker
+  family's value (a board's plateau or a lone edge has none);
 - `crossings`: candidate crossings (pairs of bars) whose centre and at least three in-view
   arms are occupied and empty beside (GridDetector's `_support`);
 - `coverage`: the share of the band's occupied cells that lie on a found bar (a board or
@@ -135,17 +134,12 @@ def _families(occ: npt.NDArray[np.uint8], sets: tuple[BarSet, BarSet], tol_deg: 
 def periodicity(
     profile: npt.NDArray[np.float64], cell_m: float, params: EvidenceParams
 ) -> tuple[float, float]:
-    """(peak of the normalised autocorrelation of the square root of the top-hat profile
-    within the spacing range, its lag in m). A plateau (a board) has no top-hat; one edge
-    has no second peak."""
+    """(peak of the normalised autocorrelation of the top-hat profile within the spacing
+    range, its lag in m). A plateau (a board) has no top-hat; one edge has no second peak."""
     background = uniform_filter1d(profile, size=int(0.06 / cell_m) | 1, mode="nearest")
     th = np.clip(profile - background, 0.0, None)
     # Spacings are not exact (bowed bars, hand-placed meshes): tolerate a bar diameter.
     th = gaussian_filter1d(th, max(1.0, 0.5 * params.bar_diameter_m[0] / cell_m))
-    # A bar's peak grows with its visible length. Where a plate, the tool or the view's
-    # edge hides most of the bars but one, the raw autocorrelation reads that one bar
-    # against itself; the square root weighs each bar nearer to once.
-    th = np.sqrt(th)
     lo_lag = int(params.spacing_m[0] / cell_m)
     hi_lag = min(len(th) - 1, int(np.ceil(params.spacing_m[1] / cell_m)))
     r0 = float(th @ th)

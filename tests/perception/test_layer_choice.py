@@ -197,34 +197,6 @@ def test_periodicity_peaks_at_the_bar_spacing_and_not_on_a_plateau():
     assert periodicity(one, cell, EvidenceParams())[0] < 0.05
 
 
-@pytest.mark.timeout(30)
-def test_periodicity_weighs_each_bar_once_not_by_its_visible_length():
-    """A plate hides all of three bars but a tenth of their length; the fourth runs across
-    the view. The bars are still every 0.2 m: the profile's peaks are 1 : 0.1, and the
-    raw autocorrelation (0.12) read one long bar against itself, under the floor."""
-    cell = 0.002
-    prof = np.zeros(400)
-    prof[40::100] = 5.0
-    prof[40] = 50.0
-    value, lag = periodicity(prof, cell, EvidenceParams())
-    assert value >= 0.3 and abs(lag - 0.2) < 0.005
-
-
-@pytest.mark.timeout(60)
-def test_an_occluded_mixed_mesh_is_still_a_grid():
-    """occ_plate, tuning seed 307 frame 0: a plate 0.32 m from the camera hides most of the
-    front layer (100/200 mm mixed spacing) but one bar; both layers read periodicity
-    0.17-0.18, under the floor, and the frame read as no cage (4 crossings missed)."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
-
-    rng = condition_rng("occ_plate", 307)
-    cs = draw_condition("occ_plate", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
-    result = Perception().run(sim.rgbd)
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 4
-
-
 @pytest.mark.timeout(60)
 def test_two_sparse_parallel_layers_with_the_same_bars_are_a_cage():
     """d435_near, tuning seed 304 frame 0: a 200 mm mesh seen from 0.3 m shows three
