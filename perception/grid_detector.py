@@ -122,7 +122,7 @@ class MidHeightModel:
     """The mid-surface height above a layer's surface, h(u, v) = c . (1, du, dv, du^2,
     du dv, dv^2) about (u0, v0), clamped to the heights read [lo_m, hi_m]; `span_m` is
     the smaller extent of the readings along u and v, `rows_across` the rows they form
-    across their narrower direction (`rows_across`)."""
+    across their narrower direction (the function `rows_across`)."""
 
     coef: npt.NDArray[np.float64]
     u0: float

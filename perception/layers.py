@@ -456,9 +456,19 @@ def _same_bars(c: LayerCandidate, grid: LayerCandidate, band_m: float) -> bool:
         return False
     if ev.families <= 0.0 or ev.crossings < OUTER_MIN_CROSSINGS:
         return False
-    cos_tol = np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))
-    mine, theirs = np.asarray(ev.bar_directions), np.asarray(ref.bar_directions)
-    return bool((np.abs(mine @ theirs.T).max(axis=1) >= cos_tol).all())
+    return bool(_matched_families(c, grid).all())
+
+
+def _matched_families(c: LayerCandidate, other: LayerCandidate) -> npt.NDArray[np.bool_]:
+    """Per bar family of `c`: whether one of `other`'s runs within `OUTER_FAMILY_TOL_DEG`
+    of it (none where either lacks its two families)."""
+    if len(c.evidence.bar_directions) != 2 or len(other.evidence.bar_directions) != 2:
+        return np.zeros(0, dtype=bool)
+    mine = np.asarray(c.evidence.bar_directions)
+    theirs = np.asarray(other.evidence.bar_directions)
+    return np.asarray(
+        np.abs(mine @ theirs.T).max(axis=1) >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))
+    )
 
 
 #: A layer below the floor spans at least this share of the view's width or height: seen
@@ -750,7 +760,7 @@ def _semantic_choice(
         # the layer behind it is never tied through it.
         if len(dets) >= params.min_detections or i == outer:
             search.chosen = i
-            return _chosen(cloud, top, dets, detector, params, rng, search)
+            return _chosen(cloud, top, dets, detector, params, rng, search, evidence_params)
         if fallback is None:
             fallback = (i, top, dets)
             fallback_state = _detector_state(detector)
@@ -767,7 +777,9 @@ def _semantic_choice(
                 # (it was the best grid while the rest were unscored): that one is tied.
                 search.chosen = outer
                 _restore_detector(detector, fallback_state)
-                return _chosen(cloud, fallback[1], fallback[2], detector, params, rng, search)
+                return _chosen(
+                    cloud, fallback[1], fallback[2], detector, params, rng, search, evidence_params
+                )
     if fallback is None:
         curved = _curved_from_strips(cloud, scored, detector, params, rng, evidence_params, search)
         if curved is not None:
@@ -788,6 +800,7 @@ def _chosen(
     params: LayerParams,
     rng: np.random.Generator,
     search: LayerSearch,
+    evidence_params: EvidenceParams,
 ) -> tuple[TopLayer, list[Detection]]:
     """The chosen plane's layer as it is tied: with its mid-plane, the cylinder through
     it where that holds clearly more (`_curved_or_flat`) or the column cage in front of
@@ -798,7 +811,9 @@ def _chosen(
         cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
     )
     if top.surface is None:
-        top, dets = _cylinder_in_front(cloud, top, dets, detector, params, rng, search)
+        top, dets = _cylinder_in_front(
+            cloud, top, dets, detector, params, rng, search, evidence_params
+        )
     top, dets = _whole_bars(cloud, top, dets, detector, params)
     return _parallel_tilt(top, detector, search), dets
 
@@ -815,11 +830,12 @@ def _cylinder_in_front(
     params: LayerParams,
     rng: np.random.Generator,
     search: LayerSearch,
+    evidence_params: EvidenceParams,
 ) -> tuple[TopLayer, list[Detection]]:
     """The flat winner, or the column cage in front of it: a grid nearer than the winner's
     nearest points by two bands, not parallel to it (beyond `front_parallel_deg`; the
     layers of a flat cage are parallel, and the outer-layer rule has them) and carrying
-    one of its bar families (`_shares_a_family`: the cage's longitudinal bars) is tried
+    one of its bar families (`_matched_families`: the cage's longitudinal bars) is tried
     as the seed of a cylinder (`_curved_or_flat`); the cylinder is tied where it holds
     `min_detections` and its layer passes the grid floor (`_curved_is_grid`).
 
@@ -830,28 +846,28 @@ def _cylinder_in_front(
     tool's jaws at 0.29 m (two crossings, 50 deg to the cage) seeded a 1 m cylinder
     through the cage with 7 crossings (occ_jaw tuning seed 302), and a pipe across the
     cage one of 6, 4 of them false (occ_pipe 314)."""
-    if not params.curved or not len(top.points_cam):
+    if not params.curved or not len(top.points_cam) or search.chosen is None:
         return top, dets
-    from perception.layer_evidence import EvidenceParams
-
-    evidence_params = EvidenceParams()
-    winner = search.scored[search.chosen] if search.chosen is not None else None
-    near = float(np.percentile(np.linalg.norm(top.points_cam[::7], axis=1), 2.0))
+    winner = search.scored[search.chosen]
     max_angle = np.deg2rad(params.front_parallel_deg)
+    # The candidates' own tests first: most frames have none, and skip the layer's points.
+    tilted = [
+        (i, c)
+        for i, c in enumerate(search.scored)
+        if c.evidence.is_grid
+        and c.plane.angle_to(top.plane) > max_angle
+        and _matched_families(c, winner).any()
+    ]
+    if not tilted:
+        return top, dets
+    near = _nearest_m(top)
     strips = sorted(
-        (
-            c
-            for c in search.scored
-            if c.evidence.is_grid
-            and c.distance_m < near - 2.0 * params.band_m
-            and c.plane.angle_to(top.plane) > max_angle
-            and _shares_a_family(c, winner)
-        ),
-        key=lambda c: c.distance_m,
+        ((i, c) for i, c in tilted if c.distance_m < near - 2.0 * params.band_m),
+        key=lambda ic: ic[1].distance_m,
     )[:MAX_FRONT_STRIPS]
     state = _detector_state(detector)
     n_notes = len(search.notes)
-    for c in strips:
+    for i, c in strips:
         strip = cloud.layer(c.plane, params.band_m, "semantic")
         strip_dets = detector.detect(strip)
         curved, curved_dets = _curved_or_flat(
@@ -867,7 +883,7 @@ def _cylinder_in_front(
                 f"{np.degrees(c.plane.angle_to(top.plane)):.0f} deg to the plane chosen "
                 f"behind it, is the near side of a cylinder with {len(curved_dets)} crossings"
             )
-            search.chosen = next(i for i, x in enumerate(search.scored) if x is c)
+            search.chosen = i
             return curved, curved_dets
         # A cylinder not taken leaves no note of it.
         del search.notes[n_notes:]
@@ -1005,13 +1021,15 @@ def _paired_layers(
             and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
         )
 
-    sparse = sorted((c for c in scored if sparse_layer(c)), key=lambda c: c.distance_m)
+    sparse = sorted(
+        ((i, c) for i, c in enumerate(scored) if sparse_layer(c)), key=lambda ic: ic[1].distance_m
+    )
     max_angle = np.deg2rad(params.front_parallel_deg)
-    for k, near in enumerate(sparse):
+    for k, (i, near) in enumerate(sparse):
         partner = next(
             (
                 far
-                for far in sparse[k + 1 :]
+                for _, far in sparse[k + 1 :]
                 if far.plane.angle_to(near.plane) <= max_angle
                 and abs(far.plane.d - near.plane.d) <= PAIR_MAX_GAP_M
                 and _same_bars(near, far, params.band_m)
@@ -1026,26 +1044,14 @@ def _paired_layers(
         if len(dets) < OUTER_MIN_CROSSINGS:
             _restore_detector(detector, state)
             continue
-        search.chosen = next(i for i, x in enumerate(scored) if x is near)
+        search.chosen = i
         search.notes.append(
             f"paired layers: no plane is a grid, but the layers at {near.distance_m:.2f} and "
             f"{partner.distance_m:.2f} m carry the same two bar families; the nearer is tied "
             f"({len(dets)} crossings)"
         )
-        return _chosen(cloud, top, dets, detector, params, rng, search)
+        return _chosen(cloud, top, dets, detector, params, rng, search, evidence_params)
     return None
-
-
-def _shares_a_family(c: LayerCandidate, other: LayerCandidate | None) -> bool:
-    """Whether `c` carries one of `other`'s two bar families (within
-    `OUTER_FAMILY_TOL_DEG`): a column cage's longitudinal bars, in every strip of it."""
-    if other is None or len(c.evidence.bar_directions) != 2:
-        return False
-    if len(other.evidence.bar_directions) != 2:
-        return False
-    mine = np.asarray(c.evidence.bar_directions)
-    theirs = np.asarray(other.evidence.bar_directions)
-    return bool(np.abs(mine @ theirs.T).max() >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG)))
 
 
 def _curved_is_grid(
@@ -1084,7 +1090,7 @@ def _strip_in_front(
     surface at 1.0 m)."""
     if layer.surface is None or not len(layer.points_cam):
         return None
-    dist = float(np.percentile(np.linalg.norm(layer.points_cam[::7], axis=1), 2.0))
+    dist = _nearest_m(layer)
     ahead = [
         c
         for c in scored
@@ -1093,6 +1099,12 @@ def _strip_in_front(
         and c.distance_m < dist - 2.0 * params.band_m
     ]
     return min(ahead, key=lambda c: c.distance_m) if ahead else None
+
+
+def _nearest_m(layer: TopLayer) -> float:
+    """The distance of a layer's nearest points (the 2nd percentile: a cage's own near
+    strip lies there, a candidate in front lies two bands nearer)."""
+    return float(np.percentile(np.linalg.norm(layer.points_cam[::7], axis=1), 2.0))
 
 
 def _two_families(c: LayerCandidate, evidence_params: EvidenceParams) -> bool:
