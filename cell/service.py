@@ -581,6 +581,7 @@ def ask(
     kwargs: dict[str, Any] = {"timeout": timeout_s}
     if payload is not None:
         kwargs["payload"] = payload
+    t0_s = time.monotonic()
     for reply in session.get(key, **kwargs):
         if reply.ok is not None:
             return dict(json.loads(reply.ok.payload.to_bytes()))
@@ -593,6 +594,11 @@ def ask(
             raise RemoteError(str(body["code"]), str(body["message"]))
         except (ValueError, KeyError, TypeError):
             raise RemoteError("error", raw.decode("utf-8", "replace")) from None
+    if time.monotonic() - t0_s < 0.5 * timeout_s:
+        # zenoh ends a query at once where no queryable matches the key.
+        raise ServiceError(
+            f"nothing answers at {key} (no service declared there, or not reachable yet)"
+        )
     raise ServiceError(
         f"no answer from {key} within {timeout_s} s (is the service running and reachable?)"
     )

@@ -107,8 +107,22 @@ class Site:
         self.cells: list[FakeCell] = []
 
     def start_coordinator(self) -> SiteCoordinator:
+        """The coordinator, once its API answers through the router. A query sent before
+        its queryable has reached the router matches nothing and returns at once with no
+        reply, which a test would read as a dead coordinator (a race a loaded CI machine
+        loses)."""
+        from cell.service import ServiceError
+
         self.coordinator = SiteCoordinator(self.config).start()
-        return self.coordinator
+        deadline = time.monotonic() + 10.0
+        while True:
+            try:
+                self.ask("api/state")
+                return self.coordinator
+            except ServiceError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
 
     def cell(self, cell_id: str, y_m: float, **kw: Any) -> FakeCell:
         c = FakeCell(cell_id, self.endpoint, y_m, **kw)

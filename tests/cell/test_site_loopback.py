@@ -59,6 +59,16 @@ class LoopSite:
         self.client = zenoh.open(session_config("client", [], [self.ep]))
         self.services: list[CellService] = []
         self.procs: list[subprocess.Popen[bytes]] = []
+        _wait(self._answers, "the coordinator's API through the router", 10.0)
+
+    def _answers(self) -> bool:
+        # A query sent before the coordinator's queryable reaches the router matches
+        # nothing and returns at once with no reply.
+        try:
+            self.ask("api/state")
+            return True
+        except ServiceError:
+            return False
 
     def cell_data(self, cell_id: str, zone: int) -> dict[str, Any]:
         y = self.layout[zone].centre_y_m
