@@ -789,7 +789,9 @@ def _semantic_choice(
     # detector on an unfamiliar view): the best grid is still the tying layer.
     search.chosen = fallback[0]
     _restore_detector(detector, fallback_state)
-    return fallback[1], fallback[2]
+    return _cylinder_before_grid(
+        cloud, fallback[1], fallback[2], detector, params, rng, search, evidence_params
+    )
 
 
 def _chosen(
@@ -812,6 +814,10 @@ def _chosen(
     )
     if top.surface is None:
         top, dets = _cylinder_in_front(
+            cloud, top, dets, detector, params, rng, search, evidence_params
+        )
+    if top.surface is None:
+        top, dets = _cylinder_before_grid(
             cloud, top, dets, detector, params, rng, search, evidence_params
         )
     top, dets = _whole_bars(cloud, top, dets, detector, params)
@@ -947,17 +953,25 @@ def _curved_from_strips(
     rng: np.random.Generator,
     evidence_params: EvidenceParams,
     search: LayerSearch,
+    clear_of: Plane | None = None,
 ) -> tuple[TopLayer, list[Detection]] | None:
     """A cylindrical cage seen close up: the plane through it holds a strip too narrow to
     read as a grid (two or three longitudinal bars: no periodicity). A candidate with two
     bar families at a grid's angle seeds a cylinder along each family; the cylinder's layer
-    must itself pass the grid floor and hold `min_detections` crossings."""
+    must itself pass the grid floor and hold `min_detections` crossings, and with
+    `clear_of` (a plane behind the strips) every crossing must lie two bands in front of
+    that plane."""
     if not params.curved:
         return None
     from perception.curved_layers import cylinder_layer
 
     seeds = sorted(
-        (c for c in scored if _two_families(c, evidence_params)),
+        (
+            c
+            for c in scored
+            if _two_families(c, evidence_params)
+            and (clear_of is None or (not c.evidence.is_grid and c.plane.d < clear_of.d))
+        ),
         key=lambda c: c.distance_m,
     )[:MAX_CURVE_SEEDS]
     best: tuple[TopLayer, list[Detection]] | None = None
@@ -971,6 +985,8 @@ def _curved_from_strips(
         if not _curved_is_grid(cloud, layer, params, rng, evidence_params):
             continue
         layer, dets = _refined_cylinder(cloud, layer, detector, params)
+        if clear_of is not None and not _clear_in_front(detector, clear_of, params.band_m):
+            continue
         if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
             best, best_state = (layer, dets), _detector_state(detector)
     if best is not None:
@@ -978,10 +994,74 @@ def _curved_from_strips(
         _restore_detector(detector, best_state)
         assert isinstance(best[0].surface, CylinderSurface)
         search.notes.append(
-            f"curved layer: no plane is a grid, but a cylinder of radius "
-            f"{best[0].surface.radius_m:.3f} m through a strip is, with {len(best[1])} crossings"
+            f"curved layer: {'no plane is a grid' if clear_of is None else 'a plane far behind is a grid'}, "
+            f"but a cylinder of radius {best[0].surface.radius_m:.3f} m through a strip "
+            f"in front is, with {len(best[1])} crossings"
         )
     return best
+
+
+def _clear_in_front(detector: LayerDetector, plane: Plane, band_m: float) -> bool:
+    """Whether every crossing the detector last found lies two bands nearer the camera
+    than `plane` (none found: no)."""
+    crossings = getattr(detector, "last_crossings_cam", [])
+    if not len(crossings):
+        return False
+    p = np.asarray(crossings, np.float64)
+    # Heights toward the camera: the camera (origin) is on the side where n.x + d > 0.
+    heights = (p @ plane.n + plane.d) * np.sign(plane.d)
+    return bool(np.all(heights > 2.0 * band_m))
+
+
+def _cylinder_before_grid(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+    rng: np.random.Generator,
+    search: LayerSearch,
+    evidence_params: EvidenceParams,
+) -> tuple[TopLayer, list[Detection]]:
+    """The chosen flat grid, or a column cage in front of it: where strips below the grid
+    floor with two bar families and `OUTER_MIN_CROSSINGS` crossings lie two bands nearer
+    than the grid's nearest points, they seed cylinders as where no plane is a grid
+    (`_curved_from_strips`), and one is tied where every crossing of it lies two bands in
+    front of the grid.
+
+    Why: a ToF camera reads a wall 1.5 m behind a small column cage as a grid of the
+    pixel axes, while the cage's near strips, 0.5 m from the camera, show two to four
+    crossings each; the wall was tied: 3 false crossings, none of the cage's (cylinder_tof
+    tuning seed 463/1). The clearance keeps the flat cage where a strip in front of it
+    (the tool's jaws, a pipe) seeds a cylinder through that cage, which takes the cage's
+    own crossings for its own (occ_jaw tuning seed 302/0, occ_pipe 314/1)."""
+    if not params.curved or not len(top.points_cam) or search.chosen is None:
+        return top, dets
+    near = _nearest_m(top)
+    if not any(
+        not c.evidence.is_grid
+        and c.evidence.crossings >= OUTER_MIN_CROSSINGS
+        and _two_families(c, evidence_params)
+        and c.distance_m < near - 2.0 * params.band_m
+        for c in search.scored
+    ):
+        return top, dets
+    state = _detector_state(detector)
+    chosen = search.chosen
+    front = [
+        c
+        for c in search.scored
+        if c.evidence.crossings >= OUTER_MIN_CROSSINGS and c.distance_m < near - 2.0 * params.band_m
+    ]
+    curved = _curved_from_strips(
+        cloud, front, detector, params, rng, evidence_params, search, clear_of=top.plane
+    )
+    if curved is None:
+        _restore_detector(detector, state)
+        search.chosen = chosen
+        return top, dets
+    search.chosen = None
+    return curved
 
 
 #: Two candidates below the floor whose planes lie at most this far apart (m) can be the
@@ -1342,6 +1422,14 @@ def _curved_or_flat(
     surface = _best_cylinder(cloud, top.plane, directions, params, rng)
     if surface is None:
         return top, dets
+    inside = _grid_inside(cloud, top, surface, search, params.band_m)
+    if inside is not None:
+        search.notes.append(
+            f"flat layer: no cylinder of radius {surface.radius_m:.3f} m through it, since "
+            f"a grid parallel to it lies {inside.plane.d - top.plane.d:.3f} m behind, "
+            f"inside that cylinder"
+        )
+        return top, dets
     flat_state = _detector_state(detector)
     curved, curved_dets = _refined_cylinder(
         cloud, cylinder_layer(cloud.frame, surface, params.band_m), detector, params
@@ -1354,6 +1442,38 @@ def _curved_or_flat(
         return curved, curved_dets
     _restore_detector(detector, flat_state)
     return top, dets
+
+
+def _grid_inside(
+    cloud: Cloud, top: TopLayer, surface: CylinderSurface, search: LayerSearch, band_m: float
+) -> LayerCandidate | None:
+    """A grid behind the layer, parallel to it, nearer behind it than the cylinder's
+    radius and mostly off the cylinder (`GRID_OFF_CYLINDER_FRACTION` of its points): the
+    back layer of a flat cage. A cylinder fitted through a close flat layer's strip bends
+    into such a back layer at the view's edges and takes its crossings for its own
+    (d435_near tuning seed 421/0: a 0.39 m cylinder through a front layer at 0.28 m and
+    the grid 0.16 m behind it, 2 of 4 crossings false). A plane cut through a column
+    cage's flanks lies inside its radius too, but on the cylinder."""
+    for c in search.scored:
+        gap_m = c.plane.d - top.plane.d
+        if not (
+            c.evidence.is_grid
+            and band_m < gap_m < surface.radius_m
+            and np.degrees(c.plane.angle_to(top.plane)) <= PARALLEL_MAX_DEG
+        ):
+            continue
+        pts = cloud.sub_layer(c.plane, band_m).points_cam
+        if not len(pts):
+            continue
+        on = float(np.mean(np.abs(surface.to_uvh(pts)[:, 2]) <= band_m))
+        if on < 1.0 - GRID_OFF_CYLINDER_FRACTION:
+            return c
+    return None
+
+
+#: ... of its points outside the cylinder's band: a flat back layer the cylinder only
+#: meets at the view's edges.
+GRID_OFF_CYLINDER_FRACTION = 0.5
 
 
 def segment_near_to_far(

@@ -239,6 +239,54 @@ OWN_BAR_NEAREST_TOL_M = 0.005
 FRONT_FACE_PERCENTILE = 95.0
 
 
+def _band_on_surface(
+    frame: RGBDFrame, surface: Surface, band: UnmeasuredBand
+) -> npt.NDArray[np.float64] | None:
+    """The band's centre line cast onto the layer's surface, as (N, 3) surface
+    coordinates (u, v, height); None where fewer than 8 of its rays meet the surface."""
+    p = surface.ray_intersection(frame.intrinsics.rays(_centre_line_px(band, frame)))
+    p = p[np.isfinite(p).all(axis=1) & (p[:, 2] > 0)]
+    return None if len(p) < 8 else surface.to_uvh(p)
+
+
+def _surface_direction(uvh: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """The unit (u, v) direction of points along a line on the surface."""
+    uv = uvh[:, :2] - uvh[:, :2].mean(axis=0)
+    return np.asarray(np.linalg.svd(uv, full_matrices=False)[2][0], np.float64)
+
+
+def _degrees_between(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> float:
+    """The angle between two undirected 2-D directions (deg, 0-90)."""
+    cos = abs(float(a @ b)) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, cos))))
+
+
+#: A band is a bar of an outer layer only where, cast onto the layer, it runs within this
+#: of one of the layer's bar families (the tolerance `layers.OUTER_FAMILY_TOL_DEG` gives
+#: two layers with the same bars): a cage's layers carry bars the same two ways, and cast
+#: between parallel planes through the camera centre a line keeps its direction (the
+#: outer layer under range of d435_near tuning seed 111: 0.2 and 1.9 deg off). Anything
+#: else under the range (a pipe or a cable across the view) is clutter in front of the
+#: layer, not a layer it would be tied through (occ_pipe tuning seeds 453/1 and 323/0:
+#: pipes of 53 and 44 mm at 0.27 m, read as bands 14-32 and 9-21 deg off the nearest
+#: family, refused layers of 8 and 10 crossings).
+ALONG_BAR_MAX_DEG = 8.0
+
+
+def along_bars(
+    frame: RGBDFrame, surface: Surface, band: UnmeasuredBand, bar_sets: Sequence[BarSet]
+) -> bool:
+    """Whether `band`, cast onto `surface`, runs along one of `bar_sets`
+    (`ALONG_BAR_MAX_DEG`); with no bar families read, every band does (the safe side)."""
+    if not bar_sets:
+        return True
+    uvh = _band_on_surface(frame, surface, band)
+    if uvh is None:
+        return True
+    direction = _surface_direction(uvh)
+    return any(_degrees_between(direction, b.direction) <= ALONG_BAR_MAX_DEG for b in bar_sets)
+
+
 def own_bar(
     frame: RGBDFrame,
     surface: Surface,
@@ -259,12 +307,10 @@ def own_bar(
     and by where it lies (the layer's spacing would put a bar there by chance)."""
     if not bar_sets or nearest_m > frame_nearest_m + OWN_BAR_NEAREST_TOL_M:
         return False
-    intr = frame.intrinsics
-    p = surface.ray_intersection(intr.rays(_centre_line_px(band, frame)))
-    p = p[np.isfinite(p).all(axis=1) & (p[:, 2] > 0)]
-    if len(p) < 8:
+    uvh = _band_on_surface(frame, surface, band)
+    if uvh is None:
         return False
-    uvh = surface.to_uvh(p)
+    intr = frame.intrinsics
     uvh[:, 2] = front_m
     z_front = float(np.median(surface.from_uvh(uvh)[:, 2]))
     if z_front > nearest_m + OWN_BAR_DEPTH_TOL_M:
@@ -275,14 +321,12 @@ def own_bar(
     lo, hi = OWN_BAR_WIDTH_RATIO
     if not lo <= band.width_px / max(expected_px, 1e-6) <= hi:
         return False
-    uv = uvh[:, :2] - uvh[:, :2].mean(axis=0)
-    direction = np.linalg.svd(uv, full_matrices=False)[2][0]
+    direction = _surface_direction(uvh)
     for bars in bar_sets:
         spacing = bars.spacing_m
         if spacing is None or spacing <= 0.0:
             continue
-        cos = abs(float(direction @ bars.direction))
-        if np.degrees(np.arccos(min(1.0, cos))) > OWN_BAR_ANGLE_DEG:
+        if _degrees_between(direction, bars.direction) > OWN_BAR_ANGLE_DEG:
             continue
         o = float(np.median(uvh[:, :2] @ bars.normal))
         k = (o - bars.offsets_m[np.argmin(np.abs(bars.offsets_m - o))]) / spacing
@@ -297,12 +341,15 @@ def bands_in_front(
     surface: Surface,
     layer_points_cam: npt.NDArray[np.float64],
     bar_sets: Sequence[BarSet] = (),
+    clutter: list[UnmeasuredBand] | None = None,
 ) -> list[UnmeasuredBand]:
     """The `unmeasured_bands` that lie in front of the layer on `surface` whose measured
     points are `layer_points_cam` (N, 3): those along which the layer, were it there,
     would have been measured (its depth on the band's centre line, in the median, within
-    what it shows elsewhere), and that are not its own front bar under the range
-    (`own_bar`, with the layer's `bar_sets` on `surface`)."""
+    what it shows elsewhere), that run along its bars (`along_bars`), and that are not its
+    own front bar under the range (`own_bar`, with the layer's `bar_sets` on `surface`).
+    Bands in front that do not run along its bars are appended to `clutter` if given
+    (something under the range across the view: not a layer, still in the tool's way)."""
     if not len(layer_points_cam):
         return []
     sub = layer_points_cam[:: max(1, len(layer_points_cam) // 5000)]
@@ -324,6 +371,10 @@ def bands_in_front(
         if z.size and float(np.median(z)) < nearest - margin:
             continue
         out.append(b)
+    across = [b for b in out if not along_bars(frame, surface, b, bar_sets)]
+    if clutter is not None:
+        clutter.extend(across)
+    out = [b for b in out if b not in across]
     if out and bar_sets:
         front_m = float(np.percentile(surface.to_uvh(sub)[:, 2], FRONT_FACE_PERCENTILE))
         valid = frame.depth_m[::4, ::4][frame.valid[::4, ::4]]

@@ -28,7 +28,7 @@ from perception.layers import (
     segment_semantic,
 )
 from perception.masks import IntersectionMask, intersection_masks
-from perception.near_occluders import bands_in_front
+from perception.near_occluders import UnmeasuredBand, bands_in_front
 from perception.order import Ordering, s_order_pixel, s_order_plane
 from perception.planes import Plane
 
@@ -230,7 +230,18 @@ class Perception:
 
         if p.check_unmeasured_bars:
             bar_sets = getattr(self.detector, "last_bar_sets", ())
-            in_front = bands_in_front(frame, top.layer_surface, top.points_cam, bar_sets)
+            across: list[UnmeasuredBand] = []
+            in_front = bands_in_front(
+                frame, top.layer_surface, top.points_cam, bar_sets, clutter=across
+            )
+            if across and not in_front:
+                diagnostics.append(
+                    f"clutter under range: {len(across)} band(s) of invalid depth cross the "
+                    f"view ({', '.join(f'{b.angle_deg:.0f}' for b in across)} deg) in front of "
+                    f"the tying layer at {_layer_distance_m(top):.2f} m, not along its bars: "
+                    "something nearer than the camera measures (a pipe, a cable), not a "
+                    "layer; the tool's path is checked against the cage, not against it"
+                )
             if in_front:
                 diagnostics.append(
                     f"bars in front without depth: {len(in_front)} band(s) of invalid depth "

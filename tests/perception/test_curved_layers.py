@@ -203,15 +203,26 @@ def test_a_large_column_cage_read_through_a_strip_is_tied_as_a_cylinder() -> Non
     assert ev["tp"] >= 0.95 * (ev["tp"] + ev["fn"])
 
 
-def test_a_cylinder_behind_the_cages_near_strips_is_refused() -> None:
+def test_a_cylinder_behind_the_cages_near_strips_is_refused(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """cylinder_tof, tuning seed 258 frame 0: the planes through the column cage's near
-    side (0.59 and 0.72 m) are strips with two bar families below the grid floor, and no
-    cylinder through them holds; the cage's far side, seen through its gaps, reads as a
-    grid at 1.8 m, and the cylinder through it (its surface at 1.0 m) held 14 crossings,
-    all false. A curved layer behind a strip carrying the cage's bars is not tied."""
+    side (0.59 and 0.72 m) are strips with two bar families below the grid floor; the
+    cage's far side, seen through its gaps, reads as a grid at 1.8 m, and the cylinder
+    through it (its surface at 1.0 m) held 14 crossings, all false. The strips in front
+    of that grid now seed the near side's own cylinder (`_cylinder_before_grid`). Where
+    none holds and the far side's cylinder is fitted (as before `_grid_inside`, which now
+    keeps it flat), a curved layer behind a strip carrying the cage's bars is not tied."""
+    import perception.layers as layers
+
     rng = condition_rng("cylinder_tof", 258)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    assert float(np.percentile(result.layer.points_cam[:, 2], 2)) < 0.6
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 3
+    monkeypatch.setattr(layers, "_cylinder_before_grid", lambda _c, top, dets, *a: (top, dets))
+    monkeypatch.setattr(layers, "_grid_inside", lambda *a: None)
     result = Perception().run(sim.rgbd)
     assert result.intersections == [] and result.layer is None
     assert result.diagnostics[0].startswith("curved layer refused: a strip")
@@ -253,3 +264,22 @@ def test_clutter_at_an_angle_in_front_of_a_flat_cage_seeds_no_column_cage(
     assert result.layer is not None and result.layer.surface is None
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
+
+
+@pytest.mark.parametrize("seed", [463, 307])
+def test_a_column_cage_in_front_of_a_far_false_grid_is_tied_as_a_cylinder(seed: int) -> None:
+    """cylinder_tof, tuning seeds 463 and 307, frame 1: the ToF reads a wall 1.5 m behind
+    a small column cage as a grid (3 and 21 false crossings tied), while the cage's near
+    strips show two to four crossings each, below the floor. Strips in front of a flat
+    grid seed cylinders whose crossings all lie clear in front of it."""
+    rng = condition_rng("cylinder_tof", seed)
+    cs = draw_condition("cylinder_tof", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[1]
+    result = Perception().run(sim.rgbd)
+    assert any(
+        n.startswith("curved layer: a plane far behind is a grid")
+        for n in result.layer_search.notes
+    )
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 2

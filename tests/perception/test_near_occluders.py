@@ -246,3 +246,41 @@ def test_a_front_layer_with_nothing_to_tie_is_scored_right_when_refused():
     assert not evaluate_frame(behind, sim, scene, cs.noise.min_range_m)["layer_ok"]
     front = PerceptionResult(Plane.make(*sim.planes_cam["front"]), [], {}, [], _Layer())
     assert evaluate_frame(front, sim, scene, cs.noise.min_range_m)["layer_ok"]
+
+
+@pytest.mark.parametrize(("seed", "frame"), [(453, 1), (323, 0)])
+def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
+    under_range_frame, seed, frame
+):
+    """occ_pipe tuning frames: a 53 and a 44 mm pipe 0.27 m from the camera, under the
+    D435's range, cross the view 9-32 deg off the layer's nearest bar family. They were
+    refused as bars in front, and none of the layers' 8 and 10 crossings was tied. A
+    cage's outer layer carries bars the layer's two ways (the seed-111 frame: still
+    refused)."""
+    from perception.near_occluders import along_bars
+
+    rng = condition_rng("occ_pipe", seed)
+    cs = draw_condition("occ_pipe", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any("bars in front without depth" in d for d in result.diagnostics)
+    assert any(d.startswith("clutter under range:") for d in result.diagnostics)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] <= 1 and ev["tp"] >= 8
+    # The pipe is found as a band, and it is not along the layer's bars.
+    top = result.layer
+    bands = unmeasured_bands(sim.rgbd, float(np.median(top.points_cam[:, 2])))
+    assert bands
+    det = Perception().detector
+    det.detect(top)
+    assert not any(along_bars(sim.rgbd, top.layer_surface, b, det.last_bar_sets) for b in bands)
+    # The outer layer's bands under range run along the layer's bars.
+    _, _, sim111 = under_range_frame
+    behind = Perception()
+    behind.params = type(behind.params)(check_unmeasured_bars=False)
+    back = behind.run(sim111.rgbd).layer
+    det.detect(back)
+    bands = unmeasured_bands(sim111.rgbd, float(np.median(back.points_cam[:, 2])))
+    assert bands and all(
+        along_bars(sim111.rgbd, back.layer_surface, b, det.last_bar_sets) for b in bands
+    )
