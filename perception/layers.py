@@ -821,7 +821,10 @@ def _chosen(
             cloud, top, dets, detector, params, rng, search, evidence_params
         )
     top, dets = _whole_bars(cloud, top, dets, detector, params)
-    return _parallel_tilt(top, detector, search), dets
+    tilted = _parallel_tilt(top, detector, search)
+    if tilted is top:
+        tilted = _bar_axes_tilt(top, detector, search)
+    return tilted, dets
 
 
 #: Strips in front of a flat winner tried as the near side of a column cage, nearest first.
@@ -936,6 +939,73 @@ def _parallel_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) 
         f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
         f"of the grid behind it at {grid.distance_m:.2f} m "
         f"({np.degrees(plane.angle_to(top.plane)):.1f} deg from its own)"
+    )
+    return replace(top, plane=plane, mid_plane=mid)
+
+
+#: A bar's axis is read from its points (`_bar_axes_tilt`) where it holds this many of
+#: the layer's full-resolution points over this length (m); a family's direction is the
+#: length-weighted mean of its bars' axes.
+AXIS_MIN_POINTS = 2000
+AXIS_MIN_LENGTH_M = 0.15
+#: ... and the normal across the two families' axes is taken within this of the plane's.
+AXIS_TILT_MAX_DEG = 8.0
+
+
+def _bar_axes_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) -> TopLayer:
+    """The chosen flat layer tilted to the normal across its two bar families' axes, where
+    its mid-plane could not be fitted through its crossings and no grid behind lends it
+    one (`_parallel_tilt`). A plane fitted to a layer's few bars seen close up tilts by
+    where they lie: one family's front faces are a bar diameter nearer than the other's,
+    and with two or three bars a family the fit leans toward whichever lies off centre
+    (d435_near tuning seeds 508/1, 512/1, 529/1 and 558/1 at 0.32 m, tied as paired
+    layers: 2.0-2.5 deg off). Each bar's axis, the main direction of its points, does not
+    depend on its diameter: the normal across the two families' axes read 0.2-0.6 deg
+    off there. Its plane and mid-plane keep their offsets through the layer's points and
+    crossings."""
+    if top.surface is not None or getattr(detector, "last_mid_plane_fitted", True):
+        return top
+    bar_sets = list(getattr(detector, "last_bar_sets", ()))
+    if len(bar_sets) != 2 or not len(top.points_cam):
+        return top
+    uv = PlaneSurface(top.plane).to_uvh(top.points_cam)[:, :2]
+    axes = []
+    for bars in bar_sets:
+        total = np.zeros(3)
+        for offset in bars.offsets_m:
+            on = np.abs(uv @ bars.normal - offset) < 0.4 * bars.diameter_m
+            if on.sum() < AXIS_MIN_POINTS:
+                continue
+            p = top.points_cam[on] - top.points_cam[on].mean(axis=0)
+            axis = np.linalg.eigh(p.T @ p)[1][:, -1]
+            length_m = float(np.ptp(p @ axis))
+            if length_m < AXIS_MIN_LENGTH_M:
+                continue
+            if total @ axis < 0:
+                axis = -axis
+            total += length_m * axis
+        if not total.any():
+            return top
+        axes.append(total / np.linalg.norm(total))
+    m = np.cross(axes[0], axes[1])
+    if np.linalg.norm(m) < np.sin(np.deg2rad(60.0)):
+        return top  # the families' axes are not at a grid's angle
+    m /= np.linalg.norm(m)
+    n = top.plane.n
+    if float(m @ n) < 0:
+        m = -m
+    tilt_deg = float(np.degrees(np.arccos(min(1.0, float(m @ n)))))
+    if tilt_deg > AXIS_TILT_MAX_DEG:
+        return top
+    plane = Plane(m.copy(), -float(np.median(top.points_cam @ m)))
+    mid = top.mid_plane
+    if mid is not None:
+        crossings = getattr(detector, "last_crossings_cam", [])
+        anchor = np.asarray(crossings) if len(crossings) else (-mid.d * mid.n)[None]
+        mid = Plane(m.copy(), -float(np.median(anchor @ m)))
+    search.notes.append(
+        f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
+        f"across its bars' axes ({tilt_deg:.1f} deg from its own)"
     )
     return replace(top, plane=plane, mid_plane=mid)
 
@@ -1160,15 +1230,32 @@ def _strip_in_front(
     params: LayerParams,
     evidence_params: EvidenceParams,
 ) -> LayerCandidate | None:
-    """The nearest candidate with two bar families at a grid's angle and
-    `OUTER_MIN_CROSSINGS` crossings that lies in front of the curved `layer` (by two bands:
-    the candidate's median distance against the layer's nearest points', their 2nd
-    percentile; a cage's own near strip lies at its nearest points). The planes through a column cage's near side
+    """`strip_in_front` of a curved `layer`. The planes through a column cage's near side
     are strips below the floor at angles to each other; the cage's far side, seen through
     its gaps, can read as a grid behind them, and a cylinder through it held 14 crossings,
     all false (cylinder_tof tuning seed 258: the cage's front at 0.59 m, the cylinder's
     surface at 1.0 m)."""
-    if layer.surface is None or not len(layer.points_cam):
+    if layer.surface is None:
+        return None
+    return strip_in_front(layer, scored, params, evidence_params)
+
+
+def strip_in_front(
+    layer: TopLayer,
+    scored: list[LayerCandidate],
+    params: LayerParams | None = None,
+    evidence_params: EvidenceParams | None = None,
+) -> LayerCandidate | None:
+    """The nearest candidate with two bar families at a grid's angle and
+    `OUTER_MIN_CROSSINGS` crossings that lies in front of `layer` (by two bands: the
+    candidate's median distance against the layer's nearest points', their 2nd
+    percentile; a cage's own near strip lies at its nearest points): bars of a cage
+    between the camera and the layer."""
+    from perception.layer_evidence import EvidenceParams
+
+    params = params or LayerParams()
+    evidence_params = evidence_params or EvidenceParams()
+    if not len(layer.points_cam):
         return None
     dist = _nearest_m(layer)
     ahead = [

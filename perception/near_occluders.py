@@ -346,10 +346,10 @@ def bands_in_front(
     """The `unmeasured_bands` that lie in front of the layer on `surface` whose measured
     points are `layer_points_cam` (N, 3): those along which the layer, were it there,
     would have been measured (its depth on the band's centre line, in the median, within
-    what it shows elsewhere), that run along its bars (`along_bars`), and that are not its
-    own front bar under the range (`own_bar`, with the layer's `bar_sets` on `surface`).
-    Bands in front that do not run along its bars are appended to `clutter` if given
-    (something under the range across the view: not a layer, still in the tool's way)."""
+    what it shows elsewhere), and that are not its own front bar under the range (`own_bar`, with the layer's `bar_sets` on `surface`).
+    Given a `clutter` list, bands in front that do not run along its bars (`along_bars`)
+    are moved there (something under the range across the view: not a layer, still in
+    the tool's way); without one they count as bars in front."""
     if not len(layer_points_cam):
         return []
     sub = layer_points_cam[:: max(1, len(layer_points_cam) // 5000)]
@@ -371,10 +371,10 @@ def bands_in_front(
         if z.size and float(np.median(z)) < nearest - margin:
             continue
         out.append(b)
-    across = [b for b in out if not along_bars(frame, surface, b, bar_sets)]
     if clutter is not None:
+        across = [b for b in out if not along_bars(frame, surface, b, bar_sets)]
         clutter.extend(across)
-    out = [b for b in out if b not in across]
+        out = [b for b in out if b not in across]
     if out and bar_sets:
         front_m = float(np.percentile(surface.to_uvh(sub)[:, 2], FRONT_FACE_PERCENTILE))
         valid = frame.depth_m[::4, ::4][frame.valid[::4, ::4]]

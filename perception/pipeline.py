@@ -26,6 +26,7 @@ from perception.layers import (
     TopLayer,
     segment_histogram,
     segment_semantic,
+    strip_in_front,
 )
 from perception.masks import IntersectionMask, intersection_masks
 from perception.near_occluders import UnmeasuredBand, bands_in_front
@@ -231,8 +232,16 @@ class Perception:
         if p.check_unmeasured_bars:
             bar_sets = getattr(self.detector, "last_bar_sets", ())
             across: list[UnmeasuredBand] = []
+            # A band across the layer's bars is clutter, not an outer layer, only where no
+            # cage's bars show between the camera and the layer: behind a column cage's
+            # near strips (its far side read as a grid) any band may be that cage's.
+            cage_ahead = strip_in_front(top, search.scored, p.layer) is not None
             in_front = bands_in_front(
-                frame, top.layer_surface, top.points_cam, bar_sets, clutter=across
+                frame,
+                top.layer_surface,
+                top.points_cam,
+                bar_sets,
+                clutter=None if cage_ahead else across,
             )
             if across and not in_front:
                 diagnostics.append(

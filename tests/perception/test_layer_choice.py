@@ -366,3 +366,29 @@ def test_no_cylinder_through_a_flat_layer_with_its_back_layer_inside(seed: int, 
     assert result.layer is not None and result.layer.surface is None
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1
+
+
+@pytest.mark.parametrize(("seed", "frame"), [(508, 1), (558, 1)])
+def test_a_close_layer_with_no_grid_behind_takes_the_normal_across_its_bars_axes(
+    seed: int, frame: int
+):
+    """d435_near tuning frames at 0.32 m, tied as paired layers (no grid behind to lean
+    on): the plane fitted to two or three bars a family read 2.0-2.2 deg off, over the
+    bench's 2 deg. The normal across the two families' bar axes reads within 0.6 deg."""
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("d435_near", seed)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    search = result.layer_search
+    assert any("normal across its bars' axes" in n for n in search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
+    n_front, _ = sim.planes_cam["front"]
+
+    def off_deg(n: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(min(1.0, abs(float(n @ n_front))))))
+
+    assert off_deg(result.layer.mid_plane.n) < 1.0
+    assert off_deg(search.scored[search.chosen].plane.n) > 2.0  # the fit it replaces
