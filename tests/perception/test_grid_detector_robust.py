@@ -239,7 +239,7 @@ def test_close_up_layer_plane_follows_the_bars_ridges(monkeypatch):
     bars a family; the plane fitted through both families' surfaces tilted 2.6 deg (past
     the 2 deg layer test). Its ridges, one offset per family, give the layer's tilt; with
     the grid behind it to lean on (`_parallel_tilt`), its plane takes that grid's tilt as
-    well."""
+    well, and without it the normal across its bars' axes."""
     import perception.layers as layers_mod
 
     rng = condition_rng("d435_near", 101)
@@ -250,8 +250,13 @@ def test_close_up_layer_plane_follows_the_bars_ridges(monkeypatch):
     top, dets = found
     assert dets and top.mid_plane is not None
     assert _layer_ok(top.plane, gt) and _layer_ok(top.mid_plane, gt)
-    # The ridges alone, the grid behind not leant on.
+    # The grid behind not leant on: the normal across the bars' axes (`_bar_axes_tilt`).
     monkeypatch.setattr(layers_mod, "PARALLEL_MAX_DEG", 0.0)
+    found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert found is not None
+    assert _layer_ok(found[0].plane, gt) and _layer_ok(found[0].mid_plane, gt)
+    # The ridges alone.
+    monkeypatch.setattr(layers_mod, "_bar_axes_tilt", lambda top, *a: top)
     found = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
     assert found is not None
     top, dets = found
