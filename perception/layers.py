@@ -929,17 +929,25 @@ def _parallel_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) 
         return top
     grid = max(behind, key=lambda c: c.evidence.crossings)
     m = grid.plane.n if float(grid.plane.n @ n) > 0 else -grid.plane.n
-    plane = Plane(m.copy(), -float(np.median(top.points_cam @ m)))
+    tilted = _retilted(top, m, detector)
+    search.notes.append(
+        f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
+        f"of the grid behind it at {grid.distance_m:.2f} m "
+        f"({np.degrees(tilted.plane.angle_to(top.plane)):.1f} deg from its own)"
+    )
+    return tilted
+
+
+def _retilted(top: TopLayer, normal: npt.NDArray[np.float64], detector: LayerDetector) -> TopLayer:
+    """`top` with its plane and mid-plane turned to `normal` (unit, on the plane's side),
+    each keeping its offset: the plane through the median of the layer's points, the
+    mid-plane through the median of the crossings (its own point where none)."""
+    plane = Plane(normal.copy(), -float(np.median(top.points_cam @ normal)))
     mid = top.mid_plane
     if mid is not None:
         crossings = getattr(detector, "last_crossings_cam", [])
         anchor = np.asarray(crossings) if len(crossings) else (-mid.d * mid.n)[None]
-        mid = Plane(m.copy(), -float(np.median(anchor @ m)))
-    search.notes.append(
-        f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
-        f"of the grid behind it at {grid.distance_m:.2f} m "
-        f"({np.degrees(plane.angle_to(top.plane)):.1f} deg from its own)"
-    )
+        mid = Plane(normal.copy(), -float(np.median(anchor @ normal)))
     return replace(top, plane=plane, mid_plane=mid)
 
 
@@ -997,17 +1005,11 @@ def _bar_axes_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) 
     tilt_deg = float(np.degrees(np.arccos(min(1.0, float(m @ n)))))
     if tilt_deg > AXIS_TILT_MAX_DEG:
         return top
-    plane = Plane(m.copy(), -float(np.median(top.points_cam @ m)))
-    mid = top.mid_plane
-    if mid is not None:
-        crossings = getattr(detector, "last_crossings_cam", [])
-        anchor = np.asarray(crossings) if len(crossings) else (-mid.d * mid.n)[None]
-        mid = Plane(m.copy(), -float(np.median(anchor @ m)))
     search.notes.append(
         f"tilt: the tying layer's few crossings read its tilt poorly; it takes the normal "
         f"across its bars' axes ({tilt_deg:.1f} deg from its own)"
     )
-    return replace(top, plane=plane, mid_plane=mid)
+    return _retilted(top, m, detector)
 
 
 #: Strips (candidates with two bar families but below the grid floor) tried as the seed
@@ -1108,21 +1110,18 @@ def _cylinder_before_grid(
     if not params.curved or not len(top.points_cam) or search.chosen is None:
         return top, dets
     near = _nearest_m(top)
-    if not any(
-        not c.evidence.is_grid
-        and c.evidence.crossings >= OUTER_MIN_CROSSINGS
-        and _two_families(c, evidence_params)
-        and c.distance_m < near - 2.0 * params.band_m
-        for c in search.scored
-    ):
-        return top, dets
-    state = _detector_state(detector)
-    chosen = search.chosen
     front = [
         c
         for c in search.scored
-        if c.evidence.crossings >= OUTER_MIN_CROSSINGS and c.distance_m < near - 2.0 * params.band_m
+        if not c.evidence.is_grid
+        and c.evidence.crossings >= OUTER_MIN_CROSSINGS
+        and _two_families(c, evidence_params)
+        and c.distance_m < near - 2.0 * params.band_m
     ]
+    if not front:
+        return top, dets
+    state = _detector_state(detector)
+    chosen = search.chosen
     curved = _curved_from_strips(
         cloud, front, detector, params, rng, evidence_params, search, clear_of=top.plane
     )

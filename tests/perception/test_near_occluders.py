@@ -286,13 +286,16 @@ def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
     )
 
 
-def test_a_band_across_the_bars_behind_a_column_cages_strips_still_counts():
-    """cylinder_tof, tuning seed 552 frame 1: the far side of a column cage at 1.0 m reads
-    as a grid behind the near side's strips (0.56-0.64 m, two bar families), and a band
-    under the ToF's range crosses the view 31 deg off the far side's bars. Taken for
-    clutter, the far side was tied through the cage: 20 false crossings. Where a cage's
-    bars show in front of the layer, every band counts."""
-    rng = condition_rng("cylinder_tof", 552)
+@pytest.mark.parametrize("seed", [552, 636])
+def test_a_band_across_the_bars_of_a_column_cage_still_counts(seed: int):
+    """cylinder_tof tuning frames. Seed 552 frame 1: the far side of a column cage at
+    1.0 m reads as a grid behind the near side's strips (0.56-0.64 m, two bar families),
+    and a band under the ToF's range crosses the view 31 deg off the far side's bars.
+    Taken for clutter, the far side was tied through the cage: 20 false crossings. Where
+    a cage's bars show in front of the layer, every band counts. Seed 636 frame 1: a
+    cylinder tied past such a band, 2 false crossings; on a curved layer every band
+    counts too."""
+    rng = condition_rng("cylinder_tof", seed)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = list(render_condition(cs, rng))[1]
     result = Perception().run(sim.rgbd)
