@@ -346,8 +346,8 @@ def bands_in_front(
     """The `unmeasured_bands` that lie in front of the layer on `surface` whose measured
     points are `layer_points_cam` (N, 3): those along which the layer, were it there,
     would have been measured (its depth on the band's centre line, in the median, within
-    what it shows elsewhere), and that are not its own front bar under the range (`own_bar`, with the layer's `bar_sets` on `surface`).
-    Given a `clutter` list, bands in front that do not run along its bars (`along_bars`)
+    what it shows elsewhere), and that are not its own front bar under the range
+    (`own_bar`, with the layer's `bar_sets` on `surface`). Given a `clutter` list, bands in front that do not run along its bars (`along_bars`)
     are moved there (something under the range across the view: not a layer, still in
     the tool's way); without one they count as bars in front."""
     if not len(layer_points_cam):
