@@ -984,7 +984,8 @@ def _bar_axes_tilt(top: TopLayer, detector: LayerDetector, search: LayerSearch) 
             on = np.abs(uv @ bars.normal - offset) < 0.4 * bars.diameter_m
             if on.sum() < AXIS_MIN_POINTS:
                 continue
-            p = top.points_cam[on] - top.points_cam[on].mean(axis=0)
+            p = top.points_cam[on]
+            p = p - p.mean(axis=0)
             axis = np.linalg.eigh(p.T @ p)[1][:, -1]
             length_m = float(np.ptp(p @ axis))
             if length_m < AXIS_MIN_LENGTH_M:
@@ -1038,12 +1039,7 @@ def _curved_from_strips(
     from perception.curved_layers import cylinder_layer
 
     seeds = sorted(
-        (
-            c
-            for c in scored
-            if _two_families(c, evidence_params)
-            and (clear_of is None or (not c.evidence.is_grid and c.plane.d < clear_of.d))
-        ),
+        (c for c in scored if _two_families(c, evidence_params)),
         key=lambda c: c.distance_m,
     )[:MAX_CURVE_SEEDS]
     best: tuple[TopLayer, list[Detection]] | None = None
@@ -1065,10 +1061,10 @@ def _curved_from_strips(
         # The detector's measurements are the returned layer's, not the last seed's.
         _restore_detector(detector, best_state)
         assert isinstance(best[0].surface, CylinderSurface)
+        grids = "no plane is a grid" if clear_of is None else "a plane far behind is a grid"
         search.notes.append(
-            f"curved layer: {'no plane is a grid' if clear_of is None else 'a plane far behind is a grid'}, "
-            f"but a cylinder of radius {best[0].surface.radius_m:.3f} m through a strip "
-            f"in front is, with {len(best[1])} crossings"
+            f"curved layer: {grids}, but a cylinder of radius {best[0].surface.radius_m:.3f} m "
+            f"through a strip in front is, with {len(best[1])} crossings"
         )
     return best
 
@@ -1109,14 +1105,10 @@ def _cylinder_before_grid(
     own crossings for its own (occ_jaw tuning seed 302/0, occ_pipe 314/1)."""
     if not params.curved or not len(top.points_cam) or search.chosen is None:
         return top, dets
-    near = _nearest_m(top)
     front = [
         c
-        for c in search.scored
-        if not c.evidence.is_grid
-        and c.evidence.crossings >= OUTER_MIN_CROSSINGS
-        and _two_families(c, evidence_params)
-        and c.distance_m < near - 2.0 * params.band_m
+        for c in _strips_ahead(top, search.scored, params, evidence_params)
+        if not c.evidence.is_grid and c.plane.d < top.plane.d
     ]
     if not front:
         return top, dets
@@ -1252,19 +1244,30 @@ def strip_in_front(
     between the camera and the layer."""
     from perception.layer_evidence import EvidenceParams
 
-    params = params or LayerParams()
-    evidence_params = evidence_params or EvidenceParams()
+    ahead = _strips_ahead(
+        layer, scored, params or LayerParams(), evidence_params or EvidenceParams()
+    )
+    return min(ahead, key=lambda c: c.distance_m) if ahead else None
+
+
+def _strips_ahead(
+    layer: TopLayer,
+    scored: list[LayerCandidate],
+    params: LayerParams,
+    evidence_params: EvidenceParams,
+) -> list[LayerCandidate]:
+    """The candidates with two bar families at a grid's angle and `OUTER_MIN_CROSSINGS`
+    crossings lying two bands nearer than `layer`'s nearest points (`strip_in_front`)."""
     if not len(layer.points_cam):
-        return None
+        return []
     dist = _nearest_m(layer)
-    ahead = [
+    return [
         c
         for c in scored
         if _two_families(c, evidence_params)
         and c.evidence.crossings >= OUTER_MIN_CROSSINGS
         and c.distance_m < dist - 2.0 * params.band_m
     ]
-    return min(ahead, key=lambda c: c.distance_m) if ahead else None
 
 
 def _nearest_m(layer: TopLayer) -> float:
