@@ -91,7 +91,11 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         return np.asarray(cv2.warpAffine(img, turn(angle), (size, size), flags=cv2.INTER_NEAREST))
 
     def turn(angle: float) -> npt.NDArray[np.float64]:
-        M = np.asarray(cv2.getRotationMatrix2D(centre, 90.0 - float(angle), 1.0), np.float64)
+        # OpenCV's positive angle turns the image counter-clockwise on screen (rows run
+        # down): a direction `angle` from +x toward +y comes to +y when turned by
+        # angle - 90 (90 - angle would mirror it, and the centre line would cross an
+        # oblique band instead of running along it).
+        M = np.asarray(cv2.getRotationMatrix2D(centre, float(angle) - 90.0, 1.0), np.float64)
         M[:, 2] += np.array([size / 2.0 - centre[0], size / 2.0 - centre[1]])
         return M
 
@@ -265,10 +269,10 @@ def _degrees_between(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> 
 #: of one of the layer's bar families (the tolerance `layers.OUTER_FAMILY_TOL_DEG` gives
 #: two layers with the same bars): a cage's layers carry bars the same two ways, and cast
 #: between parallel planes through the camera centre a line keeps its direction (the
-#: outer layer under range of d435_near tuning seed 111: 0.2 and 1.9 deg off). Anything
+#: outer layer under range of d435_near tuning seed 111: 0.1-1.1 deg off). Anything
 #: else under the range (a pipe or a cable across the view) is clutter in front of the
 #: layer, not a layer it would be tied through (occ_pipe tuning seeds 453/1 and 323/0:
-#: pipes of 53 and 44 mm at 0.27 m, read as bands 14-32 and 9-21 deg off the nearest
+#: pipes of 53 and 44 mm at 0.27 m, read as bands 10-28 and 12-25 deg off the nearest
 #: family, refused layers of 8 and 10 crossings).
 ALONG_BAR_MAX_DEG = 8.0
 

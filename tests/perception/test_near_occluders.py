@@ -60,6 +60,30 @@ def test_bars_under_range_between_the_coarse_angles_are_found():
     assert 24.0 <= bands[0].width_px <= 40.0
 
 
+@pytest.mark.parametrize("angle_deg", [30.0, 60.0, 100.0, 150.0])
+def test_an_oblique_band_is_read_at_its_own_angle_and_its_centre_line_runs_along_it(
+    angle_deg: float,
+):
+    """Angles count from image x toward image y (rows down). The search once turned the
+    image the other way: a band at 30 deg read 150 deg, its centre line crossed it (2 %
+    of the line invalid), and the depth test and the along-the-bars test read the wrong
+    pixels (cylinder_tof 6/1: a column cage's own near bar, 94 deg in the image, read
+    84 deg, 10 deg off its family, and refused the layer)."""
+    from perception.near_occluders import _centre_line_px
+
+    depth = _wall(1.5)
+    rows, cols = np.mgrid[0 : INTR.height, 0 : INTR.width]
+    a = np.deg2rad(angle_deg)
+    across = np.abs(-(cols - 640.0) * np.sin(a) + (rows - 360.0) * np.cos(a))
+    depth[across < 14.0] = 0.0
+    frame = _frame(depth)
+    bands = unmeasured_bands(frame, 0.55)
+    assert len(bands) == 1 and abs(bands[0].angle_deg - angle_deg) <= 1.0
+    line = _centre_line_px(bands[0], frame)
+    assert len(line) > 20
+    assert (~frame.valid)[line[:, 1].astype(int), line[:, 0].astype(int)].mean() > 0.95
+
+
 def test_speckle_shadows_and_board_edges_are_not_bars():
     depth = _wall(1.5)
     rng = np.random.default_rng(2)
@@ -253,7 +277,7 @@ def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
     under_range_frame, seed, frame
 ):
     """occ_pipe tuning frames: a 53 and a 44 mm pipe 0.27 m from the camera, under the
-    D435's range, cross the view 9-32 deg off the layer's nearest bar family. They were
+    D435's range, cross the view 10-28 deg off the layer's nearest bar family. They were
     refused as bars in front, and none of the layers' 8 and 10 crossings was tied. A
     cage's outer layer carries bars the layer's two ways (the seed-111 frame: still
     refused)."""
@@ -286,15 +310,15 @@ def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
     )
 
 
-@pytest.mark.parametrize("seed", [552, 636])
+@pytest.mark.parametrize("seed", [552])
 def test_a_band_across_the_bars_of_a_column_cage_still_counts(seed: int):
-    """cylinder_tof tuning frames. Seed 552 frame 1: the far side of a column cage at
-    1.0 m reads as a grid behind the near side's strips (0.56-0.64 m, two bar families),
-    and a band under the ToF's range crosses the view 31 deg off the far side's bars.
-    Taken for clutter, the far side was tied through the cage: 20 false crossings. Where
-    a cage's bars show in front of the layer, every band counts. Seed 636 frame 1: a
-    cylinder tied past such a band, 2 false crossings; on a curved layer every band
-    counts too."""
+    """cylinder_tof tuning frame 552/1: the far side of a column cage at 1.0 m reads as a
+    grid behind the near side's strips (0.56-0.64 m, two bar families), and a band under
+    the ToF's range crosses the view off the far side's bars. Taken for clutter, the far
+    side was tied through the cage: 20 false crossings. Where a cage's bars show in front
+    of the layer, every band counts. (Frame 636/1 was a second case while band angles
+    were read mirrored; read at its own angle, that band lies where the cylinder itself
+    passes under the range.)"""
     rng = condition_rng("cylinder_tof", seed)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = list(render_condition(cs, rng))[1]
