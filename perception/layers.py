@@ -710,10 +710,12 @@ def segment_semantic(
 
     Candidates are scored by grid evidence (`perception.layer_evidence`); the detector runs
     on the winner, and on the next grids by score while it finds fewer than
-    `min_detections` there. Returns None when no candidate is a grid (no cage in view), or
-    when the layer found is a curved one behind a strip of the cage's bars
-    (`_refuse_behind_strip`, `search.refusal`); `search.scored` holds every candidate's
-    evidence and `search.chosen` the winner.
+    `min_detections` there. A flat layer with a strip of the cage's outer layer in front of
+    it (`_sparse_outer_in_front`) gives way to that layer, cut parallel to it. Returns None
+    when no candidate is a grid (no cage in view), when the layer found is a curved one
+    behind a strip of the cage's bars, or a flat one behind an outer layer with no
+    crossing detected (`_refuse_behind_strip`, `search.refusal`); `search.scored` holds
+    every candidate's evidence and `search.chosen` the winner.
     """
     from perception.layer_evidence import EvidenceParams
 
@@ -721,7 +723,36 @@ def segment_semantic(
     evidence_params = evidence_params or EvidenceParams()
     search = search if search is not None else LayerSearch()
     found = _semantic_choice(frame, detector, rng, params, search, evidence_params)
-    return None if found is None else _refuse_behind_strip(found, search, params, evidence_params)
+    if found is None:
+        return None
+    sparse = _sparse_outer_in_front(found[0], search, params, evidence_params)
+    if sparse is not None and search.chosen is not None:
+        outer, plane, cloud = sparse
+        strip = _outer_strip_layer(cloud, detector, params, plane)
+        if strip is not None:
+            search.notes.append(
+                f"outer layer: the strip at {outer.distance_m:.2f} m in front of the layer at "
+                f"{search.scored[search.chosen].distance_m:.2f} m is tied, parallel to it "
+                f"({len(strip[1])} crossing(s)); the layer behind is not tied through it"
+            )
+            search.chosen = search.scored.index(outer)
+            return strip
+    outer_strip = None if sparse is None else sparse[0]
+    return _refuse_behind_strip(found, outer_strip, search, params, evidence_params)
+
+
+def _outer_strip_layer(
+    cloud: Cloud, detector: LayerDetector, params: LayerParams, plane: Plane
+) -> tuple[TopLayer, list[Detection]] | None:
+    """The outer layer cut on `plane` (`_sparse_outer_in_front`), with its detections;
+    None where the detector finds none there."""
+    top = cloud.layer(plane, params.band_m, "semantic")
+    dets = detector.detect(top)
+    if not dets:
+        return None
+    # The mid-plane through a strip's few crossings tilts as its plane did: both take the
+    # grid's normal, each through its own points (`_retilted`).
+    return _retilted(_with_mid_plane(top, detector), plane.n, detector), dets
 
 
 def _semantic_choice(
@@ -750,6 +781,14 @@ def _semantic_choice(
         if i in tried:
             continue
         tried.add(i)
+        front = _grid_in_front(scored, i, tried, params)
+        if front is not None:
+            search.notes.append(
+                f"candidate {i} at {scored[i].distance_m:.2f} m not tried: it lies behind the "
+                f"grid at {scored[front].distance_m:.2f} m, which carries its bars and fills "
+                "the view (too few crossings detected there); it is not tied through it"
+            )
+            continue
         top = cloud.layer(scored[i].plane, params.band_m, "semantic")
         state = _detector_state(detector)
         dets = detector.detect(top)
@@ -792,6 +831,32 @@ def _semantic_choice(
     return _cylinder_before_grid(
         cloud, fallback[1], fallback[2], detector, params, rng, search, evidence_params
     )
+
+
+def _grid_in_front(
+    scored: list[LayerCandidate], i: int, tried: set[int], params: LayerParams
+) -> int | None:
+    """A grid tried before candidate `i` that is the outer layer of its cage: nearer by two
+    bands, parallel to it (`front_parallel_deg`), carrying its two bar families and
+    filling the view both ways (`OUTER_GRID_MIN_VIEW_SPAN`). The detector found too few
+    crossings there (crossings under the camera's range, say), and the next grid by score
+    is the layer behind it: tied, the tool goes through the outer layer (d435_near tuning
+    seed 666/1: the front grid at 0.37 m scored best, the detector kept too few of its 7
+    crossings, and the back layer at 0.64 m was tied, 6 false crossings)."""
+    c = scored[i]
+    max_angle = np.deg2rad(params.front_parallel_deg)
+    for t in tried:
+        g = scored[t]
+        if t == i or not g.evidence.is_grid:
+            continue
+        if g.plane.angle_to(c.plane) > max_angle or min(g.view_span) < OUTER_GRID_MIN_VIEW_SPAN:
+            continue
+        if abs(c.plane.d - g.plane.d) < 2.0 * params.band_m or g.distance_m >= c.distance_m:
+            continue
+        matched = _matched_families(g, c)
+        if len(matched) == 2 and matched.all():
+            return t
+    return None
 
 
 def _chosen(
@@ -1284,23 +1349,133 @@ def _two_families(c: LayerCandidate, evidence_params: EvidenceParams) -> bool:
 
 def _refuse_behind_strip(
     found: tuple[TopLayer, list[Detection]],
+    outer: LayerCandidate | None,
     search: LayerSearch,
     params: LayerParams,
     evidence_params: EvidenceParams,
 ) -> tuple[TopLayer, list[Detection]] | None:
     """`found`, or None where it is a curved layer behind a strip of the cage's bars
-    (`_strip_in_front`): the outer layer is the tying layer, and the layer behind would be
-    tied through it."""
+    (`_strip_in_front`) or a flat one behind `outer`, a strip of its cage's outer layer
+    where no crossing was detected (`_sparse_outer_in_front`): the outer layer is the
+    tying layer, and the layer behind would be tied through it."""
     in_front = _strip_in_front(found[0], search.scored, params, evidence_params)
-    if in_front is None:
+    if in_front is not None:
+        search.refusal = (
+            f"curved layer refused: a strip with two bar families at {in_front.distance_m:.2f} "
+            "m lies in front of the curved layer found behind it, which is not tied through it"
+        )
+    elif outer is not None:
+        search.refusal = (
+            f"layer refused: a strip of the cage's outer layer at {outer.distance_m:.2f} m "
+            f"({outer.evidence.crossings} crossing(s), the rest of it nearer than the camera "
+            "measures?) lies in front of the layer found behind it, which is not tied "
+            "through it: move the camera back"
+        )
+    else:
         return found
-    search.refusal = (
-        f"curved layer refused: a strip with two bar families at {in_front.distance_m:.2f} m "
-        "lies in front of the curved layer found behind it, which is not tied through it"
-    )
     search.notes.append(search.refusal)
     search.chosen = None
     return None
+
+
+#: A strip of an outer layer in front of a flat layer (`_sparse_outer_in_front`) runs
+#: within this angle of it: fitted through the part of a layer beyond the camera's range
+#: (a band along one edge of the view) its plane tilts away from the layer's, 10 deg on
+#: d435_near 0/0's outer layer, measured 0.28-0.32 m away over a fifth of the view.
+SPARSE_OUTER_MAX_DEG = 15.0
+#: ... and, cut parallel to the layer through its own points, it passes nearer than the
+#: frame's nearest measured depth over at least this share of the view (the rest of the
+#: outer layer, under the camera's range: 0.55-0.74 on the d435_near tuning frames), or it
+#: fills the view both ways (`OUTER_GRID_MIN_VIEW_SPAN`). A tool's frame of pipes in front
+#: of the cage, as near, reads 0.08-0.13 and spans 0.52 x 0.74 of the view.
+SPARSE_OUTER_UNDER_RANGE_SHARE = 0.3
+#: A plane passes under the range where it lies this much nearer than the nearest depth.
+UNDER_RANGE_TOL_M = 0.005
+
+
+def _sparse_outer_in_front(
+    layer: TopLayer,
+    search: LayerSearch,
+    params: LayerParams,
+    evidence_params: EvidenceParams,
+) -> tuple[LayerCandidate, Plane, Cloud] | None:
+    """The nearest candidate in front of a flat `layer` (two bands nearer than its nearest
+    points) that is a strip of the cage's outer layer, too little of it measured to be
+    its outer layer by `_outer_pick`, and the plane to cut the outer layer on: parallel
+    to `layer` (a cage's layers are tied parallel) through the strip's points, and the
+    frame's cloud it was cut from.
+
+    The strip shows two bar families at a grid's angle running the chosen grid's two
+    ways on `layer`'s plane (within `OUTER_FAMILY_TOL_DEG`), a crossing at least, spans
+    `OUTER_MIN_VIEW_SPAN` of the view one way and lies within `SPARSE_OUTER_MAX_DEG` of
+    the layer; and the rest of it is under the camera's range, or it fills the view
+    (`SPARSE_OUTER_UNDER_RANGE_SHARE`). Seen from 0.25-0.3 m, the D435 measures a cage's
+    front layer only where it lies beyond its 0.28 m range; the layer behind is then the
+    best grid, and was tied through the front one (d435_near tuning frame 737/0: 6 false
+    crossings)."""
+    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+        return None
+    chosen = search.scored[search.chosen]
+    normal = layer.plane.n
+    near = _nearest_m(layer)
+    max_angle = np.deg2rad(SPARSE_OUTER_MAX_DEG)
+    ahead = [
+        c
+        for c in search.scored
+        if c is not chosen
+        and c.distance_m < near - 2.0 * params.band_m
+        and _two_families(c, evidence_params)
+        and c.evidence.crossings >= 1
+        and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
+        and c.plane.angle_to(layer.plane) <= max_angle
+        and _families_on_plane(c, chosen, normal)
+    ]
+    if not ahead:
+        return None
+    cloud = Cloud(layer.frame, params.stride_px)
+    for c in sorted(ahead, key=lambda c: c.distance_m):
+        strip = cloud.layer(c.plane, params.band_m, "semantic")
+        if not len(strip.points_cam):
+            continue
+        plane = Plane(normal.copy(), -float(np.median(strip.points_cam @ normal)))
+        if (
+            min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
+            or _share_under_range(layer.frame, plane) >= SPARSE_OUTER_UNDER_RANGE_SHARE
+        ):
+            return c, plane, cloud
+    return None
+
+
+def _share_under_range(frame: RGBDFrame, plane: Plane, step_px: int = 8) -> float:
+    """The share of the view (pixels every `step_px`) where `plane` lies in front of the
+    camera and nearer than the frame's nearest measured depth (its 0.1th percentile)."""
+    valid = frame.valid[::4, ::4]
+    if not valid.any():
+        return 0.0
+    nearest = float(np.percentile(frame.depth_m[::4, ::4][valid], 0.1))
+    h, w = frame.shape
+    vs, us = np.mgrid[0:h:step_px, 0:w:step_px]
+    z = plane.ray_intersection(frame.intrinsics.rays(np.column_stack([us.ravel(), vs.ravel()])))
+    z = z[:, 2]
+    return float(np.mean(np.isfinite(z) & (z > 0.0) & (z < nearest - UNDER_RANGE_TOL_M)))
+
+
+def _families_on_plane(
+    c: LayerCandidate, other: LayerCandidate, normal: npt.NDArray[np.float64]
+) -> bool:
+    """Whether both of `c`'s bar families run within `OUTER_FAMILY_TOL_DEG` of one of
+    `other`'s, both cast onto the plane with `normal`: a strip's plane tilted off the
+    layer's tilts its bars' directions with it (9.5 deg on d435_near 0/0)."""
+    if len(c.evidence.bar_directions) != 2 or len(other.evidence.bar_directions) != 2:
+        return False
+
+    def cast(directions: tuple[tuple[float, ...], ...]) -> npt.NDArray[np.float64]:
+        d = np.asarray(directions, np.float64)
+        d = d - np.outer(d @ normal, normal)
+        return np.asarray(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
+
+    cos = np.abs(cast(c.evidence.bar_directions) @ cast(other.evidence.bar_directions).T)
+    return bool((cos.max(axis=1) >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))).all())
 
 
 def _best_cylinder(

@@ -296,7 +296,11 @@ def test_skipped_candidates_are_scored_when_the_winner_gives_too_few_detections(
     segment_semantic(frame.rgbd, Nothing(), np.random.default_rng(0), search=search)
     assert search.scored and all(c.sample is None for c in search.scored)
     assert not any(c.evidence.reason.startswith("not scored") for c in search.scored)
-    assert len(search.candidates) == sum(c.evidence.is_grid for c in search.scored)
+    # Every grid is tried but those behind a tried grid that carries their bars and fills
+    # the view (the layer behind is never tied through it).
+    behind = [n for n in search.notes if "not tried: it lies behind the grid" in n]
+    assert behind
+    assert len(search.candidates) + len(behind) == sum(c.evidence.is_grid for c in search.scored)
 
 
 @pytest.mark.parametrize(("seed", "frame"), [(233, 1), (243, 1)])
@@ -392,3 +396,70 @@ def test_a_close_layer_with_no_grid_behind_takes_the_normal_across_its_bars_axes
 
     assert off_deg(result.layer.mid_plane.n) < 1.0
     assert off_deg(search.scored[search.chosen].plane.n) > 2.0  # the fit it replaces
+
+
+def test_the_layer_behind_a_front_grid_with_too_few_detections_is_not_tried():
+    """d435_near tuning frame 666/1: the front layer at 0.37 m is the best grid (7
+    crossings, filling the view), but the detector kept fewer than `min_detections` of
+    them; the next grid by score, the back layer at 0.64 m, was tied through it (6 false
+    crossings, both front crossings missed). A grid behind a tried grid that carries its
+    bars and fills the view is the layer behind: it is not tried, and the front grid
+    stands with the crossings found."""
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("d435_near", 666)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[1]
+    result = Perception().run(sim.rgbd)
+    search = result.layer_search
+    assert any("not tried: it lies behind the grid" in n for n in search.notes)
+    won = search.scored[search.chosen]
+    assert all(
+        c.distance_m > won.distance_m for c in search.scored if c.evidence.is_grid and c is not won
+    )
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1
+
+
+def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
+    """d435_near tuning frame 737/0: the D435 measures the front layer only where it lies
+    beyond its 0.28 m range, a strip with one crossing whose plane reads 10 deg off; the
+    back layer behind it is the best grid. It was tied through the front layer: 6 false
+    crossings. The strip, carrying the grid's two bar families and spanning the view one
+    way, is the tying layer instead; here its own front bar under the range then refuses
+    it (move the camera back), and nothing is tied."""
+    import perception.layers as layers_mod
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("d435_near", 737)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert any(n.startswith("outer layer: the strip at") for n in result.layer_search.notes)
+    assert result.intersections == []
+    assert any(d.startswith("bars in front without depth") for d in result.diagnostics)
+    assert evaluate_frame(result, sim, scene, cs.noise.min_range_m)["fp"] == 0
+    # Without the rule, the layer behind is tied.
+    monkeypatch.setattr(layers_mod, "_sparse_outer_in_front", lambda *a, **k: None)
+    tied = Perception().run(sim.rgbd)
+    assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 3
+
+
+@pytest.mark.parametrize(("seed", "frame"), [(314, 1), (683, 1)])
+def test_a_strip_of_the_outer_layer_is_tied_parallel_to_the_grid_behind(seed: int, frame: int):
+    """d435_near tuning frames at 0.26-0.32 m: the front layer is measured only as a strip
+    beyond the D435's range, with one crossing in range; the back layer is the best grid.
+    Refused, the crossing was missed; the strip cut parallel to the grid behind (a cage's
+    layers are tied parallel) holds it, and its plane and mid-plane read within 2 deg."""
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("d435_near", seed)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    search = result.layer_search
+    assert any(n.startswith("outer layer: the strip at") for n in search.notes)
+    won = search.scored[search.chosen]
+    assert not won.evidence.is_grid and won.evidence.crossings <= 2
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 1
