@@ -1385,10 +1385,10 @@ def _refuse_behind_strip(
 SPARSE_OUTER_MAX_DEG = 15.0
 #: ... and, cut parallel to the layer through its own points, it passes nearer than the
 #: frame's nearest measured depth over at least this share of the view (the rest of the
-#: outer layer, under the camera's range: 0.55-0.74 on the d435_near tuning frames), or it
+#: outer layer, under the camera's range: 0.28-0.74 on the d435_near tuning frames), or it
 #: fills the view both ways (`OUTER_GRID_MIN_VIEW_SPAN`). A tool's frame of pipes in front
 #: of the cage, as near, reads 0.08-0.13 and spans 0.52 x 0.74 of the view.
-SPARSE_OUTER_UNDER_RANGE_SHARE = 0.3
+SPARSE_OUTER_UNDER_RANGE_SHARE = 0.2
 #: A plane passes under the range where it lies this much nearer than the nearest depth.
 UNDER_RANGE_TOL_M = 0.005
 
