@@ -32,6 +32,7 @@ from scipy.signal import find_peaks
 
 from perception.detection_types import Detection
 from perception.frames import RGBDFrame
+from perception.near_occluders import nearest_measured_m
 from perception.planes import Plane, ransac_plane
 from perception.surfaces import CylinderSurface, PlaneSurface, Surface
 from rebar_common.errors import InputError
@@ -456,19 +457,37 @@ def _same_bars(c: LayerCandidate, grid: LayerCandidate, band_m: float) -> bool:
         return False
     if ev.families <= 0.0 or ev.crossings < OUTER_MIN_CROSSINGS:
         return False
-    return bool(_matched_families(c, grid).all())
+    return _same_families(c, grid)
 
 
-def _matched_families(c: LayerCandidate, other: LayerCandidate) -> npt.NDArray[np.bool_]:
+def _matched_families(
+    c: LayerCandidate, other: LayerCandidate, normal: npt.NDArray[np.float64] | None = None
+) -> npt.NDArray[np.bool_]:
     """Per bar family of `c`: whether one of `other`'s runs within `OUTER_FAMILY_TOL_DEG`
-    of it (none where either lacks its two families)."""
+    of it (none where either lacks its two families); with a plane's `normal`, both cast
+    onto that plane first (a strip's plane fitted off the layer's tilts its bars'
+    directions with it: 9.5 deg on d435_near 0/0)."""
     if len(c.evidence.bar_directions) != 2 or len(other.evidence.bar_directions) != 2:
         return np.zeros(0, dtype=bool)
-    mine = np.asarray(c.evidence.bar_directions)
-    theirs = np.asarray(other.evidence.bar_directions)
-    return np.asarray(
-        np.abs(mine @ theirs.T).max(axis=1) >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))
-    )
+
+    def cast(directions: tuple[tuple[float, ...], ...]) -> npt.NDArray[np.float64]:
+        d = np.asarray(directions, np.float64)
+        if normal is None:
+            return d
+        d = d - np.outer(d @ normal, normal)
+        return np.asarray(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
+
+    cos = np.abs(cast(c.evidence.bar_directions) @ cast(other.evidence.bar_directions).T)
+    return np.asarray(cos.max(axis=1) >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG)))
+
+
+def _same_families(
+    c: LayerCandidate, other: LayerCandidate, normal: npt.NDArray[np.float64] | None = None
+) -> bool:
+    """Whether both of `c`'s two bar families match one of `other`'s
+    (`_matched_families`)."""
+    matched = _matched_families(c, other, normal)
+    return len(matched) == 2 and bool(matched.all())
 
 
 #: A layer below the floor spans at least this share of the view's width or height: seen
@@ -722,23 +741,23 @@ def segment_semantic(
     params = params or LayerParams()
     evidence_params = evidence_params or EvidenceParams()
     search = search if search is not None else LayerSearch()
-    found = _semantic_choice(frame, detector, rng, params, search, evidence_params)
+    cloud = Cloud(frame, params.stride_px)
+    found = _semantic_choice(cloud, detector, rng, params, search, evidence_params)
     if found is None:
         return None
-    sparse = _sparse_outer_in_front(found[0], search, params, evidence_params)
+    sparse = _sparse_outer_in_front(cloud, found[0], search, params, evidence_params)
+    outer = None if sparse is None else sparse[0]
     if sparse is not None and search.chosen is not None:
-        outer, plane, cloud = sparse
-        strip = _outer_strip_layer(cloud, detector, params, plane)
+        strip = _outer_strip_layer(cloud, detector, params, sparse[1])
         if strip is not None:
             search.notes.append(
-                f"outer layer: the strip at {outer.distance_m:.2f} m in front of the layer at "
-                f"{search.scored[search.chosen].distance_m:.2f} m is tied, parallel to it "
+                f"outer layer: the strip at {sparse[0].distance_m:.2f} m in front of the layer "
+                f"at {search.scored[search.chosen].distance_m:.2f} m is tied, parallel to it "
                 f"({len(strip[1])} crossing(s)); the layer behind is not tied through it"
             )
-            search.chosen = search.scored.index(outer)
+            search.chosen = search.scored.index(sparse[0])
             return strip
-    outer_strip = None if sparse is None else sparse[0]
-    return _refuse_behind_strip(found, outer_strip, search, params, evidence_params)
+    return _refuse_behind_strip(found, outer, search, params, evidence_params)
 
 
 def _outer_strip_layer(
@@ -756,7 +775,7 @@ def _outer_strip_layer(
 
 
 def _semantic_choice(
-    frame: RGBDFrame,
+    cloud: Cloud,
     detector: LayerDetector,
     rng: np.random.Generator,
     params: LayerParams,
@@ -765,7 +784,6 @@ def _semantic_choice(
 ) -> tuple[TopLayer, list[Detection]] | None:
     """`segment_semantic`'s choice, before a curved layer is checked against the strips
     in front of it."""
-    cloud = Cloud(frame, params.stride_px)
     if len(cloud.sub_points) < 50:
         search.notes.append("too few valid depth points")
         return None
@@ -853,8 +871,7 @@ def _grid_in_front(
             continue
         if abs(c.plane.d - g.plane.d) < 2.0 * params.band_m or g.distance_m >= c.distance_m:
             continue
-        matched = _matched_families(g, c)
-        if len(matched) == 2 and matched.all():
+        if _same_families(g, c):
             return t
     return None
 
@@ -1007,13 +1024,18 @@ def _retilted(top: TopLayer, normal: npt.NDArray[np.float64], detector: LayerDet
     """`top` with its plane and mid-plane turned to `normal` (unit, on the plane's side),
     each keeping its offset: the plane through the median of the layer's points, the
     mid-plane through the median of the crossings (its own point where none)."""
-    plane = Plane(normal.copy(), -float(np.median(top.points_cam @ normal)))
+    plane = _plane_through(top.points_cam, normal)
     mid = top.mid_plane
     if mid is not None:
         crossings = getattr(detector, "last_crossings_cam", [])
         anchor = np.asarray(crossings) if len(crossings) else (-mid.d * mid.n)[None]
-        mid = Plane(normal.copy(), -float(np.median(anchor @ normal)))
+        mid = _plane_through(anchor, normal)
     return replace(top, plane=plane, mid_plane=mid)
+
+
+def _plane_through(points: npt.NDArray[np.float64], normal: npt.NDArray[np.float64]) -> Plane:
+    """The plane with `normal` through the median of `points` (N, 3) along it."""
+    return Plane(normal.copy(), -float(np.median(points @ normal)))
 
 
 #: A bar's axis is read from its points (`_bar_axes_tilt`) where it holds this many of
@@ -1394,16 +1416,16 @@ UNDER_RANGE_TOL_M = 0.005
 
 
 def _sparse_outer_in_front(
+    cloud: Cloud,
     layer: TopLayer,
     search: LayerSearch,
     params: LayerParams,
     evidence_params: EvidenceParams,
-) -> tuple[LayerCandidate, Plane, Cloud] | None:
+) -> tuple[LayerCandidate, Plane] | None:
     """The nearest candidate in front of a flat `layer` (two bands nearer than its nearest
     points) that is a strip of the cage's outer layer, too little of it measured to be
     its outer layer by `_outer_pick`, and the plane to cut the outer layer on: parallel
-    to `layer` (a cage's layers are tied parallel) through the strip's points, and the
-    frame's cloud it was cut from.
+    to `layer` (a cage's layers are tied parallel) through the strip's points.
 
     The strip shows two bar families at a grid's angle running the chosen grid's two
     ways on `layer`'s plane (within `OUTER_FAMILY_TOL_DEG`), a crossing at least, spans
@@ -1428,54 +1450,32 @@ def _sparse_outer_in_front(
         and c.evidence.crossings >= 1
         and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
         and c.plane.angle_to(layer.plane) <= max_angle
-        and _families_on_plane(c, chosen, normal)
+        and _same_families(c, chosen, normal)
     ]
-    if not ahead:
-        return None
-    cloud = Cloud(layer.frame, params.stride_px)
     for c in sorted(ahead, key=lambda c: c.distance_m):
         strip = cloud.layer(c.plane, params.band_m, "semantic")
         if not len(strip.points_cam):
             continue
-        plane = Plane(normal.copy(), -float(np.median(strip.points_cam @ normal)))
+        plane = _plane_through(strip.points_cam, normal)
         if (
             min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
             or _share_under_range(layer.frame, plane) >= SPARSE_OUTER_UNDER_RANGE_SHARE
         ):
-            return c, plane, cloud
+            return c, plane
     return None
 
 
 def _share_under_range(frame: RGBDFrame, plane: Plane, step_px: int = 8) -> float:
     """The share of the view (pixels every `step_px`) where `plane` lies in front of the
-    camera and nearer than the frame's nearest measured depth (its 0.1th percentile)."""
-    valid = frame.valid[::4, ::4]
-    if not valid.any():
+    camera and nearer than the frame's nearest measured depth (`nearest_measured_m`)."""
+    nearest = nearest_measured_m(frame)
+    if nearest is None:
         return 0.0
-    nearest = float(np.percentile(frame.depth_m[::4, ::4][valid], 0.1))
     h, w = frame.shape
     vs, us = np.mgrid[0:h:step_px, 0:w:step_px]
     z = plane.ray_intersection(frame.intrinsics.rays(np.column_stack([us.ravel(), vs.ravel()])))
     z = z[:, 2]
     return float(np.mean(np.isfinite(z) & (z > 0.0) & (z < nearest - UNDER_RANGE_TOL_M)))
-
-
-def _families_on_plane(
-    c: LayerCandidate, other: LayerCandidate, normal: npt.NDArray[np.float64]
-) -> bool:
-    """Whether both of `c`'s bar families run within `OUTER_FAMILY_TOL_DEG` of one of
-    `other`'s, both cast onto the plane with `normal`: a strip's plane tilted off the
-    layer's tilts its bars' directions with it (9.5 deg on d435_near 0/0)."""
-    if len(c.evidence.bar_directions) != 2 or len(other.evidence.bar_directions) != 2:
-        return False
-
-    def cast(directions: tuple[tuple[float, ...], ...]) -> npt.NDArray[np.float64]:
-        d = np.asarray(directions, np.float64)
-        d = d - np.outer(d @ normal, normal)
-        return np.asarray(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
-
-    cos = np.abs(cast(c.evidence.bar_directions) @ cast(other.evidence.bar_directions).T)
-    return bool((cos.max(axis=1) >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))).all())
 
 
 def _best_cylinder(

@@ -340,6 +340,14 @@ def own_bar(
     return False
 
 
+def nearest_measured_m(frame: RGBDFrame) -> float | None:
+    """The nearest depth the frame measures (the 0.1th percentile, every 4th pixel): the
+    camera's minimum range, about, wherever something in view lies nearer. None where
+    nothing is measured."""
+    valid = frame.depth_m[::4, ::4][frame.valid[::4, ::4]]
+    return float(np.percentile(valid, 0.1)) if valid.size else None
+
+
 def bands_in_front(
     frame: RGBDFrame,
     surface: Surface,
@@ -351,9 +359,10 @@ def bands_in_front(
     points are `layer_points_cam` (N, 3): those along which the layer, were it there,
     would have been measured (its depth on the band's centre line, in the median, within
     what it shows elsewhere), and that are not its own front bar under the range
-    (`own_bar`, with the layer's `bar_sets` on `surface`). Given a `clutter` list, bands in front that do not run along its bars (`along_bars`)
-    are moved there (something under the range across the view: not a layer, still in
-    the tool's way); without one they count as bars in front."""
+    (`own_bar`, with the layer's `bar_sets` on `surface`). Given a `clutter` list, bands in
+    front that do not run along its bars (`along_bars`) are moved there (something under
+    the range across the view: not a layer, still in the tool's way); without one they
+    count as bars in front."""
     if not len(layer_points_cam):
         return []
     sub = layer_points_cam[:: max(1, len(layer_points_cam) // 5000)]
@@ -381,8 +390,8 @@ def bands_in_front(
         out = [b for b in out if b not in across]
     if out and bar_sets:
         front_m = float(np.percentile(surface.to_uvh(sub)[:, 2], FRONT_FACE_PERCENTILE))
-        valid = frame.depth_m[::4, ::4][frame.valid[::4, ::4]]
-        frame_nearest = float(np.percentile(valid, 0.1)) if valid.size else nearest
+        measured = nearest_measured_m(frame)
+        frame_nearest = nearest if measured is None else measured
         out = [
             b
             for b in out

@@ -231,20 +231,21 @@ class Perception:
 
         if p.check_unmeasured_bars:
             bar_sets = getattr(self.detector, "last_bar_sets", ())
-            across: list[UnmeasuredBand] = []
-            in_front = bands_in_front(
-                frame, top.layer_surface, top.points_cam, bar_sets, clutter=across
-            )
             # A band across a flat layer's bars is clutter, not an outer layer, only where
             # no cage's bars show between the camera and the layer: behind a column cage's
             # near strips (its far side read as a grid) any band may be that cage's. On a
-            # curved layer a straight band casts to a curve, not a bar's direction, and a
-            # column cage's own near side under range may cross it any way (cylinder_tof
-            # tuning seed 636/1: a cylinder tied past such a band, 2 false crossings).
-            # (A band across the bars is never the layer's own bar, which runs along one.)
-            if across and (
-                top.surface is not None or strip_in_front(top, search.scored, p.layer) is not None
-            ):
+            # curved layer a straight band casts to a curve, not a bar's direction, so
+            # every band counts there. (A band across the bars is never the layer's own
+            # bar, which runs along one.)
+            across: list[UnmeasuredBand] = []
+            in_front = bands_in_front(
+                frame,
+                top.layer_surface,
+                top.points_cam,
+                bar_sets,
+                clutter=across if top.surface is None else None,
+            )
+            if across and strip_in_front(top, search.scored, p.layer) is not None:
                 in_front = sorted(in_front + across, key=lambda b: b.angle_deg)
                 across = []
             if across and not in_front:
