@@ -755,7 +755,8 @@ def segment_semantic(
                 f"at {search.scored[search.chosen].distance_m:.2f} m is tied, parallel to it "
                 f"({len(strip[1])} crossing(s)); the layer behind is not tied through it"
             )
-            search.chosen = search.scored.index(sparse[0])
+            # By identity: a candidate's `==` compares its arrays, which raises.
+            search.chosen = next(k for k, c in enumerate(search.scored) if c is sparse[0])
             return strip
     return _refuse_behind_strip(found, outer, search, params, evidence_params)
 

@@ -463,3 +463,33 @@ def test_a_strip_of_the_outer_layer_is_tied_parallel_to_the_grid_behind(seed: in
     assert not won.evidence.is_grid and won.evidence.crossings <= 2
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 1
+
+
+def test_the_strip_is_found_among_the_candidates_wherever_it_stands(monkeypatch):
+    """The strip's index was looked up with `list.index`, whose `==` on a candidate before
+    it compares their planes' arrays and raises (a traceback on cylinder_tof tuning frame
+    992/0). With the strip put last among the scored candidates, it is still the one
+    chosen, and its crossing is tied."""
+    import perception.layers as layers_mod
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    real = layers_mod._sparse_outer_in_front
+
+    def strip_last(cloud, layer, search, params, evidence_params):
+        found = real(cloud, layer, search, params, evidence_params)
+        if found is not None:
+            chosen = search.scored[search.chosen]
+            search.scored = [c for c in search.scored if c is not found[0]] + [found[0]]
+            search.chosen = next(k for k, c in enumerate(search.scored) if c is chosen)
+        return found
+
+    monkeypatch.setattr(layers_mod, "_sparse_outer_in_front", strip_last)
+    rng = condition_rng("d435_near", 314)
+    cs = draw_condition("d435_near", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[1]
+    result = Perception().run(sim.rgbd)
+    search = result.layer_search
+    assert any(n.startswith("outer layer: the strip at") for n in search.notes)
+    assert search.chosen == len(search.scored) - 1
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1
