@@ -745,6 +745,11 @@ def segment_semantic(
     found = _semantic_choice(cloud, detector, rng, params, search, evidence_params)
     if found is None:
         return None
+    misread = _misread_outer_in_front(
+        cloud, found[0], detector, search, params, rng, evidence_params
+    )
+    if misread is not None:
+        return misread
     sparse = _sparse_outer_in_front(cloud, found[0], search, params, evidence_params)
     outer = None if sparse is None else sparse[0]
     if sparse is not None and search.chosen is not None:
@@ -759,6 +764,72 @@ def segment_semantic(
             search.chosen = next(k for k, c in enumerate(search.scored) if c is sparse[0])
             return strip
     return _refuse_behind_strip(found, outer, search, params, evidence_params)
+
+
+def _misread_outer_in_front(
+    cloud: Cloud,
+    layer: TopLayer,
+    detector: LayerDetector,
+    search: LayerSearch,
+    params: LayerParams,
+    rng: np.random.Generator,
+    evidence_params: EvidenceParams,
+) -> tuple[TopLayer, list[Detection]] | None:
+    """The cage's outer layer in front of a flat `layer`, where the grid evidence read one
+    of its two bar families wrong and the detector reads both: the tying layer, in place
+    of the layer behind it. None where there is no such layer.
+
+    The candidate lies two bands nearer than the layer's nearest points, parallel to it
+    (`front_parallel_deg`), fills the view both ways (`OUTER_GRID_MIN_VIEW_SPAN`), is
+    periodic and covered as a grid must be (`min_periodicity`, `min_coverage`) and carries
+    one of the layer's families (`_matched_families`); and the detector run on it finds
+    `min_detections` crossings with both of the layer's bar families
+    (`OUTER_FAMILY_TOL_DEG`). The evidence's second family is the strongest direction
+    after the first, and on a front mesh of 20-32 mm bars at 1.3 m it read 22 deg from
+    the first: no grid, and the back layer was tied through it (bars_20_32mm tuning frame
+    894/0: 32 false crossings, the front layer's 23 missed; the detector there reads both
+    families and finds all 23). Without the detector's two families nothing changes: a
+    tool's frame of pipes carries the cage's ways too, but covers a patch of the view."""
+    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+        return None
+    chosen = search.scored[search.chosen]
+    if len(chosen.evidence.bar_directions) != 2:
+        return None
+    near = _nearest_m(layer)
+    max_angle = np.deg2rad(params.front_parallel_deg)
+    ahead = [
+        (k, c)
+        for k, c in enumerate(search.scored)
+        if c is not chosen
+        and not c.evidence.is_grid
+        and c.distance_m < near - 2.0 * params.band_m
+        and c.plane.angle_to(layer.plane) <= max_angle
+        and min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
+        and c.evidence.periodicity >= evidence_params.min_periodicity
+        and c.evidence.coverage >= evidence_params.min_coverage
+        and bool(_matched_families(c, chosen).any())
+    ]
+    ways = np.asarray(chosen.evidence.bar_directions, np.float64)
+    cos_tol = np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))
+    for k, c in sorted(ahead, key=lambda kc: kc[1].distance_m):
+        top = cloud.layer(c.plane, params.band_m, "semantic")
+        state = _detector_state(detector)
+        dets = detector.detect(top)
+        read = np.asarray(getattr(detector, "last_bar_directions", ()), np.float64)
+        if len(dets) >= params.min_detections and len(read) == 2:
+            cos = np.abs(read @ ways.T)
+            if (cos.max(axis=1) >= cos_tol).all() and (cos.max(axis=0) >= cos_tol).all():
+                search.notes.append(
+                    f"outer layer: candidate {k} at {c.distance_m:.2f} m, in front of the grid "
+                    f"at {chosen.distance_m:.2f} m, carries its two bar families as the "
+                    f"detector reads them ({len(dets)} crossings; the evidence read its "
+                    f"families {c.evidence.angle_deg:.0f} deg apart); the layer behind is "
+                    "not tied through it"
+                )
+                search.chosen = k
+                return _chosen(cloud, top, dets, detector, params, rng, search, evidence_params)
+        _restore_detector(detector, state)
+    return None
 
 
 def _outer_strip_layer(

@@ -493,3 +493,25 @@ def test_the_strip_is_found_among_the_candidates_wherever_it_stands(monkeypatch)
     assert search.chosen == len(search.scored) - 1
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1
+
+
+def test_an_outer_layer_whose_second_family_was_misread_is_tied(monkeypatch):
+    """bars_20_32mm tuning frame 894/0: the grid evidence read the front mesh's second bar
+    family 22 deg from its first (no grid), and the back layer was tied through it: 32
+    false crossings, the front layer's 23 missed. The detector run on the front layer
+    reads both of the back grid's families there, and it is tied."""
+    import perception.layers as layers_mod
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("bars_20_32mm", 894)
+    cs = draw_condition("bars_20_32mm", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    search = result.layer_search
+    assert any(n.startswith("outer layer: candidate") for n in search.notes)
+    assert not search.scored[search.chosen].evidence.is_grid
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 20
+    monkeypatch.setattr(layers_mod, "_misread_outer_in_front", lambda *a, **k: None)
+    tied = Perception().run(sim.rgbd)
+    assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 10
