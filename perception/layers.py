@@ -763,7 +763,44 @@ def segment_semantic(
             # By identity: a candidate's `==` compares its arrays, which raises.
             search.chosen = next(k for k, c in enumerate(search.scored) if c is sparse[0])
             return strip
+    if outer is None:
+        outer = _outer_bars_in_front(found[0], search, params, evidence_params)
     return _refuse_behind_strip(found, outer, search, params, evidence_params)
+
+
+def _outer_bars_in_front(
+    layer: TopLayer, search: LayerSearch, params: LayerParams, evidence_params: EvidenceParams
+) -> LayerCandidate | None:
+    """The nearest candidate in front of a flat `layer` that is its cage's outer layer seen
+    without its crossings: two bands nearer than the layer's nearest points, parallel to
+    it (`front_parallel_deg`), carrying both of its bar families cast onto its plane
+    (`_same_families`), mostly on its bars (`min_coverage`) and spanning
+    `OUTER_MIN_VIEW_SPAN` of the view both ways. None where there is none.
+
+    A plate in front of a cage hid every crossing of its front layer, leaving that
+    layer's bars in view round it (occ_plate tuning frame 890/0: both families, coverage
+    0.99, 0.94 x 0.87 of the view, no crossing); the back layer seen through it was the
+    only grid and was tied (2 false crossings). A pipe across the view carries a family
+    too, but spans a strip of it (0.26 of its height on occ_pipe 897/1 and 899/1), and a
+    plate's own edges are not on bars (coverage 0.25-0.37)."""
+    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+        return None
+    chosen = search.scored[search.chosen]
+    near = _nearest_m(layer)
+    max_angle = np.deg2rad(params.front_parallel_deg)
+    ahead = [
+        c
+        for c in search.scored
+        if c is not chosen
+        and not c.evidence.is_grid
+        and c.distance_m < near - 2.0 * params.band_m
+        and c.plane.angle_to(layer.plane) <= max_angle
+        and _two_families(c, evidence_params)
+        and c.evidence.coverage >= evidence_params.min_coverage
+        and min(c.view_span) >= OUTER_MIN_VIEW_SPAN
+        and _same_families(c, chosen, layer.plane.n)
+    ]
+    return min(ahead, key=lambda c: c.distance_m) if ahead else None
 
 
 def _misread_outer_in_front(
@@ -1457,6 +1494,12 @@ def _refuse_behind_strip(
         search.refusal = (
             f"curved layer refused: a strip with two bar families at {in_front.distance_m:.2f} "
             "m lies in front of the curved layer found behind it, which is not tied through it"
+        )
+    elif outer is not None and outer.evidence.crossings == 0:
+        search.refusal = (
+            f"layer refused: the bars of the cage's outer layer at {outer.distance_m:.2f} m "
+            "(both of its bar families across the view, no crossing of them seen: hidden?) "
+            "lie in front of the layer found behind it, which is not tied through it"
         )
     elif outer is not None:
         search.refusal = (

@@ -515,3 +515,23 @@ def test_an_outer_layer_whose_second_family_was_misread_is_tied(monkeypatch):
     monkeypatch.setattr(layers_mod, "_misread_outer_in_front", lambda *a, **k: None)
     tied = Perception().run(sim.rgbd)
     assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 10
+
+
+def test_the_layer_behind_outer_bars_with_their_crossings_hidden_is_not_tied(monkeypatch):
+    """occ_plate tuning frame 890/0: a plate hides every crossing of the front layer, whose
+    bars stay in view round it; the back layer seen through them was the only grid and
+    was tied (2 false crossings). The front layer's bars, both families across the view,
+    refuse it."""
+    import perception.layers as layers_mod
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("occ_plate", 890)
+    cs = draw_condition("occ_plate", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    assert result.intersections == [] and result.layer is None
+    assert result.diagnostics[0].startswith("layer refused: the bars of the cage's outer layer")
+    assert evaluate_frame(result, sim, scene, cs.noise.min_range_m)["layer_ok"]
+    monkeypatch.setattr(layers_mod, "_outer_bars_in_front", lambda *a, **k: None)
+    tied = Perception().run(sim.rgbd)
+    assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 1
