@@ -729,12 +729,15 @@ def segment_semantic(
 
     Candidates are scored by grid evidence (`perception.layer_evidence`); the detector runs
     on the winner, and on the next grids by score while it finds fewer than
-    `min_detections` there. A flat layer with a strip of the cage's outer layer in front of
-    it (`_sparse_outer_in_front`) gives way to that layer, cut parallel to it. Returns None
-    when no candidate is a grid (no cage in view), when the layer found is a curved one
-    behind a strip of the cage's bars, or a flat one behind an outer layer with no
-    crossing detected (`_refuse_behind_strip`, `search.refusal`); `search.scored` holds
-    every candidate's evidence and `search.chosen` the winner.
+    `min_detections` there. A flat layer gives way to its cage's outer layer in front of
+    it where the detector reads the outer layer's two bar families after the evidence
+    misread one (`_misread_outer_in_front`), or where a strip of it is measured
+    (`_sparse_outer_in_front`: cut parallel to the layer). Returns None when no candidate
+    is a grid (no cage in view), when the layer found is a curved one behind a strip of
+    the cage's bars, or a flat one behind an outer layer with no crossing detected or its
+    bars with their crossings hidden (`_outer_bars_in_front`; `_refuse_behind_strip`,
+    `search.refusal`); `search.scored` holds every candidate's evidence and
+    `search.chosen` the winner.
     """
     from perception.layer_evidence import EvidenceParams
 
@@ -1487,8 +1490,9 @@ def _refuse_behind_strip(
 ) -> tuple[TopLayer, list[Detection]] | None:
     """`found`, or None where it is a curved layer behind a strip of the cage's bars
     (`_strip_in_front`) or a flat one behind `outer`, a strip of its cage's outer layer
-    where no crossing was detected (`_sparse_outer_in_front`): the outer layer is the
-    tying layer, and the layer behind would be tied through it."""
+    where no crossing was detected (`_sparse_outer_in_front`) or its bars with their
+    crossings hidden (`_outer_bars_in_front`): the outer layer is the tying layer, and the
+    layer behind would be tied through it."""
     in_front = _strip_in_front(found[0], search.scored, params, evidence_params)
     if in_front is not None:
         search.refusal = (
