@@ -439,8 +439,12 @@ def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     assert result.intersections == []
     assert any(d.startswith("bars in front without depth") for d in result.diagnostics)
     assert evaluate_frame(result, sim, scene, cs.noise.min_range_m)["fp"] == 0
-    # Without the rule, the layer behind is tied.
+    # Without the rule, the strip's bars still refuse the layer behind it
+    # (`_outer_bars_in_front`); without both, that layer is tied.
     monkeypatch.setattr(layers_mod, "_sparse_outer_in_front", lambda *a, **k: None)
+    refused = Perception().run(sim.rgbd)
+    assert refused.intersections == [] and refused.diagnostics[0].startswith("layer refused")
+    monkeypatch.setattr(layers_mod, "_outer_bars_in_front", lambda *a, **k: None)
     tied = Perception().run(sim.rgbd)
     assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 3
 

@@ -311,17 +311,23 @@ def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
 
 
 @pytest.mark.parametrize("seed", [552])
-def test_a_band_across_the_bars_of_a_column_cage_still_counts(seed: int):
+def test_a_band_across_the_bars_of_a_column_cage_still_counts(seed: int, monkeypatch):
     """cylinder_tof tuning frame 552/1: the far side of a column cage at 1.0 m reads as a
     grid behind the near side's strips (0.56-0.64 m, two bar families), and a band under
     the ToF's range crosses the view off the far side's bars. Taken for clutter, the far
     side was tied through the cage: 20 false crossings. Where a cage's bars show in front
     of the layer, every band counts. (Frame 636/1 was a second case while band angles
     were read mirrored; read at its own angle, that band lies where the cylinder itself
-    passes under the range.)"""
+    passes under the range.) The strip's bars in front refuse that layer before the bands
+    are read (`layers._outer_bars_in_front`); without that rule the band does."""
+    import perception.layers as layers_mod
+
     rng = condition_rng("cylinder_tof", seed)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = list(render_condition(cs, rng))[1]
+    refused = Perception().run(sim.rgbd)
+    assert refused.intersections == [] and refused.diagnostics[0].startswith("layer refused")
+    monkeypatch.setattr(layers_mod, "_outer_bars_in_front", lambda *a, **k: None)
     result = Perception().run(sim.rgbd)
     assert result.intersections == []
     assert any("bars in front without depth" in d for d in result.diagnostics)
