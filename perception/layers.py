@@ -22,6 +22,7 @@ with everything else blacked out):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal, Protocol
 
@@ -467,17 +468,28 @@ def _matched_families(
     of it (none where either lacks its two families); with a plane's `normal`, both cast
     onto that plane first (a strip's plane fitted off the layer's tilts its bars'
     directions with it: 9.5 deg on d435_near 0/0)."""
-    if len(c.evidence.bar_directions) != 2 or len(other.evidence.bar_directions) != 2:
+    return _directions_matched(c.evidence.bar_directions, other.evidence.bar_directions, normal)
+
+
+def _directions_matched(
+    directions: Sequence[npt.ArrayLike],
+    others: Sequence[npt.ArrayLike],
+    normal: npt.NDArray[np.float64] | None = None,
+) -> npt.NDArray[np.bool_]:
+    """Per bar direction of `directions` (two, 3-D): whether one of `others`' runs within
+    `OUTER_FAMILY_TOL_DEG` of it, both cast onto the plane of `normal` if given; none
+    where either is not two directions."""
+    if len(directions) != 2 or len(others) != 2:
         return np.zeros(0, dtype=bool)
 
-    def cast(directions: tuple[tuple[float, ...], ...]) -> npt.NDArray[np.float64]:
-        d = np.asarray(directions, np.float64)
+    def cast(ds: Sequence[npt.ArrayLike]) -> npt.NDArray[np.float64]:
+        d = np.asarray(ds, np.float64)
         if normal is None:
             return d
         d = d - np.outer(d @ normal, normal)
         return np.asarray(d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12))
 
-    cos = np.abs(cast(c.evidence.bar_directions) @ cast(other.evidence.bar_directions).T)
+    cos = np.abs(cast(directions) @ cast(others).T)
     return np.asarray(cos.max(axis=1) >= np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG)))
 
 
@@ -771,6 +783,27 @@ def segment_semantic(
     return _refuse_behind_strip(found, outer, search, params, evidence_params)
 
 
+def _candidates_in_front(
+    layer: TopLayer, search: LayerSearch, params: LayerParams, max_deg: float
+) -> list[tuple[int, LayerCandidate]]:
+    """The candidates (index, candidate) two bands nearer than a flat chosen `layer`'s
+    nearest points and within `max_deg` of its plane, nearest first: where the outer-layer
+    rules look. Empty for a curved layer or with no candidate chosen."""
+    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+        return []
+    chosen = search.scored[search.chosen]
+    near = _nearest_m(layer)
+    max_angle = np.deg2rad(max_deg)
+    ahead = [
+        (k, c)
+        for k, c in enumerate(search.scored)
+        if c is not chosen
+        and c.distance_m < near - 2.0 * params.band_m
+        and c.plane.angle_to(layer.plane) <= max_angle
+    ]
+    return sorted(ahead, key=lambda kc: kc[1].distance_m)
+
+
 def _outer_bars_in_front(
     layer: TopLayer, search: LayerSearch, params: LayerParams, evidence_params: EvidenceParams
 ) -> LayerCandidate | None:
@@ -786,24 +819,20 @@ def _outer_bars_in_front(
     only grid and was tied (2 false crossings). A pipe across the view carries a family
     too, but spans a strip of it (0.26 of its height on occ_pipe 897/1 and 899/1), and a
     plate's own edges are not on bars (coverage 0.25-0.37)."""
-    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+    ahead = _candidates_in_front(layer, search, params, params.front_parallel_deg)
+    if not ahead or search.chosen is None:
         return None
     chosen = search.scored[search.chosen]
-    near = _nearest_m(layer)
-    max_angle = np.deg2rad(params.front_parallel_deg)
-    ahead = [
-        c
-        for c in search.scored
-        if c is not chosen
-        and not c.evidence.is_grid
-        and c.distance_m < near - 2.0 * params.band_m
-        and c.plane.angle_to(layer.plane) <= max_angle
-        and _two_families(c, evidence_params)
-        and c.evidence.coverage >= evidence_params.min_coverage
-        and min(c.view_span) >= OUTER_MIN_VIEW_SPAN
-        and _same_families(c, chosen, layer.plane.n)
-    ]
-    return min(ahead, key=lambda c: c.distance_m) if ahead else None
+    for _, c in ahead:
+        if (
+            not c.evidence.is_grid
+            and _two_families(c, evidence_params)
+            and c.evidence.coverage >= evidence_params.min_coverage
+            and min(c.view_span) >= OUTER_MIN_VIEW_SPAN
+            and _same_families(c, chosen, layer.plane.n)
+        ):
+            return c
+    return None
 
 
 def _misread_outer_in_front(
@@ -830,35 +859,29 @@ def _misread_outer_in_front(
     894/0: 32 false crossings, the front layer's 23 missed; the detector there reads both
     families and finds all 23). Without the detector's two families nothing changes: a
     tool's frame of pipes carries the cage's ways too, but covers a patch of the view."""
-    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+    ahead = _candidates_in_front(layer, search, params, params.front_parallel_deg)
+    if not ahead or search.chosen is None:
         return None
     chosen = search.scored[search.chosen]
-    if len(chosen.evidence.bar_directions) != 2:
+    ways = chosen.evidence.bar_directions
+    if len(ways) != 2:
         return None
-    near = _nearest_m(layer)
-    max_angle = np.deg2rad(params.front_parallel_deg)
-    ahead = [
-        (k, c)
-        for k, c in enumerate(search.scored)
-        if c is not chosen
-        and not c.evidence.is_grid
-        and c.distance_m < near - 2.0 * params.band_m
-        and c.plane.angle_to(layer.plane) <= max_angle
-        and min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
-        and c.evidence.periodicity >= evidence_params.min_periodicity
-        and c.evidence.coverage >= evidence_params.min_coverage
-        and bool(_matched_families(c, chosen).any())
-    ]
-    ways = np.asarray(chosen.evidence.bar_directions, np.float64)
-    cos_tol = np.cos(np.deg2rad(OUTER_FAMILY_TOL_DEG))
-    for k, c in sorted(ahead, key=lambda kc: kc[1].distance_m):
+    for k, c in ahead:
+        if not (
+            not c.evidence.is_grid
+            and min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
+            and c.evidence.periodicity >= evidence_params.min_periodicity
+            and c.evidence.coverage >= evidence_params.min_coverage
+            and bool(_matched_families(c, chosen).any())
+        ):
+            continue
         top = cloud.layer(c.plane, params.band_m, "semantic")
         state = _detector_state(detector)
         dets = detector.detect(top)
-        read = np.asarray(getattr(detector, "last_bar_directions", ()), np.float64)
-        if len(dets) >= params.min_detections and len(read) == 2:
-            cos = np.abs(read @ ways.T)
-            if (cos.max(axis=1) >= cos_tol).all() and (cos.max(axis=0) >= cos_tol).all():
+        read = tuple(getattr(detector, "last_bar_directions", ()))
+        if len(dets) >= params.min_detections:
+            both = _directions_matched(read, ways)
+            if len(both) == 2 and both.all() and _directions_matched(ways, read).all():
                 search.notes.append(
                     f"outer layer: candidate {k} at {c.distance_m:.2f} m, in front of the grid "
                     f"at {chosen.distance_m:.2f} m, carries its two bar families as the "
@@ -1554,24 +1577,19 @@ def _sparse_outer_in_front(
     front layer only where it lies beyond its 0.28 m range; the layer behind is then the
     best grid, and was tied through the front one (d435_near tuning frame 737/0: 6 false
     crossings)."""
-    if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
+    ahead = _candidates_in_front(layer, search, params, SPARSE_OUTER_MAX_DEG)
+    if not ahead or search.chosen is None:
         return None
     chosen = search.scored[search.chosen]
     normal = layer.plane.n
-    near = _nearest_m(layer)
-    max_angle = np.deg2rad(SPARSE_OUTER_MAX_DEG)
-    ahead = [
-        c
-        for c in search.scored
-        if c is not chosen
-        and c.distance_m < near - 2.0 * params.band_m
-        and _two_families(c, evidence_params)
-        and c.evidence.crossings >= 1
-        and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
-        and c.plane.angle_to(layer.plane) <= max_angle
-        and _same_families(c, chosen, normal)
-    ]
-    for c in sorted(ahead, key=lambda c: c.distance_m):
+    for _, c in ahead:
+        if not (
+            _two_families(c, evidence_params)
+            and c.evidence.crossings >= 1
+            and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
+            and _same_families(c, chosen, normal)
+        ):
+            continue
         strip = cloud.layer(c.plane, params.band_m, "semantic")
         if not len(strip.points_cam):
             continue
