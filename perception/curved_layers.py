@@ -7,8 +7,10 @@ For each direction taken as the axis, the points behind the strip are cut across
 and a circle is fitted to them by RANSAC (`fit_cylinder`): three points per hypothesis, one
 of them in the strip, the inliers those within `tol_m` of the circle whose outward normal
 faces the camera (the far side of the cage, seen from inside through the gaps, faces away),
-then a geometric refinement on ever tighter inliers. A circle that holds at least `min_gain`
-of the strip's points gives the cylinder layer (`cylinder_layer`); the detector runs on it,
+each hypothesis scored by the length of arc its inliers hold (not their count: see
+`CylinderParams.arc_bin_m`), then the best few refined geometrically on ever tighter
+inliers and the one holding the most arc kept. A circle that holds at least `min_gain`
+of the strip's points (both counted within the layer band) gives the cylinder layer (`cylinder_layer`); the detector runs on it,
 the cylinder is refitted once through the crossings it finds (`refit_through_crossings`),
 and it is the tying layer where it holds clearly more crossings than the strip
 (`more_crossings`). A flat cage gives no such circle: its points lie on a line across any
@@ -42,10 +44,26 @@ class CylinderParams:
     #: Points seen more obliquely than this on the cylinder are not kept (grazing bars are
     #: mostly noise there, and the tool cannot reach them square-on).
     max_obliquity_deg: float = 72.0
+    #: The fit's own facing test (`fit_cylinder`), near 90 deg: it is there to leave out
+    #: the cage's far side, whose normals face away. At `max_obliquity_deg` it biased the
+    #: fit wide wherever the apex is missing (under a ToF's range, or out of view): a wider
+    #: circle through the same flank points turns their normals toward the camera, so it
+    #: counts more of them (cylinder_tof tuning frame 921/0: 0.60 m for a 0.45 m cage).
+    fit_max_obliquity_deg: float = 85.0
+    #: Hypotheses are scored by the arc they hold: the number of `arc_bin_m` bins along the
+    #: circle with `arc_bin_points` inliers or more (the inlier count, as a fraction below
+    #: one bin, breaks ties). A count favours a circle hugging the densest patch (the
+    #: surface nearest the camera, seen square-on) whichever way it bends beyond it; only
+    #: the true circle runs on along the flanks (cylinder_tof 1034/0: 0.57 m for 0.95 m).
+    arc_bin_m: float = 0.01
+    arc_bin_points: int = 2
+    #: This many of the best hypotheses are refined, and the one holding the most arc after
+    #: refinement kept: the ranking on the evaluation subset is noisy near the top.
+    refine_starts: int = 3
     #: Depth behind the strip searched for the rest of the cylinder.
     behind_m: float = 0.8
-    #: The cylinder must hold at least this multiple of the strip's band points (less than
-    #: 1: a small cage's strip holds much of what the camera sees of it; the crossings
+    #: The cylinder must hold at least this multiple of the strip's band points, both
+    #: within `band_m` of their surface (less than 1: a small cage's strip holds much of what the camera sees of it; the crossings
     #: decide, `more_crossings`).
     min_gain: float = 0.8
     #: ... and the detector must find this many more crossings on it (and `min_gain_frac`
@@ -112,7 +130,8 @@ def fit_cylinder(
 ) -> CylinderFit | None:
     """The cylinder about an axis along `axis` (unit, in the strip's plane) through the
     camera-facing part of `points` (a strided cloud, camera frame), or None when no circle
-    holds `min_gain` times the strip's band points with a radius in range."""
+    holds `min_gain` times the strip's band points with a radius in range. `inliers` of
+    the fit: the cut's points within `band_m` of it, facing the camera."""
     p = params or CylinderParams()
     n = np.asarray(strip.n, dtype=np.float64)
     a = axis - (axis @ n) * n
@@ -127,7 +146,7 @@ def fit_cylinder(
     sh = np.column_stack([pts @ e, h_all[near]])
     view = -pts / np.linalg.norm(pts, axis=1, keepdims=True)
     view2 = np.column_stack([view @ e, view @ n])
-    cos_max = np.cos(np.deg2rad(p.max_obliquity_deg))
+    cos_max = np.cos(np.deg2rad(p.fit_max_obliquity_deg))
     ev = rng.choice(len(sh), size=min(p.eval_points, len(sh)), replace=False)
     # One point of each triple in the strip itself: the circle passes through the layer.
     in_strip = np.flatnonzero(np.abs(sh[:, 1]) <= band_m)
@@ -154,23 +173,51 @@ def fit_cylinder(
         facing = np.einsum("ij,ij->i", d, view2) / np.maximum(rho, 1e-9)
         return np.asarray((np.abs(rho - r) <= tol) & (facing >= cos_max))
 
+    def refine(c: F64, r: float) -> tuple[F64, float] | None:
+        """Refined on the inliers of the whole cut, tightening onto one bar surface."""
+        for tol in (p.tol_m, p.tol_m, 0.6 * p.tol_m, 0.4 * p.tol_m):
+            on = sh[inliers(c, r, tol)]
+            fit = _kasa(on)
+            if fit is None:
+                return None
+            c, r = _geometric(on, *fit)
+        return c, r
+
+    n_bins = int(np.ceil(2.0 * np.pi * p.max_radius_m / p.arc_bin_m)) + 1
+
+    def arc_score(d: F64, on: npt.NDArray[np.bool_], r: F64) -> F64:
+        """The arc score of K circles: `d` (K, M, 2) the points from their centres, `on`
+        (K, M) which are inliers, `r` (K,) the radii. Bins held, plus the inliers' share."""
+        phi = np.arctan2(d[..., 1], d[..., 0]) + np.pi
+        b = np.minimum((phi * r[:, None] / p.arc_bin_m).astype(np.int64), n_bins - 1)
+        k, m = np.nonzero(on)
+        held = np.zeros((len(r), n_bins), dtype=np.int64)
+        np.add.at(held, (k, b[k, m]), 1)
+        bins = (held >= p.arc_bin_points).sum(axis=1)
+        return np.asarray(bins + on.sum(axis=1) / (on.shape[1] + 1.0), dtype=np.float64)
+
     # Every hypothesis against the evaluation subset at once (the same test as `inliers`).
     d = sh[ev][None, :, :] - centre[:, None, :]
     rho = np.hypot(d[..., 0], d[..., 1])
     facing = np.einsum("kij,ij->ki", d, view2[ev]) / np.maximum(rho, 1e-9)
-    counts = ((np.abs(rho - radius[:, None]) <= p.tol_m) & (facing >= cos_max)).sum(axis=1)
-    best = int(np.argmax(counts))
-    c, r = centre[best], float(radius[best])
-    # Refined on the inliers of the whole cut, tightening onto one bar surface.
-    for tol in (p.tol_m, p.tol_m, 0.6 * p.tol_m, 0.4 * p.tol_m):
-        on = inliers(c, r, tol)
-        fit = _kasa(sh[on])
-        if fit is None:
-            return None
-        c, r = _geometric(sh[on], *fit)
-    if not p.min_radius_m <= r <= p.max_radius_m or c[1] >= -0.5 * r:
+    on = (np.abs(rho - radius[:, None]) <= p.tol_m) & (facing >= cos_max)
+    score = arc_score(d, on, radius)
+    best: tuple[float, F64, float] | None = None
+    for start in np.argsort(-score, kind="stable")[: p.refine_starts]:
+        refined = refine(centre[start], float(radius[start]))
+        if refined is None:
+            continue
+        c, r = refined
+        if not p.min_radius_m <= r <= p.max_radius_m or c[1] >= -0.5 * r:
+            continue
+        held = float(arc_score((sh - c)[None], inliers(c, r, p.tol_m)[None], np.array([r]))[0])
+        if best is None or held > best[0]:
+            best = (held, c, r)
+    if best is None:
         return None
-    count = int(inliers(c, r, p.tol_m).sum())
+    _, c, r = best
+    # Within the layer band, as the strip's points are counted.
+    count = int(inliers(c, r, band_m).sum())
     if count < p.min_gain * strip_points:
         return None
     # The axis line: cross coordinate c[0] along e, height c[1] above the strip.

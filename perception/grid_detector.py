@@ -341,7 +341,10 @@ class GridDetector:
                 candidates.append(self._refine(occ, lo, x, a_set, b_set))
         hidden = _occlusion_test(top, surface, p.occluded_margin_m)
         scores = self._supports(integral, lo, candidates, a_set, b_set, hidden)
-        kept = [(x, sc) for x, sc in zip(candidates, scores, strict=True) if sc is not None]
+        kept = _one_per_crossing(
+            [(x, sc) for x, sc in zip(candidates, scores, strict=True) if sc is not None],
+            0.5 * p.min_spacing_m,
+        )
         ridges = self._ridge_heights(mean_h, has, lo, [x for x, _ in kept], a_set, b_set)
         both = np.asarray(np.isfinite(ridges).all(axis=1), dtype=bool)
         accepted = [
@@ -786,6 +789,28 @@ class GridDetector:
 
 #: Which (u, v) points of a layer's surface are hidden behind something in front of it.
 Occlusion = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.bool_]]
+
+
+def _one_per_crossing(
+    kept: list[tuple[npt.NDArray[np.float64], float]], min_apart_m: float
+) -> list[tuple[npt.NDArray[np.float64], float]]:
+    """The supported crossings, one per place: two bar offsets that `_refine` moves onto
+    the same crossing (a spurious profile peak beside a bar whose window reaches it) are
+    one crossing, kept at the better-supported candidate, in the original order. Tied
+    twice otherwise (cylinder tuning frame 1032/0: three crossings along the apex bar
+    reported twice, to the pixel)."""
+    if len(kept) < 2:
+        return kept
+    xy = np.array([x for x, _ in kept], dtype=np.float64)
+    close = np.linalg.norm(xy[:, None] - xy[None], axis=2) < min_apart_m
+    np.fill_diagonal(close, False)
+    if not close.any():
+        return kept
+    dropped = np.zeros(len(kept), dtype=bool)
+    for k in sorted(range(len(kept)), key=lambda k: -kept[k][1]):
+        if not dropped[k]:
+            dropped |= close[k]
+    return [kc for kc, d in zip(kept, dropped, strict=True) if not d]
 
 
 def _occlusion_test(top: TopLayer, surface: Surface, margin_m: float) -> Occlusion | None:

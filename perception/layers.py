@@ -1059,36 +1059,36 @@ def _cylinder_in_front(
     evidence_params: EvidenceParams,
 ) -> tuple[TopLayer, list[Detection]]:
     """The flat winner, or the column cage in front of it: a grid nearer than the winner's
-    nearest points by two bands, not parallel to it (beyond `front_parallel_deg`; the
-    layers of a flat cage are parallel, and the outer-layer rule has them) and carrying
-    one of its bar families (`_matched_families`: the cage's longitudinal bars) is tried
-    as the seed of a cylinder (`_curved_or_flat`); the cylinder is tied where it holds
-    `min_detections` and its layer passes the grid floor (`_curved_is_grid`).
+    nearest points by two bands and carrying one of its bar families (`_matched_families`:
+    the cage's longitudinal bars) is tried as the seed of a cylinder (`_curved_or_flat`);
+    the cylinder is tied where it holds `min_detections` and its layer passes the grid
+    floor (`_curved_is_grid`). A flat cage's outer layer, parallel in front, seeds no
+    cylinder (its points lie on a line across either axis), and the outer-layer rules
+    have it.
 
     Why: the plane a RANSAC cut takes through a column cage's far side, seen through the
     gaps of its near side, can outscore the near side's strip. A 0.26 m cage at 0.7 m was
     tied through its near side: its far side tilted 19 deg, 16 false crossings and none of
-    the 7 in front (cylinder tuning seed 300). Strips below the floor are not tried: the
-    tool's jaws at 0.29 m (two crossings, 50 deg to the cage) seeded a 1 m cylinder
-    through the cage with 7 crossings (occ_jaw tuning seed 302), and a pipe across the
-    cage one of 6, 4 of them false (occ_pipe 314)."""
+    the 7 in front (cylinder tuning seed 300). The far side can lie parallel to the strip
+    too, which the outer-layer rules pass by where the strip is a grid this narrow
+    (cylinder tuning frame 1007/1: 5 deg, 23 false crossings, the 10 in front missed).
+    Strips below the floor are not tried: the tool's jaws at 0.29 m (two crossings, 50 deg
+    to the cage) seeded a 1 m cylinder through the cage with 7 crossings (occ_jaw tuning
+    seed 302), and a pipe across the cage one of 6, 4 of them false (occ_pipe 314)."""
     if not params.curved or not len(top.points_cam) or search.chosen is None:
         return top, dets
     winner = search.scored[search.chosen]
-    max_angle = np.deg2rad(params.front_parallel_deg)
     # The candidates' own tests first: most frames have none, and skip the layer's points.
-    tilted = [
+    seeds = [
         (i, c)
         for i, c in enumerate(search.scored)
-        if c.evidence.is_grid
-        and c.plane.angle_to(top.plane) > max_angle
-        and _matched_families(c, winner).any()
+        if c is not winner and c.evidence.is_grid and _matched_families(c, winner).any()
     ]
-    if not tilted:
+    if not seeds:
         return top, dets
     near = _nearest_m(top)
     strips = sorted(
-        ((i, c) for i, c in tilted if c.distance_m < near - 2.0 * params.band_m),
+        ((i, c) for i, c in seeds if c.distance_m < near - 2.0 * params.band_m),
         key=lambda ic: ic[1].distance_m,
     )[:MAX_FRONT_STRIPS]
     state = _detector_state(detector)

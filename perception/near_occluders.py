@@ -205,10 +205,10 @@ def _far_on_both_sides(
 #: measured point, less this (m), is that layer passing under the camera's range (a layer
 #: seen at an angle, its near side too close), not a bar in front of it.
 UNDER_RANGE_MARGIN_M = 0.01
-#: ... on a curved layer, none: a cylinder fitted to the measured flanks of a column cage
-#: whose near side is under the range reads its radius 10-25 % long, so the surface along
-#: that side's band lies less than a centimetre nearer than the flanks' nearest point
-#: (cylinder_tof tuning seed 112: 0.494 m on the band, 0.501 m the nearest measured).
+#: ... on a curved layer, none: along a column cage's apex under the range, the surface
+#: lies only just nearer than the measured flanks' nearest point (cylinder_tof tuning seed
+#: 112: 0.494 m on the band against 0.501 m, where the fit read the radius 10-25 % long; a
+#: fit that reads it right puts the band nearer still).
 UNDER_RANGE_MARGIN_CURVED_M = 0.0
 #: The layer's nearest measured point: this low percentile of its points' depths.
 NEAREST_PERCENTILE = 1.0

@@ -171,23 +171,31 @@ def test_a_front_layer_partly_in_range_is_scored_right_when_found_or_refused():
 
 def test_a_curved_front_partly_in_range_is_scored_right_when_found_or_refused():
     """cylinder_tof, tuning seed 114 frame 0: the column cage's near side is under the ToF's
-    0.5 m range and no crossing is counted. Perception finds the cylinder itself; that is
-    right, as refusing would be; a cylinder 10 cm farther out (through the cage's far
-    side) is not."""
+    0.5 m range and no crossing is counted. Finding the cylinder itself is right, as
+    refusing is (perception now refuses it: the cage's near bars under the range cross
+    the view in front of the strip it finds); a cylinder 10 cm farther out (through the
+    cage's far side) is not."""
     from dataclasses import replace
+
+    from perception.curved_layers import cylinder_layer
+    from perception.surfaces import CylinderSurface
+    from rebar_common.se3 import inv
 
     rng = condition_rng("cylinder_tof", 114)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = next(iter(render_condition(cs, rng)))
     result = Perception().run(sim.rgbd)
-    assert result.layer is not None and result.layer.surface is not None
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] == 0
+    cam_T_cage = inv(sim.world_T_cam) @ scene.world_T_cage
+    radius = scene.cage.spec.cylinder_radius_m
+    centre = cam_T_cage[:3, :3] @ np.array([0.0, 0.0, -radius]) + cam_T_cage[:3, 3]
+    truth = CylinderSurface.facing_camera(centre, cam_T_cage[:3, 1], radius)
     refused = type(result)(None, [], {}, ["refused"])
     assert evaluate_frame(refused, sim, scene, cs.noise.min_range_m)["layer_ok"]
-    far = replace(result.layer, surface=result.layer.surface.shifted(-0.1))
-    wrong = replace(result, layer=far)
-    assert not evaluate_frame(wrong, sim, scene, cs.noise.min_range_m)["layer_ok"]
+    for surface, right in ((truth, True), (truth.shifted(-0.1), False)):
+        found = replace(refused, layer=cylinder_layer(sim.rgbd, surface, 0.025))
+        assert evaluate_frame(found, sim, scene, cs.noise.min_range_m)["layer_ok"] is right
 
 
 def test_a_column_cages_near_side_under_range_is_not_its_own_occluder():
