@@ -63,9 +63,15 @@ class CylinderParams:
     #: Depth behind the strip searched for the rest of the cylinder.
     behind_m: float = 0.8
     #: The cylinder must hold at least this multiple of the strip's band points, both
-    #: within `band_m` of their surface (less than 1: a small cage's strip holds much of what the camera sees of it; the crossings
-    #: decide, `more_crossings`).
-    min_gain: float = 0.8
+    #: counted within `band_m` of their surface. A circle through a flat layer holds at
+    #: most what its plane does: on tuning seeds 1080-1099, 0.54-1.00 x on 8 flat
+    #: conditions but for four close-ups of a flat cage (1.08-1.36 x; the gates after the
+    #: fit refuse those). Along a column cage's axis it held 1.45-2.96 x (5th-95th
+    #: percentile), 1.1-1.4 x on small cages seen close; across the axis at most 1.16 x.
+    #: At 0.8, a 1.5 m circle through a flat cage behind a plate, holding no more than the
+    #: plane, was taken for a column cage and the frame refused (occ_plate report seed
+    #: 8/0: 5 crossings missed).
+    min_gain: float = 1.05
     #: ... and the detector must find this many more crossings on it (and `min_gain_frac`
     #: more) than on the strip.
     min_more_crossings: int = 2
