@@ -221,6 +221,10 @@ def grid_evidence(
             # A bar's profile peak reads up to ~1.25 d wide (`GridParams.max_bar_width_m`).
             max_bar_width_m=1.25 * params.bar_diameter_m[1],
             footprint_cells=0.0,  # `thin` chose the cell from the footprint already
+            # The second family is searched only where a grid's could lie: at 30 deg (the
+            # detector's floor) a front mesh of 20-32 mm bars read it 22 deg from the first
+            # after refinement, and was no grid (bars_20_32mm tuning frames 894/0, 907/1).
+            min_bar_angle_deg=params.family_angle_deg[0],
         )
     )
     grid = det._layer_grid(top)

@@ -499,14 +499,55 @@ def test_the_strip_is_found_among_the_candidates_wherever_it_stands(monkeypatch)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1
 
 
-def test_an_outer_layer_whose_second_family_was_misread_is_tied(monkeypatch):
-    """bars_20_32mm tuning frame 894/0: the grid evidence read the front mesh's second bar
-    family 22 deg from its first (no grid), and the back layer was tied through it: 32
-    false crossings, the front layer's 23 missed. The detector run on the front layer
-    reads both of the back grid's families there, and it is tied."""
+def _evidence_second_family_from(monkeypatch, min_deg: float) -> None:
+    """The grid evidence with its second bar family searched from `min_deg` off the first
+    (as it was, at the detector's 30 deg floor), to reach the rules that backstop it."""
+    import perception.layer_evidence as evidence_mod
+
+    real = evidence_mod.GridParams
+
+    def params(**kw):  # type: ignore[no-untyped-def]
+        return real(**{**kw, "min_bar_angle_deg": min_deg})
+
+    monkeypatch.setattr(evidence_mod, "GridParams", params)
+
+
+@pytest.mark.parametrize(("seed", "frame", "front"), [(894, 0, 23), (907, 1, 26)])
+def test_a_thick_bar_front_mesh_reads_both_families_and_is_tied(
+    monkeypatch, seed: int, frame: int, front: int
+):
+    """bars_20_32mm tuning frames 894/0 and 907/1: searched from 30 deg off the first, the
+    evidence's second family refined to 22 deg on the front mesh of 20-32 mm bars, which
+    was then no grid, and the back layer was tied through it (32 and 33 false crossings,
+    all in front missed). Searched where a grid's family can lie (60 deg on), it reads
+    both, and the front mesh is the grid tied, without the rule that backstops it."""
     import perception.layers as layers_mod
     from drivers.sim.conditions import condition_rng, draw_condition, render_condition
 
+    monkeypatch.setattr(layers_mod, "_misread_outer_in_front", lambda *a, **k: None)
+    rng = condition_rng("bars_20_32mm", seed)
+    cs = draw_condition("bars_20_32mm", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    chosen = result.layer_search.scored[result.layer_search.chosen]
+    assert chosen.evidence.is_grid and chosen.evidence.angle_deg > 80.0
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] == front
+    _evidence_second_family_from(monkeypatch, 30.0)
+    tied = Perception().run(sim.rgbd)
+    assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 10
+
+
+def test_an_outer_layer_whose_second_family_was_misread_is_tied(monkeypatch):
+    """bars_20_32mm tuning frame 894/0, its evidence's second family searched from 30 deg
+    (as before it was searched from 60): it read the front mesh's second bar family 22 deg
+    from its first (no grid), and the back layer was tied through it: 32 false crossings,
+    the front layer's 23 missed. The detector run on the front layer reads both of the
+    back grid's families there, and it is tied."""
+    import perception.layers as layers_mod
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    _evidence_second_family_from(monkeypatch, 30.0)
     rng = condition_rng("bars_20_32mm", 894)
     cs = draw_condition("bars_20_32mm", 2, rng)
     scene, sim = next(iter(render_condition(cs, rng)))
