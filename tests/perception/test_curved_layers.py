@@ -232,19 +232,24 @@ def test_a_cylinder_behind_the_cages_near_strips_is_refused(monkeypatch) -> None
     assert ev["fp"] == 0
 
 
-def test_a_column_cage_in_front_of_its_far_side_plane_is_tied_as_a_cylinder() -> None:
-    """cylinder, tuning seed 300 frame 1: a 0.26 m column cage 0.7 m away. A plane cut
-    through its far side, seen through its near side and tilted 19 deg to it, outscored
-    the near side's strip: 16 false crossings and none of the 7 in front. The strip in
-    front seeds a cylinder that holds them."""
-    rng = condition_rng("cylinder", 300)
+@pytest.mark.parametrize(("seed", "max_fp", "min_tp"), [(300, 1, 6), (1007, 0, 8)])
+def test_a_column_cage_in_front_of_its_far_side_plane_is_tied_as_a_cylinder(
+    seed: int, max_fp: int, min_tp: int
+) -> None:
+    """cylinder, tuning seeds 300 and 1007, frame 1: a 0.26 m column cage 0.7 m away, and
+    a 0.65 m one 0.54 m away. A plane cut through its far side, seen through its near
+    side, outscored the near side's strip: tilted 19 deg to it, 16 false crossings and
+    none of the 7 in front; on 1007, 5 deg to it (the strip was not tried as a cylinder,
+    being parallel, and the outer-layer rules pass a grid strip this narrow by), 23 false
+    and the 10 in front missed. The strip in front seeds a cylinder that holds them."""
+    rng = condition_rng("cylinder", seed)
     cs = draw_condition("cylinder", 2, rng)
     scene, sim = list(render_condition(cs, rng))[1]
     result = Perception().run(sim.rgbd)
     assert any(n.startswith("column cage in front:") for n in result.layer_search.notes)
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-    assert ev["layer_ok"] and ev["fp"] <= 1 and ev["tp"] >= 6
+    assert ev["layer_ok"] and ev["fp"] <= max_fp and ev["tp"] >= min_tp
 
 
 @pytest.mark.parametrize(
@@ -338,19 +343,3 @@ def test_one_per_crossing_keeps_the_better_supported_of_two_in_place() -> None:
     kept = _one_per_crossing([(a, 0.6), (b, 0.9), (c, 0.5)], 0.03)
     assert [float(s) for _, s in kept] == [0.9, 0.5]  # the better of the pair, order kept
     assert _one_per_crossing([], 0.03) == []
-
-
-def test_a_column_cage_strip_parallel_to_its_far_side_is_tied_as_a_cylinder() -> None:
-    """cylinder tuning frame 1007/1: a 0.65 m column cage 0.54 m away. Its far side, seen
-    through the gaps of its near side, is a plane 5 deg to the near side's strip and
-    outscored it (19 crossings against 5); the strip was not tried as a cylinder, being
-    parallel to it, and the outer-layer rules pass a grid strip this narrow by: 23 false
-    crossings, the 10 in front missed."""
-    rng = condition_rng("cylinder", 1007)
-    cs = draw_condition("cylinder", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[1]
-    result = Perception().run(sim.rgbd)
-    assert any(n.startswith("column cage in front:") for n in result.layer_search.notes)
-    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 8

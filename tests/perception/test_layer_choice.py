@@ -353,20 +353,24 @@ def test_a_front_grid_filling_the_view_is_the_outer_layer_however_few_its_crossi
     assert behind and won.evidence.score < 0.35 * max(c.evidence.score for c in behind)
 
 
-@pytest.mark.parametrize(("seed", "frame"), [(421, 0), (433, 1)])
-def test_no_cylinder_through_a_flat_layer_with_its_back_layer_inside(seed: int, frame: int):
+@pytest.mark.parametrize(("seed", "frame", "fitted"), [(421, 0, True), (433, 1, False)])
+def test_no_cylinder_through_a_flat_layer_with_its_back_layer_inside(
+    seed: int, frame: int, fitted: bool
+):
     """d435_near tuning frames: a front layer at 0.28 and 0.35 m, the back layer 0.15 and
     0.25 m behind. A cylinder through the front layer's strip (radius 0.39 and 0.70 m)
     bent into the back layer at the view's edges and took its crossings: 2 false of 4
     each. A grid parallel to the layer, nearer behind it than the radius, lies inside
-    the cylinder: the back layer of a flat cage."""
+    the cylinder: the back layer of a flat cage. (On 433/1 the cylinder fit now finds
+    none to begin with.)"""
     from drivers.sim.conditions import condition_rng, draw_condition, render_condition
 
     rng = condition_rng("d435_near", seed)
     cs = draw_condition("d435_near", 2, rng)
     scene, sim = list(render_condition(cs, rng))[frame]
     result = Perception().run(sim.rgbd)
-    assert any(n.startswith("flat layer: no cylinder") for n in result.layer_search.notes)
+    notes = result.layer_search.notes
+    assert any(n.startswith("flat layer: no cylinder") for n in notes) is fitted
     assert result.layer is not None and result.layer.surface is None
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1

@@ -326,15 +326,21 @@ def test_a_band_across_the_bars_of_a_column_cage_still_counts(seed: int, monkeyp
     side was tied through the cage: 20 false crossings. Where a cage's bars show in front
     of the layer, every band counts. (Frame 636/1 was a second case while band angles
     were read mirrored; read at its own angle, that band lies where the cylinder itself
-    passes under the range.) The strip's bars in front refuse that layer before the bands
-    are read (`layers._outer_bars_in_front`); without that rule the band does."""
+    passes under the range.) With the cylinder fit scored by arc, the strips in front now
+    seed a cylinder (0.31 m for the cage's 0.27 m), which the band refuses in turn; the
+    strip's bars in front refuse the far side too (`layers._outer_bars_in_front`), and
+    without that rule the band does."""
     import perception.layers as layers_mod
 
     rng = condition_rng("cylinder_tof", seed)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = list(render_condition(cs, rng))[1]
     refused = Perception().run(sim.rgbd)
-    assert refused.intersections == [] and refused.diagnostics[0].startswith("layer refused")
+    assert refused.intersections == []
+    assert any(
+        d.startswith("layer refused") or d.startswith("bars in front without depth")
+        for d in refused.diagnostics
+    )
     monkeypatch.setattr(layers_mod, "_outer_bars_in_front", lambda *a, **k: None)
     result = Perception().run(sim.rgbd)
     assert result.intersections == []
