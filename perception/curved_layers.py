@@ -10,10 +10,10 @@ faces the camera (the far side of the cage, seen from inside through the gaps, f
 each hypothesis scored by the length of arc its inliers hold (not their count: see
 `CylinderParams.arc_bin_m`), then the best few refined geometrically on ever tighter
 inliers and the one holding the most arc kept. A circle that holds at least `min_gain`
-of the strip's points (both counted within the layer band) gives the cylinder layer (`cylinder_layer`); the detector runs on it,
-the cylinder is refitted once through the crossings it finds (`refit_through_crossings`),
-and it is the tying layer where it holds clearly more crossings than the strip
-(`more_crossings`). A flat cage gives no such circle: its points lie on a line across any
+of the strip's points (both counted within the layer band) gives the cylinder layer
+(`cylinder_layer`); the detector runs on it, the cylinder is refitted once through the
+crossings it finds (`refit_through_crossings`), and it is the tying layer where it holds
+clearly more crossings than the strip (`more_crossings`). A flat cage gives no such circle: its points lie on a line across any
 axis, so the fit is a radius past `max_radius_m`.
 """
 
@@ -161,13 +161,15 @@ def fit_cylinder(
     i2 = rng.integers(0, len(sh), k)
     i3 = rng.integers(0, len(sh), k)
     centre, radius = _circles(sh[i1], sh[i2], sh[i3])
-    ok = (
-        np.isfinite(radius)
-        & (radius >= p.min_radius_m)
-        & (radius <= p.max_radius_m)
-        # Seen from outside: the axis lies behind the strip.
-        & (centre[:, 1] < -0.5 * radius)
-    )
+
+    def plausible(c: F64, r: F64) -> npt.NDArray[np.bool_]:
+        """Circles (centres (K, 2), radii (K,)) of a cage's size, seen from outside: the
+        axis lies behind the strip."""
+        return np.asarray(
+            np.isfinite(r) & (r >= p.min_radius_m) & (r <= p.max_radius_m) & (c[:, 1] < -0.5 * r)
+        )
+
+    ok = plausible(centre, radius)
     if not ok.any():
         return None
     centre, radius = centre[ok], radius[ok]
@@ -214,7 +216,7 @@ def fit_cylinder(
         if refined is None:
             continue
         c, r = refined
-        if not p.min_radius_m <= r <= p.max_radius_m or c[1] >= -0.5 * r:
+        if not plausible(c[None], np.array([r]))[0]:
             continue
         held = float(arc_score((sh - c)[None], inliers(c, r, p.tol_m)[None], np.array([r]))[0])
         if best is None or held > best[0]:

@@ -788,7 +788,8 @@ def _candidates_in_front(
 ) -> list[tuple[int, LayerCandidate]]:
     """The candidates (index, candidate) two bands nearer than a flat chosen `layer`'s
     nearest points and within `max_deg` of its plane, nearest first: where the outer-layer
-    rules look. Empty for a curved layer or with no candidate chosen."""
+    rules and `_cylinder_in_front` look. Empty for a curved layer or with no candidate
+    chosen."""
     if layer.surface is not None or search.chosen is None or not len(layer.points_cam):
         return []
     chosen = search.scored[search.chosen]
@@ -1075,22 +1076,15 @@ def _cylinder_in_front(
     Strips below the floor are not tried: the tool's jaws at 0.29 m (two crossings, 50 deg
     to the cage) seeded a 1 m cylinder through the cage with 7 crossings (occ_jaw tuning
     seed 302), and a pipe across the cage one of 6, 4 of them false (occ_pipe 314)."""
-    if not params.curved or not len(top.points_cam) or search.chosen is None:
+    if not params.curved or search.chosen is None:
         return top, dets
     winner = search.scored[search.chosen]
-    # The candidates' own tests first: most frames have none, and skip the layer's points.
-    seeds = [
+    # At any angle to the winner: `angle_to` is at most 90 deg.
+    strips = [
         (i, c)
-        for i, c in enumerate(search.scored)
-        if c is not winner and c.evidence.is_grid and _matched_families(c, winner).any()
-    ]
-    if not seeds:
-        return top, dets
-    near = _nearest_m(top)
-    strips = sorted(
-        ((i, c) for i, c in seeds if c.distance_m < near - 2.0 * params.band_m),
-        key=lambda ic: ic[1].distance_m,
-    )[:MAX_FRONT_STRIPS]
+        for i, c in _candidates_in_front(top, search, params, 90.0)
+        if c.evidence.is_grid and _matched_families(c, winner).any()
+    ][:MAX_FRONT_STRIPS]
     state = _detector_state(detector)
     n_notes = len(search.notes)
     for i, c in strips:
