@@ -135,6 +135,9 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
                 float(length[c0:c1].mean() / full),
                 (float(u) * DOWNSAMPLE, float(v) * DOWNSAMPLE),
             )
+            across = cross_section_px(frame, band, 2.0 * max_w * DOWNSAMPLE)
+            if across is not None and across > max_w * DOWNSAMPLE:
+                continue
             if best is None or band.width_px > best.width_px:
                 best = band
         return best
@@ -162,6 +165,48 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
             kept.append(b)
     found = sorted(kept, key=lambda b: b.angle_deg)
     return found
+
+
+def cross_section_px(frame: RGBDFrame, band: UnmeasuredBand, reach_px: float) -> float | None:
+    """The width (full-resolution px) of the invalid run across `band`: the median over
+    cross-sections of its centre line, each the run through the centre pixel bounded by
+    measured depth within `reach_px` either side. None where no cross-section is bounded.
+
+    The band's own width is a run of turned columns, at its angle. A pipe wider than any
+    band (`BAND_MAX_WIDTH_FRACTION`), a few degrees off the angle searched, can leave a
+    run of columns narrow enough to pass (occ_pipe tuning frames 1445/1, 1924/1: pipes of
+    57 and 43 mm at 0.25 m read 104 px, their cross-sections 119-187 px; an outer layer's
+    bars under the range read 22-37 px either way on the d435_near tuning frames). Where
+    the band crosses a bar of the other way, a cross-section runs along that bar and is
+    not bounded: the median is over the rest."""
+    h, w = frame.shape
+    a = np.deg2rad(band.angle_deg)
+    normal = np.array([-np.sin(a), np.cos(a)])
+    reach = int(np.ceil(reach_px))
+    t = np.arange(-reach, reach + 1)
+    centre = _centre_line_px(band, frame)
+    if not len(centre):
+        return None
+    px = centre[:, None, :] + t[None, :, None] * normal[None, None, :]
+    u = np.rint(px[..., 0]).astype(np.int64)
+    v = np.rint(px[..., 1]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    measured = frame.valid[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)] & inside
+    # Cut off at the image's edge, a run is not bounded there.
+    bounded = measured | ~inside
+    widths = []
+    for k in range(len(centre)):
+        if bounded[k, reach]:
+            continue
+        left = np.flatnonzero(bounded[k, :reach])
+        right = np.flatnonzero(bounded[k, reach:])
+        if not left.size or not right.size:
+            continue
+        i0, i1 = int(left[-1]), reach + int(right[0])
+        if not (measured[k, i0] and measured[k, i1]):
+            continue
+        widths.append(i1 - i0 - 1)
+    return float(np.median(widths)) if widths else None
 
 
 def _angle_apart(a_deg: float, b_deg: float) -> float:

@@ -20,6 +20,7 @@ import numpy.typing as npt
 from perception.detect import Detector, GridDetector
 from perception.detection_types import Detection
 from perception.frames import CameraIntrinsics, RGBDFrame
+from perception.layer_evidence import EvidenceParams
 from perception.layers import (
     LayerParams,
     LayerSearch,
@@ -198,7 +199,7 @@ class Perception:
             if found is None:
                 diagnostics.insert(
                     0,
-                    search.refusal or "no cage in view: no candidate plane looks like a rebar grid",
+                    search.refusal or _no_grid_line(search),
                 )
                 diagnostics += search.notes
                 return PerceptionResult(None, [], timings, diagnostics, layer_search=search)
@@ -343,6 +344,35 @@ def _centres_from_poses(items: list[PerceivedIntersection], intr: CameraIntrinsi
         x, y, w, h = d.box_xywh
         it.detection = replace(d, center_px=(u, v), box_xywh=(x + du, y + dv, w, h))
         it.pose_info = {**it.pose_info, "detector_px": [round(c, 2) for c in d.center_px]}
+
+
+def _no_grid_line(search: LayerSearch) -> str:
+    """Why no layer was chosen where no candidate is a grid: and where one below the floor
+    shows crossings of two bar families at a grid's angle, that too little of a cage is in
+    view (hidden behind a plate, or at the view's edge) rather than none, so that the
+    operator moves the camera instead of looking for the cage elsewhere."""
+    line = "no cage in view: no candidate plane looks like a rebar grid"
+    ep = EvidenceParams()
+    lo, hi = ep.family_angle_deg
+    partial = [
+        c
+        for c in search.scored
+        if c.evidence.crossings >= 1
+        and len(c.evidence.bar_directions) == 2
+        and lo <= c.evidence.angle_deg <= hi
+    ]
+    if not partial:
+        return line
+    # Ranked by the grid score less its periodicity, which a strip (a bar or two each
+    # way) cannot show: a textured wall's few "crossings" are weakly supported and off
+    # its bars.
+    c = max(partial, key=lambda c: c.evidence.crossings * c.evidence.support * c.evidence.coverage)
+    return (
+        f"{line}; the best below the floor, at {c.distance_m:.2f} m, shows "
+        f"{c.evidence.crossings} crossing(s) of two bar families at "
+        f"{c.evidence.angle_deg:.0f} deg, fewer than the {ep.min_crossings} a grid needs: "
+        "too little of a cage in view (hidden, or at the view's edge)? move the camera"
+    )
 
 
 def _layer_distance_m(top: TopLayer) -> float:

@@ -157,6 +157,34 @@ def test_no_cage_gives_an_empty_result_with_a_diagnostic():
     assert any("no grid:" in d for d in result.diagnostics)
 
 
+def test_a_strip_of_a_grid_below_the_floor_is_named_in_the_refusal():
+    """A plate hiding all but a strip of the cage (occ_plate 2/1: two crossings in a strip
+    9 % of the view wide) leaves no grid: the refusal says that too little of a cage is in
+    view, and where, rather than that there is none. A textured wall's few weakly
+    supported "crossings" off its bars do not make it the one named."""
+    from perception.layer_evidence import GridEvidence
+    from perception.layers import LayerCandidate, LayerSearch
+    from perception.pipeline import _no_grid_line
+
+    def cand(d: float, crossings: int, support: float, coverage: float) -> LayerCandidate:
+        ev = GridEvidence(
+            angle_deg=89.0,
+            crossings=crossings,
+            support=support,
+            coverage=coverage,
+            bar_directions=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+        )
+        return LayerCandidate(Plane.make([0.0, 0.0, -1.0], d), d, 10000, ev)
+
+    search = LayerSearch(scored=[cand(0.64, 2, 0.92, 0.96), cand(2.46, 3, 0.58, 0.68)])
+    line = _no_grid_line(search)
+    assert line.startswith("no cage in view: no candidate plane looks like a rebar grid; ")
+    assert "at 0.64 m, shows 2 crossing(s)" in line and "fewer than the 4" in line
+    # No crossings, or one bar family: nothing of a grid to name.
+    bare = LayerSearch(scored=[replace(search.scored[0], evidence=GridEvidence(crossings=2))])
+    assert _no_grid_line(bare) == "no cage in view: no candidate plane looks like a rebar grid"
+
+
 # -- the score components on synthetic rasters ------------------------------------------
 
 

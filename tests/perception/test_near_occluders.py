@@ -127,6 +127,50 @@ def test_a_layer_passing_under_the_range_is_not_its_own_occluder():
     assert any(b.angle_deg == 0.0 for b in bands_in_front(_frame(depth), PlaneSurface(plane), pts))
 
 
+def test_a_band_is_as_wide_as_its_cross_sections():
+    """A band's width is read again across it, at full resolution: a pipe wider than any
+    band, a few degrees off the angle searched, can leave a run of turned columns narrow
+    enough to pass (occ_pipe 1445/1, below). Cross-sections through a crossing bar, or
+    cut off by the image's edge, are not bounded and do not count."""
+    from perception.near_occluders import UnmeasuredBand, cross_section_px
+
+    depth = _wall(1.5)
+    depth[:, 560:742] = 0.0  # 182 px unmeasured
+    depth[300:330, :] = 0.0  # a bar across it: those cross-sections run along the bar
+    band = UnmeasuredBand(90.0, 108.0, 1.0, (651.0, 360.0))
+    assert cross_section_px(_frame(depth), band, 216.0) == 182.0
+    bar = _wall(1.5)
+    bar[:, 640:666] = 0.0
+    assert (
+        cross_section_px(_frame(bar), UnmeasuredBand(90.0, 26.0, 1.0, (653.0, 360.0)), 216.0)
+        == 26.0
+    )
+    # Wider than the reach, or running off the image: no bounded cross-section.
+    assert cross_section_px(_frame(depth), band, 60.0) is None
+    edge = _wall(1.5)
+    edge[:, :100] = 0.0
+    assert (
+        cross_section_px(_frame(edge), UnmeasuredBand(90.0, 100.0, 1.0, (50.0, 360.0)), 216.0)
+        is None
+    )
+
+
+@pytest.mark.parametrize(("seed", "frame", "crossings"), [(1445, 1, 11), (1924, 1, 6)])
+def test_a_pipe_under_range_along_the_bars_wider_than_a_band_is_not_one(seed, frame, crossings):
+    """occ_pipe tuning frames: pipes of 57 and 43 mm at 0.25 m, under the D435's range,
+    run within 4 deg of a bar family. Searched a few degrees off their own angle, they
+    left runs of turned columns 104 px wide (the widest band is 108 px, 0.15 of the view),
+    and the layers of 11 and 6 crossings were refused as behind bars in front. Across the
+    pipes the invalid runs are 119-187 px: wider than any band, as a board is."""
+    rng = condition_rng("occ_pipe", seed)
+    cs = draw_condition("occ_pipe", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any("bars in front without depth" in d for d in result.diagnostics)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= crossings - 1
+
+
 @pytest.fixture(scope="module")
 def under_range_frame():
     # d435_near, tuning seed 111: the front layer at 0.27 m, under the D435's 0.28 m; the
@@ -282,18 +326,29 @@ def test_a_front_layer_with_nothing_to_tie_is_scored_right_when_refused():
 
 @pytest.mark.parametrize(("seed", "frame"), [(453, 1), (323, 0)])
 def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
-    under_range_frame, seed, frame
+    under_range_frame, seed, frame, monkeypatch
 ):
     """occ_pipe tuning frames: a 53 and a 44 mm pipe 0.27 m from the camera, under the
     D435's range, cross the view 10-28 deg off the layer's nearest bar family. They were
     refused as bars in front, and none of the layers' 8 and 10 crossings was tied. A
     cage's outer layer carries bars the layer's two ways (the seed-111 frame: still
-    refused)."""
+    refused).
+
+    Read across (`cross_section_px`), both pipes are wider than any band, and the layers
+    are tied with nothing said of them. Read by their runs of turned columns alone, as
+    something narrower across the bars would be (a cable), they are bands, set aside as
+    clutter because they do not run along the bars."""
+    import perception.near_occluders as near
     from perception.near_occluders import along_bars
 
     rng = condition_rng("occ_pipe", seed)
     cs = draw_condition("occ_pipe", 2, rng)
     scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any("under range" in d or "without depth" in d for d in result.diagnostics)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] <= 1 and ev["tp"] >= 8
+    monkeypatch.setattr(near, "cross_section_px", lambda *_: None)
     result = Perception().run(sim.rgbd)
     assert not any("bars in front without depth" in d for d in result.diagnostics)
     assert any(d.startswith("clutter under range:") for d in result.diagnostics)
