@@ -946,6 +946,7 @@ def _semantic_choice(
         top = cloud.layer(scored[i].plane, params.band_m, "semantic")
         state = _detector_state(detector)
         dets = detector.detect(top)
+        top, dets = _thick_bars_retry(cloud, top, dets, detector, params)
         search.candidates.append(
             {"d": top.plane.d, "points": float(len(top.points_cam)), "detections": float(len(dets))}
         )
@@ -1724,27 +1725,65 @@ def _whole_bars(
     mid = top.mid_plane
     if mid is None or top.surface is not None or not dets:
         return top, dets
-    heights = mid.distance(cloud.sub_points)
+    whole = _bars_recut(cloud, top, mid, params)
+    if whole is None:
+        return top, dets
+    state = _detector_state(detector)
+    dets2 = detector.detect(whole)
+    if len(dets2) >= len(dets) - max(BARS_RECUT_SLACK, BARS_RECUT_SLACK_FRACTION * len(dets)):
+        return _with_mid_plane(whole, detector), dets2
+    _restore_detector(detector, state)
+    return top, dets
+
+
+def _bars_recut(cloud: Cloud, top: TopLayer, ref: Plane, params: LayerParams) -> TopLayer | None:
+    """A flat layer `top` re-cut to its bars' own depth extent about `ref` (its mid-plane,
+    or its own plane; `bars_extent_m`), holding at least what its band held; None where
+    the band missed no more than `BARS_MISSED_FRACTION` of the bars' points."""
+    heights = ref.distance(cloud.sub_points)
     extent = bars_extent_m(heights)
     if extent is None:
-        return top, dets
+        return None
     lo, hi = extent
     # The bars' points the band missed: past it in depth (thick bars) or, where the plane
     # through the visible surfaces is tilted off the mid-plane, at the view's far side.
     in_bars = (heights >= lo) & (heights <= hi)
     in_band = np.abs(top.plane.distance(cloud.sub_points)) <= params.band_m
     if (in_bars & ~in_band).sum() <= BARS_MISSED_FRACTION * max(int(in_bars.sum()), 1):
-        return top, dets
-    # The re-cut holds at least what the band held about the mid-plane.
-    band_lo = -(top.plane.d - mid.d) - params.band_m
-    band_hi = -(top.plane.d - mid.d) + params.band_m
+        return None
+    band_lo = -(top.plane.d - ref.d) - params.band_m
+    band_hi = -(top.plane.d - ref.d) + params.band_m
     lo, hi = min(lo, band_lo), max(hi, band_hi)
-    centre = Plane(mid.n.copy(), float(mid.d - 0.5 * (lo + hi)))
+    centre = Plane(ref.n.copy(), float(ref.d - 0.5 * (lo + hi)))
+    return replace(cloud.layer(centre, 0.5 * (hi - lo), top.method), plane=top.plane)
+
+
+def _thick_bars_retry(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+) -> tuple[TopLayer, list[Detection]]:
+    """A flat candidate where the detector found fewer than `min_detections`, re-cut to
+    its bars' depth extent about its own plane (`_bars_recut`; no mid-plane is read from
+    so few crossings) and detected again; the re-cut stands where it finds more.
+
+    A front mesh of 28 mm bars over 32 mm ones spans 60 mm of depth. With the candidate's
+    plane near its mid-plane, the band (25 mm either side) cut the front bars' ridges
+    off, the detector read the families 7-9 mm wide and found 2 crossings on a grid the
+    evidence read 31 on, and the layer was tied with them (bars_20_32mm tuning frame
+    1270/1: 12 crossings missed). `_whole_bars`, which re-cuts the chosen layer about its
+    mid-plane, needs the crossings that this cut lost."""
+    if len(dets) >= params.min_detections or top.surface is not None:
+        return top, dets
+    whole = _bars_recut(cloud, top, top.plane, params)
+    if whole is None:
+        return top, dets
     state = _detector_state(detector)
-    whole = replace(cloud.layer(centre, 0.5 * (hi - lo), top.method), plane=top.plane)
     dets2 = detector.detect(whole)
-    if len(dets2) >= len(dets) - max(BARS_RECUT_SLACK, BARS_RECUT_SLACK_FRACTION * len(dets)):
-        return _with_mid_plane(whole, detector), dets2
+    if len(dets2) > len(dets):
+        return whole, dets2
     _restore_detector(detector, state)
     return top, dets
 

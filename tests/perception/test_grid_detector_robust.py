@@ -81,6 +81,23 @@ def test_mid_plane_through_crossings(thick_bars_offset):
     assert _layer_ok(top.mid_plane, gt)
 
 
+def test_a_thick_mesh_cut_at_its_mid_plane_is_re_cut_before_it_is_judged():
+    """bars_20_32mm tuning frame 1270/1: a front mesh of 28 mm bars over 32 mm ones (60 mm
+    deep) at 1.0 m, its candidate plane within 2 mm of the mid-plane. The band (25 mm either
+    side) cut the front bars' ridges off: the detector read the families 7-9 mm wide and
+    found 2 crossings where the evidence read 31, and the layer was tied with those 2 (all
+    12 counted missed). Re-cut to the bars' own depth extent, it finds them."""
+    from cell.bench.detect import evaluate_frame
+
+    scene, sim = _frame("bars_20_32mm", 1270, 1)
+    plane = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
+    assert plane is not None
+    band = Cloud(sim.rgbd, 1).layer(plane[0].plane, LayerParams().band_m, "semantic")
+    assert len(GridDetector().detect(band)) < LayerParams().min_detections  # the cause
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 11
+
+
 def test_sparse_tof_raster_follows_the_pixel_footprint():
     """A 512x424 ToF at ~1.4 m samples the plane every ~4 mm: on a fixed 2 mm raster the
     bars broke into dots (4 of 137 crossings found, 17 false); the raster cell follows the

@@ -127,6 +127,17 @@ def test_a_layer_passing_under_the_range_is_not_its_own_occluder():
     assert any(b.angle_deg == 0.0 for b in bands_in_front(_frame(depth), PlaneSurface(plane), pts))
 
 
+def _tied_not_refused(condition: str, seed: int, frame: int) -> dict:
+    """The scores of a robustness frame's perception, which must not refuse its layer as
+    behind bars in front."""
+    rng = condition_rng(condition, seed)
+    cs = draw_condition(condition, 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any("bars in front without depth" in d for d in result.diagnostics)
+    return evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+
+
 def test_a_band_is_as_wide_as_its_cross_sections():
     """A band's width is read again across it, at full resolution: a pipe wider than any
     band, a few degrees off the angle searched, can leave a run of turned columns narrow
@@ -162,12 +173,7 @@ def test_a_pipe_under_range_along_the_bars_wider_than_a_band_is_not_one(seed, fr
     left runs of turned columns 104 px wide (the widest band is 108 px, 0.15 of the view),
     and the layers of 11 and 6 crossings were refused as behind bars in front. Across the
     pipes the invalid runs are 119-187 px: wider than any band, as a board is."""
-    rng = condition_rng("occ_pipe", seed)
-    cs = draw_condition("occ_pipe", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
-    result = Perception().run(sim.rgbd)
-    assert not any("bars in front without depth" in d for d in result.diagnostics)
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    ev = _tied_not_refused("occ_pipe", seed, frame)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= crossings - 1
 
 
@@ -264,12 +270,7 @@ def test_the_layers_own_front_bar_under_range_is_not_a_bar_in_front(seed: int, f
     invalid depth along one of the layer's own bars, at its place in the grid and as wide
     as its bars. The layer reaches the camera's range there (its nearest point is the
     frame's), so it is tied, not refused as lying behind bars in front."""
-    rng = condition_rng("d435_near", seed)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
-    result = Perception().run(sim.rgbd)
-    assert not any("bars in front without depth" in d for d in result.diagnostics)
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    ev = _tied_not_refused("d435_near", seed, frame)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 2
 
 
