@@ -11,6 +11,7 @@ the bar arms around it are occupied. Works for inclined views, rotated grids, bo
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -678,7 +679,7 @@ class GridDetector:
         ref = np.percentile(heights, 90)
         keep = heights >= p.peak_rel_height * ref
         peaks = peaks[keep]
-        widths = peak_widths(th, peaks, rel_height=0.5)[0] * p.cell_m
+        widths = self._peak_widths_m(cells, lo, n, th, peaks)
         narrow = widths <= p.max_bar_width_m
         peaks, widths = peaks[narrow], widths[narrow]
         if len(peaks) == 0:
@@ -693,6 +694,47 @@ class GridDetector:
             offsets.append(lo + (float((idx * wts).sum() / max(wts.sum(), 1e-9)) + 0.5) * p.cell_m)
         direction = np.array([np.cos(theta), np.sin(theta)])
         return BarSet(direction, n, np.asarray(offsets), float(np.median(widths)))
+
+    def _peak_widths_m(
+        self,
+        cells: npt.NDArray[np.float64],
+        lo: float,
+        n: npt.NDArray[np.float64],
+        nearest: npt.NDArray[np.float64],
+        peaks: npt.NDArray[np.intp],
+    ) -> npt.NDArray[np.float64]:
+        """The half-height widths (m) of the profile's `peaks`, read on the profile with
+        each cell split between its two nearest bins. Along a direction the raster's
+        lattice is aligned to (45 deg), the cells project onto offsets 0.71 of a bin
+        apart: nearest-bin counts alternate one and two diagonals, and the half-height
+        width of the tallest spike read 8 and 10 mm bars 3 mm wide, so that no candidate
+        of a cage seen rolled 45 deg was a grid (roll_any tuning frame 1280/0: "bar width
+        3 mm outside the rebar range"). A bar's half-height edges stay where they were on
+        a profile smoothed symmetrically: along the raster's axes the widths read as
+        before. A peak the split profile does not hold (a bin-wide spike) keeps its width on
+        the top-hat `nearest`."""
+        cell = self.params.cell_m
+        n_bins = len(nearest)
+        f = (cells @ n - lo) / cell - 0.5
+        k0 = np.floor(f).astype(np.int64)
+        w1 = f - k0
+        prof = np.bincount(np.clip(k0, 0, n_bins - 1), weights=1.0 - w1, minlength=n_bins)
+        prof += np.bincount(np.clip(k0 + 1, 0, n_bins - 1), weights=w1, minlength=n_bins)
+        background = uniform_filter1d(prof, size=int(0.06 / cell) | 1, mode="nearest")
+        th = np.clip(prof - background, 0.0, None)
+        # Each peak at the split profile's own top within a bin of it.
+        at = np.clip(peaks[:, None] + np.arange(-1, 2)[None, :], 0, n_bins - 1)
+        top = at[np.arange(len(peaks)), np.argmax(th[at], axis=1)]
+        widths = np.asarray(peak_widths(nearest, peaks, rel_height=0.5)[0], dtype=np.float64)
+        held = th[top] > 0.0
+        if held.any():
+            with warnings.catch_warnings():
+                # A peak that is no local top of the split profile reads width 0 (scipy warns
+                # with a RuntimeWarning): it keeps its width below.
+                warnings.simplefilter("ignore", RuntimeWarning)
+                split = np.asarray(peak_widths(th, top[held], rel_height=0.5)[0])
+            widths[held] = np.where(split > 0.0, split, widths[held])
+        return widths * cell
 
     # -- crossings ---------------------------------------------------------------------
 

@@ -347,10 +347,11 @@ def _centres_from_poses(items: list[PerceivedIntersection], intr: CameraIntrinsi
 
 
 def _no_grid_line(search: LayerSearch) -> str:
-    """Why no layer was chosen where no candidate is a grid: and where one below the floor
-    shows crossings of two bar families at a grid's angle, that too little of a cage is in
-    view (hidden behind a plate, or at the view's edge) rather than none, so that the
-    operator moves the camera instead of looking for the cage elsewhere."""
+    """Why no layer was chosen where no candidate is a grid; and where one below the floor
+    shows crossings of two bar families at a grid's angle, where it is, what it shows and
+    why it is no grid, and, with fewer crossings than a grid needs, that too little of a
+    cage is in view (hidden behind a plate, or at the view's edge) rather than none, so
+    that the operator moves the camera instead of looking for the cage elsewhere."""
     line = "no cage in view: no candidate plane looks like a rebar grid"
     ep = EvidenceParams()
     lo, hi = ep.family_angle_deg
@@ -367,12 +368,14 @@ def _no_grid_line(search: LayerSearch) -> str:
     # way) cannot show: a textured wall's few "crossings" are weakly supported and off
     # its bars.
     c = max(partial, key=lambda c: c.evidence.crossings * c.evidence.support * c.evidence.coverage)
-    return (
+    seen = (
         f"{line}; the best below the floor, at {c.distance_m:.2f} m, shows "
         f"{c.evidence.crossings} crossing(s) of two bar families at "
-        f"{c.evidence.angle_deg:.0f} deg, fewer than the {ep.min_crossings} a grid needs: "
-        "too little of a cage in view (hidden, or at the view's edge)? move the camera"
+        f"{c.evidence.angle_deg:.0f} deg ({c.evidence.reason or 'below the floor'})"
     )
+    if c.evidence.crossings >= ep.min_crossings:
+        return seen
+    return f"{seen}: too little of a cage in view (hidden, or at the view's edge)? move the camera"
 
 
 def _layer_distance_m(top: TopLayer) -> float:

@@ -98,6 +98,36 @@ def test_a_thick_mesh_cut_at_its_mid_plane_is_re_cut_before_it_is_judged():
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 11
 
 
+@pytest.mark.parametrize("angle_deg", [0.0, 30.0, 45.0, 90.0 + 45.0])
+def test_bar_width_reads_the_same_at_any_angle_to_the_raster(angle_deg: float):
+    """Cells of a 2 mm raster holding 8 mm bars, 150 mm apart, at `angle_deg` to the raster.
+    At 45 deg the cells project onto offsets 0.71 of a bin apart; counted into the nearest
+    bin the profile alternates one and two diagonals, and its tallest spike read the bars
+    3 mm wide (roll_any tuning frame 1280/0, below)."""
+    cell = 0.002
+    g = (np.arange(-100, 100) + 0.5) * cell
+    u, v = np.meshgrid(g, g)
+    a = np.deg2rad(angle_deg)
+    across = -u * np.sin(a) + v * np.cos(a)
+    on = np.abs((across + 0.075) % 0.15 - 0.075) <= 0.004
+    cells = np.column_stack([u[on], v[on]])
+    bars = GridDetector()._bars_along(cells, a)
+    assert bars is not None and len(bars.offsets_m) >= 2
+    assert abs(bars.diameter_m - 0.008) <= 0.002
+
+
+def test_a_cage_seen_rolled_45_deg_is_a_grid():
+    """roll_any tuning frame 1280/0: the camera rolled 45 deg, the cage's 8 and 10 mm bars
+    on the raster's diagonals. Every candidate read "bar width 3 mm outside the rebar
+    range", and the frame had no cage in view (10 crossings missed)."""
+    from cell.bench.detect import evaluate_frame
+
+    rng = condition_rng("roll_any", 1280)
+    scene, sim = next(render_condition(draw_condition("roll_any", 2, rng), rng))
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 9
+
+
 def test_sparse_tof_raster_follows_the_pixel_footprint():
     """A 512x424 ToF at ~1.4 m samples the plane every ~4 mm: on a fixed 2 mm raster the
     bars broke into dots (4 of 137 crossings found, 17 false); the raster cell follows the

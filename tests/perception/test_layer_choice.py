@@ -166,20 +166,39 @@ def test_a_strip_of_a_grid_below_the_floor_is_named_in_the_refusal():
     from perception.layers import LayerCandidate, LayerSearch
     from perception.pipeline import _no_grid_line
 
-    def cand(d: float, crossings: int, support: float, coverage: float) -> LayerCandidate:
+    def cand(
+        d: float, crossings: int, support: float, coverage: float, reason: str
+    ) -> LayerCandidate:
         ev = GridEvidence(
             angle_deg=89.0,
             crossings=crossings,
             support=support,
             coverage=coverage,
+            reason=reason,
             bar_directions=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
         )
         return LayerCandidate(Plane.make([0.0, 0.0, -1.0], d), d, 10000, ev)
 
-    search = LayerSearch(scored=[cand(0.64, 2, 0.92, 0.96), cand(2.46, 3, 0.58, 0.68)])
+    search = LayerSearch(
+        scored=[
+            cand(0.64, 2, 0.92, 0.96, "2 supported crossings < 4"),
+            cand(2.46, 3, 0.58, 0.68, "3 supported crossings < 4"),
+        ]
+    )
     line = _no_grid_line(search)
     assert line.startswith("no cage in view: no candidate plane looks like a rebar grid; ")
-    assert "at 0.64 m, shows 2 crossing(s)" in line and "fewer than the 4" in line
+    assert "at 0.64 m, shows 2 crossing(s)" in line and "(2 supported crossings < 4)" in line
+    assert line.endswith(
+        "too little of a cage in view (hidden, or at the view's edge)? move the camera"
+    )
+    # Crossings enough, failing the floor for another reason: that reason, no hint.
+    wide = LayerSearch(
+        scored=[cand(0.56, 14, 0.96, 0.78, "bar width 3 mm outside the rebar range")]
+    )
+    line = _no_grid_line(wide)
+    assert line.endswith(
+        "shows 14 crossing(s) of two bar families at 89 deg (bar width 3 mm outside the rebar range)"
+    )
     # No crossings, or one bar family: nothing of a grid to name.
     bare = LayerSearch(scored=[replace(search.scored[0], evidence=GridEvidence(crossings=2))])
     assert _no_grid_line(bare) == "no cage in view: no candidate plane looks like a rebar grid"
