@@ -71,6 +71,13 @@ class GridParams:
     footprint_cells: float = 0.75
 
 
+def top_hat(profile: npt.NDArray[np.float64], cell_m: float) -> npt.NDArray[np.float64]:
+    """A projection profile (bins of `cell_m`) less its 60 mm running mean, floored at 0:
+    a bar is a narrow excess over its surroundings; a board is a plateau."""
+    background = uniform_filter1d(profile, size=int(0.06 / cell_m) | 1, mode="nearest")
+    return np.asarray(np.clip(profile - background, 0.0, None), dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class BarSet:
     direction: npt.NDArray[np.float64]  # unit 2-D direction of the bars in plane coords
@@ -669,9 +676,7 @@ class GridDetector:
     def _bars_along(self, cells: npt.NDArray[np.float64], theta: float) -> BarSet | None:
         p = self.params
         prof, lo, n = self._profile(cells, theta)
-        # Top-hat: a bar is a narrow excess over its surroundings; a board is a plateau.
-        background = uniform_filter1d(prof, size=int(0.06 / p.cell_m) | 1, mode="nearest")
-        th = np.clip(prof - background, 0.0, None)
+        th = top_hat(prof, p.cell_m)
         peaks, _ = find_peaks(th, distance=max(1, int(p.min_spacing_m / p.cell_m)))
         if len(peaks) == 0:
             return None
@@ -720,20 +725,21 @@ class GridDetector:
         w1 = f - k0
         prof = np.bincount(np.clip(k0, 0, n_bins - 1), weights=1.0 - w1, minlength=n_bins)
         prof += np.bincount(np.clip(k0 + 1, 0, n_bins - 1), weights=w1, minlength=n_bins)
-        background = uniform_filter1d(prof, size=int(0.06 / cell) | 1, mode="nearest")
-        th = np.clip(prof - background, 0.0, None)
+        th = top_hat(np.asarray(prof, dtype=np.float64), cell)
         # Each peak at the split profile's own top within a bin of it.
         at = np.clip(peaks[:, None] + np.arange(-1, 2)[None, :], 0, n_bins - 1)
         top = at[np.arange(len(peaks)), np.argmax(th[at], axis=1)]
-        widths = np.asarray(peak_widths(nearest, peaks, rel_height=0.5)[0], dtype=np.float64)
+        widths = np.zeros(len(peaks))
         held = th[top] > 0.0
         if held.any():
             with warnings.catch_warnings():
                 # A peak that is no local top of the split profile reads width 0 (scipy warns
-                # with a RuntimeWarning): it keeps its width below.
+                # with a RuntimeWarning): it takes its nearest-bin width below.
                 warnings.simplefilter("ignore", RuntimeWarning)
-                split = np.asarray(peak_widths(th, top[held], rel_height=0.5)[0])
-            widths[held] = np.where(split > 0.0, split, widths[held])
+                widths[held] = peak_widths(th, top[held], rel_height=0.5)[0]
+        lost = widths <= 0.0
+        if lost.any():
+            widths[lost] = peak_widths(nearest, peaks[lost], rel_height=0.5)[0]
         return widths * cell
 
     # -- crossings ---------------------------------------------------------------------

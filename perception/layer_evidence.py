@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass, replace
 import cv2
 import numpy as np
 import numpy.typing as npt
-from scipy.ndimage import gaussian_filter1d, uniform_filter1d
+from scipy.ndimage import gaussian_filter1d
 
 from perception.grid_detector import (
     WIDTH_BIAS_M,
@@ -38,6 +38,7 @@ from perception.grid_detector import (
     _direction_3d,
     _occupied_cells,
     arm_support,
+    top_hat,
 )
 from perception.layers import TopLayer
 
@@ -136,8 +137,7 @@ def periodicity(
 ) -> tuple[float, float]:
     """(peak of the normalised autocorrelation of the top-hat profile within the spacing
     range, its lag in m). A plateau (a board) has no top-hat; one edge has no second peak."""
-    background = uniform_filter1d(profile, size=int(0.06 / cell_m) | 1, mode="nearest")
-    th = np.clip(profile - background, 0.0, None)
+    th = top_hat(profile, cell_m)
     # Spacings are not exact (bowed bars, hand-placed meshes): tolerate a bar diameter.
     th = gaussian_filter1d(th, max(1.0, 0.5 * params.bar_diameter_m[0] / cell_m))
     lo_lag = int(params.spacing_m[0] / cell_m)

@@ -22,7 +22,7 @@ with everything else blacked out):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Literal, Protocol
 
@@ -827,7 +827,7 @@ def _outer_bars_in_front(
     for _, c in ahead:
         if (
             not c.evidence.is_grid
-            and _two_families(c, evidence_params)
+            and two_families(c, evidence_params)
             and c.evidence.coverage >= evidence_params.min_coverage
             and min(c.view_span) >= OUTER_MIN_VIEW_SPAN
             and _same_families(c, chosen, layer.plane.n)
@@ -1256,7 +1256,7 @@ def _curved_from_strips(
     from perception.curved_layers import cylinder_layer
 
     seeds = sorted(
-        (c for c in scored if _two_families(c, evidence_params)),
+        (c for c in scored if two_families(c, evidence_params)),
         key=lambda c: c.distance_m,
     )[:MAX_CURVE_SEEDS]
     best: tuple[TopLayer, list[Detection]] | None = None
@@ -1372,7 +1372,7 @@ def _paired_layers(
         ev = c.evidence
         return (
             not ev.is_grid
-            and _two_families(c, evidence_params)
+            and two_families(c, evidence_params)
             and ev.crossings >= OUTER_MIN_CROSSINGS
             and ev.coverage >= evidence_params.min_coverage
             and "bar width" not in ev.reason
@@ -1481,7 +1481,7 @@ def _strips_ahead(
     return [
         c
         for c in scored
-        if _two_families(c, evidence_params)
+        if two_families(c, evidence_params)
         and c.evidence.crossings >= OUTER_MIN_CROSSINGS
         and c.distance_m < dist - 2.0 * params.band_m
     ]
@@ -1493,7 +1493,7 @@ def _nearest_m(layer: TopLayer) -> float:
     return float(np.percentile(np.linalg.norm(layer.points_cam[::7], axis=1), 2.0))
 
 
-def _two_families(c: LayerCandidate, evidence_params: EvidenceParams) -> bool:
+def two_families(c: LayerCandidate, evidence_params: EvidenceParams) -> bool:
     """Whether the candidate shows two bar families at a grid's angle to each other."""
     lo, hi = evidence_params.family_angle_deg
     return len(c.evidence.bar_directions) == 2 and lo <= c.evidence.angle_deg <= hi
@@ -1579,7 +1579,7 @@ def _sparse_outer_in_front(
     normal = layer.plane.n
     for _, c in ahead:
         if not (
-            _two_families(c, evidence_params)
+            two_families(c, evidence_params)
             and c.evidence.crossings >= 1
             and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
             and _same_families(c, chosen, normal)
@@ -1725,21 +1725,47 @@ def _whole_bars(
     mid = top.mid_plane
     if mid is None or top.surface is not None or not dets:
         return top, dets
-    whole = _bars_recut(cloud, top, mid, params)
-    if whole is None:
+    slack = max(BARS_RECUT_SLACK, BARS_RECUT_SLACK_FRACTION * len(dets))
+    whole = _bars_redetected(cloud, top, mid, detector, params, lambda n: n >= len(dets) - slack)
+    return (top, dets) if whole is None else (_with_mid_plane(whole[0], detector), whole[1])
+
+
+def _thick_bars_retry(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+) -> tuple[TopLayer, list[Detection]]:
+    """A flat candidate where the detector found fewer than `min_detections`, re-cut to
+    its bars' depth extent about its own plane (`_bars_redetected`; no mid-plane is read
+    from so few crossings) and detected again; the re-cut stands where it finds more.
+
+    A front mesh of 28 mm bars over 32 mm ones spans 60 mm of depth. With the candidate's
+    plane near its mid-plane, the band (25 mm either side) cut the front bars' ridges
+    off, the detector read the families 7-9 mm wide and found 2 crossings on a grid the
+    evidence read 31 on, and the layer was tied with them (bars_20_32mm tuning frame
+    1270/1: 12 crossings missed). `_whole_bars`, which re-cuts the chosen layer about its
+    mid-plane, needs the crossings that this cut lost."""
+    if len(dets) >= params.min_detections or top.surface is not None:
         return top, dets
-    state = _detector_state(detector)
-    dets2 = detector.detect(whole)
-    if len(dets2) >= len(dets) - max(BARS_RECUT_SLACK, BARS_RECUT_SLACK_FRACTION * len(dets)):
-        return _with_mid_plane(whole, detector), dets2
-    _restore_detector(detector, state)
-    return top, dets
+    whole = _bars_redetected(cloud, top, top.plane, detector, params, lambda n: n > len(dets))
+    return (top, dets) if whole is None else whole
 
 
-def _bars_recut(cloud: Cloud, top: TopLayer, ref: Plane, params: LayerParams) -> TopLayer | None:
+def _bars_redetected(
+    cloud: Cloud,
+    top: TopLayer,
+    ref: Plane,
+    detector: LayerDetector,
+    params: LayerParams,
+    keep: Callable[[int], bool],
+) -> tuple[TopLayer, list[Detection]] | None:
     """A flat layer `top` re-cut to its bars' own depth extent about `ref` (its mid-plane,
-    or its own plane; `bars_extent_m`), holding at least what its band held; None where
-    the band missed no more than `BARS_MISSED_FRACTION` of the bars' points."""
+    or its own plane; `bars_extent_m`), holding at least what its band held, with the
+    detector's crossings on it where `keep` takes their number; None (the detector's
+    state as it was) where the band missed no more than `BARS_MISSED_FRACTION` of the
+    bars' points, or `keep` refuses the re-cut."""
     heights = ref.distance(cloud.sub_points)
     extent = bars_extent_m(heights)
     if extent is None:
@@ -1755,37 +1781,13 @@ def _bars_recut(cloud: Cloud, top: TopLayer, ref: Plane, params: LayerParams) ->
     band_hi = -(top.plane.d - ref.d) + params.band_m
     lo, hi = min(lo, band_lo), max(hi, band_hi)
     centre = Plane(ref.n.copy(), float(ref.d - 0.5 * (lo + hi)))
-    return replace(cloud.layer(centre, 0.5 * (hi - lo), top.method), plane=top.plane)
-
-
-def _thick_bars_retry(
-    cloud: Cloud,
-    top: TopLayer,
-    dets: list[Detection],
-    detector: LayerDetector,
-    params: LayerParams,
-) -> tuple[TopLayer, list[Detection]]:
-    """A flat candidate where the detector found fewer than `min_detections`, re-cut to
-    its bars' depth extent about its own plane (`_bars_recut`; no mid-plane is read from
-    so few crossings) and detected again; the re-cut stands where it finds more.
-
-    A front mesh of 28 mm bars over 32 mm ones spans 60 mm of depth. With the candidate's
-    plane near its mid-plane, the band (25 mm either side) cut the front bars' ridges
-    off, the detector read the families 7-9 mm wide and found 2 crossings on a grid the
-    evidence read 31 on, and the layer was tied with them (bars_20_32mm tuning frame
-    1270/1: 12 crossings missed). `_whole_bars`, which re-cuts the chosen layer about its
-    mid-plane, needs the crossings that this cut lost."""
-    if len(dets) >= params.min_detections or top.surface is not None:
-        return top, dets
-    whole = _bars_recut(cloud, top, top.plane, params)
-    if whole is None:
-        return top, dets
+    whole = replace(cloud.layer(centre, 0.5 * (hi - lo), top.method), plane=top.plane)
     state = _detector_state(detector)
-    dets2 = detector.detect(whole)
-    if len(dets2) > len(dets):
-        return whole, dets2
+    dets = detector.detect(whole)
+    if keep(len(dets)):
+        return whole, dets
     _restore_detector(detector, state)
-    return top, dets
+    return None
 
 
 #: The re-cut layer stands while its detector finds no more than this many crossings

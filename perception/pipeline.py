@@ -28,6 +28,7 @@ from perception.layers import (
     segment_histogram,
     segment_semantic,
     strip_in_front,
+    two_families,
 )
 from perception.masks import IntersectionMask, intersection_masks
 from perception.near_occluders import UnmeasuredBand, bands_in_front
@@ -354,20 +355,13 @@ def _no_grid_line(search: LayerSearch) -> str:
     that the operator moves the camera instead of looking for the cage elsewhere."""
     line = "no cage in view: no candidate plane looks like a rebar grid"
     ep = EvidenceParams()
-    lo, hi = ep.family_angle_deg
-    partial = [
-        c
-        for c in search.scored
-        if c.evidence.crossings >= 1
-        and len(c.evidence.bar_directions) == 2
-        and lo <= c.evidence.angle_deg <= hi
-    ]
+    partial = [c for c in search.scored if c.evidence.crossings >= 1 and two_families(c, ep)]
     if not partial:
         return line
     # Ranked by the grid score less its periodicity, which a strip (a bar or two each
     # way) cannot show: a textured wall's few "crossings" are weakly supported and off
     # its bars.
-    c = max(partial, key=lambda c: c.evidence.crossings * c.evidence.support * c.evidence.coverage)
+    c = max(partial, key=lambda k: k.evidence.crossings * k.evidence.support * k.evidence.coverage)
     seen = (
         f"{line}; the best below the floor, at {c.distance_m:.2f} m, shows "
         f"{c.evidence.crossings} crossing(s) of two bar families at "

@@ -13,9 +13,11 @@ from perception.pipeline import Perception
 from perception.planes import Plane
 
 
-def _frame(name: str, seed: int, index: int):
+def _frame(name: str, seed: int, index: int, n_frames: int | None = None):
+    """Frame `index` of a condition's seed drawn with `n_frames` (index + 1 by default; the
+    bench and the tuning scans draw 2, and the draw differs with the count)."""
     rng = condition_rng(name, seed)
-    cs = draw_condition(name, index + 1, rng)
+    cs = draw_condition(name, n_frames or index + 1, rng)
     for k, (scene, sim) in enumerate(render_condition(cs, rng)):
         if k == index:
             return scene, sim
@@ -122,8 +124,7 @@ def test_a_cage_seen_rolled_45_deg_is_a_grid():
     range", and the frame had no cage in view (10 crossings missed)."""
     from cell.bench.detect import evaluate_frame
 
-    rng = condition_rng("roll_any", 1280)
-    scene, sim = next(render_condition(draw_condition("roll_any", 2, rng), rng))
+    scene, sim = _frame("roll_any", 1280, 0, n_frames=2)
     ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 9
 
