@@ -24,6 +24,7 @@ from scipy.signal import find_peaks, peak_widths
 from perception.detection_types import Detection
 from perception.layers import TopLayer
 from perception.planes import Plane
+from perception.quantiles import median_1d, nanpercentile_rows
 from perception.surfaces import PlaneSurface, Surface
 
 #: Bar widths from profile peaks on the 2 mm grid (closed by one cell) read about 2 mm wide.
@@ -275,8 +276,8 @@ class GridDetector:
         surface = top.layer_surface
         uvh = surface.to_uvh(pts)
         ab = uvh[:, :2]
-        lo = np.percentile(ab, 0.2, axis=0) - 0.02
-        hi = np.percentile(ab, 99.8, axis=0) + 0.02
+        q_lo, q_hi = np.percentile(ab, [0.2, 99.8], axis=0)
+        lo, hi = q_lo - 0.02, q_hi + 0.02
         size = np.ceil((hi - lo) / p.cell_m).astype(int)
         if size[0] * size[1] > p.max_grid_cells or (size < 20).any():
             return None
@@ -532,7 +533,7 @@ class GridDetector:
                 vals = np.where(on[read], mean_h[cy[read], cx[read]], np.nan)
                 # 90th percentile: cells at the silhouette average in side surfaces and
                 # multipath pushes steel edges back, so lower readings are biased low.
-                out[read, k] = np.nanpercentile(vals, 90, axis=1)
+                out[read, k] = nanpercentile_rows(vals, 90)
         return out
 
     # -- bar directions and positions -------------------------------------------------
@@ -648,26 +649,22 @@ class GridDetector:
         """The angle within +-2 deg of `theta0` (0.2 deg steps) with the sharpest projection
         profile, and whether it is on the window's edge.
 
-        All 21 profiles are binned with one `bincount` (they were 21 `_profile` calls, most
-        of the bar search's time on small rasters); the offsets and bins are computed with
-        the same operations, so the scores (sums of squared counts: exact integers) and the
-        first best angle are the same.
+        Each profile is binned and scored on its own: a profile's `bincount` stays in the
+        cache, where one `bincount` of all 21 (a profile per row) did not, and cost twice
+        the time. The offsets and bins are those of `_profile`, so the scores (sums of
+        squared counts: exact integers) and the first best angle are the same.
         """
         sub = cells[:: max(1, len(cells) // 40000)]
         thetas = [theta0 + dt for dt in np.deg2rad(np.arange(-2.0, 2.01, 0.2))]
         if not len(sub):
             return theta0, False
         cell = self.params.cell_m
-        bins = np.empty((len(thetas), len(sub)), dtype=np.int64)
-        width = 0
+        scores = np.empty(len(thetas), dtype=np.int64)
         for k, theta in enumerate(thetas):
             off = sub @ np.array([-np.sin(theta), np.cos(theta)])
             lo = off.min() - 0.01
-            bins[k] = ((off - lo) / cell).astype(int)
-            width = max(width, int((off.max() - lo) / cell + 2), int(bins[k].max()) + 1)
-        bins += np.arange(len(thetas))[:, None] * width
-        prof = np.bincount(bins.ravel(), minlength=len(thetas) * width).reshape(len(thetas), -1)
-        scores = (prof * prof).sum(axis=1)
+            prof = np.bincount(((off - lo) / cell).astype(np.intp))
+            scores[k] = prof @ prof
         best = int(np.argmax(scores))
         if scores[best] <= 0:
             return theta0, False
@@ -770,9 +767,9 @@ class GridDetector:
             on_a = (np.abs(ra) < 1.5 * d) & (np.abs(rb) > 1.5 * d)
             on_b = (np.abs(rb) < 1.5 * d) & (np.abs(ra) > 1.5 * d)
             if on_a.sum() >= 5:
-                oa += float(np.median(ra[on_a]))
+                oa += median_1d(ra[on_a])
             if on_b.sum() >= 5:
-                ob += float(np.median(rb[on_b]))
+                ob += median_1d(rb[on_b])
         y = _cross(a.normal, oa, b.normal, ob)
         return x if y is None else y
 
@@ -1074,10 +1071,12 @@ def _box_any(
 def _cross(
     na: npt.NDArray[np.float64], oa: float, nb: npt.NDArray[np.float64], ob: float
 ) -> npt.NDArray[np.float64] | None:
-    m = np.stack([na, nb])
-    if abs(np.linalg.det(m)) < 1e-6:
+    # Cramer's rule: the 2 x 2 solve is called hundreds of times per frame, and LAPACK's
+    # dispatch cost more than the arithmetic.
+    det = float(na[0] * nb[1] - na[1] * nb[0])
+    if abs(det) < 1e-6:
         return None
-    return np.asarray(np.linalg.solve(m, np.array([oa, ob])), dtype=np.float64)
+    return np.array([(oa * nb[1] - na[1] * ob) / det, (na[0] * ob - oa * nb[0]) / det])
 
 
 def _direction_3d(

@@ -55,11 +55,16 @@ def intersection_masks(
     """One mask per detection, in the same order. `top_image` may be the whole colour
     image: only its pixels in `layer_mask` are used (each box's crop is masked)."""
     h, w = layer_mask.shape
-    out = []
+    pad = block_px // 2 + 1
+    boxes = []
     for det in detections:
         x, y, bw, bh = det.box_xywh
         x0, y0 = max(0, int(np.floor(x))), max(0, int(np.floor(y)))
         x1, y1 = min(w, int(np.ceil(x + bw))), min(h, int(np.ceil(y + bh)))
+        boxes.append((x0, y0, x1, y1))
+    fg_region, (rx0, ry0) = _foreground(top_image, layer_mask, boxes, pad, block_px, c)
+    out = []
+    for det, (x0, y0, x1, y1) in zip(detections, boxes, strict=True):
         if x1 - x0 < 3 or y1 - y0 < 3:
             out.append(
                 IntersectionMask(
@@ -71,17 +76,7 @@ def intersection_masks(
                 )
             )
             continue
-        # Threshold on a padded crop so the neighbourhood is complete at the box border.
-        pad = block_px // 2 + 1
-        px0, py0 = max(0, x0 - pad), max(0, y0 - pad)
-        px1, py1 = min(w, x1 + pad), min(h, y1 + pad)
-        crop = cv2.cvtColor(np.ascontiguousarray(top_image[py0:py1, px0:px1]), cv2.COLOR_RGB2GRAY)
-        crop[~layer_mask[py0:py1, px0:px1]] = 0
-        binary = cv2.adaptiveThreshold(
-            crop, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, block_px, c
-        )
-        fg = (binary > 0) & layer_mask[py0:py1, px0:px1]
-        fg = fg[y0 - py0 : y1 - py0, x0 - px0 : x1 - px0]
+        fg = fg_region[y0 - ry0 : y1 - ry0, x0 - rx0 : x1 - rx0]
         u, v = det.center_px[0] - x0, det.center_px[1] - y0
         mask = _component_at(fg, u, v)
         if mask.sum() < min_px:
@@ -89,6 +84,36 @@ def intersection_masks(
             mask = np.array(layer_mask[y0:y1, x0:x1])
         out.append(IntersectionMask(x0, y0, x1, y1, mask))
     return out
+
+
+def _foreground(
+    top_image: npt.NDArray[np.uint8],
+    layer_mask: npt.NDArray[np.bool_],
+    boxes: list[tuple[int, int, int, int]],
+    pad: int,
+    block_px: int,
+    c: float,
+) -> tuple[npt.NDArray[np.bool_], tuple[int, int]]:
+    """The layer's bright pixels (a mean adaptive threshold of the grey image, the pixels
+    off the layer set to 0) over one region holding every box padded by `pad`, and the
+    region's origin (x, y). Padded by more than half the threshold's block, a box's pixels
+    have their whole neighbourhood in the region, so each reads as it would on its own
+    padded crop; one threshold for all was a tenth of the time of one per crop."""
+    h, w = layer_mask.shape
+    kept = [(x0, y0, x1, y1) for x0, y0, x1, y1 in boxes if x1 - x0 >= 3 and y1 - y0 >= 3]
+    if not kept:
+        return np.zeros((0, 0), dtype=bool), (0, 0)
+    rx0 = max(0, min(b[0] for b in kept) - pad)
+    ry0 = max(0, min(b[1] for b in kept) - pad)
+    rx1 = min(w, max(b[2] for b in kept) + pad)
+    ry1 = min(h, max(b[3] for b in kept) + pad)
+    on = layer_mask[ry0:ry1, rx0:rx1]
+    grey = cv2.cvtColor(np.ascontiguousarray(top_image[ry0:ry1, rx0:rx1]), cv2.COLOR_RGB2GRAY)
+    grey[~on] = 0
+    binary = cv2.adaptiveThreshold(
+        grey, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY, block_px, c
+    )
+    return (binary > 0) & on, (rx0, ry0)
 
 
 #: The crossing's component is the largest within this share of the box side of its
@@ -101,8 +126,13 @@ def _component_at(fg: npt.NDArray[np.bool_], u: float, v: float) -> npt.NDArray[
         return fg
     _, labels, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
     r = max(2.0, CENTRE_RADIUS_FRACTION * max(fg.shape))
-    ys, xs = np.mgrid[0 : fg.shape[0], 0 : fg.shape[1]]
-    near = labels[((xs - u) ** 2 + (ys - v) ** 2 <= r * r) & (labels > 0)]
+    # Only the pixels of the square about the centre can be within r of it.
+    h, w = fg.shape
+    r0, r1 = (min(max(k, 0), h) for k in (int(np.floor(v - r)), int(np.ceil(v + r)) + 1))
+    c0, c1 = (min(max(k, 0), w) for k in (int(np.floor(u - r)), int(np.ceil(u + r)) + 1))
+    ys, xs = np.ogrid[r0:r1, c0:c1]
+    window = np.asarray(labels[r0:r1, c0:c1], dtype=np.int32)
+    near = window[((xs - u) ** 2 + (ys - v) ** 2 <= r * r) & (window > 0)]
     if near.size:
         found = np.unique(near)
         label = int(found[np.argmax(stats[found, cv2.CC_STAT_AREA])])

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import cv2
@@ -77,11 +78,9 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         (ws, hs),
         interpolation=cv2.INTER_NEAREST,
     )
-    inside = np.ones((hs, ws), np.uint8)
     min_w = BAND_MIN_WIDTH_PX / DOWNSAMPLE
     max_w = BAND_MAX_WIDTH_FRACTION * min(hs, ws)
     found: list[UnmeasuredBand] = []
-    centre = (ws / 2.0, hs / 2.0)
     size = int(np.ceil(np.hypot(hs, ws)))
 
     def turned(
@@ -91,33 +90,25 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         return np.asarray(cv2.warpAffine(img, turn(angle), (size, size), flags=cv2.INTER_NEAREST))
 
     def turn(angle: float) -> npt.NDArray[np.float64]:
-        # OpenCV's positive angle turns the image counter-clockwise on screen (rows run
-        # down): a direction `angle` from +x toward +y comes to +y when turned by
-        # angle - 90 (90 - angle would mirror it, and the centre line would cross an
-        # oblique band instead of running along it).
-        M = np.asarray(cv2.getRotationMatrix2D(centre, float(angle) - 90.0, 1.0), np.float64)
-        M[:, 2] += np.array([size / 2.0 - centre[0], size / 2.0 - centre[1]])
-        return M
+        return _turn(hs, ws, angle)
 
-    def columns(
-        angle: float,
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.uint8]]:
-        """Each column's invalid share and its length inside the image at `angle`, and the
-        image's extent turned."""
-        in_r = np.asarray(turned(inside, angle), dtype=np.uint8)
-        length = in_r.sum(axis=0).astype(np.float64)
+    def columns(angle: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Each column's invalid share and its length inside the image at `angle`."""
+        length = _turned_lengths(hs, ws, angle)
         frac = turned(invalid, angle).sum(axis=0) / np.maximum(length, 1.0)
-        return np.asarray(frac, dtype=np.float64), length, in_r
+        return np.asarray(frac, dtype=np.float64), length
 
     def band_at(angle: float) -> UnmeasuredBand | None:
-        frac, length, in_r = columns(angle)
+        frac, length = columns(angle)
         full = length.max()
         band_cols = (frac >= BAND_INVALID_FRACTION) & (length >= BAND_LENGTH_FRACTION * full)
         runs = [(c0, c1) for c0, c1 in _runs(band_cols) if min_w <= c1 - c0 <= max_w]
         if not runs:
             return None
-        # The depth is turned only where a band may be (most frames have none).
+        # The depth and the image's extent are turned only where a band may be (most
+        # frames have none).
         M = turn(angle)
+        in_r = np.asarray(turned(np.ones((hs, ws), np.uint8), angle), dtype=np.uint8)
         dep_r = np.asarray(turned(depth, angle), dtype=np.float32)
         best: UnmeasuredBand | None = None
         for c0, c1 in runs:
@@ -147,7 +138,7 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         # image (2.5 deg: 31 px over 720 rows, more than a bar at the minimum range is
         # wide), so no column reads it invalid enough: angles with a looser candidate are
         # searched at `FINE_STEP_DEG` about it.
-        frac, length, _ = columns(float(coarse))
+        frac, length = columns(float(coarse))
         loose = (frac >= NOMINATE_FRACTION) & (length >= BAND_LENGTH_FRACTION * length.max())
         if not any(min_w <= c1 - c0 for c0, c1 in _runs(loose)):
             continue
@@ -165,6 +156,34 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
             kept.append(b)
     found = sorted(kept, key=lambda b: b.angle_deg)
     return found
+
+
+def _turn(hs: int, ws: int, angle: float) -> npt.NDArray[np.float64]:
+    """The affine map that turns an (hs, ws) image so that the direction `angle` (deg from
+    image x toward y) runs down the columns of a square image its diagonal wide."""
+    size = int(np.ceil(np.hypot(hs, ws)))
+    centre = (ws / 2.0, hs / 2.0)
+    # OpenCV's positive angle turns the image counter-clockwise on screen (rows run
+    # down): a direction `angle` from +x toward +y comes to +y when turned by
+    # angle - 90 (90 - angle would mirror it, and the centre line would cross an
+    # oblique band instead of running along it).
+    M = np.asarray(cv2.getRotationMatrix2D(centre, float(angle) - 90.0, 1.0), np.float64)
+    M[:, 2] += np.array([size / 2.0 - centre[0], size / 2.0 - centre[1]])
+    return M
+
+
+@lru_cache(maxsize=1024)
+def _turned_lengths(hs: int, ws: int, angle: float) -> npt.NDArray[np.float64]:
+    """Each column's length inside an (hs, ws) image turned for `angle` (`_turn`). It
+    depends on the frame's size alone (a camera streams one size), and turning the image's
+    extent was half the band search's warps. Read-only: it is shared."""
+    size = int(np.ceil(np.hypot(hs, ws)))
+    extent = cv2.warpAffine(
+        np.ones((hs, ws), np.uint8), _turn(hs, ws, angle), (size, size), flags=cv2.INTER_NEAREST
+    )
+    length = np.asarray(np.asarray(extent, dtype=np.uint8).sum(axis=0), dtype=np.float64)
+    length.flags.writeable = False
+    return length
 
 
 def cross_section_px(frame: RGBDFrame, band: UnmeasuredBand, reach_px: float) -> float | None:

@@ -71,11 +71,17 @@ def fit_plane_lsq(points: npt.ArrayLike) -> Plane:
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) < 3:
         raise InputError(f"a plane fit needs at least 3 points, got {len(p)}")
-    c = p.mean(axis=0)
-    _, s, vt = np.linalg.svd(p - c, full_matrices=False)
-    if s[1] < 1e-9:
+    # The normal is the scatter matrix's least eigenvector: the SVD of the centred (N, 3)
+    # points gives the same axis (singular values squared are the eigenvalues) at four
+    # times the cost on the front end's 10-60k point layers.
+    c = np.einsum("ij->j", p) / len(p)
+    q = p - c
+    eigval, eigvec = np.linalg.eigh(q.T @ q)
+    # The scatter's eigenvalues carry an absolute error of ~1e-16 of the largest: a line
+    # reads a middle one of that, not 0 (the singular value's 1e-9 was absolute).
+    if np.sqrt(max(float(eigval[1]), 0.0)) < max(1e-9, 1e-7 * np.sqrt(float(eigval[2]))):
         raise InputError("the points are collinear: no unique plane")
-    n = vt[2]
+    n = eigvec[:, 0]
     return Plane.make(n, -float(n @ c))
 
 
@@ -128,7 +134,9 @@ def ransac_plane(
     # millimetre thresholds are far above float32 resolution.
     dist = sub.astype(np.float32) @ n.T.astype(np.float32)
     dist += d.astype(np.float32)
-    counts = np.count_nonzero(np.abs(dist) <= np.float32(threshold_m), axis=0)
+    # A uint8 sum down the columns vectorises; `count_nonzero(axis=0)` does not.
+    near = np.abs(dist) <= np.float32(threshold_m)
+    counts = near.view(np.uint8).sum(axis=0, dtype=np.int32)
     best = int(np.argmax(counts))
     plane = Plane(n[best], float(d[best]))
     inliers = np.abs(plane.distance(p)) <= threshold_m
