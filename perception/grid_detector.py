@@ -116,6 +116,9 @@ SECOND_FAMILY_SHARPER = 1.5
 
 #: The bar-angle search moves its +-2 deg window at most this many times (8 deg in all).
 ANGLE_SEARCH_STEPS = 4
+#: The bar-angle search scores its profiles on a regular sample of at most this many
+#: occupied cells (a 2 mm raster of a 3 x 1.2 m layer holds 60-80 thousand).
+ANGLE_SAMPLE_CELLS = 40000
 
 #: The ridge-gap diameter needs this many crossings with both ridges read.
 RIDGE_MIN_CROSSINGS = 8
@@ -596,7 +599,7 @@ class GridDetector:
         peaks = sorted(peaks, key=lambda k: -masked[k])[:SECOND_FAMILY_PEAKS]
         if g2 not in peaks:
             peaks = [g2, *peaks[: SECOND_FAMILY_PEAKS - 1]]
-        sub = cells[:: max(1, len(cells) // 40000)]
+        sub = _angle_sample(cells)
         first = self._refine_angle(cells, np.deg2rad(g2 + 90.0))
         prof, _, _ = self._profile(sub, first)
         best_theta, best_score = first, SECOND_FAMILY_SHARPER * float((prof * prof).sum())
@@ -654,7 +657,7 @@ class GridDetector:
         the time. The offsets and bins are those of `_profile`, so the scores (sums of
         squared counts: exact integers) and the first best angle are the same.
         """
-        sub = cells[:: max(1, len(cells) // 40000)]
+        sub = _angle_sample(cells)
         thetas = [theta0 + dt for dt in np.deg2rad(np.arange(-2.0, 2.01, 0.2))]
         if not len(sub):
             return theta0, False
@@ -1033,6 +1036,12 @@ def _ridge_tilt(grid: _LayerGrid, plane: Plane, cell_m: float) -> npt.NDArray[np
     if np.degrees(np.arccos(min(1.0, float(m @ n)))) > RIDGE_TILT_MAX_DEG:
         return None
     return np.asarray(m, dtype=np.float64)
+
+
+def _angle_sample(cells: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Every k-th of `cells`, k the least that leaves at most `ANGLE_SAMPLE_CELLS`. (The
+    stride was rounded down: 79 thousand cells were all scored, at twice the cost.)"""
+    return cells[:: max(1, -(-len(cells) // ANGLE_SAMPLE_CELLS))]
 
 
 def _occupied_cells(

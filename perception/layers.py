@@ -1261,6 +1261,7 @@ def _curved_from_strips(
     )[:MAX_CURVE_SEEDS]
     best: tuple[TopLayer, list[Detection]] | None = None
     best_state: dict[str, object] = {}
+    best_behind = True
     for seed in seeds:
         directions = [np.asarray(a) for a in seed.evidence.bar_directions]
         surface = _best_cylinder(cloud, seed.plane, directions, params, rng)
@@ -1272,8 +1273,20 @@ def _curved_from_strips(
         layer, dets = _refined_cylinder(cloud, layer, detector, params)
         if clear_of is not None and not _clear_in_front(detector, clear_of, params.band_m):
             continue
-        if len(dets) >= params.min_detections and (best is None or len(dets) > len(best[1])):
-            best, best_state = (layer, dets), _detector_state(detector)
+        if len(dets) < params.min_detections:
+            continue
+        # A cylinder behind a strip of the cage's bars is refused (`_refuse_behind_strip`):
+        # one seeded by a far strip gives way to one that is not, however many crossings
+        # it holds (cylinder_tof tuning frame 463/1: on one RANSAC draw in eight, the strip
+        # at 1.18 m seeded a 1.0 m cylinder of 15 crossings, behind the strip at 0.59 m
+        # whose own 0.6 m cylinder held 11, and the frame was refused).
+        behind = _strip_in_front(layer, search.scored, params, evidence_params) is not None
+        if (
+            best is None
+            or (best_behind and not behind)
+            or (behind == best_behind and len(dets) > len(best[1]))
+        ):
+            best, best_state, best_behind = (layer, dets), _detector_state(detector), behind
     if best is not None:
         # The detector's measurements are the returned layer's, not the last seed's.
         _restore_detector(detector, best_state)

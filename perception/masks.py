@@ -130,7 +130,7 @@ def _component_at(fg: npt.NDArray[np.bool_], u: float, v: float) -> npt.NDArray[
     h, w = fg.shape
     r0, r1 = (min(max(k, 0), h) for k in (int(np.floor(v - r)), int(np.ceil(v + r)) + 1))
     c0, c1 = (min(max(k, 0), w) for k in (int(np.floor(u - r)), int(np.ceil(u + r)) + 1))
-    ys, xs = np.ogrid[r0:r1, c0:c1]
+    ys, xs = np.arange(r0, r1)[:, None], np.arange(c0, c1)[None, :]
     window = np.asarray(labels[r0:r1, c0:c1], dtype=np.int32)
     near = window[((xs - u) ** 2 + (ys - v) ** 2 <= r * r) & (window > 0)]
     if near.size:

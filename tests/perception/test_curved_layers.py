@@ -288,23 +288,21 @@ def test_a_column_cage_in_front_of_a_far_false_grid_is_tied_as_a_cylinder(seed: 
     the refit cylinder reads 1.07x long there; the wall's 21 are not tied.)
 
     The cylinder fit is a RANSAC fit: on 463 one draw in eight (the pipeline's default
-    seed, since bar widths are read on a split profile) reads the 0.59 m cage as 1.0 m and
-    the layer is then refused behind its own strip, 2 crossings missed. So each frame is
-    run from three seeds: the cage is tied on two at least, and the wall never."""
+    seed) seeds a 1.0 m cylinder of 15 crossings from a strip at 1.18 m, behind the strip
+    at 0.59 m whose own 0.6 m cylinder holds 11. It won on its count, and the frame was
+    refused behind the near strip, 2 crossings missed; a cylinder that would be refused so
+    now gives way to one that would not. Each frame is run from three seeds, the default
+    among them: the cage is tied on every one, and the wall never."""
     rng = condition_rng("cylinder_tof", seed)
     cs = draw_condition("cylinder_tof", 2, rng)
     scene, sim = list(render_condition(cs, rng))[1]
-    tied = 0
     for draw in range(3):
         result = Perception().run(sim.rgbd, np.random.default_rng(draw))
         ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-        assert ev["fp"] <= 1
-        if result.layer is None:
-            continue
+        assert result.layer is not None, result.diagnostics[:1]
         # By the rule of a plane far behind, or by another draw's first fit: a cylinder.
         assert isinstance(result.layer.surface, CylinderSurface)
-        tied += int(ev["layer_ok"] and ev["tp"] >= 1 and ev["tp"] + ev["fn"] >= 2)
-    assert tied >= 2
+        assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 2
 
 
 @pytest.mark.parametrize(("seed", "frame"), [(921, 0), (1017, 1)])
