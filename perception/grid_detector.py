@@ -106,6 +106,8 @@ class _LayerGrid:
     occ: npt.NDArray[np.uint8]
     mean_h: npt.NDArray[np.float64]
     has: npt.NDArray[np.bool_]
+    #: Centres (a, b) of the occupied cells of `occ`, row-major (`_occupied_cells`).
+    cells: npt.NDArray[np.float64]
 
 
 #: The second bar family is the sharpest of up to this many gradient-histogram peaks of
@@ -306,7 +308,7 @@ class GridDetector:
         sets = self._bar_sets(occ, cells)
         if sets is None:
             return None
-        return _LayerGrid(sets, surface, lo, hi, occ, mean_h, has)
+        return _LayerGrid(sets, surface, lo, hi, occ, mean_h, has, cells)
 
     def _params_for(self, top: TopLayer) -> GridParams:
         """The parameters for this layer: the cell widened to `footprint_cells` pixel

@@ -36,7 +36,6 @@ from perception.grid_detector import (
     GridParams,
     _box_any,
     _direction_3d,
-    _occupied_cells,
     arm_support,
     top_hat,
 )
@@ -235,7 +234,7 @@ def grid_evidence(
     angle = float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))))
     diameter = 0.5 * (a_set.diameter_m + b_set.diameter_m)
     fam = _families(grid.occ, grid.sets, params.family_tol_deg)
-    cells = _occupied_cells(grid.occ, grid.lo, cell_m)
+    cells = grid.cells
     per, lags = [], []
     for s_ in grid.sets:
         theta = float(np.arctan2(s_.direction[1], s_.direction[0]))

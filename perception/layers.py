@@ -40,6 +40,7 @@ from rebar_common.errors import InputError
 
 if TYPE_CHECKING:
     from perception.layer_evidence import EvidenceParams, GridEvidence
+    from perception.stepped_layers import SteppedSurface
 
 LayerMethod = Literal["histogram", "semantic"]
 
@@ -1025,12 +1026,18 @@ def _chosen(
 ) -> tuple[TopLayer, list[Detection]]:
     """The chosen plane's layer as it is tied: with its mid-plane, the cylinder through
     it where that holds clearly more (`_curved_or_flat`) or the column cage in front of
-    it (`_cylinder_in_front`), its bars held whole
+    it (`_cylinder_in_front`, `_cylinder_before_grid`), stepped where a parallel layer
+    beside it carries its bars and that holds clearly more than both (`_stepped_or_flat`),
+    its bars held whole
     (`_whole_bars`) after the cylinder test: a curved layer seen as a plane has a deep
     extent, and a re-cut to it would hold the crossings the cylinder is chosen for."""
-    top, dets = _curved_or_flat(
-        cloud, _with_mid_plane(top, detector), dets, detector, params, rng, search
-    )
+    flat, flat_dets = _with_mid_plane(top, detector), dets
+    flat_state, chosen = _detector_state(detector), search.chosen
+    top, dets = _curved_or_flat(cloud, flat, flat_dets, detector, params, rng, search)
+    # A cylinder through the chosen plane bends round a step; a column cage's strips side
+    # by side read as steps: the step is tied where it holds clearly more than the cylinder
+    # too. A column cage in front of the plane (below) makes the plane no tying layer.
+    rival = None if top.surface is None else len(dets)
     if top.surface is None:
         top, dets = _cylinder_in_front(
             cloud, top, dets, detector, params, rng, search, evidence_params
@@ -1039,11 +1046,278 @@ def _chosen(
         top, dets = _cylinder_before_grid(
             cloud, top, dets, detector, params, rng, search, evidence_params
         )
+    if rival is not None or top.surface is None:
+        curved_state, curved_chosen = _detector_state(detector), search.chosen
+        _restore_detector(detector, flat_state)
+        stepped = _stepped_or_flat(cloud, flat, flat_dets, detector, params, search, chosen, rival)
+        if stepped[0] is not flat:
+            search.chosen = chosen
+            return stepped
+        _restore_detector(detector, curved_state)
+        search.chosen = curved_chosen
     top, dets = _whole_bars(cloud, top, dets, detector, params)
     tilted = _parallel_tilt(top, detector, search)
     if tilted is top:
         tilted = _bar_axes_tilt(top, detector, search)
     return tilted, dets
+
+
+def _stepped_or_flat(
+    cloud: Cloud,
+    top: TopLayer,
+    dets: list[Detection],
+    detector: LayerDetector,
+    params: LayerParams,
+    search: LayerSearch,
+    chosen_index: int | None,
+    rival: int | None = None,
+) -> tuple[TopLayer, list[Detection]]:
+    """The chosen flat layer, or the stepped layer of it and a parallel candidate beside it
+    (`perception.stepped_layers`) where that holds clearly more crossings (`more_crossings`)
+    and no band of invalid depth lies in front of it (the side beside would be the layer
+    behind an outer one nearer than the camera measures). Tried nearest step first; the
+    detector's measurements stay those of the layer returned. With `rival` (the crossings of
+    a cylinder through the chosen plane) it must hold clearly more than that as well."""
+    from perception.curved_layers import more_crossings
+    from perception.near_occluders import bands_in_front
+    from perception.stepped_layers import (
+        STEP_MAX_ANGLE_DEG,
+        STEP_MIN_BESIDE_POINTS,
+        STEP_MIN_BESIDE_SHARE,
+        STEP_MIN_SIDE_CROSSINGS,
+        STEP_NEAR_MIN_GAIN,
+        STEP_RANGE_M,
+        region_of,
+        step_between,
+    )
+
+    if chosen_index is None or not params.curved or len(dets) < 1:
+        return top, dets
+    directions = [np.asarray(a) for a in getattr(detector, "last_bar_directions", ())]
+    if len(directions) != 2:
+        return top, dets
+    chosen = search.scored[chosen_index].plane
+    base = top.mid_plane if top.mid_plane is not None else top.plane
+    frame = cloud.frame
+    rows, cols = np.divmod(cloud.sub_idx, frame.intrinsics.width)
+    own_on = np.abs(chosen.distance(cloud.sub_points)) <= params.band_m
+    own_region = region_of(frame, cloud.sub_idx[own_on])[rows, cols]
+    steps = []
+    for j, c in enumerate(search.scored):
+        step = float(c.plane.d - chosen.d)
+        if j == chosen_index or not STEP_RANGE_M[0] <= abs(step) <= STEP_RANGE_M[1]:
+            continue
+        if np.degrees(c.plane.angle_to(chosen)) > STEP_MAX_ANGLE_DEG:
+            continue
+        on = np.abs(c.plane.distance(cloud.sub_points)) <= params.band_m
+        # The far side's band also holds the near side's back layer where the step is as
+        # deep as the layer gap: its points beside the near side's pixels are the far
+        # side, the rest lies behind the near side.
+        if step > 0:
+            own, other = own_on, on & ~own_region
+            far_on = on
+        else:
+            other_region = region_of(frame, cloud.sub_idx[on])[rows, cols]
+            own, other = own_on & ~other_region, on
+            far_on = own_on
+        beside = own & ~other if step < 0 else other
+        n_beside = int(beside.sum())
+        if n_beside < STEP_MIN_BESIDE_POINTS or n_beside < STEP_MIN_BESIDE_SHARE * far_on.sum():
+            continue
+        # A near side in front of the chosen plane's points: the plane ties the layer
+        # behind it there (its back layer, as deep as the step), and the step is taken
+        # with the crossings it finds, not only where it finds more.
+        through = step < 0 and int((own_on & other_region).sum()) >= STEP_MIN_BESIDE_POINTS
+        steps.append((0 if through else 2, abs(step), step, own, other, through))
+    # The other side may be too small to be a candidate plane of its own (a strip of it
+    # at the view's edge), and a candidate fitted through a side and its crank tilts: the
+    # densest layers parallel to the chosen one among the points beside its pixels are
+    # tried too, densest first, after the near sides the chosen plane is tied through and
+    # before the other candidates (nearest step first).
+    for rank, side in enumerate(_beside_planes(cloud, chosen, own_region, params)):
+        step = float(side.d - chosen.d)
+        on = np.abs(side.distance(cloud.sub_points)) <= params.band_m
+        other = on & ~own_region
+        # A layer behind the chosen one shows a few of its points beside the chosen layer's
+        # region at the region's edge (a back layer 0.285 m behind: 314 of its 8946,
+        # bars_20_32mm frame 1347/0, 3 false crossings); a side of a step has most there.
+        if STEP_RANGE_M[0] <= abs(step) and other.sum() >= STEP_MIN_BESIDE_SHARE * on.sum():
+            # Densest first: a crank's bars make a thin layer between the two sides.
+            steps.append((1, float(rank), step, own_on, other, False))
+    flat_state = _detector_state(detector)
+    tried = 0
+    for _, _, step, own, other, through in sorted(steps, key=lambda t: (t[0], t[1])):
+        if tried >= MAX_STEP_TRIES:
+            break
+        if step > 0 and _behind_another_side(frame, cloud, other, step, steps, params):
+            continue
+        if _filled(frame, cloud, other):
+            continue
+        tried += 1
+        own_points, other_points = cloud.sub_points[own], cloud.sub_points[other]
+        surface = step_between(base, own_points, other_points, step, directions)
+        if surface is None:
+            continue
+        layer, step_dets = _stepped_detect(cloud, top, surface, detector, params)
+        # A far side beside the chosen layer must hold clearly more (a cage far behind it
+        # may show a few bars); a near side beside it is the outer layer there, and only a
+        # cage's bars in front show crossings (a plate, a pipe or the tool's jaws do not).
+        if through:
+            gains = len(step_dets) >= params.min_detections
+        elif step < 0:
+            gains = len(step_dets) >= len(dets) + STEP_NEAR_MIN_GAIN
+        else:
+            gains = more_crossings(len(step_dets), len(dets))
+        # The other side is a cage's side only with crossings of its own (a plate in
+        # front, beside the chosen layer, held none: occ_plate frame 1337/0).
+        gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
+        if rival is not None:
+            gains = gains and more_crossings(len(step_dets), rival)
+        if gains and not bands_in_front(
+            cloud.frame,
+            layer.layer_surface,
+            layer.points_cam,
+            getattr(detector, "last_bar_sets", ()),
+        ):
+            search.notes.append(
+                f"stepped layer: a parallel layer {abs(step):.3f} m "
+                f"{'behind' if step > 0 else 'in front of'} the chosen plane beside it "
+                f"carries its bars; the two hold {len(step_dets)} crossings against "
+                f"the plane's {len(dets)}"
+            )
+            return layer, step_dets
+        _restore_detector(detector, flat_state)
+    return top, dets
+
+
+#: Sides of a step detected (each a full cut and detection), in the order tried.
+MAX_STEP_TRIES = 3
+#: A side whose points fill more than this share of the subsample pixels of its image
+#: region is a surface (a board, a plate), not a mesh: a mesh of 10 mm bars at 150 mm
+#: fills 0.15-0.25 of its region, of 32 mm bars 0.4.
+STEP_MAX_FILL = 0.6
+
+
+def _filled(frame: RGBDFrame, cloud: Cloud, side: npt.NDArray[np.bool_]) -> bool:
+    """Whether the side's subsample points (`side`) fill its image region like a surface
+    (`STEP_MAX_FILL`): the boards in front of a cage were tried as steps, a cut and two
+    detections each (0.3-0.7 s on the occlusion preset's frames)."""
+    from perception.stepped_layers import region_of
+
+    region = region_of(frame, cloud.sub_idx[side])
+    stride = cloud.stride_px
+    # The subsample's pixel lattice within the region (valid or not).
+    lattice = int(region[::stride, ::stride].sum())
+    return lattice > 0 and int(side.sum()) > STEP_MAX_FILL * lattice
+
+
+def _crossings_beyond(detector: LayerDetector, layer: TopLayer) -> int:
+    """How many of the crossings the detector last found lie beyond the stepped layer's
+    edge (on the side that is not the chosen plane's)."""
+    from perception.stepped_layers import SteppedSurface
+
+    surface = layer.surface
+    crossings = getattr(detector, "last_crossings_cam", [])
+    if not isinstance(surface, SteppedSurface) or not len(crossings):
+        return 0
+    uv = surface.to_uvh(np.asarray(crossings, dtype=np.float64))[:, :2]
+    return int(surface.beyond(uv).sum())
+
+
+def _behind_another_side(
+    frame: RGBDFrame,
+    cloud: Cloud,
+    other: npt.NDArray[np.bool_],
+    step: float,
+    steps: list[tuple[int, float, float, npt.NDArray[np.bool_], npt.NDArray[np.bool_], bool]],
+    params: LayerParams,
+) -> bool:
+    """Whether most of a far side's points beside the chosen layer (`other`, per subsample
+    point) lie behind the points of a nearer far side (another of `steps`, a band or more
+    nearer): that is the other side's back layer (stepped tuning frame 1347/0: the far
+    side's front failed its edge, and its back layer, 0.285 m behind the chosen plane,
+    was tied, 16 false crossings)."""
+    from perception.stepped_layers import region_of
+
+    rows, cols = np.divmod(cloud.sub_idx, frame.intrinsics.width)
+    n_other = int(other.sum())
+    for _, _, s2, _, other2, _ in steps:
+        if not 0.0 < s2 < step - params.band_m:
+            continue
+        region = region_of(frame, cloud.sub_idx[other2])[rows, cols]
+        if int((other & region).sum()) > 0.5 * n_other:
+            return True
+    return False
+
+
+#: Layers beside the chosen one tried as the other side of a step, densest first.
+MAX_BESIDE_LAYERS = 3
+
+
+def _stepped_detect(
+    cloud: Cloud,
+    top: TopLayer,
+    surface: SteppedSurface,
+    detector: LayerDetector,
+    params: LayerParams,
+) -> tuple[TopLayer, list[Detection]]:
+    """The stepped layer's detections, and the layer with its sides moved to their
+    crossings' ridge readings (`refit_through_ridges`) where that finds at least as many."""
+    from perception.stepped_layers import refit_through_ridges, stepped_cut
+
+    def cut(s: SteppedSurface) -> TopLayer:
+        mask = stepped_cut(cloud.frame, s, params.band_m)
+        points, idx = cloud.frame.points(mask)
+        return TopLayer(cloud.frame, top.plane, mask, points, idx, "stepped", surface=s)
+
+    layer = cut(surface)
+    dets = detector.detect(layer)
+    ridges = [np.asarray(d.ridge_mid_cam) for d in dets if d.ridge_mid_cam is not None]
+    refit = refit_through_ridges(surface, ridges)
+    if refit is None:
+        return layer, dets
+    state = _detector_state(detector)
+    layer2 = cut(refit)
+    dets2 = detector.detect(layer2)
+    if len(dets2) >= len(dets):
+        return layer2, dets2
+    _restore_detector(detector, state)
+    return layer, dets
+
+
+def _beside_planes(
+    cloud: Cloud, chosen: Plane, own_region: npt.NDArray[np.bool_], params: LayerParams
+) -> list[Plane]:
+    """The planes parallel to `chosen` through the densest layers (up to
+    `MAX_BESIDE_LAYERS`, a band apart, each of at least `STEP_MIN_BESIDE_POINTS` points) of
+    the subsample points outside the chosen layer's pixels (`own_region`, per subsample
+    point) at a step's distance from it (`STEP_RANGE_M`)."""
+    from perception.stepped_layers import STEP_MIN_BESIDE_POINTS, STEP_RANGE_M
+
+    pts = cloud.sub_points[~own_region]
+    h = chosen.distance(pts)
+    near = (np.abs(h) >= STEP_RANGE_M[0]) & (np.abs(h) <= STEP_RANGE_M[1])
+    if int(near.sum()) < STEP_MIN_BESIDE_POINTS:
+        return []
+    pts, h = pts[near], h[near]
+    bins = np.arange(-STEP_RANGE_M[1], STEP_RANGE_M[1] + params.bin_m, params.bin_m)
+    hist, edges = np.histogram(h, bins=bins)
+    # Points within a band of each bin's centre; peaks a band apart.
+    half = max(1, int(round(params.band_m / params.bin_m)))
+    mass = np.convolve(hist, np.ones(2 * half + 1, dtype=np.int64), mode="same")
+    peaks, _ = find_peaks(np.r_[0, mass, 0], distance=2 * half)
+    peaks = [k - 1 for k in peaks if mass[k - 1] >= STEP_MIN_BESIDE_POINTS]
+    out = []
+    for k in sorted(peaks, key=lambda j: -mass[j])[:MAX_BESIDE_LAYERS]:
+        # The two sides of a step are parallel: the other side is the chosen plane moved by
+        # its points' median height (a plane fitted to a strip at the view's edge, cranked
+        # bars and all, tilted 5 deg and sat 3 cm off).
+        offset = 0.5 * (edges[k] + edges[k + 1])
+        for _ in range(2):
+            band = np.abs(h - offset) <= params.band_m
+            offset = float(np.median(h[band]))
+        out.append(Plane(chosen.n, chosen.d - offset))
+    return out
 
 
 #: Strips in front of a flat winner tried as the near side of a column cage, nearest first.

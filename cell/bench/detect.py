@@ -178,7 +178,19 @@ def curved_layer_ok(result: Any, gt: list[Any]) -> bool:
     """On a cylindrical cage: the chosen layer is curved and passes within the layer band
     (25 mm) of at least 90 % of the counted GT crossings (their mid-surface origins)."""
     surface = None if result.layer is None else result.layer.surface
-    if surface is None or not gt:
+    return surface is not None and _surface_holds(surface, gt)
+
+
+def stepped_layer_ok(result: Any, gt: list[Any]) -> bool:
+    """On a stepped cage: the chosen layer's surface (a plane, or the two planes of a
+    step) passes within the layer band (25 mm) of at least 90 % of the counted GT
+    crossings, so a plane through one side of the step is right only where the other
+    side shows next to none of them."""
+    return result.layer is not None and _surface_holds(result.layer.layer_surface, gt)
+
+
+def _surface_holds(surface: Any, gt: list[Any]) -> bool:
+    if not gt:
         return False
     origins = np.array([np.asarray(t.cam_T_obj[:3, 3], dtype=np.float64) for t in gt])
     h = surface.to_uvh(origins)[:, 2]
@@ -213,16 +225,18 @@ def evaluate_frame(
     )
     n, d = sim_frame.planes_cam["front"]
     curved = getattr(getattr(scene, "cage", None), "wrap", None) is not None
+    stepped = getattr(getattr(scene, "cage", None), "step", None) is not None
     under_range = (
         min_range_m > 0.0
         and not gt
         and any(float(t.cam_T_obj[2, 3]) < min_range_m for t in sim_frame.targets)
     )
-    if curved:
-        layer_ok = curved_layer_ok(result, gt)
+    if curved or stepped:
+        surface_ok = curved_layer_ok if curved else stepped_layer_ok
+        layer_ok = surface_ok(result, gt)
         if under_range and not layer_ok:
             # The front surface itself, part of it in range, as for a flat layer below.
-            layer_ok = curved_layer_ok(result, split_targets(sim_frame, scene, 0.0).counted)
+            layer_ok = surface_ok(result, split_targets(sim_frame, scene, 0.0).counted)
     elif result.plane is not None:
         gt_plane = Plane.make(n, d)
         # The GT plane is the layer's mid-plane (its crossings): compared with the layer's

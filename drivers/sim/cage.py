@@ -15,6 +15,10 @@ front layer, no back layer) and ribbed bars (`rib_height_frac` > 0: the tube rad
 modulated by transverse or helical ribs, `drivers.sim.scene.ribbed_tube_mesh`; the bar
 axes and the ground truth stay those of the nominal bar).
 
+A stepped cage (`step_m` set) is the flat cage with the part beyond a line along its
+vertical bars moved back by the step (`CageStep`): both layers, the horizontal bars
+cranked between two vertical bars, the crossings' frames unchanged (both parts are flat).
+
 A cylindrical cage (`cylinder_radius_m` set: a pile or column cage) is the flat cage built
 as above and wrapped about an axis along cage y (`CylinderWrap`): the horizontal bars become
 closed hoops of the front layer's radius plus their height, the vertical bars the
@@ -68,6 +72,14 @@ class CageSpec:
     #: `width_m` is then ignored (the hoops are closed) and `overhang_m` applies to the
     #: longitudinal bars only.
     cylinder_radius_m: float | None = None
+    #: A step across a flat cage (a wall cage changing thickness, two cage panels lapped at
+    #: different depths): the part beyond the step (cage x > the step) lies `step_m`
+    #: farther back, both layers, its horizontal bars cranked over `step_ramp_m`. The step
+    #: lies midway between the two front-layer vertical bars nearest `step_x_m`, so every
+    #: crossing is on one of the two flat parts. 0: no step.
+    step_m: float = 0.0
+    step_x_m: float = 0.0
+    step_ramp_m: float = 0.06
 
 
 @dataclass(frozen=True)
@@ -96,6 +108,39 @@ class CylinderWrap:
         phi = x_flat_m / self.radius_m
         c, s = np.cos(phi), np.sin(phi)
         return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+@dataclass(frozen=True)
+class CageStep:
+    """A step across a flat cage: points at cage x beyond `x_m + ramp_m / 2` lie `depth_m`
+    farther back (cage -z), those before `x_m - ramp_m / 2` stay; between, a smooth crank."""
+
+    x_m: float
+    depth_m: float
+    ramp_m: float
+
+    @staticmethod
+    def between_bars(spec: CageSpec, verticals: list[Bar]) -> CageStep:
+        """The step of `spec` midway between the two front-layer vertical bars nearest its
+        `step_x_m`, its crank shorter than their gap less two bar diameters."""
+        xs = np.sort([float(np.median(b.axis_points_c[:, 0])) for b in verticals])
+        if len(xs) < 2:
+            raise ValueError("a stepped cage needs two vertical bars in its front layer")
+        k = int(np.clip(np.searchsorted(xs, spec.step_x_m), 1, len(xs) - 1))
+        gap = float(xs[k] - xs[k - 1])
+        d = max(b.diameter_m for b in verticals)
+        ramp = min(spec.step_ramp_m, max(gap - 4.0 * d, 0.2 * gap))
+        return CageStep(0.5 * float(xs[k - 1] + xs[k]), float(spec.step_m), ramp)
+
+    def offset_m(self, x_m: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The cage z offset (<= 0 for a step back) at cage x."""
+        t = np.clip((np.asarray(x_m, dtype=np.float64) - self.x_m) / self.ramp_m + 0.5, 0.0, 1.0)
+        return np.asarray(-self.depth_m * t * t * (3.0 - 2.0 * t), dtype=np.float64)
+
+    def apply(self, points_c: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        p = np.array(points_c, dtype=np.float64)
+        p[..., 2] += self.offset_m(p[..., 0])
+        return p
 
 
 @dataclass(frozen=True)
@@ -141,6 +186,9 @@ class Cage:
     #: Set for a cylindrical cage: the bars' `axis_points_c` and the crossings' poses are
     #: wrapped; `wrap.to_flat` gives the flat cage back (the renderer's normals use it).
     wrap: CylinderWrap | None = None
+    #: Set for a stepped cage: the bars' `axis_points_c` and the crossings' origins are
+    #: stepped (`CageStep.apply`).
+    step: CageStep | None = None
 
     def bars_in(self, layer: str) -> list[Bar]:
         return [b for b in self.bars if b.layer == layer]
@@ -204,6 +252,9 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
     # Hoops need many axis samples to be round; every bar gets the same count (the
     # renderer's bar table is one array).
     n_axis = 41 if wrap is None else max(41, int(np.ceil(2 * np.pi * wrap.radius_m / 0.01)) + 1)
+    if spec.step_m and wrap is None:
+        # A crank a few cm long needs samples a cm apart along the horizontal bars.
+        n_axis = max(n_axis, int(np.ceil((spec.width_m + 2 * spec.overhang_m) / 0.01)) + 1)
     for layer, lspec, z_mid in layers:
         h_front = lspec.front_bars == "horizontal"
         sep = (lspec.d_horizontal_m + lspec.d_vertical_m) / 2.0  # axis separation within the layer
@@ -256,6 +307,14 @@ def build_cage(spec: CageSpec, rng: np.random.Generator) -> Cage:
     for r, hb in enumerate(hs):
         for c, vb in enumerate(vs):
             intersections.append(_crossing(len(intersections), r, c, hb, vb, x_front))
+    if wrap is None and spec.step_m:
+        step = CageStep.between_bars(spec, vs)
+        bars = [replace(b, axis_points_c=step.apply(b.axis_points_c)) for b in bars]
+        intersections = [
+            replace(ix, cage_T_obj=make_T(ix.cage_T_obj[:3, :3], step.apply(ix.cage_T_obj[:3, 3])))
+            for ix in intersections
+        ]
+        return Cage(spec, tuple(bars), tuple(intersections), step=step)
     if wrap is None:
         return Cage(spec=spec, bars=tuple(bars), intersections=tuple(intersections))
     bars = [replace(b, axis_points_c=wrap.to_curved(b.axis_points_c)) for b in bars]

@@ -24,6 +24,7 @@ from 0.5-1.0 m, incidence +-20 deg, pitch +-5 deg, roll +-3 deg, with the D435 m
 | occ_jaw | a tool-jaw-like box (40-70 x 30-50 x 120-250 mm) reaching toward the cage |
 | occ_pipe | a 40-110 mm PVC pipe across the view, 0.05-0.3 m in front of the cage |
 | single_layer | one mesh only (both bar directions touching, no back layer), 150-200 mm grid |
+| stepped | the cage steps 50-150 mm back or forward along a line between two vertical bars, 0-0.15 m beside the aim point (`CageSpec.step_m`) |
 | cylinder | a pile / column cage: 12-20 mm hoops outside 16-25 mm longitudinal bars, radius 0.25-1.0 m, 120-200 mm pitch both ways; 0.5-1.1 m, small aim offsets |
 | cylinder_tof | the same cage with the 512x424 ToF (grey amplitude) at 0.45-0.8 m, roll +-15 deg, a tool-jaw box in front |
 
@@ -189,6 +190,13 @@ def _bent(rng: np.random.Generator) -> SceneSpec:
     return replace(spec, cage=cage)
 
 
+def _stepped(rng: np.random.Generator) -> SceneSpec:
+    spec = _viewpoint_spec(rng)
+    depth = float(rng.uniform(0.05, 0.15)) * float(rng.choice([-1.0, 1.0]))
+    cage = replace(spec.cage, step_m=depth, step_x_m=float(rng.uniform(-0.15, 0.15)))
+    return replace(spec, cage=cage)
+
+
 def _single_layer(rng: np.random.Generator) -> SceneSpec:
     sp_h, sp_v = (float(rng.uniform(0.15, 0.2)),), (float(rng.uniform(0.15, 0.2)),)
     lay = _grid(0.012, 0.012, sp_h, sp_v)
@@ -272,6 +280,7 @@ CONDITIONS: dict[str, Condition] = {
         Condition("occ_jaw", occluders=_jaw),
         Condition("occ_pipe", occluders=_pipe),
         Condition("single_layer", scene=_single_layer),
+        Condition("stepped", scene=_stepped),
         Condition(
             "cylinder",
             scene=_cylinder,

@@ -1,0 +1,264 @@
+"""Stepped layers: a flat cage whose front layer steps back or forward along a line (a
+wall cage changing thickness, two panels lapped at different depths, a cage on a stepped
+footing).
+
+Seen whole, such a layer is two parallel planes. The layer choice picks the best grid, one
+side of the step; the other side is a parallel candidate a few cm nearer or farther that
+carries the same two bar families and lies beside it in the image, not behind it (a back
+layer, or a wall seen through the mesh, lies behind the chosen layer's own pixels). The two
+sides are one `SteppedSurface`: both planes in the chosen plane's (u, v), the edge a line
+along one bar family between the two sides' points. The grid detector rasterises it in
+(u, v) like any surface, so a bar that crosses the step is one bar there, and every
+crossing takes the plane of its side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from perception.frames import RGBDFrame
+from perception.planes import Plane
+from perception.surfaces import PlaneSurface
+
+F64 = npt.NDArray[np.float64]
+
+#: A parallel candidate is the other side of a step when it lies within these distances
+#: (m) of the chosen plane: nearer is one band (the chosen layer's own bars), farther is
+#: more than a step a robot ties across in one view.
+STEP_RANGE_M = (0.03, 0.3)
+#: ... within this angle of it ...
+STEP_MAX_ANGLE_DEG = 3.0
+#: ... and at least this many of its subsample points lie outside the chosen layer's pixels,
+#: making up this share of its points (a layer behind has all of them inside).
+STEP_MIN_BESIDE_POINTS = 300
+STEP_MIN_BESIDE_SHARE = 0.3
+#: The edge may leave at most this share of the smaller side's points on the wrong side
+#: (the crank between them; a back layer's points seen through the mesh's gaps in the
+#: other side's band).
+STEP_EDGE_MAX_WRONG = 0.1
+#: The side beyond the edge must hold this many of the stepped layer's crossings.
+STEP_MIN_SIDE_CROSSINGS = 2
+#: A side nearer than the chosen layer, beside it, is taken with this many crossings more.
+STEP_NEAR_MIN_GAIN = 2
+#: A layer's image region is the hull of the cells (this many pixels square) holding at
+#: least `STEP_REGION_MIN_POINTS` of its points, grown by one cell.
+STEP_REGION_CELL_PX = 16
+STEP_REGION_MIN_POINTS = 2
+
+
+@dataclass(frozen=True)
+class SteppedSurface:
+    """`base` where (u, v) . `side_uv` <= `edge_m`, and `base` moved `step_m` farther from
+    the camera (negative: nearer) beyond the edge. (u, v) are those of `PlaneSurface(base)`
+    on both sides; h is the height above the side's own plane, toward the camera."""
+
+    base: Plane
+    side_uv: F64
+    edge_m: float
+    step_m: float
+
+    @property
+    def flat(self) -> PlaneSurface:
+        return PlaneSurface(self.base)
+
+    @property
+    def beyond_plane(self) -> Plane:
+        """The plane of the side beyond the edge."""
+        return Plane(self.base.n, self.base.d + self.step_m)
+
+    def beyond(self, uv: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        q = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        return np.asarray(q @ self.side_uv > self.edge_m, dtype=bool)
+
+    def to_uvh(self, points: npt.ArrayLike) -> F64:
+        q = self.flat.to_uvh(points)
+        q[:, 2] += self.step_m * self.beyond(q[:, :2])
+        return q
+
+    def from_uvh(self, uvh: npt.ArrayLike) -> F64:
+        q = np.array(uvh, dtype=np.float64).reshape(-1, 3)
+        q[:, 2] -= self.step_m * self.beyond(q[:, :2])
+        return self.flat.from_uvh(q)
+
+    def frame_at(self, uv: npt.ArrayLike) -> tuple[F64, F64, F64, F64]:
+        p, u, v, n = self.flat.frame_at(uv)
+        if bool(self.beyond(uv)[0]):
+            p = p - self.step_m * n
+        return p, u, v, n
+
+    def ray_intersection(self, rays: npt.ArrayLike) -> F64:
+        near = self.base.ray_intersection(rays)
+        far = self.beyond_plane.ray_intersection(rays)
+        # Each ray meets the plane of the side its hit on that plane lies on (both planes
+        # have the same (u, v)); at the edge, where neither or both do, the base's.
+        use_far = self.beyond(self.flat.to_uvh(far)[:, :2])
+        return np.asarray(np.where(use_far[:, None], far, near), dtype=np.float64)
+
+    def tangent_plane(self, point: npt.ArrayLike) -> Plane:
+        uv = self.flat.to_uvh(point)[:, :2]
+        return self.beyond_plane if bool(self.beyond(uv)[0]) else self.base
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "kind": "stepped",
+            "base": self.base.to_json(),
+            "side_uv": [float(x) for x in self.side_uv],
+            "edge_m": float(self.edge_m),
+            "step_m": float(self.step_m),
+        }
+
+
+def region_of(frame: RGBDFrame, pixel_idx: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+    """The image region the pixels `pixel_idx` span: the convex hull of their cells on a
+    coarse raster (`STEP_REGION_CELL_PX`), grown by a cell, at full resolution (height,
+    width). A mesh's own pixels leave its holes open, and the layer behind it shows there;
+    each side of a step spans a convex part of the view (a half-plane within the image)."""
+    h, w = frame.shape
+    k = STEP_REGION_CELL_PX
+    coarse = np.zeros(((h + k - 1) // k, (w + k - 1) // k), np.uint8)
+    if len(pixel_idx):
+        rows, cols = np.divmod(np.asarray(pixel_idx, dtype=np.intp), w)
+        count = np.zeros(coarse.shape, np.float32)
+        np.add.at(count, (rows // k, cols // k), 1.0)
+        # A hull spans any stray point: only cells along a run of the layer's own (a bar
+        # crosses three in a row) count.
+        held = (count >= STEP_REGION_MIN_POINTS).astype(np.float32)
+        run = cv2.boxFilter(held, -1, (3, 3), normalize=False)
+        ys, xs = np.nonzero((held > 0) & (run >= 3))
+        if len(xs) >= 3:
+            cells = np.stack([xs, ys], axis=1).astype(np.int32).reshape(-1, 1, 2)
+            cv2.fillConvexPoly(coarse, cv2.convexHull(cells), 1)
+            coarse = np.asarray(cv2.dilate(coarse, np.ones((3, 3), np.uint8)), dtype=np.uint8)
+    full = np.repeat(np.repeat(coarse, k, axis=0), k, axis=1)[:h, :w]
+    return np.asarray(full > 0, dtype=bool)
+
+
+#: The two sides' common normal is refitted this many times without the points farther
+#: than `STEP_FIT_KEEP_M` from their side's plane (bars of a crank, a back layer's).
+STEP_FIT_ROUNDS = 2
+STEP_FIT_KEEP_M = 0.01
+
+
+def parallel_planes(own_points: F64, other_points: F64) -> tuple[Plane, Plane] | None:
+    """Two parallel planes (one normal, toward the camera) through two point sets: the
+    normal of the set with more points (a total least-squares fit, refitted without the
+    points farther than `STEP_FIT_KEEP_M`: bars of a crank, of a back layer), each plane at
+    its own points' median along it. A side of a step seen on a small part of the view
+    fits its normal a degree or two off: carried across the step, that put the far side's
+    crossings 26 mm off its plane 0.7 m away, outside the band (stepped tuning frame
+    1324/0); a joint fit of both sides let a narrow strip at the view's edge pull the
+    step 2.4 cm off (1321/1)."""
+    sets = [np.asarray(own_points, np.float64), np.asarray(other_points, np.float64)]
+    if min(len(x) for x in sets) < 3:
+        return None
+    big = sets[0] if len(sets[0]) >= len(sets[1]) else sets[1]
+    for _ in range(STEP_FIT_ROUNDS + 1):
+        if len(big) < 3:
+            return None
+        c = big.mean(axis=0)
+        q = big - c
+        n = np.linalg.eigh(q.T @ q)[1][:, 0]
+        if float(n @ c) > 0:  # toward the camera (the origin)
+            n = -n
+        big = big[np.abs(big @ n - float(n @ c)) <= STEP_FIT_KEEP_M]
+    pa, pb = (Plane(n, -float(np.median(x @ n))) for x in sets)
+    return pa, pb
+
+
+def step_between(
+    base: Plane,
+    own_points: F64,
+    beside_points: F64,
+    step_m: float,
+    bar_directions: list[F64],
+) -> SteppedSurface | None:
+    """The stepped surface of the chosen side (its layer's points `own_points`, its mid-plane
+    `base`) and a parallel side about `step_m` behind it (`beside_points`: that side's
+    points beside the chosen layer): both sides' planes refitted with one normal
+    (`parallel_planes`), moved to the chosen side's mid-plane, the edge along whichever bar
+    family (3-D directions) separates the two sides' points best (`_best_cut`); None where
+    neither leaves fewer than `STEP_EDGE_MAX_WRONG` on the wrong side."""
+    fitted = parallel_planes(own_points, beside_points)
+    if fitted is not None:
+        own_plane, other_plane = fitted
+        # The mid-plane lies behind the visible bar surfaces the points are on.
+        behind = float(np.median(base.distance(own_points)))
+        step_m = other_plane.d - own_plane.d
+        base = Plane(own_plane.n, own_plane.d + behind)
+    flat = PlaneSurface(base)
+    own = flat.to_uvh(own_points)[:, :2]
+    other = flat.to_uvh(beside_points)[:, :2]
+    best: tuple[float, F64, float] | None = None
+    for d in bar_directions:
+        along = np.array([float(d @ flat.u_axis), float(d @ flat.v_axis)])
+        norm = float(np.linalg.norm(along))
+        if norm < 1e-6:
+            continue
+        m = np.array([-along[1], along[0]]) / norm
+        for side in (m, -m):
+            cut, wrong = _best_cut(own @ side, other @ side)
+            if best is None or wrong < best[0]:
+                best = (wrong, side, cut)
+    if best is None or best[0] > STEP_EDGE_MAX_WRONG * min(len(own), len(other)):
+        return None
+    return SteppedSurface(base, best[1], best[2], float(step_m))
+
+
+def _best_cut(own: F64, other: F64) -> tuple[float, int]:
+    """The cut along a line that leaves the fewest of `own` beyond it and of `other` before
+    it, and how many it leaves (the midpoint of the widest gap among equals)."""
+    a, b = np.sort(own), np.sort(other)
+    cuts = np.unique(np.concatenate([a, b]))
+    wrong = (len(a) - np.searchsorted(a, cuts, side="right")) + np.searchsorted(
+        b, cuts, side="right"
+    )
+    k = int(np.argmin(wrong))
+    # Between the cut point and the next one beyond it: the middle of the gap.
+    nxt = cuts[k + 1] if k + 1 < len(cuts) else cuts[k]
+    return 0.5 * float(cuts[k] + nxt), int(wrong[k])
+
+
+def stepped_cut(frame: RGBDFrame, surface: SteppedSurface, band_m: float) -> npt.NDArray[np.bool_]:
+    """The frame's valid pixels within `band_m` of the stepped surface (height, width)."""
+    h, w = frame.shape
+    mask = np.zeros((h, w), dtype=bool)
+    points, idx = frame.points(frame.valid)
+    if not len(points):
+        return mask
+    uvh = surface.to_uvh(points)
+    mask.flat[idx[np.abs(uvh[:, 2]) <= band_m]] = True
+    return mask
+
+
+#: A side's mid-plane is re-read from its crossings' ridges where it has this many.
+STEP_MIN_RIDGE_READINGS = 2
+
+
+def refit_through_ridges(
+    surface: SteppedSurface, ridge_mids_cam: list[F64]
+) -> SteppedSurface | None:
+    """The stepped surface with each side moved to the median height of its crossings' own
+    mid-surface readings (`Detection.ridge_mid_cam`); None where neither side has
+    `STEP_MIN_RIDGE_READINGS`. Each side's plane was placed by its points' median height
+    less the chosen side's offset to its mid-plane, and a side seen obliquely shows more of
+    its bars' flanks: a strip at the view's edge sat 6 mm behind its crossings, which then
+    projected 7 px off (stepped tuning frame 1321/1)."""
+    if not ridge_mids_cam:
+        return None
+    q = surface.to_uvh(np.asarray(ridge_mids_cam, dtype=np.float64))
+    beyond = surface.beyond(q[:, :2])
+    shifts = []
+    for side in (~beyond, beyond):
+        shifts.append(
+            float(np.median(q[side, 2])) if int(side.sum()) >= STEP_MIN_RIDGE_READINGS else None
+        )
+    if shifts[0] is None and shifts[1] is None:
+        return None
+    own = shifts[0] or 0.0
+    other = shifts[1] if shifts[1] is not None else own
+    base = Plane(surface.base.n, surface.base.d - own)
+    return SteppedSurface(base, surface.side_uv, surface.edge_m, surface.step_m - other + own)

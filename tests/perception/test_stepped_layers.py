@@ -1,0 +1,132 @@
+"""Stepped layers: the cage model's step, the two-plane surface, and a stepped cage tied on
+both sides of its step (`perception.stepped_layers`, `layers._stepped_or_flat`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cell.bench.detect import evaluate_frame
+from drivers.sim.cage import CageSpec, build_cage
+from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+from perception.pipeline import Perception
+from perception.planes import Plane
+from perception.stepped_layers import SteppedSurface, step_between
+
+
+def _surface(step_m: float = 0.1) -> SteppedSurface:
+    base = Plane.make([0.05, -0.02, -1.0], 0.8)
+    return SteppedSurface(base, np.array([1.0, 0.0]), 0.1, step_m)
+
+
+def test_a_stepped_cage_steps_between_two_bars_and_keeps_its_crossing_frames() -> None:
+    spec = CageSpec(step_m=0.12, step_x_m=0.03)
+    flat = build_cage(CageSpec(), np.random.default_rng(5))
+    cage = build_cage(spec, np.random.default_rng(5))
+    assert cage.step is not None
+    verticals = sorted(
+        float(np.median(b.axis_points_c[:, 0]))
+        for b in cage.bars
+        if b.layer == "front" and b.orientation == "vertical"
+    )
+    k = int(np.searchsorted(verticals, cage.step.x_m))
+    # Midway between two bars, its crank clear of both.
+    assert cage.step.x_m == pytest.approx(0.5 * (verticals[k - 1] + verticals[k]))
+    assert cage.step.ramp_m < verticals[k] - verticals[k - 1]
+    for a, b in zip(flat.intersections, cage.intersections, strict=True):
+        beyond = a.cage_T_obj[0, 3] > cage.step.x_m
+        dz = b.cage_T_obj[2, 3] - a.cage_T_obj[2, 3]
+        # (The stepped cage's bars are sampled finer: their bows interpolate a few um apart.)
+        assert dz == pytest.approx(-0.12 if beyond else 0.0, abs=1e-5)
+        # Frames unchanged, to the finer sampling's tangents (under 0.1 deg).
+        for axis in (0, 2):
+            assert float(a.cage_T_obj[:3, axis] @ b.cage_T_obj[:3, axis]) > np.cos(np.deg2rad(0.1))
+
+
+def test_stepped_surface_coordinates_round_trip_on_both_sides() -> None:
+    s = _surface()
+    uvh = np.array([[-0.3, 0.2, 0.004], [0.0, -0.1, -0.01], [0.25, 0.05, 0.002], [0.6, 0.3, 0.0]])
+    back = s.to_uvh(s.from_uvh(uvh))
+    assert np.allclose(back, uvh, atol=1e-12)
+    # Beyond the edge (u > 0.1) a point on the surface lies the step behind the base plane.
+    p = s.from_uvh([[0.25, 0.05, 0.0]])
+    assert s.base.distance(p)[0] == pytest.approx(-0.1)
+    assert s.tangent_plane(p).d == pytest.approx(s.base.d + 0.1)
+    assert s.to_json()["kind"] == "stepped"
+
+
+def test_a_ray_meets_the_plane_of_the_side_it_looks_at() -> None:
+    s = _surface()
+    pts = s.from_uvh([[-0.4, 0.1, 0.0], [0.0, 0.0, 0.0], [0.3, -0.2, 0.0], [0.5, 0.2, 0.0]])
+    rays = pts / pts[:, 2:3]
+    hit = s.ray_intersection(rays)
+    assert np.allclose(hit, pts, atol=1e-9)
+
+
+def test_the_edge_runs_along_the_bar_family_that_splits_the_sides() -> None:
+    rng = np.random.default_rng(3)
+    base = Plane.make([0.0, 0.0, -1.0], 0.7)
+    flat = SteppedSurface(base, np.array([1.0, 0.0]), 0.0, 0.0).flat
+    own_uv = rng.uniform([-0.6, -0.4], [0.05, 0.4], size=(2000, 2))
+    other_uv = rng.uniform([0.12, -0.4], [0.6, 0.4], size=(1500, 2))
+    own = flat.from_uvh(np.c_[own_uv, np.zeros(len(own_uv))])
+    other = flat.from_uvh(np.c_[other_uv, np.full(len(other_uv), -0.09)])
+    bars = [flat.u_axis, flat.v_axis]  # 3-D bar directions: along u and along v
+    s = step_between(base, own, other, 0.09, bars)
+    assert s is not None
+    assert abs(abs(float(s.side_uv[0])) - 1.0) < 1e-9
+    assert 0.05 <= s.edge_m * float(np.sign(s.side_uv[0])) <= 0.12
+    assert s.step_m == pytest.approx(0.09, abs=1e-3)
+    # Sides that interleave (a layer seen through another) have no edge.
+    mixed = flat.from_uvh(np.c_[rng.uniform(-0.6, 0.6, size=(1500, 2)), np.full(1500, -0.09)])
+    assert step_between(base, own, mixed, 0.09, bars) is None
+
+
+@pytest.mark.parametrize(("seed", "frame"), [(1318, 0), (1324, 0), (1317, 0)])
+def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int) -> None:
+    """stepped tuning frames: 1318/0 steps 105 mm forward, as deep as its layer gap, so
+    the plane chosen held the far side and the near side's back layer (12 right and 9
+    false crossings tied as one plane); 1324/0 steps 139 mm forward and its chosen side is
+    small (8 crossings; its normal, carried across, put the far side 26 mm off); on 1317/0
+    the far side is a strip at the view's edge, too small to be a candidate plane."""
+    rng = condition_rng("stepped", seed)
+    cs = draw_condition("stepped", 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None
+    assert isinstance(result.layer.surface, SteppedSurface)
+    assert any(n.startswith("stepped layer:") for n in result.layer_search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["fp"] == 0 and ev["fn"] == 0 and ev["layer_ok"]
+
+
+def test_a_flat_cage_is_not_stepped() -> None:
+    """A flat cage's back layer and the wall behind are parallel to its front layer, but
+    they lie behind the front layer's pixels, not beside them."""
+    for seed in (3, 4):
+        rng = condition_rng("roll_any", seed)
+        cs = draw_condition("roll_any", 2, rng)
+        for scene, sim in render_condition(cs, rng):
+            result = Perception().run(sim.rgbd)
+            assert result.layer is not None and result.layer.surface is None
+            ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+            assert ev["layer_ok"] and ev["fp"] == 0
+
+
+@pytest.mark.parametrize(
+    ("condition", "seed", "frame"), [("cylinder", 1339, 1), ("occ_plate", 1337, 0)]
+)
+def test_a_column_cage_or_a_plate_beside_the_layer_is_no_step(
+    condition: str, seed: int, frame: int
+) -> None:
+    """Tuning frames that took a step while it was built: on cylinder 1339/1 the plane
+    behind a column cage and a strip of the cage 58 mm in front of it (36 "crossings", then
+    refused behind the strip: the cage's 7 lost); on occ_plate 1337/0 a plate 0.25 m in
+    front beside the layer (it holds no crossing; 2 of the layer's were lost)."""
+    rng = condition_rng(condition, seed)
+    cs = draw_condition(condition, 2, rng)
+    scene, sim = list(render_condition(cs, rng))[frame]
+    result = Perception().run(sim.rgbd)
+    assert not any(n.startswith("stepped layer:") for n in result.layer_search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
