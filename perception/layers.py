@@ -1087,7 +1087,6 @@ def _stepped_or_flat(
         STEP_MIN_SIDE_CROSSINGS,
         STEP_NEAR_MIN_GAIN,
         STEP_RANGE_M,
-        region_of,
         step_between,
     )
 
@@ -1098,10 +1097,8 @@ def _stepped_or_flat(
         return top, dets
     chosen = search.scored[chosen_index].plane
     base = top.mid_plane if top.mid_plane is not None else top.plane
-    frame = cloud.frame
-    rows, cols = np.divmod(cloud.sub_idx, frame.intrinsics.width)
     own_on = np.abs(chosen.distance(cloud.sub_points)) <= params.band_m
-    own_region = region_of(frame, cloud.sub_idx[own_on])[rows, cols]
+    own_region = _region_at_samples(cloud, own_on)
     steps = []
     for j, c in enumerate(search.scored):
         step = float(c.plane.d - chosen.d)
@@ -1113,14 +1110,14 @@ def _stepped_or_flat(
         # The far side's band also holds the near side's back layer where the step is as
         # deep as the layer gap: its points beside the near side's pixels are the far
         # side, the rest lies behind the near side.
+        # `beside`: the far side's points outside the near side's region.
         if step > 0:
             own, other = own_on, on & ~own_region
-            far_on = on
+            far_on, beside = on, other
         else:
-            other_region = region_of(frame, cloud.sub_idx[on])[rows, cols]
+            other_region = _region_at_samples(cloud, on)
             own, other = own_on & ~other_region, on
-            far_on = own_on
-        beside = own & ~other if step < 0 else other
+            far_on, beside = own_on, own & ~other
         n_beside = int(beside.sum())
         if n_beside < STEP_MIN_BESIDE_POINTS or n_beside < STEP_MIN_BESIDE_SHARE * far_on.sum():
             continue
@@ -1149,9 +1146,9 @@ def _stepped_or_flat(
     for _, _, step, own, other, through in sorted(steps, key=lambda t: (t[0], t[1])):
         if tried >= MAX_STEP_TRIES:
             break
-        if step > 0 and _behind_another_side(frame, cloud, other, step, steps, params):
+        if step > 0 and _behind_another_side(cloud, other, step, steps, params):
             continue
-        if _filled(frame, cloud, other):
+        if _filled(cloud, other):
             continue
         tried += 1
         own_points, other_points = cloud.sub_points[own], cloud.sub_points[other]
@@ -1198,13 +1195,13 @@ MAX_STEP_TRIES = 3
 STEP_MAX_FILL = 0.6
 
 
-def _filled(frame: RGBDFrame, cloud: Cloud, side: npt.NDArray[np.bool_]) -> bool:
+def _filled(cloud: Cloud, side: npt.NDArray[np.bool_]) -> bool:
     """Whether the side's subsample points (`side`) fill its image region like a surface
     (`STEP_MAX_FILL`): the boards in front of a cage were tried as steps, a cut and two
     detections each (0.3-0.7 s on the occlusion preset's frames)."""
     from perception.stepped_layers import region_of
 
-    region = region_of(frame, cloud.sub_idx[side])
+    region = region_of(cloud.frame, cloud.sub_idx[side])
     stride = cloud.stride_px
     # The subsample's pixel lattice within the region (valid or not).
     lattice = int(region[::stride, ::stride].sum())
@@ -1224,8 +1221,15 @@ def _crossings_beyond(detector: LayerDetector, layer: TopLayer) -> int:
     return int(surface.beyond(uv).sum())
 
 
+def _region_at_samples(cloud: Cloud, on: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+    """Per subsample point of `cloud`: whether it lies in the image region of the
+    subsample points `on` (`stepped_layers.region_of`)."""
+    from perception.stepped_layers import region_of
+
+    return np.asarray(region_of(cloud.frame, cloud.sub_idx[on]).ravel()[cloud.sub_idx], bool)
+
+
 def _behind_another_side(
-    frame: RGBDFrame,
     cloud: Cloud,
     other: npt.NDArray[np.bool_],
     step: float,
@@ -1237,15 +1241,11 @@ def _behind_another_side(
     nearer): that is the other side's back layer (stepped tuning frame 1347/0: the far
     side's front failed its edge, and its back layer, 0.285 m behind the chosen plane,
     was tied, 16 false crossings)."""
-    from perception.stepped_layers import region_of
-
-    rows, cols = np.divmod(cloud.sub_idx, frame.intrinsics.width)
     n_other = int(other.sum())
     for _, _, s2, _, other2, _ in steps:
         if not 0.0 < s2 < step - params.band_m:
             continue
-        region = region_of(frame, cloud.sub_idx[other2])[rows, cols]
-        if int((other & region).sum()) > 0.5 * n_other:
+        if int((other & _region_at_samples(cloud, other2)).sum()) > 0.5 * n_other:
             return True
     return False
 
@@ -1266,8 +1266,7 @@ def _stepped_detect(
     from perception.stepped_layers import refit_through_ridges, stepped_cut
 
     def cut(s: SteppedSurface) -> TopLayer:
-        mask = stepped_cut(cloud.frame, s, params.band_m)
-        points, idx = cloud.frame.points(mask)
+        mask, points, idx = stepped_cut(cloud.frame, s, params.band_m)
         return TopLayer(cloud.frame, top.plane, mask, points, idx, "stepped", surface=s)
 
     layer = cut(surface)

@@ -14,15 +14,16 @@ crossing takes the plane of its side.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
 from perception.frames import RGBDFrame
-from perception.planes import Plane
+from perception.planes import Plane, fit_plane_lsq
 from perception.surfaces import PlaneSurface
+from rebar_common.errors import InputError
 
 F64 = npt.NDArray[np.float64]
 
@@ -60,10 +61,11 @@ class SteppedSurface:
     side_uv: F64
     edge_m: float
     step_m: float
+    #: `PlaneSurface(base)`: both sides' (u, v), set once (its basis is computed on making).
+    flat: PlaneSurface = field(init=False, repr=False, compare=False)
 
-    @property
-    def flat(self) -> PlaneSurface:
-        return PlaneSurface(self.base)
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "flat", PlaneSurface(self.base))
 
     @property
     def beyond_plane(self) -> Plane:
@@ -122,8 +124,9 @@ def region_of(frame: RGBDFrame, pixel_idx: npt.NDArray[np.intp]) -> npt.NDArray[
     coarse = np.zeros(((h + k - 1) // k, (w + k - 1) // k), np.uint8)
     if len(pixel_idx):
         rows, cols = np.divmod(np.asarray(pixel_idx, dtype=np.intp), w)
-        count = np.zeros(coarse.shape, np.float32)
-        np.add.at(count, (rows // k, cols // k), 1.0)
+        n_cols = coarse.shape[1]
+        count = np.bincount((rows // k) * n_cols + cols // k, minlength=coarse.size)
+        count = count.reshape(coarse.shape)
         # A hull spans any stray point: only cells along a run of the layer's own (a bar
         # crosses three in a row) count.
         held = (count >= STEP_REGION_MIN_POINTS).astype(np.float32)
@@ -157,14 +160,12 @@ def parallel_planes(own_points: F64, other_points: F64) -> tuple[Plane, Plane] |
         return None
     big = sets[0] if len(sets[0]) >= len(sets[1]) else sets[1]
     for _ in range(STEP_FIT_ROUNDS + 1):
-        if len(big) < 3:
+        try:
+            fit = fit_plane_lsq(big)
+        except InputError:  # fewer than three points left, or collinear ones
             return None
-        c = big.mean(axis=0)
-        q = big - c
-        n = np.linalg.eigh(q.T @ q)[1][:, 0]
-        if float(n @ c) > 0:  # toward the camera (the origin)
-            n = -n
-        big = big[np.abs(big @ n - float(n @ c)) <= STEP_FIT_KEEP_M]
+        big = big[np.abs(fit.distance(big)) <= STEP_FIT_KEEP_M]
+    n = fit.n
     pa, pb = (Plane(n, -float(np.median(x @ n))) for x in sets)
     return pa, pb
 
@@ -222,16 +223,16 @@ def _best_cut(own: F64, other: F64) -> tuple[float, int]:
     return 0.5 * float(cuts[k] + nxt), int(wrong[k])
 
 
-def stepped_cut(frame: RGBDFrame, surface: SteppedSurface, band_m: float) -> npt.NDArray[np.bool_]:
-    """The frame's valid pixels within `band_m` of the stepped surface (height, width)."""
-    h, w = frame.shape
-    mask = np.zeros((h, w), dtype=bool)
+def stepped_cut(
+    frame: RGBDFrame, surface: SteppedSurface, band_m: float
+) -> tuple[npt.NDArray[np.bool_], F64, npt.NDArray[np.intp]]:
+    """The frame's valid pixels within `band_m` of the stepped surface: their mask
+    (height, width), camera-frame points (N, 3) and flat pixel indices (N,)."""
+    mask = np.zeros(frame.shape, dtype=bool)
     points, idx = frame.points(frame.valid)
-    if not len(points):
-        return mask
-    uvh = surface.to_uvh(points)
-    mask.flat[idx[np.abs(uvh[:, 2]) <= band_m]] = True
-    return mask
+    on = np.abs(surface.to_uvh(points)[:, 2]) <= band_m
+    mask.flat[idx[on]] = True
+    return mask, points[on], idx[on]
 
 
 #: A side's mid-plane is re-read from its crossings' ridges where it has this many.
