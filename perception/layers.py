@@ -359,7 +359,16 @@ def segment_histogram(
 
 
 def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator) -> list[Plane]:
-    """Planes worth testing for intersections, in the order to test them.
+    """Planes worth testing for intersections, in the order to test them
+    (`candidate_planes_along`, without its normal)."""
+    return candidate_planes_along(cloud, params, rng)[0]
+
+
+def candidate_planes_along(
+    cloud: Cloud, params: LayerParams, rng: np.random.Generator
+) -> tuple[list[Plane], npt.NDArray[np.float64]]:
+    """Planes worth testing for intersections, in the order to test them, and the dominant
+    normal their first group was cut along.
 
     First the layers along the dominant normal (histogram peaks), near to far: the cage
     layers, a board in front and the wall behind are parallel, and this is where the tying
@@ -394,18 +403,9 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
                 p = _plane_in_band(cloud, axis, s, params, rng)
                 if p is not None:
                     axis_layers.append(p)
-    max_cos = np.cos(np.deg2rad(params.max_incidence_deg))
 
     def usable(p: Plane, kept: list[Plane]) -> bool:
-        # The ground seen at a grazing angle is no tying layer: the cage faces the camera
-        # within ~40 deg.
-        on = np.abs(p.distance(sparse)) <= params.band_m
-        if not on.any():
-            return False
-        c = sparse[on].mean(axis=0)
-        if abs(float(p.n @ c)) / max(float(np.linalg.norm(c)), 1e-9) < max_cos:
-            return False
-        return not any(p.angle_to(q) < np.deg2rad(3.0) and abs(p.d - q.d) < 0.02 for q in kept)
+        return _usable_plane(p, kept, sparse, params)
 
     def nearness(p: Plane) -> float:
         on = np.abs(p.distance(sparse)) <= params.band_m
@@ -418,6 +418,59 @@ def candidate_planes(cloud: Cloud, params: LayerParams, rng: np.random.Generator
             if usable(p, out + fresh):
                 fresh.append(p)
         out += sorted(fresh, key=nearness)
+    return out, normal
+
+
+def _usable_plane(
+    p: Plane, kept: list[Plane], sparse: npt.NDArray[np.float64], params: LayerParams
+) -> bool:
+    """Whether `p` is a new candidate: facing the camera within `max_incidence_deg` where
+    its band's `sparse` points lie (the ground seen at a grazing angle is no tying layer),
+    and not within 3 deg and 20 mm of a plane `kept` already."""
+    on = np.abs(p.distance(sparse)) <= params.band_m
+    if not on.any():
+        return False
+    c = sparse[on].mean(axis=0)
+    max_cos = np.cos(np.deg2rad(params.max_incidence_deg))
+    if abs(float(p.n @ c)) / max(float(np.linalg.norm(c)), 1e-9) < max_cos:
+        return False
+    return not any(p.angle_to(q) < np.deg2rad(3.0) and abs(p.d - q.d) < 0.02 for q in kept)
+
+
+#: A grid chosen off the dominant normal by more than this has its parallel layers looked
+#: for along its own normal (`parallel_layers`).
+PARALLEL_SEARCH_DEG = 3.0
+
+
+def parallel_layers(
+    cloud: Cloud, grid: Plane, kept: list[Plane], params: LayerParams, rng: np.random.Generator
+) -> list[Plane]:
+    """The layers parallel to `grid` not among the planes `kept`: the histogram peaks of the
+    subsample along its normal, each a plane within `PARALLEL_MAX_DEG` of it, nearest
+    first. A cage's layers are parallel, but where an occluder is the dominant plane the
+    first candidates are cut along its normal, and the cage's other layer is left to a
+    RANSAC plane through what the occluder leaves of it, tilted off it (occ_pipe tuning
+    frame 1329/0: the front layer's plane 4.5 deg off, 4 of its 12 crossings in its band,
+    and the back layer was tied through it)."""
+    sparse = cloud.sub_points[::4]
+    out: list[Plane] = []
+    for s, _ in histogram_peaks(cloud.sub_points, grid.n, params):
+        band = np.abs(-(cloud.sub_points @ grid.n) - s) <= params.band_m
+        if band.sum() < 30:
+            continue
+        try:
+            p, inl = ransac_plane(
+                cloud.sub_points[band],
+                params.ransac_threshold_m,
+                rng,
+                params.ransac_iterations,
+                normal_hint=grid.n,
+                max_angle_rad=np.deg2rad(PARALLEL_MAX_DEG),
+            )
+        except InputError:  # no hypothesis near the grid's normal: no parallel layer there
+            continue
+        if inl.sum() >= 30 and _usable_plane(p, kept + out, sparse, params):
+            out.append(p)
     return out
 
 
@@ -633,6 +686,7 @@ def score_candidates(
     rng: np.random.Generator,
     evidence_params: EvidenceParams | None = None,
     prune: bool = True,
+    notes: list[str] | None = None,
 ) -> list[LayerCandidate]:
     """Every candidate plane with its grid evidence, measured on the strided subsample.
 
@@ -643,56 +697,28 @@ def score_candidates(
     its full evidence is not computed (`evidence.reason` "not scored: ..."). The samples
     are drawn in the list order whether scored or not, so the scored candidates' evidence is
     the same as without pruning.
+
+    Where the winner lies more than `PARALLEL_SEARCH_DEG` off the dominant normal, the
+    layers parallel to it (`parallel_layers`) are added after the others and scored in
+    full; `notes` (if given) says so.
     """
     from perception.layer_evidence import (
         EvidenceParams,
         GridEvidence,
         coarse_evidence,
         grid_evidence,
-        thin,
     )
 
     ep = evidence_params or EvidenceParams()
-    area = params.stride_px * params.stride_px
     seen = np.zeros(len(cloud.sub_points), dtype=bool)
-    pending: list[tuple[Plane, float, int, TopLayer | None, float]] = []
-    spans: list[tuple[float, float]] = []
-    for plane in candidate_planes(cloud, params, rng):
-        on = np.abs(plane.distance(cloud.sub_points)) <= params.band_m
-        # A plane that mostly re-cuts the band of one scored already (a RANSAC plane at a
-        # slight tilt through a histogram layer) is that layer again.
-        if on.any() and (on & seen).sum() > 0.6 * on.sum():
-            continue
-        seen |= on
-        sub = cloud.sub_layer(plane, params.band_m)
-        n_full = len(sub.points_cam) * area
-        dist = (
-            float(np.median(np.linalg.norm(sub.points_cam, axis=1)))
-            if len(sub.points_cam)
-            else float("inf")
-        )
-        spans.append(_view_span(sub))
-        if n_full < params.min_layer_points:
-            pending.append((plane, dist, n_full, None, 0.0))
-        else:
-            sample, cell_m = thin(sub, params.stride_px, ep, rng)
-            pending.append((plane, dist, n_full, sample, cell_m))
-    out = [
-        LayerCandidate(
-            pl,
-            dist,
-            n,
-            GridEvidence(reason=f"{n} points < {params.min_layer_points}"),
-            view_span=span,
-        )
-        for (pl, dist, n, _, _), span in zip(pending, spans, strict=True)
-    ]
-    todo = [i for i, t in enumerate(pending) if t[3] is not None]
+    planes, normal = candidate_planes_along(cloud, params, rng)
+    out = _unscored(cloud, planes, seen, params, ep, rng)
     done: list[int] = []
-    for i in sorted(todo, key=lambda j: pending[j][1]):
-        _, _, _, maybe, cell_m = pending[i]
-        assert maybe is not None
-        sample = maybe
+    for i in sorted(range(len(out)), key=lambda j: out[j].distance_m):
+        c = out[i]
+        if c.sample is None:
+            continue
+        sample, cell_m = c.sample
         if prune and any(out[j].evidence.is_grid for j in done):
             coarse = coarse_evidence(sample, cell_m, ep)
             bound = COARSE_MARGIN * coarse.score
@@ -701,16 +727,77 @@ def score_candidates(
             per = min(1.0, max(coarse.periodicity, _MIN_PERIODICITY))
             if _skip_keeps_choice(out, i, bound, params, ep.min_score, per):
                 out[i] = replace(
-                    out[i],
+                    c,
                     evidence=GridEvidence(
                         reason=f"not scored: coarse bound {bound:.2f} cannot change the choice"
                     ),
                     bound=bound,
-                    sample=(sample, cell_m),
                 )
                 continue
-        out[i] = replace(out[i], evidence=grid_evidence(sample, cell_m, evidence_params))
+        out[i] = replace(c, evidence=grid_evidence(sample, cell_m, evidence_params), sample=None)
         done.append(i)
+    first = _first_choice(out, params)
+    if first is None or out[first].plane.angle_to(Plane(normal, 0.0)) <= np.deg2rad(
+        PARALLEL_SEARCH_DEG
+    ):
+        return out
+    # The choice is off the dominant normal: its cage's other layers are looked for along
+    # its own normal, and scored in full (they may lie in front of the choice, where the
+    # coarse bound does not hold).
+    extra = parallel_layers(cloud, out[first].plane, [c.plane for c in out], params, rng)
+    if notes is not None and extra:
+        off = np.degrees(out[first].plane.angle_to(Plane(normal, 0.0)))
+        notes.append(
+            f"parallel layers: {len(extra)} candidate(s) cut along the normal of candidate "
+            f"{first}, {off:.1f} deg off the dominant one"
+        )
+    for c in _unscored(cloud, extra, None, params, ep, rng):
+        if c.sample is not None:
+            c = replace(c, evidence=grid_evidence(*c.sample, evidence_params), sample=None)
+        out.append(c)
+    return out
+
+
+def _unscored(
+    cloud: Cloud,
+    planes: list[Plane],
+    seen: npt.NDArray[np.bool_] | None,
+    params: LayerParams,
+    ep: EvidenceParams,
+    rng: np.random.Generator,
+) -> list[LayerCandidate]:
+    """The candidates of `planes` before their evidence, each with its thinned sample
+    (`LayerCandidate.sample`) where its band holds `min_layer_points`. With `seen` (the
+    subsample points in a band so far, updated), a plane that mostly re-cuts the bands of
+    those before it (a RANSAC plane at a slight tilt through a histogram layer) is that
+    layer again and is left out."""
+    from perception.layer_evidence import GridEvidence, thin
+
+    area = params.stride_px * params.stride_px
+    out: list[LayerCandidate] = []
+    for plane in planes:
+        if seen is not None:
+            on = np.abs(plane.distance(cloud.sub_points)) <= params.band_m
+            if on.any() and (on & seen).sum() > 0.6 * on.sum():
+                continue
+            seen |= on
+        sub = cloud.sub_layer(plane, params.band_m)
+        n_full = len(sub.points_cam) * area
+        dist = (
+            float(np.median(np.linalg.norm(sub.points_cam, axis=1)))
+            if len(sub.points_cam)
+            else float("inf")
+        )
+        c = LayerCandidate(
+            plane,
+            dist,
+            n_full,
+            GridEvidence(reason=f"{n_full} points < {params.min_layer_points}"),
+            view_span=_view_span(sub),
+        )
+        if n_full >= params.min_layer_points:
+            c = replace(c, evidence=GridEvidence(), sample=thin(sub, params.stride_px, ep, rng))
+        out.append(c)
     return out
 
 
@@ -924,7 +1011,7 @@ def _semantic_choice(
     if len(cloud.sub_points) < 50:
         search.notes.append("too few valid depth points")
         return None
-    scored = score_candidates(cloud, params, rng, evidence_params)
+    scored = score_candidates(cloud, params, rng, evidence_params, notes=search.notes)
     search.scored = scored
     fallback: tuple[int, TopLayer, list[Detection]] | None = None
     fallback_state: dict[str, object] = {}
@@ -1037,7 +1124,7 @@ def _chosen(
     # A cylinder through the chosen plane bends round a step; a column cage's strips side
     # by side read as steps: the step is tied where it holds clearly more than the cylinder
     # too. A column cage in front of the plane (below) makes the plane no tying layer.
-    rival = None if top.surface is None else len(dets)
+    rival = None if top.surface is None else (top, dets)
     if top.surface is None:
         top, dets = _cylinder_in_front(
             cloud, top, dets, detector, params, rng, search, evidence_params
@@ -1070,22 +1157,23 @@ def _stepped_or_flat(
     params: LayerParams,
     search: LayerSearch,
     chosen_index: int | None,
-    rival: int | None = None,
+    rival: tuple[TopLayer, list[Detection]] | None = None,
 ) -> tuple[TopLayer, list[Detection]]:
     """The chosen flat layer, or the stepped layer of it and a parallel candidate beside it
-    (`perception.stepped_layers`) where that holds clearly more crossings (`more_crossings`)
+    (`perception.stepped_layers`) where that holds more crossings (`STEP_MIN_GAIN`)
     and no band of invalid depth lies in front of it (the side beside would be the layer
     behind an outer one nearer than the camera measures). Tried nearest step first; the
-    detector's measurements stay those of the layer returned. With `rival` (the crossings of
-    a cylinder through the chosen plane) it must hold clearly more than that as well."""
-    from perception.curved_layers import more_crossings
+    detector's measurements stay those of the layer returned. With `rival` (a cylinder
+    through the chosen plane, with its crossings) it must also hold more crossings on its
+    surface (`on_surface`) than that does: a cylinder bent round a step finds the same
+    crossings with its surface off them by up to 2 cm, read 5-9 px off."""
     from perception.near_occluders import bands_in_front
     from perception.stepped_layers import (
         STEP_MAX_ANGLE_DEG,
         STEP_MIN_BESIDE_POINTS,
         STEP_MIN_BESIDE_SHARE,
+        STEP_MIN_GAIN,
         STEP_MIN_SIDE_CROSSINGS,
-        STEP_NEAR_MIN_GAIN,
         STEP_RANGE_M,
         step_between,
     )
@@ -1111,12 +1199,17 @@ def _stepped_or_flat(
         # deep as the layer gap: its points beside the near side's pixels are the far
         # side, the rest lies behind the near side.
         # `beside`: the far side's points outside the near side's region.
+        # Seen obliquely, that back layer shows beside the near side's pixels too (by
+        # parallax): the near side's region moved the step behind it along the normal
+        # (its shadow) is left out as well.
         if step > 0:
-            own, other = own_on, on & ~own_region
+            hidden = own_region | _shadow_at_samples(cloud, own_on, step, chosen.n)
+            own, other = own_on, on & ~hidden
             far_on, beside = on, other
         else:
             other_region = _region_at_samples(cloud, on)
-            own, other = own_on & ~other_region, on
+            hidden = other_region | _shadow_at_samples(cloud, on, -step, chosen.n)
+            own, other = own_on & ~hidden, on
             far_on, beside = own_on, own & ~other
         n_beside = int(beside.sum())
         if n_beside < STEP_MIN_BESIDE_POINTS or n_beside < STEP_MIN_BESIDE_SHARE * far_on.sum():
@@ -1146,7 +1239,7 @@ def _stepped_or_flat(
     for _, _, step, own, other, through in sorted(steps, key=lambda t: (t[0], t[1])):
         if tried >= MAX_STEP_TRIES:
             break
-        if step > 0 and _behind_another_side(cloud, other, step, steps, params):
+        if step > 0 and _behind_another_side(cloud, other, step, steps, params, chosen.n):
             continue
         if _filled(cloud, other):
             continue
@@ -1156,20 +1249,23 @@ def _stepped_or_flat(
         if surface is None:
             continue
         layer, step_dets = _stepped_detect(cloud, top, surface, detector, params)
-        # A far side beside the chosen layer must hold clearly more (a cage far behind it
-        # may show a few bars); a near side beside it is the outer layer there, and only a
-        # cage's bars in front show crossings (a plate, a pipe or the tool's jaws do not).
+        # A side beside the chosen layer must add crossings: only a cage's bars show
+        # them (a plate, a pipe or the tool's jaws do not), and a side of two or three
+        # crossings at the view's edge is still to be tied (stepped tuning frame 1359/0:
+        # 4 of 31 there, where `more_crossings` asked for 5 more). New ones are counted,
+        # not the total: a crossing at the image's border comes and goes between two cuts
+        # (1341/1: the near side's 2 found, one at the top border lost).
         if through:
             gains = len(step_dets) >= params.min_detections
-        elif step < 0:
-            gains = len(step_dets) >= len(dets) + STEP_NEAR_MIN_GAIN
         else:
-            gains = more_crossings(len(step_dets), len(dets))
+            gains = len(step_dets) >= len(dets) and _new_crossings(step_dets, dets) >= (
+                STEP_MIN_GAIN
+            )
         # The other side is a cage's side only with crossings of its own (a plate in
         # front, beside the chosen layer, held none: occ_plate frame 1337/0).
         gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
         if rival is not None:
-            gains = gains and more_crossings(len(step_dets), rival)
+            gains = gains and on_surface(layer, step_dets) >= on_surface(*rival) + STEP_MIN_GAIN
         if gains and not bands_in_front(
             cloud.frame,
             layer.layer_surface,
@@ -1185,6 +1281,41 @@ def _stepped_or_flat(
             return layer, step_dets
         _restore_detector(detector, flat_state)
     return top, dets
+
+
+#: A crossing of one cut is the same as one of another within this distance (px): the
+#: cuts of one layer place its crossings 1-2 px apart, and crossings lie 20 px or more
+#: apart (50 mm at 2 m).
+SAME_CROSSING_PX = 8.0
+
+
+def _new_crossings(dets: list[Detection], before: list[Detection]) -> int:
+    """How many of `dets` are not within `SAME_CROSSING_PX` of one of `before`."""
+    if not dets:
+        return 0
+    if not before:
+        return len(dets)
+    a = np.asarray([d.center_px for d in dets], dtype=np.float64)
+    b = np.asarray([d.center_px for d in before], dtype=np.float64)
+    gap = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2).min(axis=1)
+    return int((gap > SAME_CROSSING_PX).sum())
+
+
+#: A crossing is on its layer's surface where its ridge reading (`Detection.ridge_mid_cam`)
+#: lies within this height of the layer's median reading: the readings of a surface
+#: through the bars spread 1-3 mm (MAD), those of a cylinder bent round a 64 mm step 8 mm
+#: (stepped tuning frame 1360/0).
+ON_SURFACE_TOL_M = 0.005
+
+
+def on_surface(layer: TopLayer, dets: list[Detection]) -> int:
+    """How many of the layer's crossings lie on its surface (`ON_SURFACE_TOL_M`); those
+    without a ridge reading are not counted."""
+    readings = [d.ridge_mid_cam for d in dets if d.ridge_mid_cam is not None]
+    if not readings:
+        return 0
+    h = layer.layer_surface.to_uvh(np.asarray(readings, dtype=np.float64))[:, 2]
+    return int((np.abs(h - np.median(h)) <= ON_SURFACE_TOL_M).sum())
 
 
 #: Sides of a step detected (each a full cut and detection), in the order tried.
@@ -1229,23 +1360,49 @@ def _region_at_samples(cloud: Cloud, on: npt.NDArray[np.bool_]) -> npt.NDArray[n
     return np.asarray(region_of(cloud.frame, cloud.sub_idx[on]).ravel()[cloud.sub_idx], bool)
 
 
+def _shadow_at_samples(
+    cloud: Cloud, on: npt.NDArray[np.bool_], depth_m: float, normal: npt.NDArray[np.float64]
+) -> npt.NDArray[np.bool_]:
+    """Per subsample point of `cloud`: whether it lies in the image region
+    (`stepped_layers.region_of`) of the subsample points `on` moved `depth_m` behind
+    along `normal` (unit, toward the camera): where the layer behind them shows."""
+    from perception.stepped_layers import region_of
+
+    frame = cloud.frame
+    intr = frame.intrinsics
+    pts = cloud.sub_points[on] - depth_m * np.asarray(normal, dtype=np.float64)
+    pts = pts[pts[:, 2] > 1e-6]
+    u = np.round(intr.fx * pts[:, 0] / pts[:, 2] + intr.cx).astype(np.intp)
+    v = np.round(intr.fy * pts[:, 1] / pts[:, 2] + intr.cy).astype(np.intp)
+    inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    idx = v[inside] * intr.width + u[inside]
+    return np.asarray(region_of(frame, idx).ravel()[cloud.sub_idx], bool)
+
+
 def _behind_another_side(
     cloud: Cloud,
     other: npt.NDArray[np.bool_],
     step: float,
     steps: list[tuple[int, float, float, npt.NDArray[np.bool_], npt.NDArray[np.bool_], bool]],
     params: LayerParams,
+    normal: npt.NDArray[np.float64],
 ) -> bool:
     """Whether most of a far side's points beside the chosen layer (`other`, per subsample
-    point) lie behind the points of a nearer far side (another of `steps`, a band or more
-    nearer): that is the other side's back layer (stepped tuning frame 1347/0: the far
-    side's front failed its edge, and its back layer, 0.285 m behind the chosen plane,
-    was tied, 16 false crossings)."""
+    point) lie behind the points of a nearer side (another of `steps`, a band or more
+    nearer, in front of the chosen layer or behind it): in its image region or its
+    shadow, that region moved back by the depth between them along `normal`
+    (`_shadow_at_samples`). That is the other side's back layer (stepped tuning frame
+    1347/0: the far side's front failed its edge, and its back layer, 0.285 m behind the
+    chosen plane, was tied, 16 false crossings; 1392/1: the back layer of the near side
+    in front of the chosen one showed beside the chosen layer by parallax, 2 false)."""
     n_other = int(other.sum())
     for _, _, s2, _, other2, _ in steps:
-        if not 0.0 < s2 < step - params.band_m:
+        if s2 == 0.0 or s2 >= step - params.band_m:
             continue
-        if int((other & _region_at_samples(cloud, other2)).sum()) > 0.5 * n_other:
+        behind = _region_at_samples(cloud, other2) | _shadow_at_samples(
+            cloud, other2, step - s2, normal
+        )
+        if int((other & behind).sum()) > 0.5 * n_other:
             return True
     return False
 

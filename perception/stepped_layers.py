@@ -43,8 +43,9 @@ STEP_MIN_BESIDE_SHARE = 0.3
 STEP_EDGE_MAX_WRONG = 0.1
 #: The side beyond the edge must hold this many of the stepped layer's crossings.
 STEP_MIN_SIDE_CROSSINGS = 2
-#: A side nearer than the chosen layer, beside it, is taken with this many crossings more.
-STEP_NEAR_MIN_GAIN = 2
+#: A side beside the chosen layer is taken with this many crossings more (than the plane,
+#: and on its surface than a cylinder through the plane, `layers.on_surface`).
+STEP_MIN_GAIN = 2
 #: A layer's image region is the hull of the cells (this many pixels square) holding at
 #: least `STEP_REGION_MIN_POINTS` of its points, grown by one cell.
 STEP_REGION_CELL_PX = 16

@@ -472,6 +472,24 @@ def test_the_layer_behind_a_front_grid_with_too_few_detections_is_not_tried():
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 1
 
 
+def test_the_layers_parallel_to_an_off_normal_grid_are_candidates_too():
+    """occ_pipe tuning frame 1329/0: a pipe 0.33 m away is the dominant plane, so the
+    histogram layers were cut along its normal; the cage's back layer came from a RANSAC
+    plane and its front layer from one 4.5 deg off it (4 of its 12 crossings in its band),
+    and the back layer was tied through the front one (15 false crossings, 12 missed). The
+    layers along the back grid's own normal hold the front layer whole."""
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("occ_pipe", 1329)
+    cs = draw_condition("occ_pipe", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    result = Perception().run(sim.rgbd)
+    search = result.layer_search
+    assert any(n.startswith("parallel layers:") for n in search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
+
+
 def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     """d435_near tuning frame 737/0: the D435 measures the front layer only where it lies
     beyond its 0.28 m range, a strip with one crossing whose plane reads 10 deg off; the

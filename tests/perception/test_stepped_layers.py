@@ -82,13 +82,16 @@ def test_the_edge_runs_along_the_bar_family_that_splits_the_sides() -> None:
     assert step_between(base, own, mixed, 0.09, bars) is None
 
 
-@pytest.mark.parametrize(("seed", "frame"), [(1318, 0), (1324, 0), (1317, 0)])
+@pytest.mark.parametrize(("seed", "frame"), [(1318, 0), (1324, 0), (1317, 0), (1360, 0), (1359, 0)])
 def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int) -> None:
     """stepped tuning frames: 1318/0 steps 105 mm forward, as deep as its layer gap, so
     the plane chosen held the far side and the near side's back layer (12 right and 9
     false crossings tied as one plane); 1324/0 steps 139 mm forward and its chosen side is
     small (8 crossings; its normal, carried across, put the far side 26 mm off); on 1317/0
-    the far side is a strip at the view's edge, too small to be a candidate plane."""
+    the far side is a strip at the view's edge, too small to be a candidate plane. On
+    1360/0 a cylinder bent round the 64 mm step found 15 crossings, 7 of them 9-23 px off,
+    against the step's 13 (its ridge readings spread 8 mm against 1.4); on 1359/0 the far
+    side holds 4 of the 31 crossings, at the view's edge."""
     rng = condition_rng("stepped", seed)
     cs = draw_condition("stepped", 2, rng)
     scene, sim = list(render_condition(cs, rng))[frame]
@@ -130,3 +133,27 @@ def test_a_column_cage_or_a_plate_beside_the_layer_is_no_step(
     assert not any(n.startswith("stepped layer:") for n in result.layer_search.notes)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
+
+
+def test_crossings_on_a_surface_are_those_whose_ridges_lie_on_it() -> None:
+    """`on_surface` counts the crossings whose ridge readings lie within
+    `ON_SURFACE_TOL_M` of the layer's median reading; crossings without one do not count."""
+    from perception.detection_types import Detection
+    from perception.frames import CameraIntrinsics, RGBDFrame
+    from perception.layers import ON_SURFACE_TOL_M, TopLayer, on_surface
+
+    intr = CameraIntrinsics(width=64, height=48, fx=50.0, fy=50.0, cx=32.0, cy=24.0)
+    frame = RGBDFrame(np.zeros((48, 64, 3), np.uint8), np.full((48, 64), 0.8, np.float32), intr)
+    plane = Plane.make([0.0, 0.0, -1.0], 0.8)
+    layer = TopLayer(
+        frame, plane, np.zeros((48, 64), bool), np.zeros((0, 3)), np.zeros(0, np.intp), "test"
+    )
+    heights = [0.0, 0.001, -0.002, 0.003, 2.5 * ON_SURFACE_TOL_M, -3.0 * ON_SURFACE_TOL_M]
+
+    def det(h: float | None) -> Detection:
+        mid = None if h is None else (0.1, 0.0, 0.8 - h)
+        return Detection((0.0, 0.0, 4.0, 4.0), 1.0, (2.0, 2.0), ridge_mid_cam=mid)
+
+    dets = [det(h) for h in heights] + [det(None)]
+    assert on_surface(layer, dets) == 4
+    assert on_surface(layer, [det(None)]) == 0
