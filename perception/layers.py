@@ -1175,6 +1175,7 @@ def _stepped_or_flat(
         STEP_MIN_GAIN,
         STEP_MIN_SIDE_CROSSINGS,
         STEP_RANGE_M,
+        split_sides,
         step_between,
     )
 
@@ -1218,7 +1219,7 @@ def _stepped_or_flat(
         # behind it there (its back layer, as deep as the step), and the step is taken
         # with the crossings it finds, not only where it finds more.
         through = step < 0 and int((own_on & other_region).sum()) >= STEP_MIN_BESIDE_POINTS
-        steps.append((0 if through else 2, abs(step), step, own, other, through))
+        steps.append((0 if through else 2, abs(step), step, own, other, _through(through)))
     # The other side may be too small to be a candidate plane of its own (a strip of it
     # at the view's edge), and a candidate fitted through a side and its crank tilts: the
     # densest layers parallel to the chosen one among the points beside its pixels are
@@ -1227,16 +1228,36 @@ def _stepped_or_flat(
     for rank, side in enumerate(_beside_planes(cloud, chosen, own_region, params)):
         step = float(side.d - chosen.d)
         on = np.abs(side.distance(cloud.sub_points)) <= params.band_m
-        other = on & ~own_region
+        hidden = own_region
+        if step > 0:
+            hidden = hidden | _shadow_at_samples(cloud, own_on, step, chosen.n)
+        other = on & ~hidden
         # A layer behind the chosen one shows a few of its points beside the chosen layer's
         # region at the region's edge (a back layer 0.285 m behind: 314 of its 8946,
         # bars_20_32mm frame 1347/0, 3 false crossings); a side of a step has most there.
         if STEP_RANGE_M[0] <= abs(step) and other.sum() >= STEP_MIN_BESIDE_SHARE * on.sum():
             # Densest first: a crank's bars make a thin layer between the two sides.
-            steps.append((1, float(rank), step, own_on, other, False))
+            steps.append((1, float(rank), step, own_on, other, "beside"))
+    # Crossings off the chosen plane: it may bridge a step, both sides in its band (a
+    # plane tilted a few degrees across a 50 mm step), and its own points are split into
+    # the two sides first.
+    flat_on = on_surface(top, dets)
+    if flat_on <= len(dets) - STEP_MIN_GAIN:
+        split = split_sides(chosen, cloud.sub_points[own_on], directions)
+        if split is not None:
+            beyond, step = split
+            # The larger side is the chosen one, the step taken from it to the other.
+            idx = np.flatnonzero(own_on)
+            before_cut = np.zeros_like(own_on)
+            beyond_cut = np.zeros_like(own_on)
+            before_cut[idx[~beyond]] = True
+            beyond_cut[idx[beyond]] = True
+            if int(beyond_cut.sum()) > int(before_cut.sum()):
+                before_cut, beyond_cut, step = beyond_cut, before_cut, -step
+            steps.append((-1, 0.0, step, before_cut, beyond_cut, "split"))
     flat_state = _detector_state(detector)
     tried = 0
-    for _, _, step, own, other, through in sorted(steps, key=lambda t: (t[0], t[1])):
+    for _, _, step, own, other, kind in sorted(steps, key=lambda t: (t[0], t[1])):
         if tried >= MAX_STEP_TRIES:
             break
         if step > 0 and _behind_another_side(cloud, other, step, steps, params, chosen.n):
@@ -1252,15 +1273,19 @@ def _stepped_or_flat(
         # A side beside the chosen layer must add crossings: only a cage's bars show
         # them (a plate, a pipe or the tool's jaws do not), and a side of two or three
         # crossings at the view's edge is still to be tied (stepped tuning frame 1359/0:
-        # 4 of 31 there, where `more_crossings` asked for 5 more). New ones are counted,
-        # not the total: a crossing at the image's border comes and goes between two cuts
-        # (1341/1: the near side's 2 found, one at the top border lost).
-        if through:
+        # 4 of 31 there, where `more_crossings` asked for 5 more).
+        # A split of the plane's own points must put more of them on its surface.
+        if kind == "through":
             gains = len(step_dets) >= params.min_detections
+        elif kind == "split":
+            # ... and hold nearly all of its own there: on bent bars the readings spread
+            # off any surface, and a split that moves a few onto its planes is no step
+            # (bent tuning frame 1390/0: 13 of 30 on the plane, 17 of 30 on a split's
+            # sides, and one crossing lost).
+            held = on_surface(layer, step_dets)
+            gains = held >= flat_on + STEP_MIN_GAIN and held >= len(step_dets) - STEP_MIN_GAIN
         else:
-            gains = len(step_dets) >= len(dets) and _new_crossings(step_dets, dets) >= (
-                STEP_MIN_GAIN
-            )
+            gains = len(step_dets) >= len(dets) + STEP_MIN_GAIN
         # The other side is a cage's side only with crossings of its own (a plate in
         # front, beside the chosen layer, held none: occ_plate frame 1337/0).
         gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
@@ -1272,33 +1297,22 @@ def _stepped_or_flat(
             layer.points_cam,
             getattr(detector, "last_bar_sets", ()),
         ):
-            search.notes.append(
-                f"stepped layer: a parallel layer {abs(step):.3f} m "
-                f"{'behind' if step > 0 else 'in front of'} the chosen plane beside it "
-                f"carries its bars; the two hold {len(step_dets)} crossings against "
-                f"the plane's {len(dets)}"
-            )
+            if kind == "split":
+                search.notes.append(
+                    f"stepped layer: the chosen plane bridges a step of {abs(step):.3f} m; "
+                    f"its two sides hold {on_surface(layer, step_dets)} crossings on their "
+                    f"surface against the plane's {flat_on} of {len(dets)}"
+                )
+            else:
+                search.notes.append(
+                    f"stepped layer: a parallel layer {abs(step):.3f} m "
+                    f"{'behind' if step > 0 else 'in front of'} the chosen plane beside it "
+                    f"carries its bars; the two hold {len(step_dets)} crossings against "
+                    f"the plane's {len(dets)}"
+                )
             return layer, step_dets
         _restore_detector(detector, flat_state)
     return top, dets
-
-
-#: A crossing of one cut is the same as one of another within this distance (px): the
-#: cuts of one layer place its crossings 1-2 px apart, and crossings lie 20 px or more
-#: apart (50 mm at 2 m).
-SAME_CROSSING_PX = 8.0
-
-
-def _new_crossings(dets: list[Detection], before: list[Detection]) -> int:
-    """How many of `dets` are not within `SAME_CROSSING_PX` of one of `before`."""
-    if not dets:
-        return 0
-    if not before:
-        return len(dets)
-    a = np.asarray([d.center_px for d in dets], dtype=np.float64)
-    b = np.asarray([d.center_px for d in before], dtype=np.float64)
-    gap = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2).min(axis=1)
-    return int((gap > SAME_CROSSING_PX).sum())
 
 
 #: A crossing is on its layer's surface where its ridge reading (`Detection.ridge_mid_cam`)
@@ -1316,6 +1330,13 @@ def on_surface(layer: TopLayer, dets: list[Detection]) -> int:
         return 0
     h = layer.layer_surface.to_uvh(np.asarray(readings, dtype=np.float64))[:, 2]
     return int((np.abs(h - np.median(h)) <= ON_SURFACE_TOL_M).sum())
+
+
+StepKind = Literal["through", "beside", "split"]
+
+
+def _through(through: bool) -> StepKind:
+    return "through" if through else "beside"
 
 
 #: Sides of a step detected (each a full cut and detection), in the order tried.
@@ -1383,7 +1404,7 @@ def _behind_another_side(
     cloud: Cloud,
     other: npt.NDArray[np.bool_],
     step: float,
-    steps: list[tuple[int, float, float, npt.NDArray[np.bool_], npt.NDArray[np.bool_], bool]],
+    steps: list[tuple[int, float, float, npt.NDArray[np.bool_], npt.NDArray[np.bool_], StepKind]],
     params: LayerParams,
     normal: npt.NDArray[np.float64],
 ) -> bool:
