@@ -202,12 +202,7 @@ def split_sides(
     uv_all = flat.to_uvh(pts)[:, :2]
     min_side = max(3, STEP_MIN_BESIDE_POINTS // stride)
     best: tuple[int, F64, float, float] | None = None
-    for d in bar_directions:
-        along = np.array([float(d @ flat.u_axis), float(d @ flat.v_axis)])
-        norm = float(np.linalg.norm(along))
-        if norm < 1e-6:
-            continue
-        side_uv = np.array([-along[1], along[0]]) / norm
+    for side_uv in _across_families(flat, bar_directions):
         across = uv @ side_uv
         for cut in np.quantile(across, SPLIT_QUANTILES):
             beyond = across > cut
@@ -254,12 +249,7 @@ def step_between(
     own = flat.to_uvh(own_points)[:, :2]
     other = flat.to_uvh(beside_points)[:, :2]
     best: tuple[float, F64, float] | None = None
-    for d in bar_directions:
-        along = np.array([float(d @ flat.u_axis), float(d @ flat.v_axis)])
-        norm = float(np.linalg.norm(along))
-        if norm < 1e-6:
-            continue
-        m = np.array([-along[1], along[0]]) / norm
+    for m in _across_families(flat, bar_directions):
         for side in (m, -m):
             cut, wrong = _best_cut(own @ side, other @ side)
             if best is None or wrong < best[0]:
@@ -267,6 +257,19 @@ def step_between(
     if best is None or best[0] > STEP_EDGE_MAX_WRONG * min(len(own), len(other)):
         return None
     return SteppedSurface(base, best[1], best[2], float(step_m))
+
+
+def _across_families(flat: PlaneSurface, bar_directions: list[F64]) -> list[F64]:
+    """Per bar family (3-D direction) not along the plane's normal: the unit (u, v)
+    direction across it on `flat` (an edge along the family is a line of constant
+    position along it)."""
+    out = []
+    for d in bar_directions:
+        along = np.array([float(d @ flat.u_axis), float(d @ flat.v_axis)])
+        norm = float(np.linalg.norm(along))
+        if norm >= 1e-6:
+            out.append(np.array([-along[1], along[0]]) / norm)
+    return out
 
 
 def _best_cut(own: F64, other: F64) -> tuple[float, int]:
