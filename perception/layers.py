@@ -1175,6 +1175,7 @@ def _stepped_or_flat(
         STEP_MIN_GAIN,
         STEP_MIN_SIDE_CROSSINGS,
         STEP_RANGE_M,
+        split_sides,
         step_between,
     )
 
@@ -1237,6 +1238,31 @@ def _stepped_or_flat(
         if STEP_RANGE_M[0] <= abs(step) and other.sum() >= STEP_MIN_BESIDE_SHARE * on.sum():
             # Densest first: a crank's bars make a thin layer between the two sides.
             steps.append((1, float(rank), step, own_on, other, "beside"))
+    # Crossings off the chosen plane: it may bridge a step, both sides in its band (a
+    # plane tilted a few degrees across a 50 mm step), and its own points are split into
+    # the two sides first.
+    flat_on = on_surface(top, dets)
+    if flat_on <= len(dets) - STEP_MIN_GAIN:
+        # Two surfaces less than a bar apart beyond the layer's own band are its bars at
+        # two depths (a mesh of 20 and 32 mm bars reads its ridges off its plane, and
+        # split at a 30 mm "step": bars_20_32mm tuning frame 248/1, 1 false crossing).
+        thickest = max(
+            (float(b.diameter_m) for b in getattr(detector, "last_bar_sets", ())), default=0.0
+        )
+        split = split_sides(
+            chosen, cloud.sub_points[own_on], directions, STEP_RANGE_M[0] + thickest
+        )
+        if split is not None:
+            beyond, step = split
+            # The larger side is the chosen one, the step taken from it to the other.
+            idx = np.flatnonzero(own_on)
+            before_cut = np.zeros_like(own_on)
+            beyond_cut = np.zeros_like(own_on)
+            before_cut[idx[~beyond]] = True
+            beyond_cut[idx[beyond]] = True
+            if int(beyond_cut.sum()) > int(before_cut.sum()):
+                before_cut, beyond_cut, step = beyond_cut, before_cut, -step
+            steps.append((-1, 0.0, step, before_cut, beyond_cut, "split"))
     flat_state = _detector_state(detector)
     tried = 0
     for _, _, step, own, other, kind in sorted(steps, key=lambda t: (t[0], t[1])):
@@ -1256,8 +1282,16 @@ def _stepped_or_flat(
         # them (a plate, a pipe or the tool's jaws do not), and a side of two or three
         # crossings at the view's edge is still to be tied (stepped tuning frame 1359/0:
         # 4 of 31 there, where `more_crossings` asked for 5 more).
+        # A split of the plane's own points must put more of them on its surface.
         if kind == "through":
             gains = len(step_dets) >= params.min_detections
+        elif kind == "split":
+            # ... and hold nearly all of its own there: on bent bars the readings spread
+            # off any surface, and a split that moves a few onto its planes is no step
+            # (bent tuning frame 1390/0: 13 of 30 on the plane, 17 of 30 on a split's
+            # sides, and one crossing lost).
+            held = on_surface(layer, step_dets)
+            gains = held >= flat_on + STEP_MIN_GAIN and held >= len(step_dets) - STEP_MIN_GAIN
         else:
             gains = len(step_dets) >= len(dets) + STEP_MIN_GAIN
         # The other side is a cage's side only with crossings of its own (a plate in
@@ -1271,12 +1305,19 @@ def _stepped_or_flat(
             layer.points_cam,
             getattr(detector, "last_bar_sets", ()),
         ):
-            search.notes.append(
-                f"stepped layer: a parallel layer {abs(step):.3f} m "
-                f"{'behind' if step > 0 else 'in front of'} the chosen plane beside it "
-                f"carries its bars; the two hold {len(step_dets)} crossings against "
-                f"the plane's {len(dets)}"
-            )
+            if kind == "split":
+                search.notes.append(
+                    f"stepped layer: the chosen plane bridges a step of {abs(step):.3f} m; "
+                    f"its two sides hold {on_surface(layer, step_dets)} crossings on their "
+                    f"surface against the plane's {flat_on} of {len(dets)}"
+                )
+            else:
+                search.notes.append(
+                    f"stepped layer: a parallel layer {abs(step):.3f} m "
+                    f"{'behind' if step > 0 else 'in front of'} the chosen plane beside it "
+                    f"carries its bars; the two hold {len(step_dets)} crossings against "
+                    f"the plane's {len(dets)}"
+                )
             return layer, step_dets
         _restore_detector(detector, flat_state)
     return top, dets
@@ -1299,7 +1340,7 @@ def on_surface(layer: TopLayer, dets: list[Detection]) -> int:
     return int((np.abs(h - np.median(h)) <= ON_SURFACE_TOL_M).sum())
 
 
-StepKind = Literal["through", "beside"]
+StepKind = Literal["through", "beside", "split"]
 
 
 def _through(through: bool) -> StepKind:

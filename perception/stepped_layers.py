@@ -171,6 +171,61 @@ def parallel_planes(own_points: F64, other_points: F64) -> tuple[Plane, Plane] |
     return pa, pb
 
 
+#: A flat layer's own points are split along a bar family at these quantiles of their
+#: position across it (`split_sides`) ...
+SPLIT_QUANTILES = np.linspace(0.1, 0.9, 17)
+#: ... on at most this many of them (a random draw is not needed: the points are the
+#: strided subsample, thinned regularly).
+SPLIT_MAX_POINTS = 4000
+
+
+def split_sides(
+    base: Plane, points: F64, bar_directions: list[F64], min_step_m: float = STEP_RANGE_M[0]
+) -> tuple[npt.NDArray[np.bool_], float] | None:
+    """The two sides of a step that one plane bridges: of a flat layer's `points` (N, 3),
+    the side beyond the cut along a bar family (3-D directions) whose two parallel planes
+    (`parallel_planes`) hold the most points within `STEP_FIT_KEEP_M`, and the step from
+    the plane before the cut to the plane beyond it (m, positive behind); None where no
+    split is a step (at least `min_step_m`, at most `STEP_RANGE_M`) with
+    `STEP_MIN_BESIDE_POINTS` on each side.
+
+    Across a step of 50 mm, a RANSAC plane tilted 5 deg holds both sides in its band and
+    finds their crossings, but its surface lies up to 26 mm off them: 3 of its 9
+    crossings' ridge readings lay within `layers.ON_SURFACE_TOL_M` of it (stepped frame
+    5/0), where a flat layer's all do."""
+    pts = np.asarray(points, np.float64)
+    stride = max(1, int(np.ceil(len(pts) / SPLIT_MAX_POINTS)))
+    sample = pts[::stride]
+    if len(sample) < 2 * STEP_MIN_BESIDE_POINTS // stride:
+        return None
+    flat = PlaneSurface(base)
+    uv = flat.to_uvh(sample)[:, :2]
+    uv_all = flat.to_uvh(pts)[:, :2]
+    min_side = max(3, STEP_MIN_BESIDE_POINTS // stride)
+    best: tuple[int, F64, float, float] | None = None
+    for side_uv in _across_families(flat, bar_directions):
+        across = uv @ side_uv
+        for cut in np.quantile(across, SPLIT_QUANTILES):
+            beyond = across > cut
+            if min(int(beyond.sum()), int((~beyond).sum())) < min_side:
+                continue
+            fitted = parallel_planes(sample[~beyond], sample[beyond])
+            if fitted is None:
+                continue
+            pa, pb = fitted
+            held = int((np.abs(pa.distance(sample[~beyond])) <= STEP_FIT_KEEP_M).sum()) + int(
+                (np.abs(pb.distance(sample[beyond])) <= STEP_FIT_KEEP_M).sum()
+            )
+            if best is None or held > best[0]:
+                best = (held, side_uv, float(cut), float(pb.d - pa.d))
+    if best is None:
+        return None
+    _, side_uv, cut, step = best
+    if not min_step_m <= abs(step) <= STEP_RANGE_M[1]:
+        return None
+    return np.asarray(uv_all @ side_uv > cut, dtype=bool), step
+
+
 def step_between(
     base: Plane,
     own_points: F64,

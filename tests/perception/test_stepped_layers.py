@@ -157,3 +157,28 @@ def test_crossings_on_a_surface_are_those_whose_ridges_lie_on_it() -> None:
     dets = [det(h) for h in heights] + [det(None)]
     assert on_surface(layer, dets) == 4
     assert on_surface(layer, [det(None)]) == 0
+
+
+def test_a_plane_bridging_a_step_is_split_into_its_two_sides() -> None:
+    """`split_sides` finds the cut along a bar family between two parallel sides 50 mm
+    apart (the points a plane tilted across the step holds in its band), and finds none
+    on one flat side."""
+    from perception.stepped_layers import split_sides
+
+    rng = np.random.default_rng(8)
+    base = Plane.make([0.0, 0.0, -1.0], 0.7)
+    flat = SteppedSurface(base, np.array([1.0, 0.0]), 0.0, 0.0).flat
+    near_uv = rng.uniform([-0.6, -0.4], [0.1, 0.4], size=(3000, 2))
+    far_uv = rng.uniform([0.1, -0.4], [0.6, 0.4], size=(2000, 2))
+    near = flat.from_uvh(np.c_[near_uv, rng.normal(0.0, 0.002, len(near_uv))])
+    far = flat.from_uvh(np.c_[far_uv, rng.normal(-0.05, 0.002, len(far_uv))])
+    bars = [flat.u_axis, flat.v_axis]
+    # The plane a RANSAC fit through both would give: tilted about the v axis.
+    tilted = Plane.make(base.n + 0.07 * flat.u_axis, 0.7)
+    found = split_sides(tilted, np.r_[near, far], bars)
+    assert found is not None
+    beyond, step = found
+    truth = np.r_[np.zeros(len(near), bool), np.ones(len(far), bool)]
+    assert np.mean(beyond == truth) > 0.97 or np.mean(beyond != truth) > 0.97
+    assert abs(abs(step) - 0.05) < 0.005
+    assert split_sides(base, near, bars) is None
