@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Literal, NamedTuple, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -299,20 +299,26 @@ def _plane_in_band(
     s: float,
     params: LayerParams,
     rng: np.random.Generator,
+    max_angle_deg: float = 35.0,
 ) -> Plane | None:
-    """RANSAC plane on the subsample points within the band around offset `s`."""
+    """RANSAC plane on the subsample points within the band around offset `s` along
+    `normal`, within `max_angle_deg` of it; None where the band or the plane holds fewer
+    than 30 points, or no hypothesis lies that near the normal."""
     pts = cloud.sub_points
     band = np.abs(-(pts @ normal) - s) <= params.band_m
     if band.sum() < 30:
         return None
-    plane, inl = ransac_plane(
-        pts[band],
-        params.ransac_threshold_m,
-        rng,
-        params.ransac_iterations,
-        normal_hint=normal,
-        max_angle_rad=np.deg2rad(35.0),
-    )
+    try:
+        plane, inl = ransac_plane(
+            pts[band],
+            params.ransac_threshold_m,
+            rng,
+            params.ransac_iterations,
+            normal_hint=normal,
+            max_angle_rad=np.deg2rad(max_angle_deg),
+        )
+    except InputError:  # no hypothesis near the normal: no plane in this band
+        return None
     if inl.sum() < 30:
         return None
     return plane
@@ -455,21 +461,8 @@ def parallel_layers(
     sparse = cloud.sub_points[::4]
     out: list[Plane] = []
     for s, _ in histogram_peaks(cloud.sub_points, grid.n, params):
-        band = np.abs(-(cloud.sub_points @ grid.n) - s) <= params.band_m
-        if band.sum() < 30:
-            continue
-        try:
-            p, inl = ransac_plane(
-                cloud.sub_points[band],
-                params.ransac_threshold_m,
-                rng,
-                params.ransac_iterations,
-                normal_hint=grid.n,
-                max_angle_rad=np.deg2rad(PARALLEL_MAX_DEG),
-            )
-        except InputError:  # no hypothesis near the grid's normal: no parallel layer there
-            continue
-        if inl.sum() >= 30 and _usable_plane(p, kept + out, sparse, params):
+        p = _plane_in_band(cloud, grid.n, s, params, rng, max_angle_deg=PARALLEL_MAX_DEG)
+        if p is not None and _usable_plane(p, kept + out, sparse, params):
             out.append(p)
     return out
 
@@ -737,19 +730,19 @@ def score_candidates(
         out[i] = replace(c, evidence=grid_evidence(sample, cell_m, evidence_params), sample=None)
         done.append(i)
     first = _first_choice(out, params)
-    if first is None or out[first].plane.angle_to(Plane(normal, 0.0)) <= np.deg2rad(
-        PARALLEL_SEARCH_DEG
-    ):
+    if first is None:
+        return out
+    off_deg = np.degrees(out[first].plane.angle_to(Plane(normal, 0.0)))
+    if off_deg <= PARALLEL_SEARCH_DEG:
         return out
     # The choice is off the dominant normal: its cage's other layers are looked for along
     # its own normal, and scored in full (they may lie in front of the choice, where the
     # coarse bound does not hold).
     extra = parallel_layers(cloud, out[first].plane, [c.plane for c in out], params, rng)
     if notes is not None and extra:
-        off = np.degrees(out[first].plane.angle_to(Plane(normal, 0.0)))
         notes.append(
             f"parallel layers: {len(extra)} candidate(s) cut along the normal of candidate "
-            f"{first}, {off:.1f} deg off the dominant one"
+            f"{first}, {off_deg:.1f} deg off the dominant one"
         )
     for c in _unscored(cloud, extra, None, params, ep, rng):
         if c.sample is not None:
@@ -1188,7 +1181,17 @@ def _stepped_or_flat(
     base = top.mid_plane if top.mid_plane is not None else top.plane
     own_on = np.abs(chosen.distance(cloud.sub_points)) <= params.band_m
     own_region = _region_at_samples(cloud, own_on)
-    steps = []
+
+    def beside_chosen(on: npt.NDArray[np.bool_], step: float) -> npt.NDArray[np.bool_]:
+        # The points `on` (a band `step` behind the chosen one) outside the chosen layer's
+        # region and its shadow: seen obliquely, its back layer shows beside its pixels too
+        # (by parallax), where its region moved the step behind it along the normal lies.
+        hidden = own_region
+        if step > 0:
+            hidden = hidden | _shadow_at_samples(cloud, own_on, step, chosen.n)
+        return on & ~hidden
+
+    steps: list[_StepTry] = []
     for j, c in enumerate(search.scored):
         step = float(c.plane.d - chosen.d)
         if j == chosen_index or not STEP_RANGE_M[0] <= abs(step) <= STEP_RANGE_M[1]:
@@ -1197,15 +1200,11 @@ def _stepped_or_flat(
             continue
         on = np.abs(c.plane.distance(cloud.sub_points)) <= params.band_m
         # The far side's band also holds the near side's back layer where the step is as
-        # deep as the layer gap: its points beside the near side's pixels are the far
-        # side, the rest lies behind the near side.
-        # `beside`: the far side's points outside the near side's region.
-        # Seen obliquely, that back layer shows beside the near side's pixels too (by
-        # parallax): the near side's region moved the step behind it along the normal
-        # (its shadow) is left out as well.
+        # deep as the layer gap: its points beside the near side's pixels (and their
+        # shadow) are the far side, the rest lies behind the near side. `beside`: the far
+        # side's points outside the near side's region.
         if step > 0:
-            hidden = own_region | _shadow_at_samples(cloud, own_on, step, chosen.n)
-            own, other = own_on, on & ~hidden
+            own, other = own_on, beside_chosen(on, step)
             far_on, beside = on, other
         else:
             other_region = _region_at_samples(cloud, on)
@@ -1219,7 +1218,8 @@ def _stepped_or_flat(
         # behind it there (its back layer, as deep as the step), and the step is taken
         # with the crossings it finds, not only where it finds more.
         through = step < 0 and int((own_on & other_region).sum()) >= STEP_MIN_BESIDE_POINTS
-        steps.append((0 if through else 2, abs(step), step, own, other, _through(through)))
+        kind: StepKind = "through" if through else "beside"
+        steps.append(_StepTry(0 if through else 2, abs(step), step, own, other, kind))
     # The other side may be too small to be a candidate plane of its own (a strip of it
     # at the view's edge), and a candidate fitted through a side and its crank tilts: the
     # densest layers parallel to the chosen one among the points beside its pixels are
@@ -1228,16 +1228,13 @@ def _stepped_or_flat(
     for rank, side in enumerate(_beside_planes(cloud, chosen, own_region, params)):
         step = float(side.d - chosen.d)
         on = np.abs(side.distance(cloud.sub_points)) <= params.band_m
-        hidden = own_region
-        if step > 0:
-            hidden = hidden | _shadow_at_samples(cloud, own_on, step, chosen.n)
-        other = on & ~hidden
+        other = beside_chosen(on, step)
         # A layer behind the chosen one shows a few of its points beside the chosen layer's
         # region at the region's edge (a back layer 0.285 m behind: 314 of its 8946,
         # bars_20_32mm frame 1347/0, 3 false crossings); a side of a step has most there.
         if STEP_RANGE_M[0] <= abs(step) and other.sum() >= STEP_MIN_BESIDE_SHARE * on.sum():
             # Densest first: a crank's bars make a thin layer between the two sides.
-            steps.append((1, float(rank), step, own_on, other, "beside"))
+            steps.append(_StepTry(1, float(rank), step, own_on, other, "beside"))
     # Crossings off the chosen plane: it may bridge a step, both sides in its band (a
     # plane tilted a few degrees across a 50 mm step), and its own points are split into
     # the two sides first.
@@ -1254,68 +1251,66 @@ def _stepped_or_flat(
         )
         if split is not None:
             beyond, step = split
-            # The larger side is the chosen one, the step taken from it to the other.
-            idx = np.flatnonzero(own_on)
-            before_cut = np.zeros_like(own_on)
             beyond_cut = np.zeros_like(own_on)
-            before_cut[idx[~beyond]] = True
-            beyond_cut[idx[beyond]] = True
+            beyond_cut[np.flatnonzero(own_on)[beyond]] = True
+            before_cut = own_on & ~beyond_cut
+            # The larger side is the chosen one, the step taken from it to the other.
             if int(beyond_cut.sum()) > int(before_cut.sum()):
                 before_cut, beyond_cut, step = beyond_cut, before_cut, -step
-            steps.append((-1, 0.0, step, before_cut, beyond_cut, "split"))
+            steps.append(_StepTry(-1, 0.0, step, before_cut, beyond_cut, "split"))
+    rival_on = None if rival is None else on_surface(*rival)
     flat_state = _detector_state(detector)
     tried = 0
-    for _, _, step, own, other, kind in sorted(steps, key=lambda t: (t[0], t[1])):
+    for t in sorted(steps, key=lambda t: (t.priority, t.key)):
         if tried >= MAX_STEP_TRIES:
             break
-        if step > 0 and _behind_another_side(cloud, other, step, steps, params, chosen.n):
+        if t.step_m > 0 and _behind_another_side(cloud, t, steps, params, chosen.n):
             continue
-        if _filled(cloud, other):
+        if _filled(cloud, t.other):
             continue
         tried += 1
-        own_points, other_points = cloud.sub_points[own], cloud.sub_points[other]
-        surface = step_between(base, own_points, other_points, step, directions)
+        own_points, other_points = cloud.sub_points[t.own], cloud.sub_points[t.other]
+        surface = step_between(base, own_points, other_points, t.step_m, directions)
         if surface is None:
             continue
         layer, step_dets = _stepped_detect(cloud, top, surface, detector, params)
+        held = on_surface(layer, step_dets)
         # A side beside the chosen layer must add crossings: only a cage's bars show
         # them (a plate, a pipe or the tool's jaws do not), and a side of two or three
         # crossings at the view's edge is still to be tied (stepped tuning frame 1359/0:
-        # 4 of 31 there, where `more_crossings` asked for 5 more).
-        # A split of the plane's own points must put more of them on its surface.
-        if kind == "through":
+        # 4 of 31 there, where `more_crossings` asked for 5 more). A split of the plane's
+        # own points must put more of them on its surface, and hold nearly all of its own
+        # there: on bent bars the readings spread off any surface, and a split that moves
+        # a few onto its planes is no step (bent tuning frame 1390/0: 13 of 30 on the
+        # plane, 17 of 30 on a split's sides, and one crossing lost).
+        if t.kind == "through":
             gains = len(step_dets) >= params.min_detections
-        elif kind == "split":
-            # ... and hold nearly all of its own there: on bent bars the readings spread
-            # off any surface, and a split that moves a few onto its planes is no step
-            # (bent tuning frame 1390/0: 13 of 30 on the plane, 17 of 30 on a split's
-            # sides, and one crossing lost).
-            held = on_surface(layer, step_dets)
+        elif t.kind == "split":
             gains = held >= flat_on + STEP_MIN_GAIN and held >= len(step_dets) - STEP_MIN_GAIN
         else:
             gains = len(step_dets) >= len(dets) + STEP_MIN_GAIN
         # The other side is a cage's side only with crossings of its own (a plate in
         # front, beside the chosen layer, held none: occ_plate frame 1337/0).
         gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
-        if rival is not None:
-            gains = gains and on_surface(layer, step_dets) >= on_surface(*rival) + STEP_MIN_GAIN
+        if rival_on is not None:
+            gains = gains and held >= rival_on + STEP_MIN_GAIN
         if gains and not bands_in_front(
             cloud.frame,
             layer.layer_surface,
             layer.points_cam,
             getattr(detector, "last_bar_sets", ()),
         ):
-            if kind == "split":
+            if t.kind == "split":
                 search.notes.append(
-                    f"stepped layer: the chosen plane bridges a step of {abs(step):.3f} m; "
-                    f"its two sides hold {on_surface(layer, step_dets)} crossings on their "
-                    f"surface against the plane's {flat_on} of {len(dets)}"
+                    f"stepped layer: the chosen plane bridges a step of {abs(t.step_m):.3f} m; "
+                    f"its two sides hold {held} crossings on their surface against the "
+                    f"plane's {flat_on} of {len(dets)}"
                 )
             else:
                 search.notes.append(
-                    f"stepped layer: a parallel layer {abs(step):.3f} m "
-                    f"{'behind' if step > 0 else 'in front of'} the chosen plane beside it "
-                    f"carries its bars; the two hold {len(step_dets)} crossings against "
+                    f"stepped layer: a parallel layer {abs(t.step_m):.3f} m "
+                    f"{'behind' if t.step_m > 0 else 'in front of'} the chosen plane beside "
+                    f"it carries its bars; the two hold {len(step_dets)} crossings against "
                     f"the plane's {len(dets)}"
                 )
             return layer, step_dets
@@ -1343,8 +1338,17 @@ def on_surface(layer: TopLayer, dets: list[Detection]) -> int:
 StepKind = Literal["through", "beside", "split"]
 
 
-def _through(through: bool) -> StepKind:
-    return "through" if through else "beside"
+class _StepTry(NamedTuple):
+    """A side of a step to try: tried by `priority`, then `key`; the step from the chosen
+    plane to it (m, positive behind), the subsample points of each side (`own`, `other`)
+    and where it came from (`StepKind`)."""
+
+    priority: int
+    key: float
+    step_m: float
+    own: npt.NDArray[np.bool_]
+    other: npt.NDArray[np.bool_]
+    kind: StepKind
 
 
 #: Sides of a step detected (each a full cut and detection), in the order tried.
@@ -1397,41 +1401,38 @@ def _shadow_at_samples(
     along `normal` (unit, toward the camera): where the layer behind them shows."""
     from perception.stepped_layers import region_of
 
-    frame = cloud.frame
-    intr = frame.intrinsics
+    intr = cloud.frame.intrinsics
     pts = cloud.sub_points[on] - depth_m * np.asarray(normal, dtype=np.float64)
     pts = pts[pts[:, 2] > 1e-6]
-    u = np.round(intr.fx * pts[:, 0] / pts[:, 2] + intr.cx).astype(np.intp)
-    v = np.round(intr.fy * pts[:, 1] / pts[:, 2] + intr.cy).astype(np.intp)
+    u, v = np.rint(intr.project(pts)).astype(np.intp).T
     inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
     idx = v[inside] * intr.width + u[inside]
-    return np.asarray(region_of(frame, idx).ravel()[cloud.sub_idx], bool)
+    return np.asarray(region_of(cloud.frame, idx).ravel()[cloud.sub_idx], bool)
 
 
 def _behind_another_side(
     cloud: Cloud,
-    other: npt.NDArray[np.bool_],
-    step: float,
-    steps: list[tuple[int, float, float, npt.NDArray[np.bool_], npt.NDArray[np.bool_], StepKind]],
+    side: _StepTry,
+    steps: list[_StepTry],
     params: LayerParams,
     normal: npt.NDArray[np.float64],
 ) -> bool:
-    """Whether most of a far side's points beside the chosen layer (`other`, per subsample
-    point) lie behind the points of a nearer side (another of `steps`, a band or more
-    nearer, in front of the chosen layer or behind it): in its image region or its
-    shadow, that region moved back by the depth between them along `normal`
-    (`_shadow_at_samples`). That is the other side's back layer (stepped tuning frame
-    1347/0: the far side's front failed its edge, and its back layer, 0.285 m behind the
-    chosen plane, was tied, 16 false crossings; 1392/1: the back layer of the near side
-    in front of the chosen one showed beside the chosen layer by parallax, 2 false)."""
-    n_other = int(other.sum())
-    for _, _, s2, _, other2, _ in steps:
-        if s2 == 0.0 or s2 >= step - params.band_m:
+    """Whether most of a far side's points beside the chosen layer (`side.other`) lie
+    behind the points of a nearer side (another of `steps`, a band or more nearer, in
+    front of the chosen layer or behind it): in its image region or its shadow, that
+    region moved back by the depth between them along `normal` (`_shadow_at_samples`).
+    That is the other side's back layer (stepped tuning frame 1347/0: the far side's front
+    failed its edge, and its back layer, 0.285 m behind the chosen plane, was tied, 16
+    false crossings; 1392/1: the back layer of the near side in front of the chosen one
+    showed beside the chosen layer by parallax, 2 false)."""
+    n_other = int(side.other.sum())
+    for t in steps:
+        if t.step_m == 0.0 or t.step_m >= side.step_m - params.band_m:
             continue
-        behind = _region_at_samples(cloud, other2) | _shadow_at_samples(
-            cloud, other2, step - s2, normal
+        behind = _region_at_samples(cloud, t.other) | _shadow_at_samples(
+            cloud, t.other, side.step_m - t.step_m, normal
         )
-        if int((other & behind).sum()) > 0.5 * n_other:
+        if int((side.other & behind).sum()) > 0.5 * n_other:
             return True
     return False
 

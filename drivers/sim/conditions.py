@@ -338,3 +338,19 @@ def render_condition(
             scene, f.world_T_cam, intr, rng, noise=cs.noise, lighting=f.lighting, colour=cs.colour
         )
         yield scene, sim
+
+
+def condition_frame(
+    name: str, seed: int, index: int, n_frames: int = 2
+) -> tuple[ConditionSet, SimScene, SimFrame]:
+    """Frame `index` of condition `name`'s seed drawn with `n_frames` (the bench and the
+    scans draw 2; the draw differs with the count): its set, scene and frame. The frames
+    before it are rendered too, since they draw from the same generator."""
+    if not 0 <= index < n_frames:
+        raise IndexError(f"frame index {index} outside the {n_frames} frames drawn")
+    rng = condition_rng(name, seed)
+    cs = draw_condition(name, n_frames, rng)
+    for k, (scene, sim) in enumerate(render_condition(cs, rng)):
+        if k == index:
+            return cs, scene, sim
+    raise AssertionError("render_condition yields one frame per frame drawn")

@@ -8,7 +8,12 @@ import pytest
 
 from cell.bench.detect import evaluate_frame, split_targets
 from drivers.sim.cage import CageSpec, CylinderWrap, LayerSpec, build_cage
-from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+from drivers.sim.conditions import (
+    condition_frame,
+    condition_rng,
+    draw_condition,
+    render_condition,
+)
 from perception.curved_layers import fit_cylinder
 from perception.grid_detector import GridDetector, mid_height_model
 from perception.layers import Cloud, LayerParams, segment_semantic
@@ -170,9 +175,7 @@ def test_a_column_cage_strip_on_two_bars_is_tried_as_a_cylinder() -> None:
     """cylinder_tof, tuning seed 318 frame 1: a 0.47 m column cage; the plane's strip
     holds 8 crossings on two longitudinal bars, whose height fit read 0.07 /m (flat), so
     no cylinder was tried: 4 of its 10 crossings tied."""
-    rng = condition_rng("cylinder_tof", 318)
-    cs = draw_condition("cylinder_tof", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[1]
+    cs, scene, sim = condition_frame("cylinder_tof", 318, 1)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
@@ -182,9 +185,7 @@ def test_a_column_cage_strip_on_two_bars_is_tried_as_a_cylinder() -> None:
 def test_pile_cage_crossings_land_where_the_bars_cross():
     """cylinder_tof, tuning seed 104: a cylinder fitted 9 % small put the crossings toward
     the far side 6-8 px off (5 false, 5 missed) at the layer's one median height."""
-    rng = condition_rng("cylinder_tof", 104)
-    cs = draw_condition("cylinder_tof", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("cylinder_tof", 104, 0)
     result = Perception().run(sim.rgbd)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["tp"] >= 20 and ev["fp"] == 0 and ev["fn"] <= 1, ev
@@ -195,9 +196,7 @@ def test_a_large_column_cage_read_through_a_strip_is_tied_as_a_cylinder() -> Non
     plane cuts a strip from it whose crossings read a curvature of 0.42 /m (their heights
     at the strip's edges part-clipped by the band), under half its 1 / radius; read as flat,
     the plane was tied alone: 19 of 46 crossings."""
-    rng = condition_rng("cylinder_tof", 202)
-    cs = draw_condition("cylinder_tof", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("cylinder_tof", 202, 0)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
@@ -215,9 +214,7 @@ def test_a_cylinder_behind_the_cages_near_strips_is_refused(monkeypatch) -> None
     keeps it flat), a curved layer behind a strip carrying the cage's bars is not tied."""
     import perception.layers as layers
 
-    rng = condition_rng("cylinder_tof", 258)
-    cs = draw_condition("cylinder_tof", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("cylinder_tof", 258, 0)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     assert float(np.percentile(result.layer.points_cam[:, 2], 2)) < 0.6
@@ -244,9 +241,7 @@ def test_a_column_cage_in_front_of_its_far_side_plane_is_tied_as_a_cylinder(
     and the 10 in front missed. The strip in front seeds a cylinder that holds them. (With
     bar widths read on a split profile, 1007's strip itself outscores the far side and is
     fitted as the cylinder first: either way the cage in front is tied.)"""
-    rng = condition_rng("cylinder", seed)
-    cs = draw_condition("cylinder", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[1]
+    cs, scene, sim = condition_frame("cylinder", seed, 1)
     result = Perception().run(sim.rgbd)
     assert any(
         n.startswith(("column cage in front:", "curved layer: a cylinder of radius"))
@@ -268,9 +263,7 @@ def test_clutter_at_an_angle_in_front_of_a_flat_cage_seeds_no_column_cage(
     cylinders through the cage (7 crossings; 6 with 4 false), and the jaws' frame was then
     refused whole as a curved layer behind a strip. Only a grid carrying one of the
     winner's bar families is tried."""
-    rng = condition_rng(condition, seed)
-    cs = draw_condition(condition, 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame(condition, seed, frame)
     result = Perception().run(sim.rgbd)
     assert not any(n.startswith("column cage in front:") for n in result.layer_search.notes)
     assert result.layer is not None and result.layer.surface is None
@@ -293,9 +286,7 @@ def test_a_column_cage_in_front_of_a_far_false_grid_is_tied_as_a_cylinder(seed: 
     refused behind the near strip, 2 crossings missed; a cylinder that would be refused so
     now gives way to one that would not. Each frame is run from three seeds, the default
     among them: the cage is tied on every one, and the wall never."""
-    rng = condition_rng("cylinder_tof", seed)
-    cs = draw_condition("cylinder_tof", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[1]
+    cs, scene, sim = condition_frame("cylinder_tof", seed, 1)
     for draw in range(3):
         result = Perception().run(sim.rgbd, np.random.default_rng(draw))
         ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
@@ -336,9 +327,7 @@ def test_a_crossing_two_bar_offsets_refine_onto_is_reported_once() -> None:
     """cylinder tuning frame 1032/0: with the cylinder read right (0.993 m for 0.994 m),
     a spurious profile peak beside the apex bar refined onto its crossings, and three of
     them were reported twice, to the pixel (3 false crossings)."""
-    rng = condition_rng("cylinder", 1032)
-    cs = draw_condition("cylinder", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("cylinder", 1032, 0)
     result = Perception().run(sim.rgbd)
     centres = np.array([i.detection.center_px for i in result.intersections])
     gaps = np.linalg.norm(centres[:, None] - centres[None], axis=2) + np.eye(len(centres)) * 1e9

@@ -249,11 +249,11 @@ def test_two_sparse_parallel_layers_with_the_same_bars_are_a_cage():
     """d435_near, tuning seed 304 frame 0: a 200 mm mesh seen from 0.3 m shows three
     crossings in each layer, below the floor, and the frame read as no cage. The two
     layers carry the same bar families, one behind the other: the nearer is tied."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("d435_near", 304)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("d435_near", 304, 0)
     result = Perception().run(sim.rgbd)
     assert any(n.startswith("paired layers:") for n in result.layer_search.notes)
     assert not any(c.evidence.is_grid for c in result.layer_search.scored)
@@ -356,12 +356,12 @@ def test_a_close_layer_takes_the_tilt_of_the_parallel_grid_behind(seed: int, fra
     crossings, and the fit through its few bars tilts 2.4 and 4.6 deg off; the grid behind
     reads within 0.5 deg. The chosen layer takes that grid's normal (its offset its own),
     and the grid behind is not what it becomes: it stays the front layer, at its depth."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
     from perception.pipeline import Perception
 
-    rng = condition_rng("d435_near", seed)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None and result.layer.mid_plane is not None
     assert any(n.startswith("tilt:") for n in result.layer_search.notes)
@@ -386,11 +386,11 @@ def test_a_front_grid_filling_the_view_is_the_outer_layer_however_few_its_crossi
     of the back (under `front_ratio`), and the back layer was tied through it (11 and 18
     false crossings). Compared per unit of view, as the same mesh seen nearer, it is the
     outer layer."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng(condition, seed)
-    cs = draw_condition(condition, 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame(condition, seed, frame)
     result = Perception().run(sim.rgbd)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0 and ev["tp"] >= 2
@@ -410,11 +410,11 @@ def test_no_cylinder_through_a_flat_layer_with_its_back_layer_inside(
     each. A grid parallel to the layer, nearer behind it than the radius, lies inside
     the cylinder: the back layer of a flat cage. (On 433/1 the cylinder fit now finds
     none to begin with.)"""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("d435_near", seed)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
     notes = result.layer_search.notes
     assert any(n.startswith("flat layer: no cylinder") for n in notes) is fitted
@@ -430,11 +430,11 @@ def test_a_close_layer_with_no_grid_behind_takes_the_normal_across_its_bars_axes
     """d435_near tuning frames at 0.32 m, tied as paired layers (no grid behind to lean
     on): the plane fitted to two or three bars a family read 2.0-2.2 deg off, over the
     bench's 2 deg. The normal across the two families' bar axes reads within 0.6 deg."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("d435_near", seed)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
     search = result.layer_search
     assert any("normal across its bars' axes" in n for n in search.notes)
@@ -456,11 +456,11 @@ def test_the_layer_behind_a_front_grid_with_too_few_detections_is_not_tried():
     crossings, both front crossings missed). A grid behind a tried grid that carries its
     bars and fills the view is the layer behind: it is not tried, and the front grid
     stands with the crossings found."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("d435_near", 666)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[1]
+    cs, scene, sim = condition_frame("d435_near", 666, 1)
     result = Perception().run(sim.rgbd)
     search = result.layer_search
     assert any("not tried: it lies behind the grid" in n for n in search.notes)
@@ -478,11 +478,11 @@ def test_the_layers_parallel_to_an_off_normal_grid_are_candidates_too():
     plane and its front layer from one 4.5 deg off it (4 of its 12 crossings in its band),
     and the back layer was tied through the front one (15 false crossings, 12 missed). The
     layers along the back grid's own normal hold the front layer whole."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("occ_pipe", 1329)
-    cs = draw_condition("occ_pipe", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("occ_pipe", 1329, 0)
     result = Perception().run(sim.rgbd)
     search = result.layer_search
     assert any(n.startswith("parallel layers:") for n in search.notes)
@@ -498,11 +498,11 @@ def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     way, is the tying layer instead; here its own front bar under the range then refuses
     it (move the camera back), and nothing is tied."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("d435_near", 737)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("d435_near", 737, 0)
     result = Perception().run(sim.rgbd)
     assert any(n.startswith("outer layer: the strip at") for n in result.layer_search.notes)
     assert result.intersections == []
@@ -524,11 +524,11 @@ def test_a_strip_of_the_outer_layer_is_tied_parallel_to_the_grid_behind(seed: in
     beyond the D435's range, with one crossing in range; the back layer is the best grid.
     Refused, the crossing was missed; the strip cut parallel to the grid behind (a cage's
     layers are tied parallel) holds it, and its plane and mid-plane read within 2 deg."""
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("d435_near", seed)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
     search = result.layer_search
     assert any(n.startswith("outer layer: the strip at") for n in search.notes)
@@ -544,7 +544,9 @@ def test_the_strip_is_found_among_the_candidates_wherever_it_stands(monkeypatch)
     992/0). With the strip put last among the scored candidates, it is still the one
     chosen, and its crossing is tied."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
     real = layers_mod._sparse_outer_in_front
 
@@ -557,9 +559,7 @@ def test_the_strip_is_found_among_the_candidates_wherever_it_stands(monkeypatch)
         return found
 
     monkeypatch.setattr(layers_mod, "_sparse_outer_in_front", strip_last)
-    rng = condition_rng("d435_near", 314)
-    cs = draw_condition("d435_near", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[1]
+    cs, scene, sim = condition_frame("d435_near", 314, 1)
     result = Perception().run(sim.rgbd)
     search = result.layer_search
     assert any(n.startswith("outer layer: the strip at") for n in search.notes)
@@ -591,12 +591,12 @@ def test_a_thick_bar_front_mesh_reads_both_families_and_is_tied(
     all in front missed). Searched where a grid's family can lie (60 deg on), it reads
     both, and the front mesh is the grid tied, without the rule that backstops it."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
     monkeypatch.setattr(layers_mod, "_misread_outer_in_front", lambda *a, **k: None)
-    rng = condition_rng("bars_20_32mm", seed)
-    cs = draw_condition("bars_20_32mm", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame("bars_20_32mm", seed, frame)
     result = Perception().run(sim.rgbd)
     chosen = result.layer_search.scored[result.layer_search.chosen]
     assert chosen.evidence.is_grid and chosen.evidence.angle_deg > 80.0
@@ -614,12 +614,12 @@ def test_an_outer_layer_whose_second_family_was_misread_is_tied(monkeypatch):
     the front layer's 23 missed. The detector run on the front layer reads both of the
     back grid's families there, and it is tied."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
     _evidence_second_family_from(monkeypatch, 30.0)
-    rng = condition_rng("bars_20_32mm", 894)
-    cs = draw_condition("bars_20_32mm", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("bars_20_32mm", 894, 0)
     result = Perception().run(sim.rgbd)
     search = result.layer_search
     assert any(n.startswith("outer layer: candidate") for n in search.notes)
@@ -637,11 +637,11 @@ def test_the_layer_behind_outer_bars_with_their_crossings_hidden_is_not_tied(mon
     was tied (2 false crossings). The front layer's bars, both families across the view,
     refuse it."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import (
+        condition_frame,
+    )
 
-    rng = condition_rng("occ_plate", 890)
-    cs = draw_condition("occ_plate", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("occ_plate", 890, 0)
     result = Perception().run(sim.rgbd)
     assert result.intersections == [] and result.layer is None
     assert result.diagnostics[0].startswith("layer refused: the bars of the cage's outer layer")

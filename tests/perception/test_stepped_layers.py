@@ -8,7 +8,12 @@ import pytest
 
 from cell.bench.detect import evaluate_frame
 from drivers.sim.cage import CageSpec, build_cage
-from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+from drivers.sim.conditions import (
+    condition_frame,
+    condition_rng,
+    draw_condition,
+    render_condition,
+)
 from perception.pipeline import Perception
 from perception.planes import Plane
 from perception.stepped_layers import SteppedSurface, step_between
@@ -92,9 +97,7 @@ def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int)
     1360/0 a cylinder bent round the 64 mm step found 15 crossings, 7 of them 9-23 px off,
     against the step's 13 (its ridge readings spread 8 mm against 1.4); on 1359/0 the far
     side holds 4 of the 31 crossings, at the view's edge."""
-    rng = condition_rng("stepped", seed)
-    cs = draw_condition("stepped", 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame("stepped", seed, frame)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None
     assert isinstance(result.layer.surface, SteppedSurface)
@@ -126,9 +129,7 @@ def test_a_column_cage_or_a_plate_beside_the_layer_is_no_step(
     behind a column cage and a strip of the cage 58 mm in front of it (36 "crossings", then
     refused behind the strip: the cage's 7 lost); on occ_plate 1337/0 a plate 0.25 m in
     front beside the layer (it holds no crossing; 2 of the layer's were lost)."""
-    rng = condition_rng(condition, seed)
-    cs = draw_condition(condition, 2, rng)
-    scene, sim = list(render_condition(cs, rng))[frame]
+    cs, scene, sim = condition_frame(condition, seed, frame)
     result = Perception().run(sim.rgbd)
     assert not any(n.startswith("stepped layer:") for n in result.layer_search.notes)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
