@@ -175,9 +175,10 @@ class IntersectionPoseStage:
         detector read which family lies in front, each family's width is snapped to its
         standard size (the per-family widths read within about 1 mm of the bars', without
         the mean's closing bias), and the two are used where the back bar is at least
-        `SPLIT_MIN_STEPS` standard sizes the thicker and the front one agrees, within one
-        size, with the front bar's diameter read in depth from the ridges (a hoop's width
-        read 8 mm for a 20 mm bar must not make the model). A back bar reading thinner
+        `SPLIT_MIN_STEPS` standard sizes the thicker and the front bar's diameter read in
+        depth from the ridges confirms the front one: within one size of it, or nearer it
+        than the back size (a hoop's width read 8 mm for a 20 mm bar must not make the
+        model). A back bar reading thinner
         is not split: the front bars and their shadows hide part of it, so it reads short
         (7-12 mm for 25 mm bars), never long. Elsewhere, and on bars under
         `RIDGE_BELOW_PX` wide, `diameter` for both."""
@@ -187,7 +188,13 @@ class IntersectionPoseStage:
         if self.bar_diameter_m is not None or widths is None or ridge is None or not resolved:
             return d, d
         front, back = (STANDARD_DIAMETERS_M.index(nearest_standard(w)) for w in widths)
-        agrees = abs(front - STANDARD_DIAMETERS_M.index(nearest_standard(ridge))) <= 1
+        front_m, back_m = STANDARD_DIAMETERS_M[front], STANDARD_DIAMETERS_M[back]
+        # Within one size of the ridges' snapped reading, or the reading itself nearer the
+        # front size than the back one: near the midpoint of two sizes the snap flips with
+        # a fraction of a mm of noise (cylinder 1400/1: 17.7 vs 18.1 mm for 16 mm hoops
+        # read 14 mm wide on 25 mm bars), and the split flipped with it.
+        within_one = abs(front - STANDARD_DIAMETERS_M.index(nearest_standard(ridge))) <= 1
+        agrees = within_one or abs(ridge - front_m) < abs(ridge - back_m)
         if back - front < SPLIT_MIN_STEPS or not agrees:
             return d, d
         return STANDARD_DIAMETERS_M[front], STANDARD_DIAMETERS_M[back]

@@ -314,6 +314,10 @@ def test_front_and_back_bars_get_their_own_diameters_where_read_apart() -> None:
         return stage.diameters(b) == (stage.diameter(b),) * 2
 
     assert stage.diameters(bars(0.0121, 0.0246, 0.0135)) == (0.012, 0.025)
+    # A ridge reading between two sizes (18.1 mm: nearer 20 than 16) still confirms a
+    # 14 mm front bar on 25 mm ones, as 17.7 mm does (cylinder 1400/1's two readings).
+    for ridge in (0.0177, 0.0181):
+        assert stage.diameters(bars(0.0149, 0.0249, ridge)) == (0.014, 0.025)
     assert one_model(bars(0.0246, 0.0121, 0.0135))  # the back bar reads thin: hidden
     assert one_model(bars(0.0079, 0.0235, 0.020))  # the ridges say the front bar is 20 mm
     assert one_model(bars(0.0121, 0.0246, None))
