@@ -577,7 +577,8 @@ def _view_span(layer: TopLayer) -> tuple[float, float]:
 
 
 def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None:
-    """The nearest outer layer of the best grid, if any: a nearer parallel candidate
+    """The nearest outer layer of the best grid, if any: a nearer parallel candidate, its
+    plane more than two bands off the grid's (nearer, it is the grid's layer cut again),
 
     - that is a grid itself, with an outer score (`_outer_score`) of at least `front_ratio`
       of the best grid's; or
@@ -601,6 +602,11 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
 
     def is_outer(c: LayerCandidate) -> bool:
         if c.distance_m >= b.distance_m or c.plane.angle_to(b.plane) > max_angle:
+            return False
+        if abs(c.plane.d - b.plane.d) < 2.0 * params.band_m:
+            # The grid's own layer cut again, tilted (its median point a little nearer),
+            # not a layer in front of it (occ_pipe 1453/0: a plane 5 deg off the front
+            # layer, 9 of its 18 crossings in its band, was picked over it).
             return False
         if c.evidence.is_grid:
             if _outer_score(c) >= params.front_ratio * _outer_score(b):
