@@ -734,14 +734,10 @@ class GridDetector:
         widths = np.zeros(len(peaks))
         held = th[top] > 0.0
         if held.any():
-            with warnings.catch_warnings():
-                # A peak that is no local top of the split profile reads width 0 (scipy warns
-                # with a RuntimeWarning): it takes its nearest-bin width below.
-                warnings.simplefilter("ignore", RuntimeWarning)
-                widths[held] = peak_widths(th, top[held], rel_height=0.5)[0]
+            widths[held] = _half_height_widths(th, top[held])
         lost = widths <= 0.0
         if lost.any():
-            widths[lost] = peak_widths(nearest, peaks[lost], rel_height=0.5)[0]
+            widths[lost] = _half_height_widths(nearest, peaks[lost])
         return widths * cell
 
     # -- crossings ---------------------------------------------------------------------
@@ -888,6 +884,28 @@ def _occlusion_test(top: TopLayer, surface: Surface, margin_m: float) -> Occlusi
         return out
 
     return hidden
+
+
+def _half_height_widths(
+    profile: npt.NDArray[np.float64], peaks: npt.NDArray[np.intp]
+) -> npt.NDArray[np.float64]:
+    """Each peak's width (bins) where `profile` (a top-hat: baseline 0) falls below half
+    the peak's own height on either side. scipy's default measures at half the peak's
+    prominence, and a bar's plateau with one bin a count higher at its far end gives the
+    peak picked at the near end a prominence of a count or two: a 16 mm bar read 1.9 mm
+    wide at 0.48 m, and no crossing of the layer was a grid's (ribbed 1458/0)."""
+    if not len(peaks):
+        return np.zeros(0)
+    heights = np.asarray(profile[peaks], dtype=np.float64)
+    left = np.zeros(len(peaks), dtype=np.intp)
+    right = np.full(len(peaks), len(profile) - 1, dtype=np.intp)
+    with warnings.catch_warnings():
+        # A peak of height 0 reads width 0 (scipy warns): the caller's fallback takes it.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.asarray(
+            peak_widths(profile, peaks, rel_height=0.5, prominence_data=(heights, left, right))[0],
+            dtype=np.float64,
+        )
 
 
 def _crossing_mid_readings(

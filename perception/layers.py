@@ -577,11 +577,11 @@ def _view_span(layer: TopLayer) -> tuple[float, float]:
 
 
 def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None:
-    """The nearest outer layer of the best grid, if any: a nearer parallel candidate, its
-    plane more than two bands off the grid's (nearer, it is the grid's layer cut again),
+    """The nearest outer layer of the best grid, if any: a nearer parallel candidate
 
-    - that is a grid itself, with an outer score (`_outer_score`) of at least `front_ratio`
-      of the best grid's; or
+    - that is a grid itself, spanning `OUTER_GRID_MIN_VIEW_SPAN` of the view at least one
+      way, with an outer score (`_outer_score`) of at least `front_ratio` of the best
+      grid's; or
     - below the floor, or a grid below that score filling the view both ways
       (`OUTER_GRID_MIN_VIEW_SPAN`), carrying the grid's bars (`_same_bars`) and spanning
       the view (`OUTER_MIN_VIEW_SPAN`), with an outer score per unit of view of at least
@@ -603,13 +603,12 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
     def is_outer(c: LayerCandidate) -> bool:
         if c.distance_m >= b.distance_m or c.plane.angle_to(b.plane) > max_angle:
             return False
-        if abs(c.plane.d - b.plane.d) < 2.0 * params.band_m:
-            # The grid's own layer cut again, tilted (its median point a little nearer),
-            # not a layer in front of it (occ_pipe 1453/0: a plane 5 deg off the front
-            # layer, 9 of its 18 crossings in its band, was picked over it).
-            return False
         if c.evidence.is_grid:
-            if _outer_score(c) >= params.front_ratio * _outer_score(b):
+            # A cage's bars run across the view at least one way; a tool's frame of pipes
+            # close in front spans a patch (test_layer_choice's board_and_clutter_d435:
+            # 0.52 x 0.74 of the view, its outer score 0.36 of the cage's).
+            across = max(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
+            if across and _outer_score(c) >= params.front_ratio * _outer_score(b):
                 return True
             span_ok = min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
         else:

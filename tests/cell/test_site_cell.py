@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import Any
 
 import pytest
@@ -22,9 +23,15 @@ SITE = {"site_id": "s", "site_T_base_start": [0.4, 0.0, 0.0], "lease_guard_s": 0
 class FakeLedger:
     """Acknowledges every tie record on rebar/site/s/api/ties and keeps them."""
 
-    def __init__(self, session: zenoh.Session, refuse_every: int = 0) -> None:
+    def __init__(
+        self, session: zenoh.Session, refuse_every: int = 0, first_ack_delay_s: float = 0.0
+    ) -> None:
         #: Refuse every n-th `started` as tied elsewhere (0: none).
         self.refuse_every = refuse_every
+        #: Hold the first `started` acknowledgement this long (s), under the cell's
+        #: `ledger_timeout_s`: a slow ledger, so a short lease runs out mid-zone however
+        #: fast the cell ties.
+        self.first_ack_delay_s = first_ack_delay_s
         self.records: list[dict[str, Any]] = []
         self.cv = threading.Condition()
         self._q = session.declare_queryable("rebar/site/s/api/ties", self._on)
@@ -35,6 +42,8 @@ class FakeLedger:
             self.records.append(rec)
             self.cv.notify_all()
             n = sum(r["status"] == "started" for r in self.records)
+        if rec["status"] == "started" and n == 1 and self.first_ack_delay_s > 0.0:
+            time.sleep(self.first_ack_delay_s)
         if rec["status"] == "started" and self.refuse_every and n % self.refuse_every == 0:
             err = {"error": {"code": "tied_elsewhere", "message": "tied by x (zone c/z9)"}}
             q.reply_err(json.dumps(err))
@@ -144,8 +153,11 @@ def test_a_superseded_epoch_stops_the_zone_before_its_next_tie(
 
 
 def test_a_lease_run_out_stops_the_zone(make_service: Any) -> None:
+    # The zone takes about as long as the 1 s lease (less its 0.3 s guard) on a warm
+    # process: the ledger holds its first acknowledgement 0.8 s, so the lease runs out
+    # before the next tie whatever the machine's speed.
     svc, client = make_service(site=SITE)
-    ledger = FakeLedger(client.session)
+    ledger = FakeLedger(client.session, first_ack_delay_s=0.8)
     lease(client, "grant", 1, ttl_s=1.0)
     job = client.submit(zone_spec(1))["job_id"]
     rec = svc.runner.wait(job, 60.0)

@@ -1,6 +1,7 @@
 """GridDetector and the layer choice off the presets (issue 16): one frame per fixed cause,
 rendered from the robustness conditions (`drivers.sim.conditions`, tuning seeds >= 100)."""
 
+import dataclasses
 from types import SimpleNamespace
 
 import numpy as np
@@ -95,7 +96,10 @@ def test_a_thick_mesh_cut_at_its_mid_plane_is_re_cut_before_it_is_judged():
     plane = segment_semantic(sim.rgbd, GridDetector(), np.random.default_rng(0))
     assert plane is not None
     band = Cloud(sim.rgbd, 1).layer(plane[0].plane, LayerParams().band_m, "semantic")
-    assert len(GridDetector().detect(band)) < LayerParams().min_detections  # the cause
+    # The band alone no longer loses them: its bars' widths were read at half their
+    # profile peaks' prominence, and the clipped plateaus' came out a few mm; read at half
+    # their height, the band holds the crossings too. The re-cut must not lose them.
+    assert len(GridDetector().detect(band)) >= LayerParams().min_detections
     ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 11
 
@@ -159,7 +163,8 @@ def _cand(d: float, score: float, periodicity: float):
     from perception.layers import LayerCandidate
 
     ev = GridEvidence(periodicity=periodicity, score=score, is_grid=True, crossings=10)
-    return LayerCandidate(Plane.make([0.0, 0.0, -1.0], d), d, 50000, ev)
+    # A cage's layers span the view (an outer layer's bars must run across it one way).
+    return LayerCandidate(Plane.make([0.0, 0.0, -1.0], d), d, 50000, ev, view_span=(0.95, 0.9))
 
 
 def test_outer_layer_rule_ignores_periodicity():
@@ -175,6 +180,9 @@ def test_outer_layer_rule_ignores_periodicity():
     # A nearer grid that is weak on crossings as well is still not the outer layer.
     weak = _cand(0.498, 0.9, 0.6)
     assert _choice_order([weak, back], LayerParams())[0] == 1
+    # Nor is a grid whose bars span a patch of the view: a tool's frame of pipes in front.
+    patch = dataclasses.replace(_cand(0.33, 2.10, 0.28), view_span=(0.52, 0.74))
+    assert _choice_order([patch, back], LayerParams())[0] == 1
 
 
 def _below_floor(d: float, crossings: int, directions, span: float = 0.9):  # type: ignore[no-untyped-def]
@@ -520,3 +528,17 @@ def test_crossings_next_to_a_pipe_in_front_are_kept():
     scene, sim = next(iter(render_condition(cs, rng)))
     ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0, ev
+
+
+def test_a_bars_plateau_reads_its_full_width_whichever_end_is_higher():
+    """A bar's projection profile is a plateau: where its far end holds one count more
+    than the end the peak was picked at, the peak's prominence is a count or two and
+    scipy's width at half the prominence read a 16 mm bar 1.9 mm wide (ribbed 1458/0: no
+    crossing found on the front layer). The width is taken at half the peak's own height."""
+    from perception.grid_detector import _half_height_widths
+
+    plateau = [66.2, 195.6, 200.2, 198.8, 198.2, 198.2, 200.0, 200.4, 67.6]
+    profile = np.array([0.0] * 6 + plateau + [0.0] * 6)
+    widths = _half_height_widths(profile, np.array([8]))  # the near end's 200.2
+    assert 7.0 <= widths[0] <= 8.5  # bins: the plateau and half of each flank
+    assert _half_height_widths(profile, np.array([13]))[0] == pytest.approx(widths[0], abs=0.05)

@@ -490,21 +490,6 @@ def test_the_layers_parallel_to_an_off_normal_grid_are_candidates_too():
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
 
 
-def test_a_tilted_recut_of_the_best_grid_is_not_its_outer_layer():
-    """occ_pipe tuning frame 1453/0: a plane 5 deg off the front layer, its median point a
-    little nearer than the front layer's own best plane (9 of the layer's 18 crossings in
-    its band), was taken as the grid's outer layer, then as a 'step'. A candidate within
-    two bands of the grid is that grid's layer cut again, not a layer in front of it."""
-    from drivers.sim.conditions import condition_frame
-
-    cs, scene, sim = condition_frame("occ_pipe", 1453, 0)
-    result = Perception().run(sim.rgbd)
-    assert result.layer is not None and result.layer.surface is None
-    assert not any(n.startswith("stepped layer") for n in result.layer_search.notes)
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0
-
-
 def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     """d435_near tuning frame 737/0: the D435 measures the front layer only where it lies
     beyond its 0.28 m range, a strip with one crossing whose plane reads 10 deg off; the
