@@ -1189,12 +1189,8 @@ def _stepped_or_flat(
 
     def beside_chosen(on: npt.NDArray[np.bool_], step: float) -> npt.NDArray[np.bool_]:
         # The points `on` (a band `step` behind the chosen one) outside the chosen layer's
-        # region and its shadow: seen obliquely, its back layer shows beside its pixels too
-        # (by parallax), where its region moved the step behind it along the normal lies.
-        hidden = own_region
-        if step > 0:
-            hidden = hidden | _shadow_at_samples(cloud, own_on, step, chosen.n)
-        return on & ~hidden
+        # region and its shadow: seen obliquely, its back layer shows beside its pixels too.
+        return on & ~_hidden_at_samples(cloud, own_on, step, chosen.n, own_region)
 
     steps: list[_StepTry] = []
     for j, c in enumerate(search.scored):
@@ -1213,7 +1209,7 @@ def _stepped_or_flat(
             far_on, beside = on, other
         else:
             other_region = _region_at_samples(cloud, on)
-            hidden = other_region | _shadow_at_samples(cloud, on, -step, chosen.n)
+            hidden = _hidden_at_samples(cloud, on, -step, chosen.n, other_region)
             own, other = own_on & ~hidden, on
             far_on, beside = own_on, own & ~other
         n_beside = int(beside.sum())
@@ -1393,26 +1389,37 @@ def _crossings_beyond(detector: LayerDetector, layer: TopLayer) -> int:
 def _region_at_samples(cloud: Cloud, on: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
     """Per subsample point of `cloud`: whether it lies in the image region of the
     subsample points `on` (`stepped_layers.region_of`)."""
-    from perception.stepped_layers import region_of
-
-    return np.asarray(region_of(cloud.frame, cloud.sub_idx[on]).ravel()[cloud.sub_idx], bool)
+    return _samples_in_region(cloud, cloud.sub_idx[on])
 
 
-def _shadow_at_samples(
-    cloud: Cloud, on: npt.NDArray[np.bool_], depth_m: float, normal: npt.NDArray[np.float64]
-) -> npt.NDArray[np.bool_]:
+def _samples_in_region(cloud: Cloud, pixel_idx: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
     """Per subsample point of `cloud`: whether it lies in the image region
-    (`stepped_layers.region_of`) of the subsample points `on` moved `depth_m` behind
-    along `normal` (unit, toward the camera): where the layer behind them shows."""
+    (`stepped_layers.region_of`) of the flat pixel indices `pixel_idx`."""
     from perception.stepped_layers import region_of
 
+    return np.asarray(region_of(cloud.frame, pixel_idx).ravel()[cloud.sub_idx], bool)
+
+
+def _hidden_at_samples(
+    cloud: Cloud,
+    on: npt.NDArray[np.bool_],
+    depth_m: float,
+    normal: npt.NDArray[np.float64],
+    region: npt.NDArray[np.bool_] | None = None,
+) -> npt.NDArray[np.bool_]:
+    """Per subsample point of `cloud`: whether it lies where the subsample points `on`
+    hide a layer `depth_m` behind them: in their image region (`region`, when already
+    read) or, for `depth_m` > 0, in that region moved `depth_m` behind along `normal`
+    (unit, toward the camera) and reprojected, where such a layer shows by parallax."""
+    hidden = _region_at_samples(cloud, on) if region is None else region
+    if depth_m <= 0.0:
+        return hidden
     intr = cloud.frame.intrinsics
     pts = cloud.sub_points[on] - depth_m * np.asarray(normal, dtype=np.float64)
     pts = pts[pts[:, 2] > 1e-6]
     u, v = np.rint(intr.project(pts)).astype(np.intp).T
     inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
-    idx = v[inside] * intr.width + u[inside]
-    return np.asarray(region_of(cloud.frame, idx).ravel()[cloud.sub_idx], bool)
+    return hidden | _samples_in_region(cloud, v[inside] * intr.width + u[inside])
 
 
 def _behind_another_side(
@@ -1425,7 +1432,7 @@ def _behind_another_side(
     """Whether most of a far side's points beside the chosen layer (`side.other`) lie
     behind the points of a nearer side (another of `steps`, a band or more nearer, in
     front of the chosen layer or behind it): in its image region or its shadow, that
-    region moved back by the depth between them along `normal` (`_shadow_at_samples`).
+    region moved back by the depth between them along `normal` (`_hidden_at_samples`).
     That is the other side's back layer (stepped tuning frame 1347/0: the far side's front
     failed its edge, and its back layer, 0.285 m behind the chosen plane, was tied, 16
     false crossings; 1392/1: the back layer of the near side in front of the chosen one
@@ -1434,9 +1441,7 @@ def _behind_another_side(
     for t in steps:
         if t.step_m == 0.0 or t.step_m >= side.step_m - params.band_m:
             continue
-        behind = _region_at_samples(cloud, t.other) | _shadow_at_samples(
-            cloud, t.other, side.step_m - t.step_m, normal
-        )
+        behind = _hidden_at_samples(cloud, t.other, side.step_m - t.step_m, normal)
         if int((side.other & behind).sum()) > 0.5 * n_other:
             return True
     return False

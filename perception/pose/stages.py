@@ -178,10 +178,9 @@ class IntersectionPoseStage:
         `SPLIT_MIN_STEPS` standard sizes the thicker and the front bar's diameter read in
         depth from the ridges confirms the front one: within one size of it, or nearer it
         than the back size (a hoop's width read 8 mm for a 20 mm bar must not make the
-        model). A back bar reading thinner
-        is not split: the front bars and their shadows hide part of it, so it reads short
-        (7-12 mm for 25 mm bars), never long. Elsewhere, and on bars under
-        `RIDGE_BELOW_PX` wide, `diameter` for both."""
+        model). A back bar reading thinner is not split: the front bars and their shadows
+        hide part of it, so it reads short (7-12 mm for 25 mm bars), never long.
+        Elsewhere, and on bars under `RIDGE_BELOW_PX` wide, `diameter` for both."""
         d = self.diameter(bars)
         widths, ridge = bars.front_back_widths_m, bars.ridge_diameter_m
         resolved = bars.width_px is not None and bars.width_px >= RIDGE_BELOW_PX
@@ -197,7 +196,7 @@ class IntersectionPoseStage:
         agrees = within_one or abs(ridge - front_m) < abs(ridge - back_m)
         if back - front < SPLIT_MIN_STEPS or not agrees:
             return d, d
-        return STANDARD_DIAMETERS_M[front], STANDARD_DIAMETERS_M[back]
+        return front_m, back_m
 
     def __call__(
         self,

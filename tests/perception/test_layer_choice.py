@@ -249,9 +249,7 @@ def test_two_sparse_parallel_layers_with_the_same_bars_are_a_cage():
     """d435_near, tuning seed 304 frame 0: a 200 mm mesh seen from 0.3 m shows three
     crossings in each layer, below the floor, and the frame read as no cage. The two
     layers carry the same bar families, one behind the other: the nearer is tied."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", 304, 0)
     result = Perception().run(sim.rgbd)
@@ -356,9 +354,7 @@ def test_a_close_layer_takes_the_tilt_of_the_parallel_grid_behind(seed: int, fra
     crossings, and the fit through its few bars tilts 2.4 and 4.6 deg off; the grid behind
     reads within 0.5 deg. The chosen layer takes that grid's normal (its offset its own),
     and the grid behind is not what it becomes: it stays the front layer, at its depth."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
     from perception.pipeline import Perception
 
     cs, scene, sim = condition_frame("d435_near", seed, frame)
@@ -386,9 +382,7 @@ def test_a_front_grid_filling_the_view_is_the_outer_layer_however_few_its_crossi
     of the back (under `front_ratio`), and the back layer was tied through it (11 and 18
     false crossings). Compared per unit of view, as the same mesh seen nearer, it is the
     outer layer."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame(condition, seed, frame)
     result = Perception().run(sim.rgbd)
@@ -410,9 +404,7 @@ def test_no_cylinder_through_a_flat_layer_with_its_back_layer_inside(
     each. A grid parallel to the layer, nearer behind it than the radius, lies inside
     the cylinder: the back layer of a flat cage. (On 433/1 the cylinder fit now finds
     none to begin with.)"""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
@@ -430,9 +422,7 @@ def test_a_close_layer_with_no_grid_behind_takes_the_normal_across_its_bars_axes
     """d435_near tuning frames at 0.32 m, tied as paired layers (no grid behind to lean
     on): the plane fitted to two or three bars a family read 2.0-2.2 deg off, over the
     bench's 2 deg. The normal across the two families' bar axes reads within 0.6 deg."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
@@ -456,9 +446,7 @@ def test_the_layer_behind_a_front_grid_with_too_few_detections_is_not_tried():
     crossings, both front crossings missed). A grid behind a tried grid that carries its
     bars and fills the view is the layer behind: it is not tried, and the front grid
     stands with the crossings found."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", 666, 1)
     result = Perception().run(sim.rgbd)
@@ -478,9 +466,7 @@ def test_the_layers_parallel_to_an_off_normal_grid_are_candidates_too():
     plane and its front layer from one 4.5 deg off it (4 of its 12 crossings in its band),
     and the back layer was tied through the front one (15 false crossings, 12 missed). The
     layers along the back grid's own normal hold the front layer whole."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("occ_pipe", 1329, 0)
     result = Perception().run(sim.rgbd)
@@ -498,9 +484,7 @@ def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     way, is the tying layer instead; here its own front bar under the range then refuses
     it (move the camera back), and nothing is tied."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", 737, 0)
     result = Perception().run(sim.rgbd)
@@ -524,9 +508,7 @@ def test_a_strip_of_the_outer_layer_is_tied_parallel_to_the_grid_behind(seed: in
     beyond the D435's range, with one crossing in range; the back layer is the best grid.
     Refused, the crossing was missed; the strip cut parallel to the grid behind (a cage's
     layers are tied parallel) holds it, and its plane and mid-plane read within 2 deg."""
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", seed, frame)
     result = Perception().run(sim.rgbd)
@@ -544,9 +526,7 @@ def test_the_strip_is_found_among_the_candidates_wherever_it_stands(monkeypatch)
     992/0). With the strip put last among the scored candidates, it is still the one
     chosen, and its crossing is tied."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     real = layers_mod._sparse_outer_in_front
 
@@ -591,9 +571,7 @@ def test_a_thick_bar_front_mesh_reads_both_families_and_is_tied(
     all in front missed). Searched where a grid's family can lie (60 deg on), it reads
     both, and the front mesh is the grid tied, without the rule that backstops it."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     monkeypatch.setattr(layers_mod, "_misread_outer_in_front", lambda *a, **k: None)
     cs, scene, sim = condition_frame("bars_20_32mm", seed, frame)
@@ -614,9 +592,7 @@ def test_an_outer_layer_whose_second_family_was_misread_is_tied(monkeypatch):
     the front layer's 23 missed. The detector run on the front layer reads both of the
     back grid's families there, and it is tied."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     _evidence_second_family_from(monkeypatch, 30.0)
     cs, scene, sim = condition_frame("bars_20_32mm", 894, 0)
@@ -637,9 +613,7 @@ def test_the_layer_behind_outer_bars_with_their_crossings_hidden_is_not_tied(mon
     was tied (2 false crossings). The front layer's bars, both families across the view,
     refuse it."""
     import perception.layers as layers_mod
-    from drivers.sim.conditions import (
-        condition_frame,
-    )
+    from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("occ_plate", 890, 0)
     result = Perception().run(sim.rgbd)
