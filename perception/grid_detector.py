@@ -234,6 +234,10 @@ class GridDetector:
         #: ridges read higher at most crossings (its top stands its diameter above the
         #: back bar's). None without RIDGE_MIN_CROSSINGS crossings read on both bars.
         self.last_front_back_widths_m: tuple[float, float] | None = None
+        #: The front bars' width where the last layer's bars stand apart at its crossings
+        #: (`bars_stand_apart`), the diameter its mid-surface was read with; else None
+        #: (the ridge gap's).
+        self.last_bars_apart_diameter_m: float | None = None
         #: The last layer's mid-surface height model (`mid_height_model`), None when too
         #: few crossings were read.
         self.last_height_model: MidHeightModel | None = None
@@ -327,6 +331,7 @@ class GridDetector:
         p = self.params
         self.last_ridge_diameter_m = None
         self.last_front_back_widths_m = None
+        self.last_bars_apart_diameter_m = None
         self.last_height_model = None
         self.last_mid_plane = None
         self.last_mid_plane_fitted = False
@@ -361,8 +366,21 @@ class GridDetector:
         )
         ridges = self._ridge_heights(mean_h, has, lo, [x for x, _ in kept], a_set, b_set)
         both = np.asarray(np.isfinite(ridges).all(axis=1), dtype=bool)
+        apart_d = None
+        if both.sum() >= RIDGE_MIN_CROSSINGS:
+            gaps = np.abs(ridges[both, 0] - ridges[both, 1])
+            self.last_ridge_diameter_m = float(np.median(gaps))
+            a_front = float(np.median(ridges[both, 0] - ridges[both, 1])) > 0.0
+            front, back = (a_set, b_set) if a_front else (b_set, a_set)
+            self.last_front_back_widths_m = (front.diameter_m, back.diameter_m)
+            on_layer = surface.from_uvh(np.array([[x[0], x[1], 0.0] for x, _ in kept]))
+            px_m = float(np.median(on_layer[:, 2])) / intr.fx
+            apart_d = bars_stand_apart(
+                self.last_ridge_diameter_m, front.diameter_m, back.diameter_m, px_m
+            )
+        self.last_bars_apart_diameter_m = apart_d
         accepted = [
-            (x, float(sc), float(r.min()) if ok else None)
+            (x, float(sc), _mid_reading(r, apart_d) if ok else None)
             for (x, sc), r, ok in zip(kept, ridges, both.tolist(), strict=True)
         ]
         # One mid-plane offset for the layer (the median over its crossings): a single
@@ -370,12 +388,6 @@ class GridDetector:
         offsets = [o for _, _, o in accepted if o is not None]
         offset = float(np.median(offsets)) if offsets else 0.0
         self.last_mid_plane_offset_m = offset
-        if both.sum() >= RIDGE_MIN_CROSSINGS:
-            gaps = np.abs(ridges[both, 0] - ridges[both, 1])
-            self.last_ridge_diameter_m = float(np.median(gaps))
-            a_front = float(np.median(ridges[both, 0] - ridges[both, 1])) > 0.0
-            front, back = (a_set, b_set) if a_front else (b_set, a_set)
-            self.last_front_back_widths_m = (front.diameter_m, back.diameter_m)
         # Each crossing at its own mid-plane height (where its ridges were read).
         mids = surface.from_uvh(
             np.array([[x[0], x[1], o] for x, _, o in accepted if o is not None]).reshape(-1, 3)
@@ -388,7 +400,9 @@ class GridDetector:
         )
         height = mid_height_model(accepted)
         self.last_height_model = height
-        readings = _crossing_mid_readings(ridges, both, self.last_ridge_diameter_m)
+        readings = _crossing_mid_readings(
+            ridges, both, self.last_ridge_diameter_m if apart_d is None else apart_d
+        )
         for (x0, score, _), reading in zip(accepted, readings, strict=True):
             x = self._visible_half_correction(x0, surface, a_set, b_set)
             h = offset if height is None else height(x0)
@@ -908,14 +922,53 @@ def _half_height_widths(
         )
 
 
+#: The ridge gap must exceed the front bars' width by this many pixels at the layer's
+#: distance, and `APART_MIN_M`, before the bars are taken to stand apart: a bar's width
+#: loses a pixel or two at each edge to mixed and flying pixels (a ToF's 16 mm hoops on a
+#: cylinder read 10-12 mm wide, 5 px short), the gap does not.
+APART_MIN_PX = 6.0
+APART_MIN_M = 0.003
+
+
+def bars_stand_apart(
+    gap_m: float, front_width_m: float, back_width_m: float, px_m: float
+) -> float | None:
+    """The front bars' diameter where a layer's two families stand apart at its
+    crossings, else None.
+
+    Where the bars touch, the median gap between the two ridges is the front bar's
+    diameter. Bars bowed each their own way (12-25 mm over a bar) stand apart or cross
+    into each other at each crossing, and over the few bars in a view the median gap
+    reads up to 13 mm more than the bar (20 mm for 10 mm bars): taken as the diameter, it
+    put every crossing 5 mm behind its origin, 5-6 px off in the image 40 deg off axis.
+    There the front family's width (read across its whole visible length) is the
+    diameter: where the gap exceeds it by `APART_MIN_PX` pixels at the layer's distance
+    `px_m` (m per pixel) and by `APART_MIN_M`. A front width under half the back one's is
+    a misread front family (cut short where the bars are hidden), and the gap stands."""
+    excess = gap_m - front_width_m
+    if excess < max(APART_MIN_PX * px_m, APART_MIN_M) or front_width_m < 0.5 * back_width_m:
+        return None
+    return front_width_m
+
+
+def _mid_reading(ridges: npt.NDArray[np.float64], apart_d_m: float | None) -> float:
+    """A crossing's mid-surface height from its two ridges (`_ridge_heights`): the lower
+    ridge (the back bar's top, where the bars touch), or, where the layer's bars stand
+    apart, the mean of the two less half the front bars' diameter `apart_d_m`."""
+    if apart_d_m is None:
+        return float(ridges.min())
+    return float(ridges.mean()) - 0.5 * apart_d_m
+
+
 def _crossing_mid_readings(
     ridges: npt.NDArray[np.float64],
     both: npt.NDArray[np.bool_],
     gap_m: float | None,
 ) -> list[float | None]:
     """Each crossing's own reading of its mid-surface height (`Detection.ridge_mid_cam`):
-    the mean of its two bars' ridges less half the layer's median ridge gap `gap_m`
-    (the front bar's diameter); the lower ridge where the layer has no gap read.
+    the mean of its two bars' ridges less half the front bars' diameter `gap_m` (the
+    layer's median ridge gap, or its front width where the bars stand apart:
+    `bars_stand_apart`); the lower ridge where the layer has no gap read.
 
     The crossing's origin is midway between its two bars' axes, each a radius below its
     ridge, so the mean of the ridges less a diameter's half is it whether the bars touch

@@ -85,15 +85,20 @@ def local_plane(top: TopLayer, item: PerceivedIntersection) -> Plane:
 
 
 def _estimate_items(
-    estimator: FuzzyOrientedEstimator | ReferenceEstimator,
+    estimators: Sequence[tuple[FuzzyOrientedEstimator | ReferenceEstimator, dict[str, object]]],
     frame: RGBDFrame,
     top: TopLayer,
     items: Sequence[PerceivedIntersection],
     design_frame: bool = False,
 ) -> None:
     """Estimate every item's pose from its mask; `cam_T_obj` only where the estimate is ok.
-    `design_frame`: relabel the model frame as the DESIGN §3 intersection frame
-    (`design_intersection_frame`: z toward the camera, x along the bar closer to image x)."""
+
+    `estimators`: the models to try, each with the `pose_info` entries that name it, the
+    first the one the measurement picked: a crossing whose estimate fails the gate with
+    it is tried with the next (`IntersectionPoseStage.candidates`), and keeps the first
+    that passes, else the first model's failed estimate. `design_frame`: relabel the model
+    frame as the DESIGN §3 intersection frame (`design_intersection_frame`: z toward the
+    camera, x along the bar closer to image x)."""
     h, w = frame.shape
     for item in items:
         mask = item.mask.full(h, w)
@@ -102,14 +107,24 @@ def _estimate_items(
             continue
         plane = local_plane(top, item)
         n = np.asarray(plane.n, dtype=np.float64)
-        pose = estimator.estimate(frame, mask, plane)
+        ms = 0.0
+        pose, names = None, estimators[0][1]
+        for k, (estimator, named) in enumerate(estimators):
+            tried = estimator.estimate(frame, mask, plane)
+            ms += tried.ms
+            if k == 0 or tried.ok:
+                pose, names = tried, named
+            if tried.ok:
+                break
+        assert pose is not None
         item.pose_info = {
             "ok": pose.ok,
             "reason": pose.reason,
             "score": pose.score,
             "n_hypotheses": pose.n_hypotheses,
-            "ms": pose.ms,
+            "ms": ms,
             "source": "estimator" if pose.ok else None,
+            **names,
         }
         T = pose.cam_T_obj if pose.ok else None
         if T is not None and design_frame:
@@ -198,6 +213,31 @@ class IntersectionPoseStage:
             return d, d
         return front_m, back_m
 
+    def candidates(self, bars: BarMeasurement) -> list[tuple[float, float]]:
+        """The (front, back) model diameters a crossing is estimated with, in the order
+        tried: `diameters`, then, where the diameter was measured rather than given, one
+        model of both bars at `diameter` (where `diameters` split them), then that a
+        standard size thinner.
+
+        A measured size is a snap of a reading to the nearest standard size, and a
+        reading near the midpoint of two sizes, or a back bar read long, picks the wrong
+        one for the whole frame: ribbed bars read 2-3 mm wide (a 16 mm mesh snapped to
+        20 mm), a D435 at 1.4 m read 8 mm back bars 13 mm (a 10-on-14 model for 10 and 8
+        mm bars). A model wider than the bars as seen fails the render-and-compare gate
+        on most crossings; one a size thinner passes where a wider one does not. Only
+        crossings the first model fails are tried again, so a frame it fits costs the
+        same."""
+        first = self.diameters(bars)
+        out = [first]
+        if self.bar_diameter_m is None:
+            d = self.diameter(bars)
+            k = STANDARD_DIAMETERS_M.index(nearest_standard(d))
+            thinner = STANDARD_DIAMETERS_M[max(0, k - 1)]
+            for pair in ((d, d), (thinner, thinner)):
+                if pair not in out:
+                    out.append(pair)
+        return out
+
     def __call__(
         self,
         frame: RGBDFrame,
@@ -205,8 +245,15 @@ class IntersectionPoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement,
     ) -> None:
-        front, back = self.diameters(bars)
-        _estimate_items(self.estimator(front, back), frame, top, items, design_frame=True)
+        estimators: list[tuple[FuzzyOrientedEstimator | ReferenceEstimator, dict[str, object]]]
+        estimators = [
+            (
+                self.estimator(front, back),
+                {"model_diameters_mm": [round(front * 1e3, 1), round(back * 1e3, 1)]},
+            )
+            for front, back in self.candidates(bars)
+        ]
+        _estimate_items(estimators, frame, top, items, design_frame=True)
 
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
@@ -569,4 +616,4 @@ class ReferencePoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement | None = None,
     ) -> None:
-        _estimate_items(self.estimator, frame, top, items)
+        _estimate_items([(self.estimator, {})], frame, top, items)

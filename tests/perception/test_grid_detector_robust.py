@@ -468,6 +468,25 @@ def test_a_crossings_mid_reading_holds_whether_its_bars_touch_or_not():
     assert _crossing_mid_readings(ridges, both, None)[:3] == [0.0, -0.004, 0.003]
 
 
+def test_bars_standing_apart_are_read_with_the_front_width_not_the_gap():
+    """10 mm bars, bowed each their own way: the ridges' median gap reads 20 mm, the front
+    width 10.2 mm at 1 mm a pixel, so the bars stand apart and the mid-surface is read with
+    the width. A ToF's 16 mm hoops read 10.2 mm wide with a gap of 17.6 mm at 1.55 mm a
+    pixel: under `APART_MIN_PX` pixels, the width is short, the gap stands. Touching bars,
+    and a front family read 5 mm wide against 27 mm (a misread front), keep the gap."""
+    from perception.grid_detector import _mid_reading, bars_stand_apart
+
+    assert bars_stand_apart(0.0203, 0.0102, 0.0097, 0.001) == 0.0102
+    assert bars_stand_apart(0.0176, 0.0102, 0.0155, 0.00155) is None
+    assert bars_stand_apart(0.0105, 0.0102, 0.0097, 0.001) is None
+    assert bars_stand_apart(0.0176, 0.0050, 0.0268, 0.001) is None
+    # A crossing whose front bar (10 mm) stands 8 mm above the back one's top: its
+    # origin is midway between the axes, 4 mm above the back bar's ridge.
+    ridges = np.array([0.0, 0.018])
+    assert _mid_reading(ridges, None) == 0.0
+    assert _mid_reading(ridges, 0.010) == pytest.approx(0.004)
+
+
 def test_arms_hidden_behind_an_occluder_are_out_of_view_not_empty():
     """A pipe in front of the layer hides two arms of a crossing: read as empty, the
     crossing had two of four arms occupied and was refused; hidden, the two in view hold

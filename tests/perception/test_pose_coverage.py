@@ -234,3 +234,32 @@ def test_bowed_bars_crossings_are_reported_where_their_poses_are() -> None:
         for it in result.intersections
     ]
     assert max(moved) > 3.0  # some crossings did move off the detector's pixel
+
+
+@pytest.mark.timeout(60)
+def test_bars_bowed_apart_put_the_layer_at_their_axes_not_the_back_bars_top() -> None:
+    """bent, tuning seed 1482: over the view's few bars, the bows stand the two families
+    apart, and the ridges' median gap read 20 mm for 10 mm bars. Read with it, the layer's
+    mid-plane lay 5 mm behind the crossings (the back bars' tops), every pose with it, and
+    40 deg off the axis 5-6 px off in the image: 10 false and 10 missed of 45. Read with
+    the front bars' width where the gap exceeds it by far: none false, none missed, and
+    the crossings' heights within 2 mm of their origins in the median."""
+    from cell.bench.detect import evaluate_frame
+    from cell.bench.robustness import _matched_pairs
+    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+
+    rng = condition_rng("bent", 1482)
+    cs = draw_condition("bent", 2, rng)
+    scene, sim = next(iter(render_condition(cs, rng)))
+    pipeline = Perception(pose_stage=FuzzyPoseStage())
+    result = pipeline.run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["tp"] >= 40 and ev["fp"] == 0 and ev["fn"] == 0, ev
+    assert pipeline.detector.last_bars_apart_diameter_m is not None  # type: ignore[attr-defined]
+    assert result.layer is not None
+    n = result.layer.plane.n
+    dz = [
+        float((result.intersections[i].cam_T_obj[:3, 3] - tg.cam_T_obj[:3, 3]) @ n)  # type: ignore[index]
+        for i, tg in _matched_pairs(result, sim, scene, cs.noise.min_range_m)
+    ]
+    assert abs(float(np.median(dz))) < 0.002, np.median(dz)

@@ -325,3 +325,61 @@ def test_front_and_back_bars_get_their_own_diameters_where_read_apart() -> None:
     assert one_model(bars(0.0121, 0.0246, 0.0135, width_px=3.0))
     assert one_model(BarMeasurement(0.016, 0.15, 0.016, 9.0))  # front and back not read
     assert IntersectionPoseStage(0.016).diameters(bars(0.0121, 0.0246, 0.0135)) == (0.016, 0.016)
+
+
+def test_a_measured_size_is_tried_again_split_off_and_a_size_thinner() -> None:
+    stage = IntersectionPoseStage()
+    split = BarMeasurement(0.0184, 0.15, 0.0135, 9.0, (0.0121, 0.0246))
+    d = stage.diameter(split)
+    assert stage.candidates(split) == [(0.012, 0.025), (d, d), (0.014, 0.014)] and d == 0.016
+    plain = BarMeasurement(0.0105, 0.15)  # snaps to 8 mm: then 8, then 6 mm
+    assert stage.candidates(plain) == [(0.008, 0.008), (0.006, 0.006)]
+    thinnest = BarMeasurement(0.0075, 0.15)
+    assert stage.candidates(thinnest) == [(0.006, 0.006)]
+    # A size the job gave is the size: nothing else is tried.
+    assert IntersectionPoseStage(0.016).candidates(split) == [(0.016, 0.016)]
+
+
+def test_a_crossing_the_first_model_fails_keeps_the_first_model_that_passes() -> None:
+    from perception.pose.stages import _estimate_items
+
+    def estimate(ok: bool, score: float) -> Any:
+        T = np.eye(4)
+        T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        return SimpleNamespace(
+            ok=ok,
+            cam_T_obj=T,
+            reason="" if ok else f"best render-and-compare score {score:.2f} < 0.3",
+            score=score,
+            n_hypotheses=4,
+            ms=1.5,
+        )
+
+    class Fake:
+        def __init__(self, results: dict[int, bool], score: float) -> None:
+            self.results, self.score, self.calls = results, score, 0
+
+        def estimate(self, _frame: Any, mask: np.ndarray, _plane: Plane) -> Any:
+            self.calls += 1
+            return estimate(self.results[int(mask.sum())], self.score)
+
+    def item(k: int) -> PerceivedIntersection:
+        it = _item(k, 0.1 * k)
+        it.mask = SimpleNamespace(full=lambda h, w, k=k: np.arange(h * w).reshape(h, w) < k + 1)
+        return it
+
+    top: Any = SimpleNamespace(plane=Plane.make([0.0, 0.0, -1.0], 0.8), surface=None)
+    frame: Any = SimpleNamespace(shape=(4, 4))
+    # Crossing k has k + 1 mask pixels: crossing 0 passes the first model, 1 only the
+    # second, 2 only the third, 3 none.
+    first = Fake({1: True, 2: False, 3: False, 4: False}, 0.2)
+    second = Fake({2: True, 3: False, 4: False}, 0.6)
+    third = Fake({3: True, 4: False}, 0.5)
+    items = [item(k) for k in range(4)]
+    models = [(first, {"model": "a"}), (second, {"model": "b"}), (third, {"model": "c"})]
+    _estimate_items(models, frame, top, items)  # type: ignore[arg-type]
+    assert [it.pose_info["model"] for it in items] == ["a", "b", "c", "a"]
+    assert [it.cam_T_obj is not None for it in items] == [True, True, True, False]
+    assert items[3].pose_info["reason"].startswith("best render-and-compare score 0.20")
+    assert [it.pose_info["ms"] for it in items] == [1.5, 3.0, 4.5, 4.5]
+    assert (first.calls, second.calls, third.calls) == (4, 3, 2)
