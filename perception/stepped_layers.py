@@ -238,7 +238,11 @@ def step_between(
     points beside the chosen layer): both sides' planes refitted with one normal
     (`parallel_planes`), moved to the chosen side's mid-plane, the edge along whichever bar
     family (3-D directions) separates the two sides' points best (`_best_cut`); None where
-    neither leaves fewer than `STEP_EDGE_MAX_WRONG` on the wrong side."""
+    neither leaves fewer than `STEP_EDGE_MAX_WRONG` on the wrong side, and where the
+    refitted sides lie less than `STEP_RANGE_M`[0] apart: one layer that the candidate
+    planes cut at a tilt (occ_pipe 1472/1, unseen: a front plane 2.4 deg off, half hidden
+    behind a pipe, put the layer's far half 41 mm behind it, 9 mm once refitted, and the
+    "step" was taken, its surface off the crossings)."""
     fitted = parallel_planes(own_points, beside_points)
     if fitted is not None:
         own_plane, other_plane = fitted
@@ -246,6 +250,8 @@ def step_between(
         behind = float(np.median(base.distance(own_points)))
         step_m = other_plane.d - own_plane.d
         base = Plane(own_plane.n, own_plane.d + behind)
+        if abs(step_m) < STEP_RANGE_M[0]:
+            return None
     flat = PlaneSurface(base)
     own = flat.to_uvh(own_points)[:, :2]
     other = flat.to_uvh(beside_points)[:, :2]

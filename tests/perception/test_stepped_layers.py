@@ -87,6 +87,26 @@ def test_the_edge_runs_along_the_bar_family_that_splits_the_sides() -> None:
     assert step_between(base, own, mixed, 0.09, bars) is None
 
 
+def test_one_layer_cut_by_a_tilted_plane_is_no_step() -> None:
+    """One flat layer whose far half a candidate plane tilted 2.4 deg puts 41 mm off:
+    refitted with one normal, its two halves lie together, and no step is made of them
+    (occ_pipe 1472/1). The same halves 60 mm apart are a step."""
+    rng = np.random.default_rng(4)
+    base = Plane.make([0.0, 0.0, -1.0], 0.75)
+    flat = SteppedSurface(base, np.array([1.0, 0.0]), 0.0, 0.0).flat
+    own_uv = rng.uniform([-0.6, -0.4], [0.05, 0.4], size=(2000, 2))
+    other_uv = rng.uniform([0.12, -0.4], [0.6, 0.4], size=(1500, 2))
+    own = flat.from_uvh(np.c_[own_uv, rng.normal(0.0, 0.002, len(own_uv))])
+    bars = [flat.u_axis, flat.v_axis]
+    for depth_m, stepped in ((0.0, False), (-0.005, False), (-0.06, True)):
+        h = depth_m + rng.normal(0.0, 0.002, len(other_uv))
+        other = flat.from_uvh(np.c_[other_uv, h])
+        s = step_between(base, own, other, 0.041, bars)
+        assert (s is not None) == stepped, depth_m
+        if s is not None:
+            assert s.step_m == pytest.approx(-depth_m, abs=0.003)
+
+
 @pytest.mark.parametrize(("seed", "frame"), [(1318, 0), (1324, 0), (1317, 0), (1360, 0), (1359, 0)])
 def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int) -> None:
     """stepped tuning frames: 1318/0 steps 105 mm forward, as deep as its layer gap, so
@@ -120,15 +140,18 @@ def test_a_flat_cage_is_not_stepped() -> None:
 
 
 @pytest.mark.parametrize(
-    ("condition", "seed", "frame"), [("cylinder", 1339, 1), ("occ_plate", 1337, 0)]
+    ("condition", "seed", "frame"),
+    [("cylinder", 1339, 1), ("occ_plate", 1337, 0), ("occ_pipe", 1472, 1)],
 )
 def test_a_column_cage_or_a_plate_beside_the_layer_is_no_step(
     condition: str, seed: int, frame: int
 ) -> None:
-    """Tuning frames that took a step while it was built: on cylinder 1339/1 the plane
-    behind a column cage and a strip of the cage 58 mm in front of it (36 "crossings", then
-    refused behind the strip: the cage's 7 lost); on occ_plate 1337/0 a plate 0.25 m in
-    front beside the layer (it holds no crossing; 2 of the layer's were lost)."""
+    """Frames that took a step: on cylinder 1339/1 the plane behind a column cage and a
+    strip of the cage 58 mm in front of it (36 "crossings", then refused behind the strip:
+    the cage's 7 lost); on occ_plate 1337/0 a plate 0.25 m in front beside the layer (it
+    holds no crossing; 2 of the layer's were lost); on occ_pipe 1472/1 the layer's own far
+    half, 41 mm behind a front plane tilted 2.4 deg by the pipe hiding the rest (9 mm
+    once refitted: its surface missed a third of the crossings)."""
     cs, scene, sim = condition_frame(condition, seed, frame)
     result = Perception().run(sim.rgbd)
     assert not any(n.startswith("stepped layer:") for n in result.layer_search.notes)
