@@ -19,7 +19,7 @@ The test runs on the invalid-depth mask cut down `DOWNSAMPLE` times, turned thro
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import TYPE_CHECKING
 
@@ -65,6 +65,9 @@ class UnmeasuredBand:
     width_px: float
     span: float
     centre_px: tuple[float, float]
+    #: How many separate runs at this angle pass as bands (the widest is this one): an
+    #: outer layer's bars a spacing apart, or one object.
+    runs: int = 1
 
 
 def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[UnmeasuredBand]:
@@ -111,6 +114,7 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         in_r = np.asarray(turned(np.ones((hs, ws), np.uint8), angle), dtype=np.uint8)
         dep_r = np.asarray(turned(depth, angle), dtype=np.float32)
         best: UnmeasuredBand | None = None
+        passed = 0
         for c0, c1 in runs:
             width = c1 - c0
             if not _far_on_both_sides(dep_r, in_r, c0, c1, layer_distance_m):
@@ -129,9 +133,10 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
             across = cross_section_px(frame, band, 2.0 * max_w * DOWNSAMPLE)
             if across is not None and across > max_w * DOWNSAMPLE:
                 continue
+            passed += 1
             if best is None or band.width_px > best.width_px:
                 best = band
-        return best
+        return None if best is None else replace(best, runs=passed)
 
     for coarse in np.arange(0.0, 180.0, ANGLE_STEP_DEG):
         # A band a few degrees off the coarse angle drifts across its columns along the
@@ -402,6 +407,23 @@ def own_bar(
         if abs(k) <= reach and abs(k - round(k)) <= OWN_BAR_LATTICE_FRACTION:
             return True
     return False
+
+
+def is_lone_band(bands: Sequence[UnmeasuredBand]) -> bool:
+    """Whether `bands` is a single band, the only run at its angle: one object under the
+    range (a pipe, a conduit, a cable, a tool's arm), not an outer layer.
+
+    A cage's outer layer under the range shows its bars a spacing apart or both ways:
+    on the d435_near tuning frames whose front layer lies under the D435's 0.28 m, two
+    directions every time (111/0, 112/0, 121/1), as on cylinder_tof 114/0. The refusals
+    on a lone band were all wrong but one: on flat layers, the front layer's own bar
+    passing under the D435's range in front of the one crossing it shows in range
+    (d435_near 737/0); on column cages, a 60 mm PVC pipe 0.2 m in front on the 512 x 424
+    ToF (55 px wide, under its 64 px limit) and the cage's own near bar passing under the
+    ToF's range (cylinder_tof 112/1, 1404/1). The one right refusal, cylinder_tof 552/1,
+    was a column cage's near bar in front of a cylinder fitted 4 cm off through the near
+    strips, so the pipeline applies this to flat layers only."""
+    return len(bands) == 1 and bands[0].runs == 1
 
 
 def nearest_measured_m(frame: RGBDFrame) -> float | None:

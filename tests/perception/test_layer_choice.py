@@ -481,17 +481,18 @@ def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     beyond its 0.28 m range, a strip with one crossing whose plane reads 10 deg off; the
     back layer behind it is the best grid. It was tied through the front layer: 6 false
     crossings. The strip, carrying the grid's two bar families and spanning the view one
-    way, is the tying layer instead; here its own front bar under the range then refuses
-    it (move the camera back), and nothing is tied."""
+    way, is the tying layer instead. Its own front bar under the range, a lone band of
+    invalid depth in front of it, once refused it too; a lone band is one thing under the
+    range, not an outer layer (`near_occluders.is_lone_band`), and its crossing is tied."""
     import perception.layers as layers_mod
     from drivers.sim.conditions import condition_frame
 
     cs, scene, sim = condition_frame("d435_near", 737, 0)
     result = Perception().run(sim.rgbd)
     assert any(n.startswith("outer layer: the strip at") for n in result.layer_search.notes)
-    assert result.intersections == []
-    assert any(d.startswith("bars in front without depth") for d in result.diagnostics)
-    assert evaluate_frame(result, sim, scene, cs.noise.min_range_m)["fp"] == 0
+    assert any(d.startswith("clutter under range: one band") for d in result.diagnostics)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["tp"] == 1 and ev["fp"] == 0 and ev["fn"] == 0
     # Without the rule, the strip's bars still refuse the layer behind it
     # (`_outer_bars_in_front`); without both, that layer is tied.
     monkeypatch.setattr(layers_mod, "_sparse_outer_in_front", lambda *a, **k: None)

@@ -46,6 +46,26 @@ def test_bars_under_range_are_found_across_the_view():
     assert len(bands_in_front(_frame(depth), surface, _layer_points(0.55))) >= 2
 
 
+def test_a_lone_band_is_one_thing_and_an_outer_layer_shows_more():
+    """One conduit under the range along the bars: a lone band. Two bars a spacing apart
+    the same way: one band (the widest) with both runs; bars both ways: two bands."""
+    from perception.near_occluders import is_lone_band
+
+    conduit = _wall(1.5)
+    conduit[:, 600:640] = 0.0
+    (band,) = unmeasured_bands(_frame(conduit), 0.55)
+    assert band.runs == 1 and is_lone_band([band])
+    two = _wall(1.5)
+    two[:, 400:426] = 0.0
+    two[:, 700:728] = 0.0  # 0.15 m apart at 0.45 m
+    (band,) = unmeasured_bands(_frame(two), 0.55)
+    assert band.runs == 2 and not is_lone_band([band])
+    two[300:326, :] = 0.0
+    bands = unmeasured_bands(_frame(two), 0.55)
+    assert len(bands) == 2 and not is_lone_band(bands)
+    assert not is_lone_band([])
+
+
 def test_bars_under_range_between_the_coarse_angles_are_found():
     """A vertical bar 32 px wide turned 2.6 deg (a yawed, rolled cage at 0.26 m, d435_near
     tuning seed 126): at the 5 deg steps it drifts 33 px across its columns over the
