@@ -17,11 +17,26 @@ from drivers.sim.conditions import (
 from perception.pipeline import Perception
 from perception.planes import Plane
 from perception.stepped_layers import SteppedSurface, step_between
+from perception.surfaces import PlaneSurface
 
 
 def _surface(step_m: float = 0.1) -> SteppedSurface:
     base = Plane.make([0.05, -0.02, -1.0], 0.8)
     return SteppedSurface(base, np.array([1.0, 0.0]), 0.1, step_m)
+
+
+def _two_sides(
+    seed: int, d_m: float, cut_u_m: tuple[float, float], counts: tuple[int, int]
+) -> tuple[np.random.Generator, Plane, PlaneSurface, np.ndarray, np.ndarray]:
+    """A plane facing the camera `d_m` away and (u, v) points of its two sides, the first
+    up to u = `cut_u_m`[0], the second from `cut_u_m`[1] (`counts` of each), and the
+    generator they were drawn from."""
+    rng = np.random.default_rng(seed)
+    base = Plane.make([0.0, 0.0, -1.0], d_m)
+    flat = SteppedSurface(base, np.array([1.0, 0.0]), 0.0, 0.0).flat
+    first = rng.uniform([-0.6, -0.4], [cut_u_m[0], 0.4], size=(counts[0], 2))
+    second = rng.uniform([cut_u_m[1], -0.4], [0.6, 0.4], size=(counts[1], 2))
+    return rng, base, flat, first, second
 
 
 def test_a_stepped_cage_steps_between_two_bars_and_keeps_its_crossing_frames() -> None:
@@ -91,11 +106,7 @@ def test_one_layer_cut_by_a_tilted_plane_is_no_step() -> None:
     """One flat layer whose far half a candidate plane tilted 2.4 deg puts 41 mm off:
     refitted with one normal, its two halves lie together, and no step is made of them
     (occ_pipe 1472/1). The same halves 60 mm apart are a step."""
-    rng = np.random.default_rng(4)
-    base = Plane.make([0.0, 0.0, -1.0], 0.75)
-    flat = SteppedSurface(base, np.array([1.0, 0.0]), 0.0, 0.0).flat
-    own_uv = rng.uniform([-0.6, -0.4], [0.05, 0.4], size=(2000, 2))
-    other_uv = rng.uniform([0.12, -0.4], [0.6, 0.4], size=(1500, 2))
+    rng, base, flat, own_uv, other_uv = _two_sides(4, 0.75, (0.05, 0.12), (2000, 1500))
     own = flat.from_uvh(np.c_[own_uv, rng.normal(0.0, 0.002, len(own_uv))])
     bars = [flat.u_axis, flat.v_axis]
     for depth_m, stepped in ((0.0, False), (-0.005, False), (-0.06, True)):
@@ -189,11 +200,7 @@ def test_a_plane_bridging_a_step_is_split_into_its_two_sides() -> None:
     on one flat side."""
     from perception.stepped_layers import split_sides
 
-    rng = np.random.default_rng(8)
-    base = Plane.make([0.0, 0.0, -1.0], 0.7)
-    flat = SteppedSurface(base, np.array([1.0, 0.0]), 0.0, 0.0).flat
-    near_uv = rng.uniform([-0.6, -0.4], [0.1, 0.4], size=(3000, 2))
-    far_uv = rng.uniform([0.1, -0.4], [0.6, 0.4], size=(2000, 2))
+    rng, base, flat, near_uv, far_uv = _two_sides(8, 0.7, (0.1, 0.1), (3000, 2000))
     near = flat.from_uvh(np.c_[near_uv, rng.normal(0.0, 0.002, len(near_uv))])
     far = flat.from_uvh(np.c_[far_uv, rng.normal(-0.05, 0.002, len(far_uv))])
     bars = [flat.u_axis, flat.v_axis]
