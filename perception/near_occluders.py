@@ -33,8 +33,20 @@ from perception.surfaces import PlaneSurface, Surface
 if TYPE_CHECKING:
     from perception.grid_detector import BarSet
 
-#: The invalid-depth mask is tested at 1/DOWNSAMPLE of the frame's resolution.
+#: The invalid-depth mask is tested at 1/DOWNSAMPLE of the resolution of a camera of
+#: `REFERENCE_FX_PX` (fewer times on a camera of a shorter focal length, in proportion).
 DOWNSAMPLE = 4
+#: The focal length (px) the pixel sizes here were set on: the D435 at 1280 x 720. A band
+#: is a size seen from the camera (an angle), not a number of pixels: on a camera of focal
+#: length f the pixel sizes are scaled by f / REFERENCE_FX_PX. Sized in pixels of any
+#: camera, a 512 x 424 ToF (f 365) missed 6 mm bars under its 0.5 m range (7.5 px at
+#: 0.4 m on the 640 x 576's f 504, under 12 px: the layer behind was tied through them),
+#: and took a 60 mm pipe 0.4 m away (55 px, under 0.15 of its 424 px short side) for a
+#: bar in front.
+REFERENCE_FX_PX = 910.0
+#: ... and the short side of that camera's image (px), which `BAND_MAX_WIDTH_FRACTION`
+#: is a share of.
+REFERENCE_SHORT_SIDE_PX = 720.0
 ANGLE_STEP_DEG = 5.0
 #: A coarse angle with a run of columns this invalid is searched again in these steps.
 NOMINATE_FRACTION = 0.4
@@ -46,8 +58,8 @@ BAND_LENGTH_FRACTION = 0.6
 #: A band is at least this wide (full-resolution pixels): a 6 mm bar at a D4xx's 0.28 m
 #: minimum range is 19 px wide; speckle and thin-structure losses are narrower.
 BAND_MIN_WIDTH_PX = 12.0
-#: ... and at most this share of the image's short side (a wall or a board out of range is
-#: not a bar).
+#: ... and at most this share of the reference camera's short side (108 px: a wall or a
+#: board out of range is not a bar; a 32 mm bar 0.27 m away is as wide).
 BAND_MAX_WIDTH_FRACTION = 0.15
 #: The measured depth beside a band must lie this far (m) behind the chosen layer...
 SHADOW_MARGIN_M = 0.03
@@ -74,15 +86,17 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
     """Bands of invalid depth in front of a layer `layer_distance_m` from the camera
     (module docstring): at most one per direction, the widest."""
     h, w = frame.shape
-    hs, ws = max(1, h // DOWNSAMPLE), max(1, w // DOWNSAMPLE)
+    scale = frame.intrinsics.fx / REFERENCE_FX_PX
+    ds = max(1, int(round(DOWNSAMPLE * scale)))
+    hs, ws = max(1, h // ds), max(1, w // ds)
     invalid = cv2.resize((~frame.valid).astype(np.uint8), (ws, hs), interpolation=cv2.INTER_AREA)
     depth = cv2.resize(
         np.where(frame.valid, frame.depth_m, 0.0).astype(np.float32),
         (ws, hs),
         interpolation=cv2.INTER_NEAREST,
     )
-    min_w = BAND_MIN_WIDTH_PX / DOWNSAMPLE
-    max_w = BAND_MAX_WIDTH_FRACTION * min(hs, ws)
+    min_w = BAND_MIN_WIDTH_PX * scale / ds
+    max_w = BAND_MAX_WIDTH_FRACTION * REFERENCE_SHORT_SIDE_PX * scale / ds
     found: list[UnmeasuredBand] = []
     size = int(np.ceil(np.hypot(hs, ws)))
 
@@ -126,12 +140,12 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
             u, v = back @ np.array([col, row, 1.0])
             band = UnmeasuredBand(
                 float(angle),
-                width * DOWNSAMPLE,
+                width * ds,
                 float(length[c0:c1].mean() / full),
-                (float(u) * DOWNSAMPLE, float(v) * DOWNSAMPLE),
+                (float(u) * ds, float(v) * ds),
             )
-            across = cross_section_px(frame, band, 2.0 * max_w * DOWNSAMPLE)
-            if across is not None and across > max_w * DOWNSAMPLE:
+            across = cross_section_px(frame, band, 2.0 * max_w * ds)
+            if across is not None and across > max_w * ds:
                 continue
             passed += 1
             if best is None or band.width_px > best.width_px:
