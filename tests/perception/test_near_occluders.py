@@ -66,6 +66,23 @@ def test_a_lone_band_is_one_thing_and_an_outer_layer_shows_more():
     assert not is_lone_band([])
 
 
+def test_band_sizes_are_angles_seen_from_the_camera_not_pixels():
+    """On a 512 x 424 ToF (focal length 365 px): a 60 mm pipe 0.4 m away, 55 px wide, is
+    wider than a band (43 px: the D435's 108 px at its 910 px focal length), though under
+    0.15 of the image's 424 px short side; a 16 mm bar 0.42 m away (14 px) is a band."""
+    tof = CameraIntrinsics(fx=365.0, fy=365.0, cx=256.0, cy=212.0, width=512, height=424)
+    rng = np.random.default_rng(2)
+
+    def frame(c0: int, c1: int) -> RGBDFrame:
+        depth = 1.5 + rng.normal(0.0, 0.002, (tof.height, tof.width))
+        depth[:, c0:c1] = 0.0
+        return RGBDFrame(np.full((*depth.shape, 3), 90, np.uint8), depth.astype(np.float32), tof)
+
+    assert unmeasured_bands(frame(230, 285), 0.6) == []
+    (bar,) = unmeasured_bands(frame(250, 264), 0.6)
+    assert bar.angle_deg == 90.0 and 10.0 <= bar.width_px <= 18.0
+
+
 def test_bars_under_range_between_the_coarse_angles_are_found():
     """A vertical bar 32 px wide turned 2.6 deg (a yawed, rolled cage at 0.26 m, d435_near
     tuning seed 126): at the 5 deg steps it drifts 33 px across its columns over the
