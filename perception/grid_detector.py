@@ -948,6 +948,8 @@ def bars_stand_apart(
     excess = gap_m - front_width_m
     if excess < max(APART_MIN_PX * px_m, APART_MIN_M) or front_width_m < 0.5 * back_width_m:
         return None
+    if front_width_m <= 0.0:  # no width read: nothing to read the layer with
+        return None
     return front_width_m
 
 

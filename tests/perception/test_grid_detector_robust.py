@@ -480,6 +480,7 @@ def test_bars_standing_apart_are_read_with_the_front_width_not_the_gap():
     assert bars_stand_apart(0.0176, 0.0102, 0.0155, 0.00155) is None
     assert bars_stand_apart(0.0105, 0.0102, 0.0097, 0.001) is None
     assert bars_stand_apart(0.0176, 0.0050, 0.0268, 0.001) is None
+    assert bars_stand_apart(0.0203, 0.0, 0.0, 0.001) is None  # no widths read
     # A crossing whose front bar (10 mm) stands 8 mm above the back one's top: its
     # origin is midway between the axes, 4 mm above the back bar's ridge.
     ridges = np.array([0.0, 0.018])
