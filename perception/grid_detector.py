@@ -379,10 +379,10 @@ class GridDetector:
                 self.last_ridge_diameter_m, front.diameter_m, back.diameter_m, px_m
             )
         self.last_bars_apart_diameter_m = apart_d
-        accepted = [
-            (x, float(sc), _mid_reading(r, apart_d) if ok else None)
-            for (x, sc), r, ok in zip(kept, ridges, both.tolist(), strict=True)
-        ]
+        # The mid-plane's readings: each crossing's lower ridge (the back bar's top, where
+        # the bars touch), or its mid reading with the front width where they stand apart.
+        lows = _crossing_mid_readings(ridges, both, apart_d)
+        accepted = [(x, float(sc), o) for (x, sc), o in zip(kept, lows, strict=True)]
         # One mid-plane offset for the layer (the median over its crossings): a single
         # crossing's ridge reading is noisy (+-2.5 mm), the layer's is not.
         offsets = [o for _, _, o in accepted if o is not None]
@@ -400,8 +400,10 @@ class GridDetector:
         )
         height = mid_height_model(accepted)
         self.last_height_model = height
-        readings = _crossing_mid_readings(
-            ridges, both, self.last_ridge_diameter_m if apart_d is None else apart_d
+        readings = (
+            lows
+            if apart_d is not None
+            else _crossing_mid_readings(ridges, both, self.last_ridge_diameter_m)
         )
         for (x0, score, _), reading in zip(accepted, readings, strict=True):
             x = self._visible_half_correction(x0, surface, a_set, b_set)
@@ -945,21 +947,11 @@ def bars_stand_apart(
     diameter: where the gap exceeds it by `APART_MIN_PX` pixels at the layer's distance
     `px_m` (m per pixel) and by `APART_MIN_M`. A front width under half the back one's is
     a misread front family (cut short where the bars are hidden), and the gap stands."""
-    excess = gap_m - front_width_m
-    if excess < max(APART_MIN_PX * px_m, APART_MIN_M) or front_width_m < 0.5 * back_width_m:
-        return None
-    if front_width_m <= 0.0:  # no width read: nothing to read the layer with
+    # No width read (0) is no diameter to read the layer with.
+    misread = front_width_m <= 0.0 or front_width_m < 0.5 * back_width_m
+    if misread or gap_m - front_width_m < max(APART_MIN_PX * px_m, APART_MIN_M):
         return None
     return front_width_m
-
-
-def _mid_reading(ridges: npt.NDArray[np.float64], apart_d_m: float | None) -> float:
-    """A crossing's mid-surface height from its two ridges (`_ridge_heights`): the lower
-    ridge (the back bar's top, where the bars touch), or, where the layer's bars stand
-    apart, the mean of the two less half the front bars' diameter `apart_d_m`."""
-    if apart_d_m is None:
-        return float(ridges.min())
-    return float(ridges.mean()) - 0.5 * apart_d_m
 
 
 def _crossing_mid_readings(

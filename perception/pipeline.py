@@ -247,36 +247,40 @@ class Perception:
                 bar_sets,
                 clutter=across if top.surface is None else None,
             )
-            # A lone band along a flat layer's bars is one object too (a conduit run along
-            # them), not an outer layer. Not on a curved one: there it was the column
-            # cage's own near bar passing under the range, the cylinder fitted through the
-            # strips in front of the far side off by 4 cm (cylinder_tof 552/1).
-            lone = top.surface is None and is_lone_band(in_front)
-            strip = None
-            if across or lone:
-                strip = strip_in_front(top, search.scored, p.layer)
-            if across and strip is not None:
+            # A lone band along a flat layer's bars is clutter too (a conduit run along
+            # them, the layer's own bar passing under the range), not an outer layer. Not
+            # on a curved one: there it was the column cage's own near bar, the cylinder
+            # fitted through the strips in front of the far side off by 4 cm
+            # (cylinder_tof 552/1).
+            lone = top.surface is None and not across and is_lone_band(in_front)
+            if lone:
+                across, in_front = in_front, []
+            if across and strip_in_front(top, search.scored, p.layer) is not None:
                 in_front = sorted(in_front + across, key=lambda b: b.angle_deg)
                 across = []
             if across and not in_front:
+                angles = ", ".join(f"{b.angle_deg:.0f}" for b in across)
+                if lone:
+                    seen = (
+                        f"one band of invalid depth crosses the view ({angles} deg, "
+                        f"{across[0].width_px:.0f} px wide)"
+                    )
+                    why = (
+                        "alone: one thing nearer than the camera measures (a pipe, a "
+                        "conduit, a bar of the layer itself passing under the range), not an "
+                        "outer layer, whose bars show a spacing apart or both ways"
+                    )
+                else:
+                    seen = f"{len(across)} band(s) of invalid depth cross the view ({angles} deg)"
+                    why = (
+                        "not along its bars: something nearer than the camera measures (a "
+                        "pipe, a cable), not a layer"
+                    )
                 diagnostics.append(
-                    f"clutter under range: {len(across)} band(s) of invalid depth cross the "
-                    f"view ({', '.join(f'{b.angle_deg:.0f}' for b in across)} deg) in front of "
-                    f"the tying layer at {_layer_distance_m(top):.2f} m, not along its bars: "
-                    "something nearer than the camera measures (a pipe, a cable), not a "
-                    "layer; the tool's path is checked against the cage, not against it"
+                    f"clutter under range: {seen} in front of the tying layer at "
+                    f"{_layer_distance_m(top):.2f} m, {why}; the tool's path is checked "
+                    "against the cage, not against it"
                 )
-            if lone and not across and strip is None:
-                diagnostics.append(
-                    f"clutter under range: one band of invalid depth crosses the view "
-                    f"({in_front[0].angle_deg:.0f} deg, {in_front[0].width_px:.0f} px wide) in "
-                    f"front of the tying layer at {_layer_distance_m(top):.2f} m, alone: one "
-                    "thing nearer than the camera measures (a pipe, a conduit, a bar of the "
-                    "layer itself passing under the range), not an outer layer, whose bars "
-                    "show a spacing apart or both ways; the tool's path is checked against "
-                    "the cage, not against it"
-                )
-                in_front = []
             if in_front:
                 diagnostics.append(
                     f"bars in front without depth: {len(in_front)} band(s) of invalid depth "

@@ -246,12 +246,12 @@ def step_between(
     fitted = parallel_planes(own_points, beside_points)
     if fitted is not None:
         own_plane, other_plane = fitted
-        # The mid-plane lies behind the visible bar surfaces the points are on.
-        behind = float(np.median(base.distance(own_points)))
         step_m = other_plane.d - own_plane.d
-        base = Plane(own_plane.n, own_plane.d + behind)
         if abs(step_m) < STEP_RANGE_M[0]:
             return None
+        # The mid-plane lies behind the visible bar surfaces the points are on.
+        behind = float(np.median(base.distance(own_points)))
+        base = Plane(own_plane.n, own_plane.d + behind)
     flat = PlaneSurface(base)
     own = flat.to_uvh(own_points)[:, :2]
     other = flat.to_uvh(beside_points)[:, :2]

@@ -22,6 +22,7 @@ and spacing, None where not measured), it fills each item's `cam_T_obj` and `pos
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from functools import partial
 
 import numpy as np
 import numpy.typing as npt
@@ -84,8 +85,14 @@ def local_plane(top: TopLayer, item: PerceivedIntersection) -> Plane:
     return top.plane if top.surface is None else top.surface.tangent_plane(item.point_cam)
 
 
+#: A model to estimate crossings with: a function that gives its (cached) estimator, built
+#: only when a crossing needs it (a new model takes 130-220 ms), and the `pose_info`
+#: entries that name it.
+ModelTry = tuple[Callable[[], FuzzyOrientedEstimator | ReferenceEstimator], dict[str, object]]
+
+
 def _estimate_items(
-    estimators: Sequence[tuple[FuzzyOrientedEstimator | ReferenceEstimator, dict[str, object]]],
+    models: Sequence[ModelTry],
     frame: RGBDFrame,
     top: TopLayer,
     items: Sequence[PerceivedIntersection],
@@ -93,12 +100,12 @@ def _estimate_items(
 ) -> None:
     """Estimate every item's pose from its mask; `cam_T_obj` only where the estimate is ok.
 
-    `estimators`: the models to try, each with the `pose_info` entries that name it, the
-    first the one the measurement picked: a crossing whose estimate fails the gate with
-    it is tried with the next (`IntersectionPoseStage.candidates`), and keeps the first
-    that passes, else the first model's failed estimate. `design_frame`: relabel the model
-    frame as the DESIGN §3 intersection frame (`design_intersection_frame`: z toward the
-    camera, x along the bar closer to image x)."""
+    `models`: the models to try, the first the one the measurement picked: a crossing
+    whose estimate fails the gate with it is tried with the next
+    (`IntersectionPoseStage.candidates`), and keeps the first that passes, else the first
+    model's failed estimate. `design_frame`: relabel the model frame as the DESIGN §3
+    intersection frame (`design_intersection_frame`: z toward the camera, x along the bar
+    closer to image x)."""
     h, w = frame.shape
     for item in items:
         mask = item.mask.full(h, w)
@@ -107,16 +114,16 @@ def _estimate_items(
             continue
         plane = local_plane(top, item)
         n = np.asarray(plane.n, dtype=np.float64)
-        ms = 0.0
-        pose, names = None, estimators[0][1]
-        for k, (estimator, named) in enumerate(estimators):
-            tried = estimator.estimate(frame, mask, plane)
-            ms += tried.ms
-            if k == 0 or tried.ok:
-                pose, names = tried, named
-            if tried.ok:
+        first, names = models[0]
+        pose = first().estimate(frame, mask, plane)
+        ms = pose.ms
+        for estimator, named in models[1:]:
+            if pose.ok:
                 break
-        assert pose is not None
+            tried = estimator().estimate(frame, mask, plane)
+            ms += tried.ms
+            if tried.ok:
+                pose, names = tried, named
         item.pose_info = {
             "ok": pose.ok,
             "reason": pose.reason,
@@ -245,15 +252,14 @@ class IntersectionPoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement,
     ) -> None:
-        estimators: list[tuple[FuzzyOrientedEstimator | ReferenceEstimator, dict[str, object]]]
-        estimators = [
+        models: list[ModelTry] = [
             (
-                self.estimator(front, back),
+                partial(self.estimator, front, back),
                 {"model_diameters_mm": [round(front * 1e3, 1), round(back * 1e3, 1)]},
             )
             for front, back in self.candidates(bars)
         ]
-        _estimate_items(estimators, frame, top, items, design_frame=True)
+        _estimate_items(models, frame, top, items, design_frame=True)
 
 
 def _row_direction(points: F64, normal: F64, spacing_hint_m: float) -> F64 | None:
@@ -616,4 +622,4 @@ class ReferencePoseStage:
         items: list[PerceivedIntersection],
         bars: BarMeasurement | None = None,
     ) -> None:
-        _estimate_items([(self.estimator, {})], frame, top, items)
+        _estimate_items([(lambda: self.estimator, {})], frame, top, items)

@@ -474,7 +474,7 @@ def test_bars_standing_apart_are_read_with_the_front_width_not_the_gap():
     the width. A ToF's 16 mm hoops read 10.2 mm wide with a gap of 17.6 mm at 1.55 mm a
     pixel: under `APART_MIN_PX` pixels, the width is short, the gap stands. Touching bars,
     and a front family read 5 mm wide against 27 mm (a misread front), keep the gap."""
-    from perception.grid_detector import _mid_reading, bars_stand_apart
+    from perception.grid_detector import _crossing_mid_readings, bars_stand_apart
 
     assert bars_stand_apart(0.0203, 0.0102, 0.0097, 0.001) == 0.0102
     assert bars_stand_apart(0.0176, 0.0102, 0.0155, 0.00155) is None
@@ -483,9 +483,9 @@ def test_bars_standing_apart_are_read_with_the_front_width_not_the_gap():
     assert bars_stand_apart(0.0203, 0.0, 0.0, 0.001) is None  # no widths read
     # A crossing whose front bar (10 mm) stands 8 mm above the back one's top: its
     # origin is midway between the axes, 4 mm above the back bar's ridge.
-    ridges = np.array([0.0, 0.018])
-    assert _mid_reading(ridges, None) == 0.0
-    assert _mid_reading(ridges, 0.010) == pytest.approx(0.004)
+    ridges, both = np.array([[0.0, 0.018]]), np.array([True])
+    assert _crossing_mid_readings(ridges, both, None) == [0.0]
+    assert _crossing_mid_readings(ridges, both, 0.010)[0] == pytest.approx(0.004)
 
 
 def test_arms_hidden_behind_an_occluder_are_out_of_view_not_empty():

@@ -246,11 +246,9 @@ def test_bars_bowed_apart_put_the_layer_at_their_axes_not_the_back_bars_top() ->
     the crossings' heights within 2 mm of their origins in the median."""
     from cell.bench.detect import evaluate_frame
     from cell.bench.robustness import _matched_pairs
-    from drivers.sim.conditions import condition_rng, draw_condition, render_condition
+    from drivers.sim.conditions import condition_frame
 
-    rng = condition_rng("bent", 1482)
-    cs = draw_condition("bent", 2, rng)
-    scene, sim = next(iter(render_condition(cs, rng)))
+    cs, scene, sim = condition_frame("bent", 1482, 0)
     pipeline = Perception(pose_stage=FuzzyPoseStage())
     result = pipeline.run(sim.rgbd)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)

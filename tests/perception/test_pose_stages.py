@@ -376,7 +376,11 @@ def test_a_crossing_the_first_model_fails_keeps_the_first_model_that_passes() ->
     second = Fake({2: True, 3: False, 4: False}, 0.6)
     third = Fake({3: True, 4: False}, 0.5)
     items = [item(k) for k in range(4)]
-    models = [(first, {"model": "a"}), (second, {"model": "b"}), (third, {"model": "c"})]
+    models = [
+        (lambda: first, {"model": "a"}),
+        (lambda: second, {"model": "b"}),
+        (lambda: third, {"model": "c"}),
+    ]
     _estimate_items(models, frame, top, items)  # type: ignore[arg-type]
     assert [it.pose_info["model"] for it in items] == ["a", "b", "c", "a"]
     assert [it.cam_T_obj is not None for it in items] == [True, True, True, False]
