@@ -34,6 +34,16 @@ COLOR_RESOLUTIONS = {
 }
 
 
+#: The depth's minimum range (m) in each depth mode (the Azure Kinect's hardware
+#: specification: 0.5 m in the narrow modes, 0.25 m in the wide ones).
+DEPTH_MODE_MIN_RANGE_M = {
+    "NFOV_2X2BINNED": 0.5,
+    "NFOV_UNBINNED": 0.5,
+    "WFOV_2X2BINNED": 0.25,
+    "WFOV_UNBINNED": 0.25,
+}
+
+
 @dataclass(frozen=True)
 class KinectConfig:
     device_id: int = 0
@@ -54,6 +64,7 @@ def assemble_frame(
     intrinsics: CameraIntrinsics,
     stamp_s: float,
     frame_id: str = "camera",
+    min_range_m: float | None = None,
 ) -> RGBDFrame:
     """An RGBDFrame from a capture's BGRA colour and its colour-aligned depth in mm."""
     color = np.asarray(color_bgra)
@@ -69,6 +80,7 @@ def assemble_frame(
         intrinsics=intrinsics,
         stamp_s=stamp_s,
         frame_id=frame_id,
+        min_range_m=min_range_m,
     )
 
 
@@ -80,6 +92,13 @@ class KinectCamera(RGBDCamera):
             raise DriverConfigError(
                 f"KinectConfig.color_height={config.color_height}: expected one of "
                 f"{sorted(COLOR_RESOLUTIONS)}"
+            )
+        if config.depth_mode not in DEPTH_MODE_MIN_RANGE_M:
+            from drivers.errors import DriverConfigError
+
+            raise DriverConfigError(
+                f"KinectConfig.depth_mode={config.depth_mode!r}: expected one of "
+                f"{sorted(DEPTH_MODE_MIN_RANGE_M)}"
             )
         self.config = config
         self._k4a_mod = import_sdk("pyk4a", "kinect")
@@ -152,7 +171,13 @@ class KinectCamera(RGBDCamera):
         self._last_stamp_us = stamp_us
         self._stats.received += 1
         try:
-            frame = assemble_frame(color, depth, self.intrinsics, stamp_s)
+            frame = assemble_frame(
+                color,
+                depth,
+                self.intrinsics,
+                stamp_s,
+                min_range_m=DEPTH_MODE_MIN_RANGE_M[self.config.depth_mode],
+            )
         except FrameError as err:
             self._stats.decode_errors += 1
             raise CameraError(f"Azure Kinect frame is invalid: {err}") from None

@@ -51,6 +51,42 @@ class RealSenseConfig:
     height: int = 720
     fps: int = 30
     timeout_s: float = 1.0
+    #: The depth's minimum range (m) to tell perception; None = computed on connect from
+    #: the device's baseline and depth focal length (`stereo_min_range_m`). Set it where
+    #: the disparity shift is changed in advanced mode.
+    min_range_m: float | None = None
+
+
+#: Disparities a D4xx searches (px, at zero disparity shift): nearer than the depth where a
+#: point's disparity exceeds it, the camera measures nothing.
+D4XX_DISPARITY_SEARCH_PX = 126
+
+
+def stereo_min_range_m(depth_fx_px: float, baseline_m: float, disparity_shift_px: int = 0) -> float:
+    """A stereo camera's minimum range: the depth of the largest disparity it searches,
+    focal length x baseline / (search range + shift) (Intel's MinZ; about 0.28 m for a D435
+    at 1280 x 720, shorter at lower resolutions, in proportion)."""
+    if not (depth_fx_px > 0 and baseline_m > 0 and disparity_shift_px >= 0):
+        raise FrameError(
+            f"stereo minimum range: focal length {depth_fx_px!r} px, baseline {baseline_m!r} m "
+            f"and disparity shift {disparity_shift_px!r} px must be positive (the shift >= 0)"
+        )
+    return float(depth_fx_px * baseline_m / (D4XX_DISPARITY_SEARCH_PX + disparity_shift_px))
+
+
+def device_min_range_m(rs: Any, sensor: Any, depth_fx_px: float) -> float | None:
+    """A connected D4xx's minimum range from its depth sensor's stereo baseline option
+    (mm) and the depth stream's focal length, or None (logged) where the firmware does not
+    report a baseline. `rs` is the pyrealsense2 module."""
+    option = getattr(getattr(rs, "option", None), "stereo_baseline", None)
+    if option is None or not sensor.supports(option):
+        log.warning(
+            "RealSense: no stereo baseline reported; perception is not told the minimum "
+            "range (set min_range_m in the camera config)"
+        )
+        return None
+    baseline_m = abs(float(sensor.get_option(option))) / 1000.0
+    return stereo_min_range_m(depth_fx_px, baseline_m)
 
 
 def intrinsics_from_rs(rs_intrinsics: Any) -> CameraIntrinsics:
@@ -87,6 +123,7 @@ def assemble_frame(
     intrinsics: CameraIntrinsics,
     stamp_s: float,
     frame_id: str = "camera",
+    min_range_m: float | None = None,
 ) -> RGBDFrame:
     """An RGBDFrame from aligned SDK arrays: RGB8 colour and raw uint16 depth units."""
     color = np.asarray(color_rgb)
@@ -99,17 +136,26 @@ def assemble_frame(
         intrinsics=intrinsics,
         stamp_s=stamp_s,
         frame_id=frame_id,
+        min_range_m=min_range_m,
     )
 
 
 class RealSenseCamera(RGBDCamera):
     def __init__(self, config: RealSenseConfig) -> None:
+        r = config.min_range_m
+        if r is not None and not (np.isfinite(r) and r >= 0.0):
+            from drivers.errors import DriverConfigError
+
+            raise DriverConfigError(
+                f"RealSenseConfig.min_range_m={r!r}: expected metres >= 0, or none (from the device)"
+            )
         self.config = config
         self._rs = import_sdk("pyrealsense2", "realsense")
         self._pipeline: Any = None
         self._align: Any = None
         self._intrinsics: CameraIntrinsics | None = None
         self._depth_scale_mm = 1.0
+        self._min_range_m: float | None = None
         self._last_number: int | None = None
         self._stats = CameraStats()
 
@@ -132,8 +178,20 @@ class RealSenseCamera(RGBDCamera):
         self._depth_scale_mm = depth_scale_mm_from_rs(sensor.get_depth_scale())
         color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
         self._intrinsics = intrinsics_from_rs(color_profile.get_intrinsics())
+        self._min_range_m = c.min_range_m
+        if self._min_range_m is None:
+            depth_profile = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+            self._min_range_m = device_min_range_m(
+                rs, sensor, float(depth_profile.get_intrinsics().fx)
+            )
         self._align = rs.align(rs.stream.color)
         self._pipeline = pipeline
+
+    @property
+    def min_range_m(self) -> float | None:
+        """The depth's minimum range (m) its frames carry; None before connect or where
+        not known."""
+        return self._min_range_m
 
     def close(self) -> None:
         pipeline, self._pipeline = self._pipeline, None
@@ -177,6 +235,7 @@ class RealSenseCamera(RGBDCamera):
                 self._depth_scale_mm,
                 self.intrinsics,
                 stamp_s,
+                min_range_m=self._min_range_m,
             )
         except FrameError as err:
             self._stats.decode_errors += 1

@@ -106,7 +106,12 @@ def _coerce(owner: str, key: str, hint: Any, raw: Any) -> Any:
     if origin is tuple and isinstance(raw, list):
         return _tuples(raw)
     if origin in (typing.Union, types.UnionType):
-        return raw
+        args = typing.get_args(hint)
+        if raw is None and type(None) in args:
+            return None
+        # An optional value (`float | None`) is checked as the one type it may be.
+        others = [a for a in args if a is not type(None)]
+        return _coerce(owner, key, others[0], raw) if len(others) == 1 else raw
     if hint is float and isinstance(raw, int) and not isinstance(raw, bool):
         return float(raw)
     if isinstance(hint, type) and hint in (int, float, str, bool) and not isinstance(raw, hint):

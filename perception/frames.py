@@ -142,6 +142,8 @@ class RGBDFrame:
 
     color: (height, width, 3) uint8 RGB. depth_m: (height, width) float32 metres, invalid
     pixels 0 or NaN. stamp_s: capture time in seconds (sensor or sim clock).
+    min_range_m: the depth sensor's minimum range (m), nearer than which it measures
+    nothing; None where the source does not say (a recording, a frame from a file).
     """
 
     color: npt.NDArray[np.uint8]
@@ -149,6 +151,7 @@ class RGBDFrame:
     intrinsics: CameraIntrinsics
     stamp_s: float = 0.0
     frame_id: str = "camera"
+    min_range_m: float | None = None
     valid: npt.NDArray[np.bool_] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -156,6 +159,11 @@ class RGBDFrame:
             raise FrameError(
                 f"intrinsics: expected CameraIntrinsics, got {type(self.intrinsics).__name__}"
             )
+        r = self.min_range_m
+        if r is not None and (
+            isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) or r < 0
+        ):
+            raise FrameError(f"min_range_m={r!r}: expected a finite number of metres >= 0, or None")
         color, depth = self.color, self.depth_m
         if not isinstance(color, np.ndarray):
             raise FrameError(f"color: expected a numpy array, got {type(color).__name__}")

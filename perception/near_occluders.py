@@ -39,10 +39,8 @@ DOWNSAMPLE = 4
 #: The focal length (px) the pixel sizes here were set on: the D435 at 1280 x 720. A band
 #: is a size seen from the camera (an angle), not a number of pixels: on a camera of focal
 #: length f the pixel sizes are scaled by f / REFERENCE_FX_PX. Sized in pixels of any
-#: camera, a 512 x 424 ToF (f 365) missed 6 mm bars under its 0.5 m range (7.5 px at
-#: 0.4 m on the 640 x 576's f 504, under 12 px: the layer behind was tied through them),
-#: and took a 60 mm pipe 0.4 m away (55 px, under 0.15 of its 424 px short side) for a
-#: bar in front.
+#: camera, a 512 x 424 ToF (f 365) took a 60 mm pipe 0.4 m away (55 px, under 0.15 of its
+#: 424 px short side) for a bar in front.
 REFERENCE_FX_PX = 910.0
 #: ... and the short side of that camera's image (px), which `BAND_MAX_WIDTH_FRACTION`
 #: is a share of.
@@ -55,9 +53,16 @@ FINE_STEP_DEG = 1.0
 BAND_INVALID_FRACTION = 0.8
 #: ...and the column spans this share of the image's extent along the band.
 BAND_LENGTH_FRACTION = 0.6
-#: A band is at least this wide (full-resolution pixels): a 6 mm bar at a D4xx's 0.28 m
-#: minimum range is 19 px wide; speckle and thin-structure losses are narrower.
+#: A band is at least this wide (full-resolution pixels of the reference camera): a 6 mm
+#: bar at a D4xx's 0.28 m minimum range is 19 px wide; speckle and thin-structure losses
+#: are narrower.
 BAND_MIN_WIDTH_PX = 12.0
+#: ... on a camera whose minimum range is this (m). A bar under a longer minimum range
+#: may stand farther away, so thinner: the least width is scaled by this over the frame's
+#: `min_range_m` where that is longer (a 6 mm bar just under a ToF's 0.5 m is 6 px at f
+#: 504, 7.5 px at 0.4 m). A frame that does not say its minimum range is sized as if it
+#: were this.
+REFERENCE_MIN_RANGE_M = 0.28
 #: ... and at most this share of the reference camera's short side (108 px: a wall or a
 #: board out of range is not a bar; a 32 mm bar 0.27 m away is as wide).
 BAND_MAX_WIDTH_FRACTION = 0.15
@@ -95,7 +100,7 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
         (ws, hs),
         interpolation=cv2.INTER_NEAREST,
     )
-    min_w = BAND_MIN_WIDTH_PX * scale / ds
+    min_w = band_min_width_px(frame) / ds
     max_w = BAND_MAX_WIDTH_FRACTION * REFERENCE_SHORT_SIDE_PX * scale / ds
     found: list[UnmeasuredBand] = []
     size = int(np.ceil(np.hypot(hs, ws)))
@@ -175,6 +180,17 @@ def unmeasured_bands(frame: RGBDFrame, layer_distance_m: float) -> list[Unmeasur
             kept.append(b)
     found = sorted(kept, key=lambda b: b.angle_deg)
     return found
+
+
+def band_min_width_px(frame: RGBDFrame) -> float:
+    """The least width (full-resolution px) of a band in `frame`: `BAND_MIN_WIDTH_PX` seen
+    from its camera's focal length, and from its minimum range where that is longer than
+    the reference's (module constants)."""
+    width = BAND_MIN_WIDTH_PX * (frame.intrinsics.fx / REFERENCE_FX_PX)
+    r = frame.min_range_m
+    if r is not None and r > REFERENCE_MIN_RANGE_M:
+        width *= REFERENCE_MIN_RANGE_M / r
+    return width
 
 
 def _turn(hs: int, ws: int, angle: float) -> npt.NDArray[np.float64]:

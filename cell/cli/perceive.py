@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -94,6 +96,14 @@ def perceive(
     info_topic: Annotated[
         str | None, typer.Option(help="recording: CameraInfo / calibration topic")
     ] = None,
+    min_range_m: Annotated[
+        float | None,
+        typer.Option(
+            help="the depth camera's minimum range, m (0.5 for a ToF of the Azure Kinect "
+            "class): sizes the bars looked for in front of the tying layer; default: what the "
+            "frames say, else a D435's"
+        ),
+    ] = None,
 ) -> None:
     """Tying layer, intersections, S-order and masks per frame, as JSON (and overlays)."""
     from cell.overlays import perception_overlay
@@ -110,6 +120,8 @@ def perceive(
         raise InputError("give --source PATH, --dataset DIR, or all of --rgb, --depth and --camera")
     if dataset is not None and any(x is not None for x in single):
         raise InputError("give either --dataset or --rgb/--depth/--camera, not both")
+    if min_range_m is not None and not (math.isfinite(min_range_m) and min_range_m >= 0.0):
+        raise InputError(f"--min-range-m {min_range_m}: expected metres >= 0")
     params = PerceptionParams(layer_method=layer_method)  # type: ignore[arg-type]
     det = make_detector(detector, model)
     bar_d = None if bar_diameter_mm is None else bar_diameter_mm / 1000.0
@@ -137,6 +149,8 @@ def perceive(
         if loaded is None:
             loaded = ds.image(sid, iid)  # a BopImage: .frame and .warnings, as a LoadedFrame
         frame = loaded.frame
+        if min_range_m is not None:
+            frame = dataclasses.replace(frame, min_range_m=min_range_m)
         for w in loaded.warnings:
             console.print(f"warning: {w}", style="yellow", markup=False)
         result = pipe.run(frame)

@@ -12,6 +12,7 @@ results (a ROS bag, a cloud) is only re-perceived (`intersections_recorded` = 0)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -165,6 +166,8 @@ def run_replay(
             key = json.dumps(rec["config"], sort_keys=True)
             if key not in pipes:
                 pipes[key] = perception_from_config(rec["config"])
+            if rec.get("min_range_m") is not None:
+                frame = dataclasses.replace(frame, min_range_m=rec["min_range_m"])
             now = pipes[key].run(frame).to_json()
             cmp = compare(rec["result"], now, tol_px, tol_mm)
             frames_out.append(

@@ -132,6 +132,10 @@ PERCEPTION_SCHEMA: dict[str, Any] = {
             },
         },
         "base_T_cam": {"type": ["array", "null"], "description": "4x4, rows"},
+        "min_range_m": {
+            "type": ["number", "null"],
+            "description": "the frame's depth minimum range (RGBDFrame.min_range_m), m",
+        },
         "result": {
             "type": "object",
             "description": "PerceptionResult.to_json(): plane, ordered intersections "
@@ -536,6 +540,8 @@ class McapRecording:
             "frame_stamp_ns": int(t0 * 1e9),
             "config": perception_config(self.cell.perception),
             "base_T_cam": None if out.base_T_cam is None else np.asarray(out.base_T_cam).tolist(),
+            # Not in the camera messages, and perception sizes the bars in front by it.
+            "min_range_m": out.frame.min_range_m,
             "result": out.perception.to_json(),
         }
         self._ch["perception"].log(json.dumps(rec).encode(), log_time=int(t0 * 1e9))

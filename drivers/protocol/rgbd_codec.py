@@ -1,11 +1,14 @@
 """Compact binary encoding of one RGB-D frame for zenoh (layout in docs/protocols.md).
 
-    header (little-endian, struct "<4sBBBBIdffddddHHBII", 73 bytes)
+    header (little-endian, struct "<4sBBBBIdffddddHHBIIf", 77 bytes)
       magic b"RGBD", version, colour encoding, depth encoding, flags (0),
       seq (publisher frame counter), stamp_s (capture time, publisher clock),
       age_s (capture -> publish on the publisher), depth_scale_mm (one raw depth unit),
-      fx, fy, cx, cy, height, width, frame_id length, colour length, depth length
+      fx, fy, cx, cy, height, width, frame_id length, colour length, depth length,
+      min_range_m (the depth sensor's minimum range; NaN = not known)
     frame_id (UTF-8), colour bytes, depth bytes
+
+Version 1 headers (73 bytes, without min_range_m) still decode, with the range not known.
 
 Colour is RGB8 raw or JPEG; depth is uint16 raw (little-endian) or 16-bit PNG, in units of
 `depth_scale_mm` (0 = invalid), so metres = raw * depth_scale_mm / 1000. Decoding never
@@ -28,8 +31,11 @@ from perception.frames import CameraIntrinsics, RGBDFrame, depth_from_mm, depth_
 from rebar_common.errors import FrameError
 
 MAGIC = b"RGBD"
-VERSION = 1
-HEADER = struct.Struct("<4sBBBBIdffddddHHBII")
+VERSION = 2
+HEADER = struct.Struct("<4sBBBBIdffddddHHBIIf")
+#: The header of version 1 publishers: the same fields without min_range_m.
+HEADER_V1 = struct.Struct("<4sBBBBIdffddddHHBII")
+_HEADERS = {1: HEADER_V1, VERSION: HEADER}
 #: Frames bigger than this are refused on decode (a corrupt header must not allocate GiBs).
 MAX_PIXELS = 4096 * 4096
 
@@ -68,10 +74,15 @@ class FrameHeader:
     frame_id: str
     color_len: int
     depth_len: int
+    min_range_m: float | None = None
+
+    @property
+    def header_size(self) -> int:
+        return _HEADERS[self.version].size
 
     @property
     def size(self) -> int:
-        return HEADER.size + len(self.frame_id.encode()) + self.color_len + self.depth_len
+        return self.header_size + len(self.frame_id.encode()) + self.color_len + self.depth_len
 
 
 def encode_rgbd(
@@ -123,20 +134,31 @@ def encode_rgbd(
         len(frame_id),
         len(color_bytes),
         len(depth_bytes),
+        math.nan if frame.min_range_m is None else float(frame.min_range_m),
     )
     return header + frame_id + color_bytes + depth_bytes
 
 
 def decode_header(data: bytes) -> FrameHeader:
     """Parse and check the header only (cheap: used to count drops on arrival)."""
-    if len(data) < HEADER.size:
-        raise CodecError(f"{len(data)} bytes: the header alone is {HEADER.size}")
-    (magic, version, cenc, denc, _flags, seq, stamp_s, age_s, scale, fx, fy, cx, cy, h, w,
-     id_len, color_len, depth_len) = HEADER.unpack_from(data)  # fmt: skip
-    if magic != MAGIC:
-        raise CodecError(f"magic {magic!r}: expected {MAGIC!r}")
-    if version != VERSION:
-        raise CodecError(f"version {version}: this decoder reads version {VERSION}")
+    if len(data) < HEADER_V1.size:
+        raise CodecError(f"{len(data)} bytes: the header alone is {HEADER_V1.size} or more")
+    if data[:4] != MAGIC:
+        raise CodecError(f"magic {bytes(data[:4])!r}: expected {MAGIC!r}")
+    version = data[4]
+    fmt = _HEADERS.get(version)
+    if fmt is None:
+        raise CodecError(f"version {version}: this decoder reads versions {sorted(_HEADERS)}")
+    if len(data) < fmt.size:
+        raise CodecError(f"{len(data)} bytes: a version {version} header alone is {fmt.size}")
+    fields = fmt.unpack_from(data)
+    (_magic, _version, cenc, denc, _flags, seq, stamp_s, age_s, scale, fx, fy, cx, cy, h, w,
+     id_len, color_len, depth_len) = fields[:18]  # fmt: skip
+    min_range_m: float | None = None
+    if version >= 2 and not math.isnan(fields[18]):
+        min_range_m = float(fields[18])
+        if not (math.isfinite(min_range_m) and min_range_m >= 0.0):
+            raise CodecError(f"min_range_m={min_range_m}: expected metres >= 0 or NaN")
     try:
         color_encoding = ColorEncoding(cenc)
         depth_encoding = DepthEncoding(denc)
@@ -149,16 +171,16 @@ def decode_header(data: bytes) -> FrameHeader:
             raise CodecError(f"{name}={value}: expected a finite number")
     if scale <= 0:
         raise CodecError(f"depth_scale_mm={scale}: expected a positive number")
-    end = HEADER.size + id_len + color_len + depth_len
+    end = fmt.size + id_len + color_len + depth_len
     if len(data) != end:
         raise CodecError(f"{len(data)} bytes: the header announces {end}")
     try:
-        frame_id = data[HEADER.size : HEADER.size + id_len].decode()
+        frame_id = data[fmt.size : fmt.size + id_len].decode()
     except UnicodeDecodeError:
         raise CodecError("frame_id is not UTF-8") from None
     return FrameHeader(
         version, color_encoding, depth_encoding, seq, stamp_s, age_s, scale, fx, fy, cx, cy,
-        h, w, frame_id, color_len, depth_len,
+        h, w, frame_id, color_len, depth_len, min_range_m,
     )  # fmt: skip
 
 
@@ -166,7 +188,7 @@ def decode_rgbd(data: bytes) -> tuple[FrameHeader, RGBDFrame]:
     """Decode a whole frame; every failure is a `CodecError`."""
     hdr = decode_header(data)
     shape = (hdr.height, hdr.width)
-    start = HEADER.size + len(hdr.frame_id.encode())
+    start = hdr.header_size + len(hdr.frame_id.encode())
     color_buf = data[start : start + hdr.color_len]
     depth_buf = data[start + hdr.color_len :]
     color: npt.NDArray[np.uint8]
@@ -197,6 +219,7 @@ def decode_rgbd(data: bytes) -> tuple[FrameHeader, RGBDFrame]:
             intrinsics=intrinsics,
             stamp_s=hdr.stamp_s,
             frame_id=hdr.frame_id or "camera",
+            min_range_m=hdr.min_range_m,
         )
     except FrameError as err:
         raise CodecError(f"decoded frame is invalid: {err}") from None

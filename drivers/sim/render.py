@@ -436,6 +436,7 @@ def render(
             cam_T_world,
             intrinsics,
             stamp_s,
+            noise.min_range_m,
             color_u8,
             depth_job,
             depth_true,
@@ -501,6 +502,7 @@ def _finish(
     cam_T_world: Mat4,
     intrinsics: CameraIntrinsics,
     stamp_s: float,
+    min_range_m: float,
     color_u8: npt.NDArray[np.uint8],
     depth_job: Any,
     depth_true: npt.NDArray[np.float32],
@@ -508,7 +510,13 @@ def _finish(
     shape: ImageShape,
 ) -> SimFrame:
     depth, targets = depth_job.result()
-    frame = RGBDFrame(color=color_u8, depth_m=depth, intrinsics=intrinsics, stamp_s=stamp_s)
+    frame = RGBDFrame(
+        color=color_u8,
+        depth_m=depth,
+        intrinsics=intrinsics,
+        stamp_s=stamp_s,
+        min_range_m=min_range_m,
+    )
     planes = {
         name: plane_in_camera(cam_T_world, n_w, p_w)
         for name, (n_w, p_w) in scene.planes_world().items()

@@ -119,6 +119,44 @@ def test_realsense_depth_units_and_frame_assembly() -> None:
         realsense.assemble_frame(np.zeros((5, 8, 3), np.uint8), raw, 1.0, k, 0.0)
 
 
+def test_realsense_minimum_range_from_baseline_and_focal_length() -> None:
+    """Intel's MinZ, focal length x baseline / 126 disparities: a D435 (50 mm) at 1280 x
+    720 (depth fx ~ 640 px) 0.25 m, half that at 640 x 360; a disparity shift shortens it."""
+    d435 = realsense.stereo_min_range_m(640.0, 0.050)
+    assert d435 == pytest.approx(0.254, abs=0.001)
+    assert realsense.stereo_min_range_m(320.0, 0.050) == pytest.approx(d435 / 2)
+    assert realsense.stereo_min_range_m(640.0, 0.050, disparity_shift_px=50) < d435
+    for bad in ((0.0, 0.05, 0), (640.0, -0.05, 0), (640.0, 0.05, -1)):
+        with pytest.raises(FrameError, match="stereo minimum range"):
+            realsense.stereo_min_range_m(*bad)
+
+    class Sensor:
+        def __init__(self, baseline_mm: float | None) -> None:
+            self.baseline_mm = baseline_mm
+
+        def supports(self, option: object) -> bool:
+            return self.baseline_mm is not None
+
+        def get_option(self, option: object) -> float:
+            assert self.baseline_mm is not None
+            return self.baseline_mm
+
+    rs = SimpleNamespace(option=SimpleNamespace(stereo_baseline="stereo_baseline"))
+    # librealsense reports the baseline as a signed distance (mm) on some firmware.
+    assert realsense.device_min_range_m(rs, Sensor(-50.0), 640.0) == pytest.approx(d435)
+    assert realsense.device_min_range_m(rs, Sensor(None), 640.0) is None
+    old_sdk = SimpleNamespace(option=SimpleNamespace())
+    assert realsense.device_min_range_m(old_sdk, Sensor(50.0), 640.0) is None
+    k = realsense.intrinsics_from_rs(FakeRsIntrinsics(width=8, height=6, ppx=4.0, ppy=3.0))
+    raw = np.full((6, 8), 1500, np.uint16)
+    frame = realsense.assemble_frame(np.zeros((6, 8, 3), np.uint8), raw, 1.0, k, 0.0)
+    assert frame.min_range_m is None
+    frame = realsense.assemble_frame(
+        np.zeros((6, 8, 3), np.uint8), raw, 1.0, k, 0.0, min_range_m=d435
+    )
+    assert frame.min_range_m == d435
+
+
 # ---------------------------------------------------------------------------------------------
 # Azure Kinect, with SDK-like fakes
 # ---------------------------------------------------------------------------------------------
@@ -147,3 +185,16 @@ def test_kinect_frame_assembly_converts_bgra_and_millimetres() -> None:
 def test_kinect_rejects_unknown_resolution() -> None:
     with pytest.raises(DriverConfigError):
         kinect.KinectCamera(kinect.KinectConfig(color_height=480))
+
+
+def test_kinect_depth_modes_name_their_minimum_range() -> None:
+    assert kinect.DEPTH_MODE_MIN_RANGE_M[kinect.KinectConfig().depth_mode] == 0.5
+    assert kinect.DEPTH_MODE_MIN_RANGE_M["WFOV_2X2BINNED"] == 0.25
+    with pytest.raises(DriverConfigError, match="depth_mode='NFOV'"):
+        kinect.KinectCamera(kinect.KinectConfig(depth_mode="NFOV"))
+    k = kinect.intrinsics_from_k4a(
+        np.array([[600, 0, 4], [0, 600, 3], [0, 0, 1.0]]), ImageShape(6, 8)
+    )
+    bgra = np.zeros((6, 8, 4), np.uint8)
+    frame = kinect.assemble_frame(bgra, np.full((6, 8), 800, np.uint16), k, 1.0, min_range_m=0.5)
+    assert frame.min_range_m == 0.5

@@ -47,8 +47,35 @@ def test_depth_scale_changes_units() -> None:
 
 def test_header_is_compact() -> None:
     data = encode_rgbd(synthetic_frame(), 0, color_encoding=ColorEncoding.RAW)
-    assert HEADER.size == 73
+    assert HEADER.size == 77
     assert decode_header(data).size == len(data)
+
+
+def test_the_minimum_range_travels_and_version_1_still_decodes() -> None:
+    """Perception sizes the bars it looks for in front of the layer by the camera's minimum
+    range, so the frame's crosses the wire; a version 1 publisher's frames decode with the
+    range not known."""
+    import dataclasses
+    import math
+    import struct
+
+    frame = dataclasses.replace(synthetic_frame(), min_range_m=0.5)
+    hdr, out = decode_rgbd(encode_rgbd(frame, 3))
+    assert hdr.version == 2 and hdr.min_range_m == out.min_range_m == pytest.approx(0.5)
+    _, out = decode_rgbd(encode_rgbd(synthetic_frame(), 3))
+    assert out.min_range_m is None
+    v2 = encode_rgbd(synthetic_frame(), 3, color_encoding=ColorEncoding.RAW)
+    fields = list(HEADER.unpack_from(v2))
+    v1 = struct.Struct(HEADER.format[:-1])
+    fields[1] = 1
+    data = v1.pack(*fields[:-1]) + v2[HEADER.size :]
+    hdr, out = decode_rgbd(data)
+    assert hdr.version == 1 and out.min_range_m is None and hdr.size == len(data)
+    np.testing.assert_array_equal(out.color, synthetic_frame().color)
+    for bad in (-0.5, math.inf):
+        fields[1], fields[-1] = 2, bad
+        with pytest.raises(CodecError, match="min_range_m"):
+            decode_rgbd(HEADER.pack(*fields) + v2[HEADER.size :])
 
 
 @settings(max_examples=300)

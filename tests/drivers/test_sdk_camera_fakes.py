@@ -14,7 +14,8 @@ from typing import Any, ClassVar
 import numpy as np
 import pytest
 
-from drivers.errors import ConnectionLost, NoFrame, NotConnected
+from drivers import registry
+from drivers.errors import ConnectionLost, DriverConfigError, NoFrame, NotConnected
 from drivers.kinect import KinectCamera, KinectConfig
 from drivers.realsense import RealSenseCamera, RealSenseConfig
 
@@ -51,7 +52,12 @@ class _RsPipeline:
         intr = SimpleNamespace(
             width=W, height=H, ppx=4.0, ppy=3.0, fx=10.0, fy=10.0, coeffs=[0.0] * 5
         )
-        sensor = SimpleNamespace(get_depth_scale=lambda: 0.001)
+        # A D435's 50 mm baseline, reported in mm as librealsense's stereo_baseline.
+        sensor = SimpleNamespace(
+            get_depth_scale=lambda: 0.001,
+            supports=lambda option: option == "stereo_baseline",
+            get_option=lambda option: 50.0,
+        )
         device = SimpleNamespace(first_depth_sensor=lambda: sensor)
         stream_profile = SimpleNamespace(
             as_video_stream_profile=lambda: SimpleNamespace(get_intrinsics=lambda: intr)
@@ -86,6 +92,7 @@ def fake_rs(monkeypatch: pytest.MonkeyPatch) -> Iterator[ModuleType]:
     rs = ModuleType("pyrealsense2")
     rs.stream = SimpleNamespace(depth="depth", color="color")  # type: ignore[attr-defined]
     rs.format = SimpleNamespace(z16="z16", rgb8="rgb8")  # type: ignore[attr-defined]
+    rs.option = SimpleNamespace(stereo_baseline="stereo_baseline")  # type: ignore[attr-defined]
     rs.pipeline = _RsPipeline  # type: ignore[attr-defined]
     rs.config = _RsConfig  # type: ignore[attr-defined]
     rs.align = lambda stream: SimpleNamespace(process=lambda frames: frames)  # type: ignore[attr-defined]
@@ -104,9 +111,30 @@ def test_realsense_reads_aligned_frames_and_counts_drops(fake_rs: ModuleType) ->
         _RsPipeline.numbers = [10, 11, 14]
         frames = [cam.read(max_age_s=1.0) for _ in range(3)]
         assert frames[0].depth_m[0, 0] == pytest.approx(2.0)
+        # MinZ from the depth stream's focal length (10 px) and the 50 mm baseline.
+        assert frames[0].min_range_m == pytest.approx(10.0 * 0.050 / 126)
         assert cam.stats().received == 3 and cam.stats().dropped == 2
         with pytest.raises(NoFrame):
             cam.read(max_age_s=1.0, timeout_s=0.01)
+
+
+def test_realsense_minimum_range_from_the_config_or_not_known(
+    fake_rs: ModuleType, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A configured range wins (a changed disparity shift); firmware without a baseline
+    option leaves it not known (perception then sizes the bars in front as a D435's)."""
+    _RsPipeline.numbers = [1, 2]
+    with RealSenseCamera(RealSenseConfig(width=W, height=H, min_range_m=0.2)) as cam:
+        assert cam.read(max_age_s=1.0).min_range_m == 0.2
+    with pytest.raises(DriverConfigError, match=r"min_range_m=-0\.1"):
+        RealSenseCamera(RealSenseConfig(min_range_m=-0.1))
+    with pytest.raises(DriverConfigError, match="min_range_m='x': expected float"):
+        registry.make_config(RealSenseConfig, {"min_range_m": "x"})
+    assert registry.make_config(RealSenseConfig, {"min_range_m": None}).min_range_m is None
+    assert registry.make_config(RealSenseConfig, {"min_range_m": 1}).min_range_m == 1.0
+    monkeypatch.setattr(fake_rs, "option", SimpleNamespace())
+    with RealSenseCamera(RealSenseConfig(width=W, height=H)) as cam:
+        assert cam.min_range_m is None and cam.read(max_age_s=1.0).min_range_m is None
 
 
 def test_realsense_without_a_device(fake_rs: ModuleType) -> None:
@@ -177,6 +205,7 @@ def test_kinect_reads_frames_and_counts_drops(fake_k4a: ModuleType) -> None:
         frames = [cam.read(max_age_s=1.0) for _ in range(3)]
         assert frames[0].color[0, 0].tolist() == [200, 0, 0]
         assert frames[0].depth_m[0, 0] == pytest.approx(0.9)
+        assert frames[0].min_range_m == 0.5  # NFOV_UNBINNED
         assert cam.stats().dropped == 2
         with pytest.raises(NoFrame):
             cam.read(max_age_s=1.0, timeout_s=0.01)

@@ -68,6 +68,10 @@ def test_frame_errors_are_typed_and_named():
         _frame(good, color=np.zeros((480, 640, 3), dtype=np.float32))
     with pytest.raises(FrameError, match=r"\(height, width, 3\)"):
         _frame(good, color=np.zeros((480, 640), dtype=np.uint8))
+    for bad in (-0.1, float("nan"), float("inf"), "0.5", True):
+        with pytest.raises(FrameError, match="min_range_m"):
+            RGBDFrame(np.zeros((480, 640, 3), np.uint8), good, INTR, min_range_m=bad)
+    assert RGBDFrame(np.zeros((480, 640, 3), np.uint8), good, INTR, min_range_m=0.5).min_range_m
     # Every frame error is a CellError and a ValueError, so the service catches one type.
     assert issubclass(FrameError, CellError) and issubclass(FrameError, ValueError)
 

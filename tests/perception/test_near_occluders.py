@@ -83,6 +83,52 @@ def test_band_sizes_are_angles_seen_from_the_camera_not_pixels():
     assert bar.angle_deg == 90.0 and 10.0 <= bar.width_px <= 18.0
 
 
+def test_a_longer_minimum_range_lets_thinner_bars_count():
+    """A 6 mm bar just under a 640 x 576 ToF's 0.5 m range is 6 px wide (focal length 504
+    px): under the least band width seen from the camera alone (12 px x 504/910 = 6.6 px),
+    so the layer behind was tied through it. Told the camera's minimum range, the least
+    width is a bar's at that range (3.7 px); a 2 px seam of flying pixels is still none."""
+    tof = CameraIntrinsics(fx=504.0, fy=504.0, cx=320.0, cy=288.0, width=640, height=576)
+    rng = np.random.default_rng(3)
+    depth = (0.9 + rng.normal(0.0, 0.002, (tof.height, tof.width))).astype(np.float32)
+    depth[:, 300:306] = 0.0
+    depth[200:206, :] = 0.0
+    depth[:, 500:502] = 0.0
+    grey = np.zeros((*depth.shape, 3), np.uint8)
+
+    def bands(min_range_m: float | None) -> list[float]:
+        frame = RGBDFrame(grey, depth, tof, min_range_m=min_range_m)
+        return sorted(b.angle_deg for b in unmeasured_bands(frame, 0.6))
+
+    assert bands(0.5) == [0.0, 90.0]
+    # Not told, or a range no longer than the D435's: sized as before.
+    assert bands(None) == [] and bands(0.28) == [] and bands(0.0) == []
+    frame = RGBDFrame(grey, depth, tof, min_range_m=0.5)
+    (vertical,) = [b for b in unmeasured_bands(frame, 0.6) if b.angle_deg == 90.0]
+    assert abs(vertical.centre_px[0] - 303.0) <= 3.0
+
+
+@pytest.mark.parametrize("seed, frame", [(1522, 0), (1528, 1)])
+def test_perception_refuses_the_layer_behind_thin_bars_under_a_tofs_range(seed, frame):
+    """tof_6mm_near: the front layer's 6 mm bars 0.40-0.47 m from the 640 x 576 ToF, under
+    its 0.5 m range. Told the range (the sim, the Kinect and RealSense drivers, the zenoh
+    codec carry it), perception refuses the layer behind; not told, it ties it through
+    them (14 and 13 false crossings)."""
+    import dataclasses
+
+    from drivers.sim.conditions import condition_frame
+
+    cs, scene, sim = condition_frame("tof_6mm_near", seed, frame)
+    assert sim.rgbd.min_range_m == cs.noise.min_range_m == 0.5
+    told = Perception().run(sim.rgbd)
+    assert told.intersections == [] and told.layer is None
+    assert any("bars in front without depth" in d for d in told.diagnostics)
+    assert evaluate_frame(told, sim, scene, cs.noise.min_range_m)["layer_ok"]
+    not_told = Perception().run(dataclasses.replace(sim.rgbd, min_range_m=None))
+    ev = evaluate_frame(not_told, sim, scene, cs.noise.min_range_m)
+    assert not ev["layer_ok"] and ev["fp"] >= 10
+
+
 def test_bars_under_range_between_the_coarse_angles_are_found():
     """A vertical bar 32 px wide turned 2.6 deg (a yawed, rolled cage at 0.26 m, d435_near
     tuning seed 126): at the 5 deg steps it drifts 33 px across its columns over the
