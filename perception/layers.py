@@ -218,6 +218,29 @@ class Cloud:
         on = (row % self.stride_px == 0) & (col % self.stride_px == 0)
         return replace(layer, points_cam=layer.points_cam[on], pixel_idx=layer.pixel_idx[on])
 
+    def evidence_sample(
+        self, sub: TopLayer, band_m: float, cell_max_m: float, full: TopLayer | None = None
+    ) -> tuple[TopLayer, int]:
+        """A layer's samples for its grid evidence and their stride (px): its strided
+        subsample `sub`, or where the stride's footprint at the layer's median depth is
+        wider than `cell_max_m`, the layer at full resolution (`full`, else its plane's
+        band cut again) taken at the widest stride that is not. The stride is pixels of any camera: 3 px of a 512x424 ToF
+        (focal length 365 px) at 1.2 m are 10 mm, one sample across an 8 mm bar, and the
+        front layer's raster read a second family 52 deg from the first (two dotted
+        lattices) while the layer behind, farther and no better, was tied."""
+        if not len(sub.points_cam):
+            return sub, self.stride_px
+        fx = self.frame.intrinsics.fx
+        z = float(np.median(sub.points_cam[:, 2]))
+        stride = max(1, int(cell_max_m * fx / z)) if z > 0 else self.stride_px
+        if stride >= self.stride_px:
+            return sub, self.stride_px
+        if full is None:
+            full = self.layer(sub.plane, band_m, sub.method)
+        row, col = np.divmod(full.pixel_idx, self.frame.intrinsics.width)
+        on = (row % stride == 0) & (col % stride == 0)
+        return replace(full, points_cam=full.points_cam[on], pixel_idx=full.pixel_idx[on]), stride
+
     def sub_layer(self, plane: Plane, band_m: float) -> TopLayer:
         """The layer's strided subsample (what the grid evidence is measured on); its mask
         holds only the sampled pixels."""
@@ -794,7 +817,8 @@ def _unscored(
             view_span=_view_span(sub),
         )
         if n_full >= params.min_layer_points:
-            c = replace(c, evidence=GridEvidence(), sample=thin(sub, params.stride_px, ep, rng))
+            sample, stride = cloud.evidence_sample(sub, params.band_m, ep.cell_range_m[1])
+            c = replace(c, evidence=GridEvidence(), sample=thin(sample, stride, ep, rng))
         out.append(c)
     return out
 
@@ -1908,10 +1932,13 @@ def _curved_is_grid(
     from perception.layer_evidence import grid_evidence, thin
 
     sub = cloud.subsample(layer)
-    if len(sub.points_cam) * params.stride_px**2 < params.min_layer_points:
+    if len(sub.points_cam) * cloud.stride_px**2 < params.min_layer_points:
         return False
     curved_floor = replace(evidence_params, min_periodicity=0.5 * evidence_params.min_periodicity)
-    sample, cell_m = thin(sub, params.stride_px, evidence_params, rng)
+    sample, stride = cloud.evidence_sample(
+        sub, params.band_m, evidence_params.cell_range_m[1], full=layer
+    )
+    sample, cell_m = thin(sample, stride, evidence_params, rng)
     return grid_evidence(sample, cell_m, curved_floor).is_grid
 
 

@@ -16,6 +16,7 @@ from 0.5-1.0 m, incidence +-20 deg, pitch +-5 deg, roll +-3 deg, with the D435 m
 | roll_any | camera roll uniform in +-180 deg |
 | roll_90 | camera roll +-90 deg (+-2) |
 | inclined | cage inclined 30-60 deg from vertical (top leaning away) |
+| tof_inclined | the inclined cage through the 512x424 ToF (grey amplitude) at 0.6-1.2 m, roll +-30 deg |
 | bars_6mm | 6 mm bars both ways, 100 mm grid; 0.4-0.8 m |
 | tof_6mm_near | the same cage with the 640x576 ToF (colour = zeros) at 0.4-0.7 m, its front layer often under the ToF's 0.5 m range |
 | bars_20_32mm | 20, 25, 28 or 32 mm bars per direction, spacings 150-300 mm; 0.7-1.4 m |
@@ -273,6 +274,16 @@ CONDITIONS: dict[str, Condition] = {
         Condition("roll_any", view=_View(roll_deg=(-180.0, 180.0))),
         Condition("roll_90", view=_View(roll_deg=(88.0, 92.0), roll_sign=True)),
         Condition("inclined", scene=_inclined),
+        # The inclined cage through the 512x424 ToF, rolled: at 1-1.4 m its 8-10 mm bars
+        # are 2-4 px wide.
+        Condition(
+            "tof_inclined",
+            "tof_512x424",
+            TOF_NOISE,
+            "amplitude",
+            scene=_inclined,
+            view=_View(dist=(0.6, 1.2), roll_deg=(-30.0, 30.0)),
+        ),
         Condition("bars_6mm", scene=_bars_6mm, view=_View(dist=(0.4, 0.8), aim=(0.15, 0.1))),
         # 6 mm bars from 0.4-0.7 m on the 640 x 576 ToF: the front layer is often under its
         # 0.5 m range, 6-8 px bands with the back layer measured through them.

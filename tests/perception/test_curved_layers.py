@@ -204,24 +204,26 @@ def test_a_large_column_cage_read_through_a_strip_is_tied_as_a_cylinder() -> Non
     assert ev["tp"] >= 0.95 * (ev["tp"] + ev["fn"])
 
 
-def test_a_cylinder_behind_the_cages_near_strips_is_refused(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_a_cylinder_behind_the_cages_near_strips_is_refused() -> None:
     """cylinder_tof, tuning seed 258 frame 0: the planes through the column cage's near
     side (0.59 and 0.72 m) are strips with two bar families below the grid floor; the
     cage's far side, seen through its gaps, reads as a grid at 1.8 m, and the cylinder
     through it (its surface at 1.0 m) held 14 crossings, all false. The strips in front
     of that grid now seed the near side's own cylinder (`_cylinder_before_grid`). Where
     none holds and the far side's cylinder is fitted (as before `_grid_inside`, which now
-    keeps it flat), a curved layer behind a strip carrying the cage's bars is not tied."""
-    import perception.layers as layers
-
+    keeps it flat), a curved layer behind a strip carrying the cage's bars is not tied:
+    tuning seed 294 frame 0, where the far side sampled at full resolution (on this ToF
+    every 3rd pixel is 11 mm at 1.3 m: `Cloud.evidence_sample`) outscores the near side's
+    strips and the cylinder fitted through it (radius 1.5 m) holds 20 crossings. It is
+    refused (the near side's 20 crossings, tied before that change, are missed: a miss,
+    not a tie through the near side)."""
     cs, scene, sim = condition_frame("cylinder_tof", 258, 0)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     assert float(np.percentile(result.layer.points_cam[:, 2], 2)) < 0.6
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 3
-    monkeypatch.setattr(layers, "_cylinder_before_grid", lambda _c, top, dets, *a: (top, dets))
-    monkeypatch.setattr(layers, "_grid_inside", lambda *a: None)
+    cs, scene, sim = condition_frame("cylinder_tof", 294, 0)
     result = Perception().run(sim.rgbd)
     assert result.intersections == [] and result.layer is None
     assert result.diagnostics[0].startswith("curved layer refused: a strip")

@@ -624,3 +624,38 @@ def test_the_layer_behind_outer_bars_with_their_crossings_hidden_is_not_tied(mon
     monkeypatch.setattr(layers_mod, "_outer_bars_in_front", lambda *a, **k: None)
     tied = Perception().run(sim.rgbd)
     assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 1
+
+
+def test_a_low_resolution_layer_at_range_is_sampled_finer_for_its_evidence():
+    """The grid evidence's strided samples are pixels of any camera: 3 px of a 512x424
+    ToF (focal length 365 px) at 1.2 m are 10 mm, wider than the raster's largest cell, so
+    the band is taken at full resolution at the widest stride within it (2 px: 6.6 mm). A
+    D435 at the same range keeps its subsample."""
+    from perception.layers import Cloud
+
+    plane = Plane.make([0.0, 0.0, -1.0], 1.2)
+    for intr, stride in (
+        (CameraIntrinsics(365.0, 365.0, 256.0, 212.0, 512, 424), 2),
+        (CameraIntrinsics(910.0, 910.0, 640.0, 360.0, 1280, 720), 3),
+    ):
+        depth = np.full((intr.height, intr.width), 1.2, np.float32)
+        cloud = Cloud(RGBDFrame(np.zeros((*depth.shape, 3), np.uint8), depth, intr), 3)
+        sub = cloud.sub_layer(plane, 0.025)
+        sample, got = cloud.evidence_sample(sub, 0.025, 0.008)
+        assert got == stride
+        assert len(sample.points_cam) == pytest.approx(depth.size / stride**2, rel=0.02)
+        rows, cols = np.divmod(sample.pixel_idx, intr.width)
+        assert (rows % stride == 0).all() and (cols % stride == 0).all()
+
+
+@pytest.mark.parametrize("seed, frame", [(1551, 0), (1570, 1)])
+def test_an_inclined_cage_through_a_low_resolution_tof_is_tied_on_its_front_layer(seed, frame):
+    """tof_inclined tuning frames: sampled every 3 px the front layer's 8-10 mm bars at
+    1.2 m were one dotted line each, its raster read its families 52 deg apart (no grid),
+    and the back layer was tied (59 and 54 false crossings)."""
+    from drivers.sim.conditions import condition_frame
+
+    cs, scene, sim = condition_frame("tof_inclined", seed, frame)
+    result = Perception().run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] <= 1
