@@ -72,6 +72,23 @@ class GridParams:
     footprint_cells: float = 0.75
 
 
+#: The raster cell follows the pixel footprint of all but the layer's sparsest tenth: a
+#: layer's median missed the far half of an inclined one (0.83-1.13 m through a 512 x 424
+#: ToF), whose 2 mm raster was holed there and lost half its crossings.
+FOOTPRINT_PERCENTILE = 90.0
+
+
+def _sparse_footprint_m(points_cam: npt.NDArray[np.float64], plane: Plane, fx_px: float) -> float:
+    """The spacing (m) of neighbouring pixels' samples on `plane` at the
+    `FOOTPRINT_PERCENTILE` of the layer's points: z^2 / (fx d) for a point at depth z on a
+    plane d from the camera (z / fx where it faces the camera), at most twice z / fx
+    (60 deg incidence)."""
+    z = points_cam[:, 2]
+    d = max(abs(float(plane.d)), 1e-6)
+    per_point = np.minimum(z * z / (fx_px * d), 2.0 * z / fx_px)
+    return float(np.percentile(per_point, FOOTPRINT_PERCENTILE))
+
+
 def top_hat(profile: npt.NDArray[np.float64], cell_m: float) -> npt.NDArray[np.float64]:
     """A projection profile (bins of `cell_m`) less its 60 mm running mean, floored at 0:
     a bar is a narrow excess over its surroundings; a board is a plateau."""
@@ -321,9 +338,7 @@ class GridDetector:
         pts = top.points_cam
         if base.footprint_cells <= 0 or not len(pts):
             return base
-        z = float(np.median(pts[::7, 2]))
-        cos_inc = max(abs(float(top.plane.n[2])), 0.5)
-        footprint = z / top.frame.intrinsics.fx / cos_inc
+        footprint = _sparse_footprint_m(pts[::7], top.plane, top.frame.intrinsics.fx)
         cell = base.footprint_cells * footprint
         return base if cell <= base.cell_m else replace(base, cell_m=cell)
 

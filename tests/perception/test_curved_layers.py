@@ -18,6 +18,7 @@ from perception.curved_layers import fit_cylinder
 from perception.grid_detector import GridDetector, mid_height_model
 from perception.layers import Cloud, LayerParams, segment_semantic
 from perception.pipeline import Perception
+from perception.planes import Plane
 from perception.pose.stages import FuzzyPoseStage
 from perception.surfaces import CylinderSurface
 from rebar_common.se3 import inv
@@ -211,24 +212,42 @@ def test_a_cylinder_behind_the_cages_near_strips_is_refused() -> None:
     through it (its surface at 1.0 m) held 14 crossings, all false. The strips in front
     of that grid now seed the near side's own cylinder (`_cylinder_before_grid`). Where
     none holds and the far side's cylinder is fitted (as before `_grid_inside`, which now
-    keeps it flat), a curved layer behind a strip carrying the cage's bars is not tied:
-    tuning seed 294 frame 0, where the far side sampled at full resolution (on this ToF
-    every 3rd pixel is 11 mm at 1.3 m: `Cloud.evidence_sample`) outscores the near side's
-    strips and the cylinder fitted through it (radius 1.5 m) holds 20 crossings. It is
-    refused (the near side's 20 crossings, tied before that change, are missed: a miss,
-    not a tie through the near side)."""
+    keeps it flat), a curved layer behind a strip carrying the cage's bars is not tied
+    (`strip_in_front`: a candidate with two families at a grid's angle and crossings, two
+    bands nearer than the layer's nearest points; none of 200 tuning frames reaches it
+    with the two guards above taken out, so it is tested on candidates made up here)."""
+    from perception.layer_evidence import GridEvidence
+    from perception.layers import LayerCandidate, TopLayer, strip_in_front
+
     cs, scene, sim = condition_frame("cylinder_tof", 258, 0)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     assert float(np.percentile(result.layer.points_cam[:, 2], 2)) < 0.6
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 3
-    cs, scene, sim = condition_frame("cylinder_tof", 294, 0)
-    result = Perception().run(sim.rgbd)
-    assert result.intersections == [] and result.layer is None
-    assert result.diagnostics[0].startswith("curved layer refused: a strip")
-    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
-    assert ev["fp"] == 0
+
+    rng = np.random.default_rng(5)
+    far_side = np.column_stack(
+        [rng.uniform(-0.3, 0.3, 2000), rng.uniform(-0.3, 0.3, 2000), rng.uniform(1.0, 1.3, 2000)]
+    )
+    plane = Plane.make([0.0, 0.0, -1.0], 1.0)
+    layer = TopLayer(sim.rgbd, plane, sim.rgbd.valid, far_side, np.arange(2000), "test")
+
+    def strip(distance_m: float, angle_deg: float, crossings: int) -> LayerCandidate:
+        ev = GridEvidence(
+            angle_deg=angle_deg,
+            crossings=crossings,
+            bar_directions=((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+        )
+        return LayerCandidate(Plane.make([0.0, 0.0, -1.0], distance_m), distance_m, 5000, ev)
+
+    near = strip(0.6, 88.0, 5)
+    assert strip_in_front(layer, [near, strip(0.7, 90.0, 3)]) is near
+    # Its own near strip (within two bands of its nearest points), a strip whose two
+    # directions are no grid's, or one without crossings: none is bars in front.
+    assert strip_in_front(layer, [strip(1.02, 90.0, 5)]) is None
+    assert strip_in_front(layer, [strip(0.6, 40.0, 5)]) is None
+    assert strip_in_front(layer, [strip(0.6, 90.0, 1)]) is None
 
 
 @pytest.mark.parametrize(("seed", "max_fp", "min_tp"), [(300, 1, 6), (1007, 0, 8)])

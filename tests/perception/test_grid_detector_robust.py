@@ -148,14 +148,49 @@ def test_sparse_tof_raster_follows_the_pixel_footprint():
     assert ev["fp"] <= 0.02 * max(1, ev["tp"])
 
 
+def test_the_raster_follows_the_sparse_part_of_a_layer_not_its_median():
+    """An inclined layer's far part is sampled more sparsely than its median: z^2 / (fx d)
+    per point, at the 90th percentile. Facing the camera it is z / fx everywhere."""
+    from perception.grid_detector import _sparse_footprint_m
+
+    flat = np.column_stack([np.zeros(100), np.zeros(100), np.full(100, 1.2)])
+    assert _sparse_footprint_m(flat, Plane.make([0.0, 0.0, -1.0], 1.2), 365.0) == (
+        pytest.approx(1.2 / 365.0)
+    )
+    # A plane 0.9 m away with points 0.8-1.2 m deep: the far tenth's footprint, 1 mm
+    # above the median's.
+    z = np.linspace(0.8, 1.2, 101)
+    inclined = np.column_stack([np.zeros(101), np.zeros(101), z])
+    got = _sparse_footprint_m(inclined, Plane.make([0.0, 0.6, -0.8], 0.9), 365.0)
+    assert got == pytest.approx(np.percentile(z * z, 90) / (365.0 * 0.9))
+    assert got > np.median(z * z) / (365.0 * 0.9) + 0.001
+
+
+@pytest.mark.parametrize(
+    ("condition", "seed", "frame"), [("tof_512x424", 1540, 0), ("tof_inclined", 1523, 1)]
+)
+def test_a_layer_sparser_than_its_median_keeps_its_crossings(condition, seed, frame):
+    """Tuning frames whose 2 mm raster was holed over the layer's far part (its median
+    footprint 2.6 mm): 14 of 123 crossings and 21 false, 16 of 44."""
+    from cell.bench.detect import evaluate_frame
+    from drivers.sim.conditions import condition_frame
+    from perception.pipeline import Perception
+
+    cs, scene, sim = condition_frame(condition, seed, frame)
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0
+    assert ev["tp"] >= 0.98 * (ev["tp"] + ev["fn"])
+
+
 def test_d435_raster_unchanged():
-    """The D435 (fx 910) samples finer than 2 mm within 2 m: its raster stays at 2 mm."""
+    """The D435 (fx 910) samples finer than 2 mm within 2 m: its raster stays at 2 mm, to
+    within the far tenth of a layer 2 m away (2.05 mm on d435_far 100/0)."""
     from perception.grid_detector import GridParams
 
     _, sim = _frame("d435_far", 100, 0)
     top = Cloud(sim.rgbd, 3).layer(_front(sim), LayerParams().band_m, "gt")
     det = GridDetector()
-    assert det._params_for(top).cell_m == GridParams().cell_m
+    assert det._params_for(top).cell_m == pytest.approx(GridParams().cell_m, rel=0.05)
 
 
 def _cand(d: float, score: float, periodicity: float):
