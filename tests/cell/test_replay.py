@@ -40,25 +40,18 @@ def test_replay_of_the_demo_matches_every_intersection(job_mcap, tmp_path):
     assert res.exit_code == 1, res.output
 
 
-def test_the_record_carries_the_frames_minimum_range_and_replay_runs_with_it(job_mcap, monkeypatch):
+def test_the_record_carries_the_frames_minimum_range_and_replay_runs_with_it(
+    job_mcap, perceived_min_ranges
+):
     """The camera messages do not say the depth's minimum range, and perception sizes the
     bars it looks for in front of the layer by it: the perception record carries it."""
     from cell.cli.replay import recorded_results
-    from perception.pipeline import Perception
 
     recs = recorded_results(job_mcap, "/perception/result")
     assert recs and all(r["min_range_m"] == pytest.approx(0.28) for r in recs)
-    seen: list[float | None] = []
-    run = Perception.run
-
-    def spy(self, frame, rng=None):
-        seen.append(frame.min_range_m)
-        return run(self, frame, rng)
-
-    monkeypatch.setattr(Perception, "run", spy)
     res = CliRunner().invoke(app, ["replay", str(job_mcap)])
     assert res.exit_code == 0, res.output
-    assert seen == [pytest.approx(0.28)] * len(recs)
+    assert perceived_min_ranges == [pytest.approx(0.28)] * len(recs)
 
 
 def test_compare_counts_a_moved_or_lost_intersection():

@@ -232,25 +232,15 @@ def test_cli_warns_in_the_log_and_in_the_json(tmp_path, caplog):
     assert json.loads(out.read_text())[0]["warnings"] == []
 
 
-def test_cli_min_range_reaches_the_frame_and_a_bad_one_is_named(tmp_path, monkeypatch):
+def test_cli_min_range_reaches_the_frame_and_a_bad_one_is_named(tmp_path, perceived_min_ranges):
     """A recording does not say its camera's minimum range; `--min-range-m` tells
     perception (the bars it looks for in front of the layer are sized by it)."""
-    from perception.pipeline import Perception
-
-    seen: list[float | None] = []
-    run = Perception.run
-
-    def spy(self, frame, rng=None):
-        seen.append(frame.min_range_m)
-        return run(self, frame, rng)
-
-    monkeypatch.setattr(Perception, "run", spy)
     rgb, depth, cam = _files(tmp_path)
     res, _ = _perceive(tmp_path, rgb, depth, cam, "--min-range-m", "0.5")
     assert res.exit_code == 0, res.output
     res, _ = _perceive(tmp_path, rgb, depth, cam)
     assert res.exit_code == 0, res.output
-    assert seen == [0.5, None]
+    assert perceived_min_ranges == [0.5, None]
     for bad in ("-0.2", "nan"):
         res, _ = _perceive(tmp_path, rgb, depth, cam, "--min-range-m", bad)
         assert isinstance(res.exception, InputError) and "--min-range-m" in str(res.exception)
