@@ -15,7 +15,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from drivers.errors import CameraError, ConnectionLost, NoFrame, NotConnected, StaleFrame
+from drivers.errors import (
+    CameraError,
+    ConnectionLost,
+    DriverConfigError,
+    NoFrame,
+    NotConnected,
+    StaleFrame,
+)
 from drivers.interfaces import CameraStats, RGBDCamera
 from drivers.realsense import import_sdk
 from perception.frames import CameraIntrinsics, ImageShape, RGBDFrame, depth_from_mm
@@ -87,15 +94,11 @@ def assemble_frame(
 class KinectCamera(RGBDCamera):
     def __init__(self, config: KinectConfig) -> None:
         if config.color_height not in COLOR_RESOLUTIONS:
-            from drivers.errors import DriverConfigError
-
             raise DriverConfigError(
                 f"KinectConfig.color_height={config.color_height}: expected one of "
                 f"{sorted(COLOR_RESOLUTIONS)}"
             )
         if config.depth_mode not in DEPTH_MODE_MIN_RANGE_M:
-            from drivers.errors import DriverConfigError
-
             raise DriverConfigError(
                 f"KinectConfig.depth_mode={config.depth_mode!r}: expected one of "
                 f"{sorted(DEPTH_MODE_MIN_RANGE_M)}"

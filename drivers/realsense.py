@@ -23,6 +23,7 @@ import numpy.typing as npt
 from drivers.errors import (
     CameraError,
     ConnectionLost,
+    DriverConfigError,
     MissingExtraError,
     NoFrame,
     NotConnected,
@@ -144,8 +145,6 @@ class RealSenseCamera(RGBDCamera):
     def __init__(self, config: RealSenseConfig) -> None:
         r = config.min_range_m
         if r is not None and not (np.isfinite(r) and r >= 0.0):
-            from drivers.errors import DriverConfigError
-
             raise DriverConfigError(
                 f"RealSenseConfig.min_range_m={r!r}: expected metres >= 0, or none (from the device)"
             )

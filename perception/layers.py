@@ -210,12 +210,13 @@ class Cloud:
         points, idx = self.frame.points(mask)
         return TopLayer(self.frame, plane, mask, points, idx, method)
 
-    def subsample(self, layer: TopLayer) -> TopLayer:
-        """A full-resolution layer cut down to this cloud's strided pixels (what the grid
-        evidence is measured on, as `sub_layer` gives for a plane)."""
-        width = self.frame.intrinsics.width
-        row, col = np.divmod(layer.pixel_idx, width)
-        on = (row % self.stride_px == 0) & (col % self.stride_px == 0)
+    def subsample(self, layer: TopLayer, stride_px: int | None = None) -> TopLayer:
+        """A full-resolution layer cut down to the pixels every `stride_px` (default: this
+        cloud's stride, what the grid evidence is measured on, as `sub_layer` gives for a
+        plane)."""
+        stride = self.stride_px if stride_px is None else stride_px
+        row, col = np.divmod(layer.pixel_idx, self.frame.intrinsics.width)
+        on = (row % stride == 0) & (col % stride == 0)
         return replace(layer, points_cam=layer.points_cam[on], pixel_idx=layer.pixel_idx[on])
 
     def evidence_sample(
@@ -224,10 +225,11 @@ class Cloud:
         """A layer's samples for its grid evidence and their stride (px): its strided
         subsample `sub`, or where the stride's footprint at the layer's median depth is
         wider than `cell_max_m`, the layer at full resolution (`full`, else its plane's
-        band cut again) taken at the widest stride that is not. The stride is pixels of any camera: 3 px of a 512x424 ToF
-        (focal length 365 px) at 1.2 m are 10 mm, one sample across an 8 mm bar, and the
-        front layer's raster read a second family 52 deg from the first (two dotted
-        lattices) while the layer behind, farther and no better, was tied."""
+        band cut again) taken at the widest stride that is not. The stride is pixels of any
+        camera: 3 px of a 512x424 ToF (focal length 365 px) at 1.2 m are 10 mm, one sample
+        across an 8 mm bar, and the front layer's raster read a second family 52 deg from
+        the first (two dotted lattices) while the layer behind, farther and no better, was
+        tied."""
         if not len(sub.points_cam):
             return sub, self.stride_px
         fx = self.frame.intrinsics.fx
@@ -237,9 +239,7 @@ class Cloud:
             return sub, self.stride_px
         if full is None:
             full = self.layer(sub.plane, band_m, sub.method)
-        row, col = np.divmod(full.pixel_idx, self.frame.intrinsics.width)
-        on = (row % stride == 0) & (col % stride == 0)
-        return replace(full, points_cam=full.points_cam[on], pixel_idx=full.pixel_idx[on]), stride
+        return self.subsample(full, stride), stride
 
     def sub_layer(self, plane: Plane, band_m: float) -> TopLayer:
         """The layer's strided subsample (what the grid evidence is measured on); its mask
