@@ -356,6 +356,11 @@ class JobRunner:
         with self._lock:
             cur = self._jobs.get(self._current) if self._current else None
             queued = sum(1 for j in self._queue if j != self._current)
+            # A job whose record is terminal has ended: the worker clears `_current` just
+            # after publishing it, and a client that saw the record end read the cell busy
+            # in between (as an e-stop release allows for).
+            if cur is not None and cur.state in TERMINAL_STATES:
+                cur = None
         if self._flags.estop.is_set():
             mode = CellMode.ESTOP
         elif faults:
