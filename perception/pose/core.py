@@ -441,6 +441,20 @@ def score_gate(obs: Observation, z_ren: F64, inlier_tol_m: float, free_space_wei
         core[:, 0, :] = core[:, -1, :] = False
         core[:, :, 0] = core[:, :, -1] = False
         violation &= core.reshape(hit.shape)
+        if obs.grid_step_px == 1:
+            # Where the cells are pixels, a rendered pixel beside one where the observation
+            # meets the render is the bar's edge: a ToF's mixed and flying pixels lie there
+            # (an observed 6 mm bar two pixels wide of the three or four rendered), and a
+            # pose a pixel off puts the render's edge there. On bars three or four pixels
+            # wide the core rule leaves one such column in, and right poses scored -0.3 to
+            # 0.3 (6 mm bars through a 512 x 424 ToF: ADD-S 99.6 %, a quarter gated out).
+            met = (valid & hit & (np.abs(z_obs - z_ren) < tol)).reshape(len(hit), rows, cols)
+            beside = met.copy()
+            beside[:, 1:, :] |= met[:, :-1, :]
+            beside[:, :-1, :] |= met[:, 1:, :]
+            beside[:, :, 1:] |= beside[:, :, :-1].copy()
+            beside[:, :, :-1] |= beside[:, :, 1:].copy()
+            violation &= ~beside.reshape(hit.shape)
     n_mask = int((obs.pix_mask & (obs.pix_depth > 0.0)).sum())
     n_ren = (hit & valid).sum(axis=1)
     denom = np.maximum(np.minimum(n_mask, n_ren), 1)

@@ -114,3 +114,45 @@ def test_bad_metric_inputs_raise_typed_errors(rng):
         adds(np.eye(4), np.eye(4), pts[:, :2])
     with pytest.raises(InputError, match="3-vectors"):
         translation_error_m(np.zeros(2), np.zeros(3))
+
+
+def _bar_observation(step_px: int, observed_cols: tuple[int, ...]):  # type: ignore[no-untyped-def]
+    """A vertical bar on a 12 x 12 scoring grid: observed at 0.50 m in `observed_cols`, the
+    background 0.9 m behind elsewhere; the mask is the observed bar."""
+    from perception.pose.core import Observation
+
+    rows = cols = 12
+    depth = np.full((rows, cols), 1.4)
+    depth[:, list(observed_cols)] = 0.5
+    mask = np.zeros((rows, cols), dtype=bool)
+    mask[:, list(observed_cols)] = True
+    return Observation(
+        points=np.zeros((0, 3)),
+        t0=np.zeros(3),
+        ray=np.array([0.0, 0.0, 1.0]),
+        pix_rays=np.zeros((rows * cols, 3), dtype=np.float32),
+        pix_depth=depth.ravel(),
+        pix_mask=mask.ravel(),
+        grid_step_px=step_px,
+        grid_shape=(rows, cols),
+    )
+
+
+def test_the_gate_forgives_a_rendered_bars_edge_pixels_beside_the_observed_bar() -> None:
+    """Where the scoring cells are pixels, a bar rendered wider than it is seen (a ToF's
+    mixed pixels at its edges: two pixels seen) scores as a fit: the rendered pixels beside
+    those the observation meets are its edge, and the render's own silhouette is forgiven
+    as before. A render beside no observed bar, and coarser cells (two pixels: a cell beside
+    the bar is two pixels off it), still score as misfits."""
+    from perception.pose.core import score_gate
+
+    rendered = np.full((12, 12), np.inf)
+    rendered[:, 3:9] = 0.5
+    z_ren = rendered.ravel()[None]
+    fine = score_gate(_bar_observation(1, (5, 6)), z_ren, 0.005, 1.0)[0]
+    assert fine == pytest.approx(1.0)  # every observed pixel met, nothing held against it
+    coarse = score_gate(_bar_observation(2, (5, 6)), z_ren, 0.005, 1.0)[0]
+    assert coarse < 0.3
+    off = np.full((12, 12), np.inf)
+    off[:, 0:4] = 0.5  # the bar rendered beside the observed one: nothing met
+    assert score_gate(_bar_observation(1, (8, 9)), off.ravel()[None], 0.005, 1.0)[0] < 0.0
