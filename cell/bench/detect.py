@@ -208,8 +208,12 @@ def evaluate_frame(
     it may be in range): the layer behind must not be tied through it. A frame whose front
     layer shows no crossing counted for any other reason (a board or plate hides all but
     a strip of it, or its crossings' arms leave the view) has nothing to tie: reporting
-    none is right there too, and a layer behind is wrong."""
+    none is right there too, and a layer behind is wrong. So is a frame whose front layer
+    shows fewer counted crossings than the grid floor asks of a layer
+    (`EvidenceParams.min_crossings`): perception refuses it as too little of a cage in
+    view, and its crossings count as missed."""
     from perception.detection_metrics import match_centres
+    from perception.layer_evidence import EvidenceParams
     from perception.order import boustrophedon_from_grid
     from perception.planes import Plane
 
@@ -249,9 +253,11 @@ def evaluate_frame(
         )
     else:
         layer_ok = False
-    if not gt and not layer_ok:
-        # Nothing to tie (under the range, hidden or out of view): refusing the frame is
-        # right too; a layer behind is not.
+    if len(gt) < EvidenceParams().min_crossings and not layer_ok:
+        # Nothing to tie (under the range, hidden or out of view), or fewer crossings than
+        # the grid floor asks of a layer (a plate hiding all but two at the view's edge,
+        # where the front layer cannot be told from the one behind): refusing the frame is
+        # right too; a layer behind is not. Its crossings still count as missed.
         layer_ok = result.layer is None and not result.intersections
     order_ok = False
     if not m.false_positives and not m.missed and preds:

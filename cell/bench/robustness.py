@@ -19,7 +19,9 @@ Per condition:
   counted) is right when perception reports no layer or the front layer itself, and its
   crossings are don't-care, as are single crossings nearer than that range; so is any
   frame whose front layer shows no counted crossing (hidden by a plate but for a strip,
-  its crossings' arms out of view): there is nothing to tie;
+  its crossings' arms out of view): there is nothing to tie; one that shows fewer than
+  the grid floor asks of a layer (`EvidenceParams.min_crossings`, 4) is right refused
+  too (its crossings still count as missed);
 - `pose_coverage`: share of the true-positive crossings whose pose came from the estimator
   (a `cam_T_obj` without the plane fallback of `FuzzyPoseStage`);
 - `adds_01d_pct`: % of true-positive crossings whose pose (estimator or plane fallback) is

@@ -414,6 +414,27 @@ def test_a_front_layer_with_nothing_to_tie_is_scored_right_when_refused():
     assert evaluate_frame(front, sim, scene, cs.noise.min_range_m)["layer_ok"]
 
 
+def test_a_front_layer_with_fewer_crossings_than_a_grid_is_scored_right_when_refused():
+    """occ_plate, tuning seed 1616 frame 0: a plate hides all but two crossings of the
+    front layer at the view's edge, fewer than the grid floor asks of a layer, and
+    perception refuses the frame (too little of a cage in view). That scores right, the two
+    crossings missed; the layer behind still scores wrong."""
+    from drivers.sim.conditions import condition_frame
+    from perception.pipeline import PerceptionResult
+
+    cs, scene, sim = condition_frame("occ_plate", 1616, 0)
+    result = Perception().run(sim.rgbd)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert result.layer is None and not result.intersections
+    assert 0 < ev["fn"] < 4 and ev["tp"] == ev["fp"] == 0 and ev["layer_ok"]
+
+    class _Layer:
+        mid_plane = None
+
+    behind = PerceptionResult(Plane.make(*sim.planes_cam["back"]), [], {}, [], _Layer())
+    assert not evaluate_frame(behind, sim, scene, cs.noise.min_range_m)["layer_ok"]
+
+
 @pytest.mark.parametrize(("seed", "frame"), [(453, 1), (323, 0)])
 def test_a_pipe_under_range_across_the_bars_is_clutter_not_an_outer_layer(
     under_range_frame, seed, frame, monkeypatch
