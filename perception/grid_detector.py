@@ -152,8 +152,8 @@ HEIGHT_MODEL_MIN_CROSSINGS = 8
 class MidHeightModel:
     """The mid-surface height above a layer's surface, h(u, v) = c . (1, du, dv, du^2,
     du dv, dv^2) about (u0, v0), clamped to the heights read [lo_m, hi_m]; `span_m` is
-    the smaller extent of the readings along u and v, `rows_across` the rows they form
-    across their narrower direction (the function `rows_across`)."""
+    the smaller extent of the readings along u and v, `rows_across` the fewer rows they
+    form across either direction of their spread (the function `rows_across`)."""
 
     coef: npt.NDArray[np.float64]
     u0: float
@@ -213,22 +213,30 @@ def mid_height_model(
     return MidHeightModel(coef, u0, v0, float(h[keep].min()), float(h[keep].max()), span, n_rows)
 
 
-#: Crossings whose positions across the readings' narrower direction lie this close (m)
+#: Crossings whose positions across a direction of the readings lie this close (m)
 #: are one row: a bar's crossings jitter by millimetres, bars lie 50 mm apart or more.
 ROW_GAP_M = 0.025
 
 
 def rows_across(uv: npt.NDArray[np.float64]) -> int:
-    """How many rows the crossings at `uv` (n, 2) form across their narrower principal
-    direction. A bend across them is read only through three rows or more: the crossings
-    of a strip cut from a column cage lie on two longitudinal bars (its height fit read
-    0.07 /m where the cage's 0.47 m radius bends it 2.1 /m), however long the strip."""
+    """How many rows the crossings at `uv` (n, 2) form across either principal direction
+    of their spread, the fewer of the two. A bend is read only through three rows or more
+    across it, and a column cage bends one way only: the crossings of a strip cut from it
+    lie on two longitudinal bars (its height fit read 0.07 /m where the cage's 0.47 m
+    radius bends it 2.1 /m), however long the strip. The two bars may also lie farther
+    apart than the strip is long, where the cage's near side between them is under the
+    camera's range (its height fit read 0.20 /m on two bars 0.37 m apart, four crossings
+    each 0.15 m apart, where the 0.74 m cage bends it 1.4 /m: cylinder_tof tuning frame
+    1621/0), so the rows are counted both ways."""
     if len(uv) < 2:
         return len(uv)
     centred = uv - uv.mean(axis=0)
     _, vecs = np.linalg.eigh(centred.T @ centred)
-    across = np.sort(centred @ vecs[:, 0])
-    return 1 + int((np.diff(across) > ROW_GAP_M).sum())
+    rows = []
+    for k in range(2):
+        along = np.sort(centred @ vecs[:, k])
+        rows.append(1 + int((np.diff(along) > ROW_GAP_M).sum()))
+    return min(rows)
 
 
 class GridDetector:

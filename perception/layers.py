@@ -154,6 +154,8 @@ class LayerCandidate:
     #: For a candidate not scored (see `score_candidates`): the upper bound on its score
     #: that could not change the choice.
     bound: float | None = None
+    #: ... and the periodicity its outer-layer score was bounded with (`_skip_keeps_choice`).
+    bound_periodicity: float = 1.0
     #: Its thinned band and raster cell, to score it after all where needed.
     sample: tuple[TopLayer, float] | None = field(default=None, compare=False, repr=False)
     #: The share of the image width and height its band's pixels span (2nd to 98th
@@ -599,6 +601,14 @@ def _view_span(layer: TopLayer) -> tuple[float, float]:
     return (float(c_hi - c_lo) / intr.width, float(r_hi - r_lo) / intr.height)
 
 
+#: An outer-layer grid turned more than this from the best grid (deg) is not a layer of
+#: its cage where another outer grid parallel to it within this lies in front of it
+#: (`_outer_pick`). The layers of a cage read parallel within about a degree (bows and
+#: tilts of a few millimetres); two RANSAC planes through one layer are taken as one
+#: within this and 20 mm (`_usable_plane`).
+OUTER_SAME_CAGE_DEG = 3.0
+
+
 def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None:
     """The nearest outer layer of the best grid, if any: a nearer parallel candidate
 
@@ -642,8 +652,33 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
             and per_view(c) >= params.front_ratio * per_view(b)
         )
 
-    outer = [i for i, c in enumerate(scored) if is_outer(c)]
-    return min(outer, key=lambda i: scored[i].distance_m) if outer else None
+    outer = sorted(
+        (i for i, c in enumerate(scored) if is_outer(c)), key=lambda i: scored[i].distance_m
+    )
+    if not outer:
+        return None
+    nearest = outer[0]
+    same = np.deg2rad(OUTER_SAME_CAGE_DEG)
+    if not scored[nearest].evidence.is_grid or scored[nearest].plane.angle_to(b.plane) <= same:
+        return nearest
+    # The layers of one cage are parallel: a nearest outer grid turned from the best grid
+    # is its outer layer cut across, where another outer grid parallel to the best lies in
+    # front of it (by plane offset) and is the better grid of the two (a plane across a
+    # 61 mm step of the front layer, 7.6 deg off the back layer, was nearer than the plane
+    # through the step's near side, and read 17 crossings against its 37: stepped frame
+    # 1604/0; one 3.6 deg off, through the near side's one column and the far side's end,
+    # 12 against 24: stepped frame 1607/0). The strips of a column cage are turned from
+    # each other too, but the nearest is below the floor there.
+    for i in outer[1:]:
+        c = scored[i]
+        if (
+            c.evidence.is_grid
+            and c.plane.angle_to(b.plane) <= same
+            and c.plane.d < b.plane.d - 2.0 * params.band_m
+            and _outer_score(c) > _outer_score(scored[nearest])
+        ):
+            return i
+    return nearest
 
 
 def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int]:
@@ -662,6 +697,20 @@ def _choice_order(scored: list[LayerCandidate], params: LayerParams) -> list[int
 def _first_choice(scored: list[LayerCandidate], params: LayerParams) -> int | None:
     order = _choice_order(scored, params)
     return order[0] if order else None
+
+
+def _may_be_outer(scored: list[LayerCandidate], i: int, params: LayerParams) -> bool:
+    """Whether candidate `i`, whatever its score, may be the outer layer of the best grid
+    (`_outer_pick`): it lies nearer than that grid and parallel to it."""
+    grids = [j for j, c in enumerate(scored) if c.evidence.is_grid]
+    if not grids:
+        return False
+    b = scored[max(grids, key=lambda j: scored[j].evidence.score)]
+    c = scored[i]
+    return bool(
+        c.distance_m < b.distance_m
+        and c.plane.angle_to(b.plane) <= np.deg2rad(params.front_parallel_deg)
+    )
 
 
 def _skip_keeps_choice(
@@ -753,10 +802,33 @@ def score_candidates(
                         reason=f"not scored: coarse bound {bound:.2f} cannot change the choice"
                     ),
                     bound=bound,
+                    bound_periodicity=per,
                 )
                 continue
         out[i] = replace(c, evidence=grid_evidence(sample, cell_m, evidence_params), sample=None)
         done.append(i)
+    # A candidate was skipped against the candidates scored before it; one scored after it
+    # may have become the best grid since, with the skipped one in front of it, parallel:
+    # its outer layer (a stepped front layer's near side, skipped against the plane across
+    # its step scored first, that plane 10.5 deg off the back layer which won: stepped
+    # frame 1604/0, the back layer tied, 25 false crossings). Each skipped one is checked
+    # again against the whole list, and scored where it may decide the choice now.
+    while prune:
+        again = [
+            i
+            for i, c in enumerate(out)
+            if c.sample is not None
+            and c.bound is not None
+            and (
+                _may_be_outer(out, i, params)
+                or not _skip_keeps_choice(
+                    out, i, c.bound, params, ep.min_score, c.bound_periodicity
+                )
+            )
+        ]
+        if not again:
+            break
+        out = score_skipped(out, evidence_params, again)
     first = _first_choice(out, params)
     if first is None:
         return out
@@ -824,14 +896,17 @@ def _unscored(
 
 
 def score_skipped(
-    scored: list[LayerCandidate], evidence_params: EvidenceParams | None = None
+    scored: list[LayerCandidate],
+    evidence_params: EvidenceParams | None = None,
+    which: list[int] | None = None,
 ) -> list[LayerCandidate]:
-    """The candidates with the full evidence of those `score_candidates` skipped."""
+    """The candidates with the full evidence of those `score_candidates` skipped (of the
+    indices `which` only, where given)."""
     from perception.layer_evidence import grid_evidence
 
     out = []
-    for c in scored:
-        if c.sample is not None:
+    for i, c in enumerate(scored):
+        if c.sample is not None and (which is None or i in which):
             c = replace(
                 c, evidence=grid_evidence(*c.sample, evidence_params), bound=None, sample=None
             )
@@ -1317,8 +1392,11 @@ def _stepped_or_flat(
         # The other side is a cage's side only with crossings of its own (a plate in
         # front, beside the chosen layer, held none: occ_plate frame 1337/0).
         gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
-        if rival_on is not None:
+        if rival is not None:
+            assert rival_on is not None
             gains = gains and held >= rival_on + STEP_MIN_GAIN
+            # A cylinder that explains the unmeasured bars keeps them off any step.
+            gains = gains and not _explains_range(cloud, rival[0], layer)
         if gains and not bands_in_front(
             cloud.frame,
             layer.layer_surface,
@@ -2325,7 +2403,7 @@ def _with_mid_plane(top: TopLayer, detector: LayerDetector) -> TopLayer:
 #: more crossings.
 FLAT_SPAN_M = 0.25
 FLAT_CURVATURE_PER_M = 0.25
-#: ... and through at least this many rows of crossings across their narrower direction
+#: ... and through at least this many rows of crossings across either direction
 #: (`grid_detector.rows_across`): through two, no bend is read (a strip of a 0.47 m column
 #: cage on two longitudinal bars read 0.07 /m; cylinder_tof tuning seed 318).
 FLAT_MIN_ROWS = 3
@@ -2386,8 +2464,36 @@ def _curved_or_flat(
             f"plane's strip holds {len(curved_dets)} crossings against the strip's {len(dets)}"
         )
         return curved, curved_dets
+    if len(curved_dets) >= len(dets) and _explains_range(cloud, curved, top):
+        search.notes.append(
+            f"curved layer: a cylinder of radius {surface.radius_m:.3f} m through the chosen "
+            f"plane's strip holds {len(curved_dets)} crossings against the strip's "
+            f"{len(dets)}, and passes under the camera's range where bars show no depth"
+        )
+        return curved, curved_dets
     _restore_detector(detector, flat_state)
     return top, dets
+
+
+def _explains_range(cloud: Cloud, curved: TopLayer, other: TopLayer) -> bool:
+    """Whether the curved layer passes under the camera's range along more of the frame's
+    bands of unmeasured depth (`near_occluders.unmeasured_bands`) than the `other` layer
+    does: the bars there are unmeasured because they are nearer than the camera measures.
+    A column cage seen closer than a ToF's range shows its flanks only; a plane or a step
+    through the flanks lies in range where the near side's bars show no depth, the cylinder
+    under it (cylinder_tof tuning frame 1618/1: a cylinder of the cage's 0.47 m radius held
+    6 crossings against the plane's 5 and the step's 7, and the step was tied)."""
+    from perception.near_occluders import under_range_along, unmeasured_bands
+
+    frame = cloud.frame
+    if frame.min_range_m is None or not len(curved.points_cam):
+        return False
+    bands = unmeasured_bands(frame, float(np.median(curved.points_cam[:, 2])))
+    if not bands:
+        return False
+    return under_range_along(frame, curved.layer_surface, bands) > under_range_along(
+        frame, other.layer_surface, bands
+    )
 
 
 def _grid_inside(

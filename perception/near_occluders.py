@@ -324,6 +324,23 @@ def _centre_line_px(band: UnmeasuredBand, frame: RGBDFrame) -> npt.NDArray[np.fl
     return np.column_stack([u[on], v[on]])
 
 
+def under_range_along(frame: RGBDFrame, surface: Surface, bands: Sequence[UnmeasuredBand]) -> int:
+    """How many of `bands` `surface` explains: along a band's centre line it lies, in the
+    median, nearer than the frame's minimum range, so the camera could not measure it
+    there. 0 where the frame does not say its range."""
+    if frame.min_range_m is None:
+        return 0
+    n = 0
+    for b in bands:
+        line = _centre_line_px(b, frame)
+        if not len(line):
+            continue
+        z = surface.ray_intersection(frame.intrinsics.rays(line))[:, 2]
+        z = z[np.isfinite(z) & (z > 0)]
+        n += bool(z.size and float(np.median(z)) < frame.min_range_m)
+    return n
+
+
 #: A band is the tying layer's own front bar passing under the range (`own_bar`) when it
 #: runs along one of the layer's bar families (within OWN_BAR_ANGLE_DEG on the surface)
 #: at a place the family's spacing puts a bar (within OWN_BAR_LATTICE_FRACTION of a

@@ -3,6 +3,8 @@ cage and the pipeline on it (issue 16 item 2)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -157,13 +159,16 @@ def testmid_height_model_follows_the_crossings_readings():
 
 def test_rows_across_counts_the_bars_a_bend_is_read_through():
     """A strip's crossings on two longitudinal bars, slanted in (u, v): two rows, however
-    long; a patch of a 3 x 4 mesh, turned any way: three or more."""
+    long or short; a patch of a 3 x 4 mesh, turned any way: three or more."""
     from perception.grid_detector import rows_across
 
     rng = np.random.default_rng(1)
     v = np.linspace(-0.25, 0.35, 4)
     two = np.concatenate([np.column_stack([b - 0.05 * v, v]) for b in (-0.1, 0.05)])
     assert rows_across(two + rng.normal(0.0, 0.003, two.shape)) == 2
+    # Two bars farther apart than the strip is long (the near side between them unmeasured).
+    wide = np.array([(u, v) for u in (-0.27, 0.1) for v in (-0.2, -0.05, 0.1, 0.25)])
+    assert rows_across(wide + rng.normal(0.0, 0.003, wide.shape)) == 2
     uu, vv = np.meshgrid([0.0, 0.15, 0.3], [0.0, 0.15, 0.3, 0.45])
     mesh = np.column_stack([uu.ravel(), vv.ravel()])
     for angle in (0.0, 0.4, np.pi / 4):
@@ -181,6 +186,46 @@ def test_a_column_cage_strip_on_two_bars_is_tried_as_a_cylinder() -> None:
     assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
     ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["tp"] >= 9
+
+
+def test_a_column_cage_whose_near_side_is_under_the_range_is_tried_as_a_cylinder() -> None:
+    """cylinder_tof, tuning seed 1621 frame 0: a 0.74 m column cage whose near side lies
+    under the ToF's 0.5 m range. The plane cuts the cage along two longitudinal bars
+    0.37 m apart, nothing measured between them, four crossings on each 0.15 m apart:
+    their spread is wider than it is long, so two rows were read as four, the height fit's
+    0.20 /m as flat, and the plane was tied alone (6 of 10 crossings)."""
+    cs, scene, sim = condition_frame("cylinder_tof", 1621, 0)
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0, ev
+
+
+def test_a_cylinder_that_explains_the_unmeasured_bars_is_taken_over_a_step() -> None:
+    """cylinder_tof, tuning seed 1618 frame 1: a 0.47 m column cage whose near side lies
+    under the ToF's 0.5 m range, its longitudinal bars there bands without depth. A
+    cylinder of the cage's radius through the flanks held 6 crossings, the plane 5 and a
+    step between the flanks 7, and the step was tied; the cylinder passes under the range
+    along the bands, the plane and the step in range, where they would have been seen."""
+    from perception.near_occluders import under_range_along, unmeasured_bands
+    from perception.surfaces import PlaneSurface
+
+    cs, scene, sim = condition_frame("cylinder_tof", 1618, 1)
+    result = Perception().run(sim.rgbd)
+    layer = result.layer
+    assert layer is not None and isinstance(layer.surface, CylinderSurface)
+    assert layer.surface.radius_m == pytest.approx(
+        cs.frames[1].spec.cage.cylinder_radius_m, rel=0.05
+    )
+    assert any("under the camera's range" in n for n in result.layer_search.notes)
+    assert evaluate_frame(result, sim, scene, cs.noise.min_range_m)["layer_ok"]
+    bands = unmeasured_bands(sim.rgbd, 0.6)
+    assert under_range_along(sim.rgbd, layer.surface, bands) == len(bands) >= 1
+    strip = result.layer_search.scored[result.layer_search.chosen].plane
+    assert under_range_along(sim.rgbd, PlaneSurface(strip), bands) == 0
+    # A frame that does not say its range explains nothing.
+    unsaid = dataclasses.replace(sim.rgbd, min_range_m=None)
+    assert under_range_along(unsaid, layer.surface, bands) == 0
 
 
 def test_pile_cage_crossings_land_where_the_bars_cross():

@@ -220,6 +220,59 @@ def test_outer_layer_rule_ignores_periodicity():
     assert _choice_order([patch, back], LayerParams())[0] == 1
 
 
+def test_of_two_outer_layers_turned_apart_the_better_grid_is_the_layer():
+    """Two grids in front of the best grid, both within `front_parallel_deg` of it: the
+    nearer turned 7 deg from it, the farther parallel to it and a better grid. The nearer
+    is a plane cut across a step of the front layer, the farther the front layer's near
+    side (the numbers of stepped frame 1604/0, where the nearer was tied: 24 of 45
+    crossings and 10 false). Parallel ones stay nearest first, and so does a nearest one
+    below the floor (a column cage's strips are turned from each other)."""
+    from perception.layers import LayerParams, _choice_order
+
+    back = _cand(1.316, 14.82, 0.67)
+    near_side = _cand(1.106, 11.38, 0.49)
+    across = dataclasses.replace(
+        _cand(1.013, 3.96, 0.33),
+        plane=Plane.make([np.sin(np.deg2rad(7.0)), 0.0, -np.cos(np.deg2rad(7.0))], 1.0),
+    )
+    assert _choice_order([across, near_side, back], LayerParams())[0] == 1
+    # Parallel to each other, the nearer is the outer layer however it scores.
+    outer = _cand(1.013, 3.96, 0.33)
+    assert _choice_order([outer, near_side, back], LayerParams())[0] == 0
+    xy = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    with_bars = [
+        dataclasses.replace(c, evidence=dataclasses.replace(c.evidence, bar_directions=xy))
+        for c in (near_side, back)
+    ]
+    strip = dataclasses.replace(_below_floor(1.007, 8, xy), plane=across.plane)
+    assert _choice_order([strip, *with_bars], LayerParams())[0] == 0
+    # Nor is a parallel grid behind the best one's band taken for its outer layer.
+    beside = dataclasses.replace(near_side, plane=Plane.make([0.0, 0.0, -1.0], 1.30))
+    assert _choice_order([across, beside, back], LayerParams())[0] == 0
+
+
+def test_a_skipped_candidate_in_front_of_the_best_grid_may_be_its_outer_layer():
+    """`_may_be_outer`: a candidate skipped against a nearer grid lies in front of the
+    grid that scored best after it, parallel to it; one behind it, or turned, does not."""
+    from perception.layers import LayerParams, _may_be_outer
+
+    params = LayerParams()
+    first = _cand(1.01, 3.96, 0.33)
+    skipped = dataclasses.replace(_cand(1.11, 0.0, 0.0), evidence=_not_scored())
+    back = _cand(1.37, 9.69, 0.70)
+    assert _may_be_outer([first, skipped, back], 1, params)
+    assert not _may_be_outer([first, skipped], 1, params)  # behind the best grid
+    tilt = np.deg2rad(params.front_parallel_deg + 2.0)
+    turned = dataclasses.replace(skipped, plane=Plane.make([np.sin(tilt), 0.0, -np.cos(tilt)], 1.0))
+    assert not _may_be_outer([first, turned, back], 1, params)
+
+
+def _not_scored():  # type: ignore[no-untyped-def]
+    from perception.layer_evidence import GridEvidence
+
+    return GridEvidence(reason="not scored: coarse bound 18.35 cannot change the choice")
+
+
 def _below_floor(d: float, crossings: int, directions, span: float = 0.9):  # type: ignore[no-untyped-def]
     from perception.layer_evidence import GridEvidence
     from perception.layers import LayerCandidate

@@ -118,7 +118,10 @@ def test_one_layer_cut_by_a_tilted_plane_is_no_step() -> None:
             assert s.step_m == pytest.approx(-depth_m, abs=0.003)
 
 
-@pytest.mark.parametrize(("seed", "frame"), [(1318, 0), (1324, 0), (1317, 0), (1360, 0), (1359, 0)])
+@pytest.mark.parametrize(
+    ("seed", "frame"),
+    [(1318, 0), (1324, 0), (1317, 0), (1360, 0), (1359, 0), (1604, 0), (1607, 0), (1600, 1)],
+)
 def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int) -> None:
     """stepped tuning frames: 1318/0 steps 105 mm forward, as deep as its layer gap, so
     the plane chosen held the far side and the near side's back layer (12 right and 9
@@ -127,7 +130,11 @@ def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int)
     the far side is a strip at the view's edge, too small to be a candidate plane. On
     1360/0 a cylinder bent round the 64 mm step found 15 crossings, 7 of them 9-23 px off,
     against the step's 13 (its ridge readings spread 8 mm against 1.4); on 1359/0 the far
-    side holds 4 of the 31 crossings, at the view's edge."""
+    side holds 4 of the 31 crossings, at the view's edge. On 1604/0 the plane through the
+    near side was skipped against a plane across the step scored before it, which the back
+    layer then outscored, and the back layer was tied (25 false crossings); on 1607/0
+    (and 1600/1) a plane 3.6 deg (8 deg) off the far side, across the near side's one
+    column and the far side's end, was nearer and taken as the outer layer (15 of 23)."""
     cs, scene, sim = condition_frame("stepped", seed, frame)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None
