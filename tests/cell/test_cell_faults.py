@@ -204,3 +204,26 @@ def test_arm_link_lost_mid_job(make_service: Any, job_watch: Any) -> None:
     assert client.alive()
     # The service keeps answering with the arm gone.
     assert json.dumps(client.state())
+
+
+def test_a_job_whose_record_has_ended_does_not_read_the_cell_busy(
+    make_service: Any, job_watch: Any
+) -> None:
+    """The worker publishes a job's end, then clears it as the current job: a client that
+    saw the record end and asked for the cell state in between read it busy. Held in that
+    gap (the ended job still current), the state is idle; a running job still reads busy."""
+    svc, client, watch = _service(make_service, job_watch)
+    job = client.submit({"kind": "tie", "max_count": 1})
+    watch.wait_ties(job["job_id"], 1)
+    assert client.state()["mode"] == "busy"
+    rec = client.follow(job["job_id"], 60.0)
+    assert rec["state"] == "done"
+    runner = svc.runner
+    with runner._lock:
+        runner._current = job["job_id"]  # the gap: ended, not yet cleared
+    try:
+        state = client.state()
+        assert state["mode"] == "idle" and state["job_id"] is None
+    finally:
+        with runner._lock:
+            runner._current = None
