@@ -1263,7 +1263,8 @@ def _stepped_or_flat(
     detector's measurements stay those of the layer returned. With `rival` (a cylinder
     through the chosen plane, with its crossings) it must also hold more crossings on its
     surface (`on_surface`) than that does: a cylinder bent round a step finds the same
-    crossings with its surface off them by up to 2 cm, read 5-9 px off."""
+    crossings with its surface off them by up to 2 cm, read 5-9 px off; and the cylinder
+    must not explain the frame's bands of unmeasured depth better (`_explains_range`)."""
     from perception.near_occluders import bands_in_front
     from perception.stepped_layers import (
         STEP_MAX_ANGLE_DEG,
@@ -1392,10 +1393,10 @@ def _stepped_or_flat(
         # The other side is a cage's side only with crossings of its own (a plate in
         # front, beside the chosen layer, held none: occ_plate frame 1337/0).
         gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
-        if rival is not None:
-            assert rival_on is not None
+        if rival is not None and rival_on is not None:
             gains = gains and held >= rival_on + STEP_MIN_GAIN
-            # A cylinder that explains the unmeasured bars keeps them off any step.
+            # A cylinder under the range where bars show no depth, and the step in range
+            # there, explains them: the step is not taken (`_explains_range`).
             gains = gains and not _explains_range(cloud, rival[0], layer)
         if gains and not bands_in_front(
             cloud.frame,
