@@ -766,7 +766,9 @@ def score_candidates(
     winner (it cannot beat the nearer grid by 1 / `front_ratio`, see `_skip_keeps_choice`),
     its full evidence is not computed (`evidence.reason` "not scored: ..."). The samples
     are drawn in the list order whether scored or not, so the scored candidates' evidence is
-    the same as without pruning.
+    the same as without pruning. Once all are scored, each skipped one is checked again
+    against the whole list and scored where it may decide the choice now (`_may_be_outer`,
+    `_skip_keeps_choice`): a grid scored after it may have become the best one.
 
     Where the winner lies more than `PARALLEL_SEARCH_DEG` off the dominant normal, the
     layers parallel to it (`parallel_layers`) are added after the others and scored in
