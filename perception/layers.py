@@ -609,6 +609,21 @@ def _view_span(layer: TopLayer) -> tuple[float, float]:
 OUTER_SAME_CAGE_DEG = 3.0
 
 
+def _best_grid(scored: list[LayerCandidate]) -> int | None:
+    """The index of the best-scoring grid among `scored`, None without one."""
+    grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
+    return max(grids, key=lambda i: scored[i].evidence.score) if grids else None
+
+
+def _in_front_parallel(c: LayerCandidate, b: LayerCandidate, params: LayerParams) -> bool:
+    """Whether `c` lies where an outer layer of `b` may: nearer (median distance) and
+    within `front_parallel_deg` of it."""
+    return bool(
+        c.distance_m < b.distance_m
+        and c.plane.angle_to(b.plane) <= np.deg2rad(params.front_parallel_deg)
+    )
+
+
 def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None:
     """The nearest outer layer of the best grid, if any: a nearer parallel candidate
 
@@ -623,18 +638,16 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
       the view is not compared per unit of view: a small frame of pipes close in front
       (a tool) would then outrank the cage (test_layer_choice's clutter_d435).
     """
-    grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
-    if not grids:
+    best = _best_grid(scored)
+    if best is None:
         return None
-    best = max(grids, key=lambda i: scored[i].evidence.score)
     b = scored[best]
-    max_angle = np.deg2rad(params.front_parallel_deg)
 
     def per_view(c: LayerCandidate) -> float:
         return _outer_score(c) / max(c.distance_m, 1e-3) ** 2
 
     def is_outer(c: LayerCandidate) -> bool:
-        if c.distance_m >= b.distance_m or c.plane.angle_to(b.plane) > max_angle:
+        if not _in_front_parallel(c, b, params):
             return False
         if c.evidence.is_grid:
             # A cage's bars run across the view at least one way; a tool's frame of pipes
@@ -702,15 +715,8 @@ def _first_choice(scored: list[LayerCandidate], params: LayerParams) -> int | No
 def _may_be_outer(scored: list[LayerCandidate], i: int, params: LayerParams) -> bool:
     """Whether candidate `i`, whatever its score, may be the outer layer of the best grid
     (`_outer_pick`): it lies nearer than that grid and parallel to it."""
-    grids = [j for j, c in enumerate(scored) if c.evidence.is_grid]
-    if not grids:
-        return False
-    b = scored[max(grids, key=lambda j: scored[j].evidence.score)]
-    c = scored[i]
-    return bool(
-        c.distance_m < b.distance_m
-        and c.plane.angle_to(b.plane) <= np.deg2rad(params.front_parallel_deg)
-    )
+    best = _best_grid(scored)
+    return best is not None and _in_front_parallel(scored[i], scored[best], params)
 
 
 def _skip_keeps_choice(
@@ -1266,7 +1272,7 @@ def _stepped_or_flat(
     through the chosen plane, with its crossings) it must also hold more crossings on its
     surface (`on_surface`) than that does: a cylinder bent round a step finds the same
     crossings with its surface off them by up to 2 cm, read 5-9 px off; and the cylinder
-    must not explain the frame's bands of unmeasured depth better (`_explains_range`)."""
+    must not explain the frame's bands of unmeasured depth better (`_range_explainer`)."""
     from perception.near_occluders import bands_in_front
     from perception.stepped_layers import (
         STEP_MAX_ANGLE_DEG,
@@ -1362,6 +1368,7 @@ def _stepped_or_flat(
                 before_cut, beyond_cut, step = beyond_cut, before_cut, -step
             steps.append(_StepTry(-1, 0.0, step, before_cut, beyond_cut, "split"))
     rival_on = None if rival is None else on_surface(*rival)
+    rival_explains = None if rival is None else _range_explainer(cloud, rival[0])
     flat_state = _detector_state(detector)
     tried = 0
     for t in sorted(steps, key=lambda t: (t.priority, t.key)):
@@ -1395,11 +1402,11 @@ def _stepped_or_flat(
         # The other side is a cage's side only with crossings of its own (a plate in
         # front, beside the chosen layer, held none: occ_plate frame 1337/0).
         gains = gains and _crossings_beyond(detector, layer) >= STEP_MIN_SIDE_CROSSINGS
-        if rival is not None and rival_on is not None:
+        if rival_on is not None and rival_explains is not None:
             gains = gains and held >= rival_on + STEP_MIN_GAIN
             # A cylinder under the range where bars show no depth, and the step in range
-            # there, explains them: the step is not taken (`_explains_range`).
-            gains = gains and not _explains_range(cloud, rival[0], layer)
+            # there, explains them: the step is not taken (`_range_explainer`).
+            gains = gains and not rival_explains(layer)
         if gains and not bands_in_front(
             cloud.frame,
             layer.layer_surface,
@@ -2467,7 +2474,7 @@ def _curved_or_flat(
             f"plane's strip holds {len(curved_dets)} crossings against the strip's {len(dets)}"
         )
         return curved, curved_dets
-    if len(curved_dets) >= len(dets) and _explains_range(cloud, curved, top):
+    if len(curved_dets) >= len(dets) and _range_explainer(cloud, curved)(top):
         search.notes.append(
             f"curved layer: a cylinder of radius {surface.radius_m:.3f} m through the chosen "
             f"plane's strip holds {len(curved_dets)} crossings against the strip's "
@@ -2478,25 +2485,31 @@ def _curved_or_flat(
     return top, dets
 
 
-def _explains_range(cloud: Cloud, curved: TopLayer, other: TopLayer) -> bool:
-    """Whether the curved layer passes under the camera's range along more of the frame's
-    bands of unmeasured depth (`near_occluders.unmeasured_bands`) than the `other` layer
-    does: the bars there are unmeasured because they are nearer than the camera measures.
-    A column cage seen closer than a ToF's range shows its flanks only; a plane or a step
-    through the flanks lies in range where the near side's bars show no depth, the cylinder
-    under it (cylinder_tof tuning frame 1618/1: a cylinder of the cage's 0.47 m radius held
-    6 crossings against the plane's 5 and the step's 7, and the step was tied)."""
-    from perception.near_occluders import under_range_along, unmeasured_bands
+def _range_explainer(cloud: Cloud, curved: TopLayer) -> Callable[[TopLayer], bool]:
+    """A test of whether the curved layer passes under the camera's range along more of
+    the frame's bands of unmeasured depth (`near_occluders.unmeasured_bands`) than another
+    layer does: the bars there are unmeasured because they are nearer than the camera
+    measures. A column cage seen closer than a ToF's range shows its flanks only; a plane
+    or a step through the flanks lies in range where the near side's bars show no depth,
+    the cylinder under it (cylinder_tof tuning frame 1618/1: a cylinder of the cage's 0.47 m
+    radius held 6 crossings against the plane's 5 and the step's 7, and the step was tied).
+    The bands and the curved layer's count are found on the first test and kept for the
+    next (each step tried against the same cylinder)."""
+    from perception.near_occluders import UnmeasuredBand, under_range_along, unmeasured_bands
 
     frame = cloud.frame
-    if frame.min_range_m is None or not len(curved.points_cam):
-        return False
-    bands = unmeasured_bands(frame, float(np.median(curved.points_cam[:, 2])))
-    if not bands:
-        return False
-    return under_range_along(frame, curved.layer_surface, bands) > under_range_along(
-        frame, other.layer_surface, bands
-    )
+    found: list[tuple[list[UnmeasuredBand], int]] = []
+
+    def explains_more(other: TopLayer) -> bool:
+        if frame.min_range_m is None or not len(curved.points_cam):
+            return False
+        if not found:
+            bands = unmeasured_bands(frame, float(np.median(curved.points_cam[:, 2])))
+            found.append((bands, under_range_along(frame, curved.layer_surface, bands)))
+        bands, n_curved = found[0]
+        return bool(bands) and n_curved > under_range_along(frame, other.layer_surface, bands)
+
+    return explains_more
 
 
 def _grid_inside(

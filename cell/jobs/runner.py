@@ -274,12 +274,8 @@ class JobRunner:
                 f"(epoch {current}): look at the cell and release that one"
             )
         with self._lock:
-            busy = self._current
-            # A job whose record is terminal has wound down (its safe stop comes first);
-            # the worker clears `_current` just after publishing it, and a client that saw
-            # the record end and released at once was refused in between.
-            if busy is not None and self._jobs[busy].state in TERMINAL_STATES:
-                busy = None
+            running = self._running_job()
+            busy = running.job_id if running is not None else None
         if busy is not None:
             raise EstopReleaseRefused(
                 f"job {busy} is still stopping: release once it has ended (cell state "
@@ -295,6 +291,14 @@ class JobRunner:
             flags.estop.clear()
         log.warning("e-stop released (epoch %d)", current)
         return self.cell_state()
+
+    def _running_job(self) -> JobRecord | None:
+        """The current job's record while it has not ended (under the lock). A job whose
+        record is terminal has wound down (its safe stop comes first): the worker clears
+        `_current` just after publishing its end, and a client that saw the record end
+        read the cell busy, or had its e-stop release refused, in between."""
+        rec = self._jobs.get(self._current) if self._current else None
+        return None if rec is None or rec.state in TERMINAL_STATES else rec
 
     def _wait_for(self, done: Callable[[], bool]) -> None:
         """Poll `done` (under the lock) for up to WIND_DOWN_S of wall time."""
@@ -354,13 +358,8 @@ class JobRunner:
             faults.append(f"tool: {err}")
         faults.extend(self.journal.journal_faults)
         with self._lock:
-            cur = self._jobs.get(self._current) if self._current else None
+            cur = self._running_job()
             queued = sum(1 for j in self._queue if j != self._current)
-            # A job whose record is terminal has ended: the worker clears `_current` just
-            # after publishing it, and a client that saw the record end read the cell busy
-            # in between (as an e-stop release allows for).
-            if cur is not None and cur.state in TERMINAL_STATES:
-                cur = None
         if self._flags.estop.is_set():
             mode = CellMode.ESTOP
         elif faults:

@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 import open3d as o3d
+from scipy import ndimage
 
 from perception.frames import RGBDFrame
 from perception.models import ObjectModel
@@ -420,7 +421,9 @@ def score_gate(obs: Observation, z_ren: F64, inlier_tol_m: float, free_space_wei
     - counting free-space violations only where the render is not on its silhouette (a
       rendered grid cell whose four grid neighbours are rendered too): on bars a grid cell
       or two wide, a silhouette cell that misses the observed bar by a fraction of a pixel
-      sees the background behind it, which is the pixel grid, not a misfit.
+      sees the background behind it, which is the pixel grid, not a misfit; and, where
+      the grid's cells are pixels, not beside a pixel where the observation meets the
+      render (a thin bar's edge pixels, mixed or flying on a ToF).
 
     The ranking of hypotheses keeps `score_rendered` (one denominator for all of them)."""
     z_obs = obs.pix_depth[None]
@@ -428,18 +431,17 @@ def score_gate(obs: Observation, z_ren: F64, inlier_tol_m: float, free_space_wei
     hit = np.isfinite(z_ren)
     tol = inlier_tol_m
     with np.errstate(invalid="ignore"):
-        inlier = obs.pix_mask[None] & valid & hit & (np.abs(z_obs - z_ren) < tol)
+        met = valid & hit & (np.abs(z_obs - z_ren) < tol)
         violation = valid & hit & (z_obs > z_ren + tol)
+    inlier = obs.pix_mask[None] & met
     rows, cols = obs.grid_shape
     if rows * cols == hit.shape[1]:
-        g = hit.reshape(len(hit), rows, cols)
-        core = g.copy()
-        core[:, 1:, :] &= g[:, :-1, :]
-        core[:, :-1, :] &= g[:, 1:, :]
-        core[:, :, 1:] &= g[:, :, :-1]
-        core[:, :, :-1] &= g[:, :, 1:]
-        core[:, 0, :] = core[:, -1, :] = False
-        core[:, :, 0] = core[:, :, -1] = False
+        grid = (len(hit), rows, cols)
+        # Per hypothesis (no structure across the first axis): the render's core, cells
+        # whose four grid neighbours are rendered too (cells off the grid are not).
+        cross = np.zeros((3, 3, 3), dtype=bool)
+        cross[1, 1, :] = cross[1, :, 1] = True
+        core = ndimage.binary_erosion(hit.reshape(grid), structure=cross, border_value=0)
         violation &= core.reshape(hit.shape)
         if obs.grid_step_px == 1:
             # Where the cells are pixels, a rendered pixel beside one where the observation
@@ -448,12 +450,9 @@ def score_gate(obs: Observation, z_ren: F64, inlier_tol_m: float, free_space_wei
             # pose a pixel off puts the render's edge there. On bars three or four pixels
             # wide the core rule leaves one such column in, and right poses scored -0.3 to
             # 0.3 (6 mm bars through a 512 x 424 ToF: ADD-S 99.6 %, a quarter gated out).
-            met = (valid & hit & (np.abs(z_obs - z_ren) < tol)).reshape(len(hit), rows, cols)
-            beside = met.copy()
-            beside[:, 1:, :] |= met[:, :-1, :]
-            beside[:, :-1, :] |= met[:, 1:, :]
-            beside[:, :, 1:] |= beside[:, :, :-1].copy()
-            beside[:, :, :-1] |= beside[:, :, 1:].copy()
+            box = np.zeros((3, 3, 3), dtype=bool)
+            box[1] = True
+            beside = ndimage.binary_dilation(met.reshape(grid), structure=box)
             violation &= ~beside.reshape(hit.shape)
     n_mask = int((obs.pix_mask & (obs.pix_depth > 0.0)).sum())
     n_ren = (hit & valid).sum(axis=1)
