@@ -76,6 +76,16 @@ class CylinderParams:
     #: more) than on the strip.
     min_more_crossings: int = 2
     min_gain_frac: float = 0.15
+    #: The refit through the crossings (`refit_through_crossings`) is kept only where it
+    #: reads the radius to this fraction of it (one standard error). Crossings on a few
+    #: longitudinal bars project onto a few points across the axis: on two (a column cage's
+    #: flanks, its near side under a ToF's range) any circle through both fits them, and
+    #: the refit read 0.515 m for a 0.575 m cage (cylinder_tof tuning frame 1725/0; on
+    #: 1710-1729 the other refits read theirs to 0.4-2.9 %).
+    refit_max_radius_se: float = 0.05
+    #: The crossings' measurement noise (m) below which their scatter about the refit is
+    #: not taken as its precision.
+    refit_noise_floor_m: float = 0.002
 
 
 @dataclass(frozen=True)
@@ -124,6 +134,23 @@ def _geometric(sh: F64, c: F64, r: float, iterations: int = 5) -> tuple[F64, flo
         if np.abs(step).max() < 1e-6:
             break
     return x[:2], float(x[2])
+
+
+def _radius_se(xy: F64, c: F64, r: float, noise_floor_m: float) -> float:
+    """The standard error (m) of a geometric circle fit's radius: the fit's residual scatter
+    (at least `noise_floor_m`) through the inverse normal matrix of its Jacobian; inf where
+    the points do not fix a circle."""
+    d = xy - c
+    rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+    J = np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(xy))])
+    dof = len(xy) - 3
+    if dof <= 0:
+        return float("inf")
+    sigma = max(float(np.sqrt(((rho - r) ** 2).sum() / dof)), noise_floor_m)
+    normal = J.T @ J
+    if np.linalg.cond(normal) > 1e12:
+        return float("inf")
+    return float(sigma * np.sqrt(np.linalg.inv(normal)[2, 2]))
 
 
 def fit_cylinder(
@@ -292,7 +319,8 @@ def refit_through_crossings(
     diameter apart) and mixed pixels at the bars' edges, which bends it (up to 10-30 % in
     radius on a small or sparse cage); the crossings are a bar's measured mid-points. None
     with fewer than 4 crossings, under 10 cm of arc between them (no curvature to fit) or
-    a refit radius out of range or more than 35 % off the cloud fit."""
+    a refit radius out of range, more than 35 % off the cloud fit, or read less precisely
+    than `refit_max_radius_se` (`_radius_se`)."""
     p = params or CylinderParams()
     if len(crossings_cam) < 4:
         return None
@@ -305,6 +333,8 @@ def refit_through_crossings(
     if start is None:
         return None
     c, r_mid = _geometric(xy, *start)
+    if _radius_se(xy, c, r_mid, p.refit_noise_floor_m) > p.refit_max_radius_se * r_mid:
+        return None
     r_vis = r_mid - mid_offset_m
     if not p.min_radius_m <= r_vis <= p.max_radius_m:
         return None

@@ -133,8 +133,16 @@ SECOND_FAMILY_PEAKS = 3
 SECOND_FAMILY_REL = 0.3
 SECOND_FAMILY_SHARPER = 1.5
 
-#: The bar-angle search moves its +-2 deg window at most this many times (8 deg in all).
-ANGLE_SEARCH_STEPS = 4
+#: The bar-angle search moves its +-2 deg window at most this many times (12 deg in all:
+#: the gradient histogram read an inclined cage's bars 8.5 deg off on a 640 x 576 ToF).
+ANGLE_SEARCH_STEPS = 6
+#: Profile bins are taken as floor(x + BIN_EDGE_EPS) of a cell's offset in bins, x. Along
+#: the raster's own axes the occupied cells' centres lie exactly on bin edges, and without
+#: it rounding put a column's cells in two bins at random: that profile read sharper than
+#: a degree either side whatever the bars did, a local maximum that held the angle search
+#: on the axis (that ToF frame: bars 8.5 deg off read on the axis, 12 of 25 crossings
+#: missed).
+BIN_EDGE_EPS = 1e-6
 #: The bar-angle search scores its profiles on a regular sample of at most this many
 #: occupied cells (a 2 mm raster of a 3 x 1.2 m layer holds 60-80 thousand).
 ANGLE_SAMPLE_CELLS = 40000
@@ -666,7 +674,7 @@ class GridDetector:
         off = cells @ n
         lo = off.min() - 0.01
         nb = int((off.max() - lo) / (self.params.cell_m) + 2)
-        prof = np.bincount(((off - lo) / self.params.cell_m).astype(int), minlength=nb).astype(
+        prof = np.bincount(_profile_bins(off, lo, self.params.cell_m), minlength=nb).astype(
             np.float64
         )
         return prof, lo, n
@@ -707,7 +715,7 @@ class GridDetector:
         for k, theta in enumerate(thetas):
             off = sub @ np.array([-np.sin(theta), np.cos(theta)])
             lo = off.min() - 0.01
-            prof = np.bincount(((off - lo) / cell).astype(np.intp))
+            prof = np.bincount(_profile_bins(off, lo, cell))
             scores[k] = prof @ prof
         best = int(np.argmax(scores))
         if scores[best] <= 0:
@@ -1126,6 +1134,12 @@ def _ridge_tilt(grid: _LayerGrid, plane: Plane, cell_m: float) -> npt.NDArray[np
     if np.degrees(np.arccos(min(1.0, float(m @ n)))) > RIDGE_TILT_MAX_DEG:
         return None
     return np.asarray(m, dtype=np.float64)
+
+
+def _profile_bins(off: npt.NDArray[np.float64], lo: float, cell_m: float) -> npt.NDArray[np.intp]:
+    """The profile bin of each offset `off` (m) from `lo`, bins `cell_m` wide
+    (`BIN_EDGE_EPS`)."""
+    return np.floor((off - lo) / cell_m + BIN_EDGE_EPS).astype(np.intp)
 
 
 def _angle_sample(cells: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

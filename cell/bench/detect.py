@@ -174,18 +174,14 @@ def split_targets(sim_frame: Any, scene: Any, min_range_m: float = 0.0) -> Groun
     )
 
 
-def curved_layer_ok(result: Any, gt: list[Any]) -> bool:
-    """On a cylindrical cage: the chosen layer is curved and passes within the layer band
-    (25 mm) of at least 90 % of the counted GT crossings (their mid-surface origins)."""
-    surface = None if result.layer is None else result.layer.surface
-    return surface is not None and _surface_holds(surface, gt)
-
-
-def stepped_layer_ok(result: Any, gt: list[Any]) -> bool:
-    """On a stepped cage: the chosen layer's surface (a plane, or the two planes of a
-    step) passes within the layer band (25 mm) of at least 90 % of the counted GT
-    crossings, so a plane through one side of the step is right only where the other
-    side shows next to none of them."""
+def surface_layer_ok(result: Any, gt: list[Any]) -> bool:
+    """On a cylindrical or stepped cage: the chosen layer's surface (a cylinder, a plane, or
+    the two planes of a step) passes within the layer band (25 mm) of at least 90 % of the
+    counted GT crossings (their mid-surface origins). A plane through a step's one side is
+    right only where the other side shows next to none of them; a plane through a column
+    cage only where the crossings in view lie on one (a local planar patch of the cage:
+    its near side under a ToF's range, one flank in view), not through a strip of a
+    cylinder whose crossings bend away from it."""
     return result.layer is not None and _surface_holds(result.layer.layer_surface, gt)
 
 
@@ -236,11 +232,10 @@ def evaluate_frame(
         and any(float(t.cam_T_obj[2, 3]) < min_range_m for t in sim_frame.targets)
     )
     if curved or stepped:
-        surface_ok = curved_layer_ok if curved else stepped_layer_ok
-        layer_ok = surface_ok(result, gt)
+        layer_ok = surface_layer_ok(result, gt)
         if under_range and not layer_ok:
             # The front surface itself, part of it in range, as for a flat layer below.
-            layer_ok = surface_ok(result, split_targets(sim_frame, scene, 0.0).counted)
+            layer_ok = surface_layer_ok(result, split_targets(sim_frame, scene, 0.0).counted)
     elif result.plane is not None:
         gt_plane = Plane.make(n, d)
         # The GT plane is the layer's mid-plane (its crossings): compared with the layer's

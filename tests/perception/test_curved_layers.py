@@ -409,3 +409,70 @@ def test_one_per_crossing_keeps_the_better_supported_of_two_in_place() -> None:
     kept = _one_per_crossing([(a, 0.6), (b, 0.9), (c, 0.5)], 0.03)
     assert [float(s) for _, s in kept] == [0.9, 0.5]  # the better of the pair, order kept
     assert _one_per_crossing([], 0.03) == []
+
+
+def test_a_refit_through_crossings_on_two_bars_is_not_taken() -> None:
+    """Crossings on a few longitudinal bars project onto a few points across the axis. On
+    two (a column cage's flanks, its near side under a ToF's range) any circle through both
+    fits them: the refit read 0.515 m for a 0.575 m cage (cylinder_tof tuning frame 1725/0)
+    and its surface passed 30 mm in front of the cage's near side. The radius's standard
+    error tells such a refit from one through crossings spread round the cage."""
+    from perception.curved_layers import _geometric, _kasa, _radius_se
+
+    rng = np.random.default_rng(3)
+
+    def cut(angles_deg: list[float]) -> np.ndarray:
+        """Crossings (five per bar along the axis) cut across it: centre 0, radius 0.575."""
+        a = np.repeat(np.deg2rad(angles_deg), 5)
+        xy = 0.575 * np.column_stack([np.cos(a), np.sin(a)])
+        return xy + rng.normal(0.0, 0.0015, xy.shape)
+
+    for angles, precise in (([-42.0, 42.0], False), ([-42.0, -21.0, 0.0, 21.0, 42.0], True)):
+        xy = cut(angles)
+        start = _kasa(xy)
+        assert start is not None
+        c, r = _geometric(xy, *start)
+        se = _radius_se(xy, c, r, 0.002)
+        assert (se <= 0.05 * r) == precise, (angles, r, se)
+        if precise:
+            assert abs(r - 0.575) < 0.01
+
+    scene, sim = _frames_of("cylinder_tof", 1725, 2)[0]
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, 0.5)
+    assert ev["layer_ok"] and ev["fp"] == 0, ev
+
+
+def _frames_of(name: str, seed: int, n_frames: int):  # type: ignore[no-untyped-def]
+    rng = condition_rng(name, seed)
+    return list(render_condition(draw_condition(name, n_frames, rng), rng))
+
+
+def test_a_plane_is_a_column_cages_layer_only_where_its_crossings_lie_on_it() -> None:
+    """The layer of a column cage is scored by its surface, a cylinder or a plane (a local
+    planar patch), holding 90 % of the counted crossings. cylinder_tof tuning frame 1714/0:
+    the near side is under the ToF's range and one flank is in view, whose 4 crossings a
+    plane holds: that is tied, and right. A plane tangent to the apex of a column cage
+    seen whole is not: its crossings bend away from it."""
+    from types import SimpleNamespace
+
+    from perception.surfaces import PlaneSurface
+
+    scene, sim = _frames_of("cylinder_tof", 1714, 2)[0]
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and result.layer.surface is None  # a plane
+    ev = evaluate_frame(result, sim, scene, 0.5)
+    assert ev["layer_ok"] and ev["tp"] >= 4 and ev["fp"] == 0, ev
+
+    scene, sim = _frames_of("cylinder", 1710, 2)[0]
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None and isinstance(result.layer.surface, CylinderSurface)
+    assert evaluate_frame(result, sim, scene)["layer_ok"]
+    tangent = result.layer.surface.tangent_plane(
+        result.layer.surface.axis_point + result.layer.surface.radius_m * result.layer.surface.e0
+    )
+    flat = SimpleNamespace(
+        intersections=result.intersections,
+        plane=tangent,
+        layer=SimpleNamespace(layer_surface=PlaneSurface(tangent), surface=None),
+    )
+    assert not evaluate_frame(flat, sim, scene)["layer_ok"]

@@ -650,3 +650,66 @@ def test_a_bars_plateau_reads_its_full_width_whichever_end_is_higher():
     widths = _half_height_widths(profile, np.array([8]))  # the near end's 200.2
     assert 7.0 <= widths[0] <= 8.5  # bins: the plateau and half of each flank
     assert _half_height_widths(profile, np.array([13]))[0] == pytest.approx(widths[0], abs=0.05)
+
+
+def _rastered_bars(angle_deg: float, cell_m: float = 0.002) -> np.ndarray:
+    """Occupied cells (centres, m) of five 8 mm bars 0.15 m apart at `angle_deg` to the
+    raster's a axis, drawn on a raster of `cell_m` cells as the detector bins a layer."""
+    from perception.grid_detector import _occupied_cells
+
+    theta = np.deg2rad(angle_deg)
+    d, n = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
+    size = 400  # cells a side: 0.8 m
+    jj, ii = np.mgrid[0:size, 0:size]
+    xy = (np.stack([ii, jj], axis=-1) + 0.5) * cell_m - 0.4
+    on = (np.abs(((xy @ n + 0.3) % 0.15) - 0.075) >= 0.071) & (np.abs(xy @ d) < 0.35)
+    return _occupied_cells(on.astype(np.uint8), np.array([-0.4, -0.4]), cell_m)
+
+
+def test_a_profile_along_the_rasters_axis_bins_each_column_once():
+    """Along a raster axis the cells' centres lie on bin edges. Rounding put a column's
+    cells in two bins at random, and that profile read sharper than a degree either side
+    whatever the bars did: a local maximum that held the angle search on the axis (an
+    inclined cage through a 640 x 576 ToF: bars 8.5 deg off read on the axis, 12 of 25
+    crossings missed)."""
+    cells = _rastered_bars(98.5)
+    det = GridDetector()
+    columns = np.unique(np.floor(cells[:, 0] / 0.002), return_counts=True)[1]
+    for theta in (np.pi / 2, -np.pi / 2):
+        prof, _, _ = det._profile(cells, theta)
+        assert prof.max() == columns.max()
+        assert (prof > 0).sum() == len(columns)
+
+
+@pytest.mark.parametrize("true_deg", [98.5, 81.0, 4.0, 90.0, 0.0, 90.4])
+def test_bar_angle_search_from_the_rasters_axis_finds_the_bars(true_deg: float):
+    """The gradient histogram, biased toward the raster's axes by thin bars' staircases,
+    may start the search on an axis 8.5 deg from the bars; bars on the axis stay there."""
+    cells = _rastered_bars(true_deg)
+    axis = float(np.deg2rad(90.0 * round(true_deg / 90.0)))
+    found = np.degrees(GridDetector()._refine_angle(cells, axis))
+    assert abs(found - true_deg) <= 0.3, found
+
+
+def test_an_inclined_cage_through_a_640_tof_behind_a_pipe_keeps_its_crossings(monkeypatch):
+    """An off-preset combination (the inclined cage through the 640 x 576 ToF, rolled, a
+    pipe in front; tuning seed 1744, frame 1): its second bar family read on the raster's
+    axis, 8.5 deg off, and 20 of 48 crossings were found, 2 false."""
+    import drivers.sim.conditions as C
+    from cell.bench.detect import evaluate_frame
+    from drivers.sim.noise import TOF_NOISE
+
+    name = "y_incl_tof640_pipe"  # the name seeds the frame: that of the tuning scan's
+    cond = C.Condition(
+        name,
+        "tof_640x576",
+        TOF_NOISE,
+        "none",
+        scene=C._inclined,
+        view=C._View(dist=(0.6, 1.2), roll_deg=(-30.0, 30.0)),
+        occluders=C._pipe,
+    )
+    monkeypatch.setitem(C.CONDITIONS, name, cond)
+    scene, sim = _frame(name, 1744, 1, n_frames=2)
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, TOF_NOISE.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] <= 1, ev
