@@ -161,6 +161,9 @@ class LayerCandidate:
     #: The share of the image width and height its band's pixels span (2nd to 98th
     #: percentile): a layer seen close up fills the view, a tool frame or a box does not.
     view_span: tuple[float, float] = (0.0, 0.0)
+    #: Up to `EXTENT_POINTS` of its band's points (camera frame), spread over it: where it
+    #: lies against another candidate's plane (`_cuts_across`). None: not known.
+    extent_cam: npt.NDArray[np.float64] | None = field(default=None, compare=False, repr=False)
 
     def to_json(self) -> dict[str, object]:
         out: dict[str, object] = {
@@ -609,6 +612,24 @@ def _view_span(layer: TopLayer) -> tuple[float, float]:
 OUTER_SAME_CAGE_DEG = 3.0
 
 
+#: Points of a candidate's band kept to place it against other candidates' planes.
+EXTENT_POINTS = 64
+#: A turned grid cuts across the best grid where more than this share of the best grid's
+#: points lie in front of its plane or within a band behind it (`_cuts_across`).
+CUT_ACROSS_SHARE = 0.1
+
+
+def _cuts_across(c: LayerCandidate, b: LayerCandidate, band_m: float) -> bool:
+    """Whether `c`, turned from `b`, cuts across it rather than lying in front of it: an
+    outer layer has all of `b` behind its plane, by more than a band; a plane cut across a
+    step or through one layer's edge and another's end has part of `b` in front of it or
+    on it. Unknown extents cut nothing."""
+    if b.extent_cam is None or c.extent_cam is None:
+        return False
+    behind = c.plane.distance(b.extent_cam) < -band_m
+    return bool(np.mean(~behind) > CUT_ACROSS_SHARE)
+
+
 def _best_grid(scored: list[LayerCandidate]) -> int | None:
     """The index of the best-scoring grid among `scored`, None without one."""
     grids = [i for i, c in enumerate(scored) if c.evidence.is_grid]
@@ -646,8 +667,19 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
     def per_view(c: LayerCandidate) -> float:
         return _outer_score(c) / max(c.distance_m, 1e-3) ** 2
 
+    same = np.deg2rad(OUTER_SAME_CAGE_DEG)
+
     def is_outer(c: LayerCandidate) -> bool:
         if not _in_front_parallel(c, b, params):
+            return False
+        if (
+            c.evidence.is_grid
+            and c.plane.angle_to(b.plane) > same
+            and _cuts_across(c, b, params.band_m)
+        ):
+            # Nearer by median distance, but turned through the best grid (a plane across
+            # a 77 mm step, 9 deg off both sides, was taken over the near side's 31
+            # crossings: stepped tuning frame 1772/1).
             return False
         if c.evidence.is_grid:
             # A cage's bars run across the view at least one way; a tool's frame of pipes
@@ -671,7 +703,6 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
     if not outer:
         return None
     nearest = outer[0]
-    same = np.deg2rad(OUTER_SAME_CAGE_DEG)
     if not scored[nearest].evidence.is_grid or scored[nearest].plane.angle_to(b.plane) <= same:
         return nearest
     # The layers of one cage are parallel: a nearest outer grid turned from the best grid
@@ -889,12 +920,14 @@ def _unscored(
             if len(sub.points_cam)
             else float("inf")
         )
+        pts = sub.points_cam
         c = LayerCandidate(
             plane,
             dist,
             n_full,
             GridEvidence(reason=f"{n_full} points < {params.min_layer_points}"),
             view_span=_view_span(sub),
+            extent_cam=pts[:: max(1, -(-len(pts) // EXTENT_POINTS))] if len(pts) else None,
         )
         if n_full >= params.min_layer_points:
             sample, stride = cloud.evidence_sample(sub, params.band_m, ep.cell_range_m[1])
@@ -1281,6 +1314,8 @@ def _stepped_or_flat(
         STEP_MIN_GAIN,
         STEP_MIN_SIDE_CROSSINGS,
         STEP_RANGE_M,
+        parallel_planes,
+        regather_sides,
         split_sides,
         step_between,
     )
@@ -1355,18 +1390,27 @@ def _stepped_or_flat(
         thickest = max(
             (float(b.diameter_m) for b in getattr(detector, "last_bar_sets", ())), default=0.0
         )
+        min_step = STEP_RANGE_M[0] + thickest
+        # The plane's band holds each side only where it passes near it, and the split of
+        # its points reads the step short (a 41 mm step read 25 mm): the split is looked
+        # for down to a fraction of the least step, and the step read again on the sides
+        # gathered off the band (`regather_sides`).
         split = split_sides(
-            chosen, cloud.sub_points[own_on], directions, STEP_RANGE_M[0] + thickest
+            chosen, cloud.sub_points[own_on], directions, SPLIT_READS_SHORT * min_step
         )
         if split is not None:
-            beyond, step = split
             beyond_cut = np.zeros_like(own_on)
-            beyond_cut[np.flatnonzero(own_on)[beyond]] = True
-            before_cut = own_on & ~beyond_cut
+            beyond_cut[np.flatnonzero(own_on)[split.beyond]] = True
+            before_cut, beyond_cut = regather_sides(
+                split, cloud.sub_points, own_on & ~beyond_cut, beyond_cut, params.band_m
+            )
             # The larger side is the chosen one, the step taken from it to the other.
             if int(beyond_cut.sum()) > int(before_cut.sum()):
-                before_cut, beyond_cut, step = beyond_cut, before_cut, -step
-            steps.append(_StepTry(-1, 0.0, step, before_cut, beyond_cut, "split"))
+                before_cut, beyond_cut = beyond_cut, before_cut
+            sides = parallel_planes(cloud.sub_points[before_cut], cloud.sub_points[beyond_cut])
+            step = 0.0 if sides is None else float(sides[1].d - sides[0].d)
+            if min_step <= abs(step) <= STEP_RANGE_M[1]:
+                steps.append(_StepTry(-1, 0.0, step, before_cut, beyond_cut, "split"))
     rival_on = None if rival is None else on_surface(*rival)
     rival_explains = None if rival is None else _range_explainer(cloud, rival[0])
     flat_state = _detector_state(detector)
@@ -1429,6 +1473,11 @@ def _stepped_or_flat(
             return layer, step_dets
         _restore_detector(detector, flat_state)
     return top, dets
+
+
+#: A plane's own points split into two sides are looked for down to this share of the
+#: least step (`_stepped_or_flat`): the split reads it short.
+SPLIT_READS_SHORT = 0.5
 
 
 #: A crossing is on its layer's surface where its ridge reading (`Detection.ridge_mid_cam`)

@@ -179,9 +179,27 @@ SPLIT_QUANTILES = np.linspace(0.1, 0.9, 17)
 SPLIT_MAX_POINTS = 4000
 
 
+@dataclass(frozen=True)
+class StepSplit:
+    """Where `split_sides` cut a flat layer's points: `beyond` of them lie past the line
+    (u, v) . `side_uv` = `cut_m` on `PlaneSurface(base)`, and the plane through them lies
+    `step_m` behind the plane through the rest (negative: in front)."""
+
+    base: Plane
+    side_uv: F64
+    cut_m: float
+    step_m: float
+    beyond: npt.NDArray[np.bool_]
+
+    def past_cut_m(self, points: F64) -> F64:
+        """How far past the cut each of `points` (N, 3) lies (m, negative before it)."""
+        uv = PlaneSurface(self.base).to_uvh(np.asarray(points, np.float64))[:, :2]
+        return np.asarray(uv @ self.side_uv - self.cut_m, dtype=np.float64)
+
+
 def split_sides(
     base: Plane, points: F64, bar_directions: list[F64], min_step_m: float = STEP_RANGE_M[0]
-) -> tuple[npt.NDArray[np.bool_], float] | None:
+) -> StepSplit | None:
     """The two sides of a step that one plane bridges: of a flat layer's `points` (N, 3),
     the side beyond the cut along a bar family (3-D directions) whose two parallel planes
     (`parallel_planes`) hold the most points within `STEP_FIT_KEEP_M`, and the step from
@@ -223,7 +241,46 @@ def split_sides(
     _, side_uv, cut, step = best
     if not min_step_m <= abs(step) <= STEP_RANGE_M[1]:
         return None
-    return np.asarray(uv_all @ side_uv > cut, dtype=bool), step
+    return StepSplit(base, side_uv, cut, step, np.asarray(uv_all @ side_uv > cut, dtype=bool))
+
+
+#: The sides of a split are gathered again this many times from the whole cloud, each
+#: within the band of its own plane refitted on the last gathering (`regather_sides`) ...
+SPLIT_REGATHER_ROUNDS = 2
+#: ... on its side of the cut or within this of it (m), nearer its own plane than the
+#: other's: the cut is one of `SPLIT_QUANTILES`, and may fall a bar or two short of the
+#: edge (a bar spacing is 0.1-0.2 m).
+SPLIT_EDGE_MARGIN_M = 0.15
+
+
+def regather_sides(
+    split: StepSplit,
+    points: F64,
+    before: npt.NDArray[np.bool_],
+    beyond: npt.NDArray[np.bool_],
+    band_m: float,
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """The two sides of `split` among `points` (N, 3: the cloud), from `before` and
+    `beyond` (masks over `points`: the bridging plane's own points either side of the
+    cut): each side's points within `band_m` of its plane, the two refitted with one normal
+    (`parallel_planes`) on the last gathering, `SPLIT_REGATHER_ROUNDS` times. The bridging
+    plane's band holds a side only where it passes within a band of it, and cuts its bars
+    (a bar diameter or two deep) at a slant: sides fitted to those points kept a degree or
+    more of the plane's tilt (a 43 mm step, both sides 3.4 deg off and the crossings along
+    the crank missed: stepped tuning frame 1767/1)."""
+    past = split.past_cut_m(points)
+    a, b = before, beyond
+    for _ in range(SPLIT_REGATHER_ROUNDS):
+        fitted = parallel_planes(points[a], points[b])
+        if fitted is None:
+            break
+        da, db = (np.abs(p.distance(points)) for p in fitted)
+        a2 = (past <= SPLIT_EDGE_MARGIN_M) & (da <= band_m) & (da <= db)
+        b2 = (past > -SPLIT_EDGE_MARGIN_M) & (db <= band_m) & (db < da)
+        if int(a2.sum()) < STEP_MIN_BESIDE_POINTS or int(b2.sum()) < 3:
+            break
+        a, b = a2, b2
+    return a, b
 
 
 def step_between(

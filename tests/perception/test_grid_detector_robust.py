@@ -713,3 +713,30 @@ def test_an_inclined_cage_through_a_640_tof_behind_a_pipe_keeps_its_crossings(mo
     scene, sim = _frame(name, 1744, 1, n_frames=2)
     ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, TOF_NOISE.min_range_m)
     assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] <= 1, ev
+
+
+def test_a_grid_turned_through_the_best_grid_is_not_its_outer_layer():
+    """A grid nearer by median distance and turned 9 deg from the best grid, through it: a
+    plane across a 77 mm step of the front layer, taken over the near side's 31 crossings
+    (stepped tuning frame 1772/1: 20 crossings, 23 false). An outer layer has all of the
+    best grid behind its plane; a front layer turned 5 deg, 0.2 m in front, is still the
+    outer layer, and so is one whose extent is not known."""
+    from perception.layers import LayerParams, _choice_order
+
+    params = LayerParams()
+    x, y = np.meshgrid(np.linspace(-0.5, 0.5, 8), np.linspace(-0.4, 0.4, 8))
+    flat = np.column_stack([x.ravel(), y.ravel()])
+
+    def on_plane(c, tilt_deg: float, z0: float):  # type: ignore[no-untyped-def]
+        t = np.deg2rad(tilt_deg)
+        n = np.array([np.sin(t), 0.0, -np.cos(t)])
+        pts = np.column_stack([flat, z0 + np.tan(t) * flat[:, 0]])
+        return dataclasses.replace(c, plane=Plane.make(n, float(-(n @ pts[0]))), extent_cam=pts)
+
+    best = on_plane(_cand(1.07, 9.28, 0.46), 0.0, 1.10)
+    across = on_plane(_cand(1.00, 6.39, 0.45), 9.0, 1.10)
+    assert _choice_order([across, best], params)[0] == 1
+    outer = on_plane(_cand(0.90, 6.39, 0.45), 5.0, 0.90)
+    assert _choice_order([outer, best], params)[0] == 0
+    unknown = dataclasses.replace(across, extent_cam=None)
+    assert _choice_order([unknown, best], params)[0] == 0

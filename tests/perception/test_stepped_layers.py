@@ -120,7 +120,18 @@ def test_one_layer_cut_by_a_tilted_plane_is_no_step() -> None:
 
 @pytest.mark.parametrize(
     ("seed", "frame"),
-    [(1318, 0), (1324, 0), (1317, 0), (1360, 0), (1359, 0), (1604, 0), (1607, 0), (1600, 1)],
+    [
+        (1318, 0),
+        (1324, 0),
+        (1317, 0),
+        (1360, 0),
+        (1359, 0),
+        (1604, 0),
+        (1607, 0),
+        (1600, 1),
+        (1772, 1),
+        (1767, 1),
+    ],
 )
 def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int) -> None:
     """stepped tuning frames: 1318/0 steps 105 mm forward, as deep as its layer gap, so
@@ -134,7 +145,11 @@ def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int)
     near side was skipped against a plane across the step scored before it, which the back
     layer then outscored, and the back layer was tied (25 false crossings); on 1607/0
     (and 1600/1) a plane 3.6 deg (8 deg) off the far side, across the near side's one
-    column and the far side's end, was nearer and taken as the outer layer (15 of 23)."""
+    column and the far side's end, was nearer and taken as the outer layer (15 of 23). On
+    1772/1 a plane 9 deg off both sides of a 77 mm step, nearer by median distance, was
+    taken as the outer layer of the near side though it cuts through it (20 of 45, 23
+    false). On 1767/1 the sides split from a plane bridging a 43 mm step kept its tilt
+    (3.4 deg) and missed the 4 crossings along the crank."""
     cs, scene, sim = condition_frame("stepped", seed, frame)
     result = Perception().run(sim.rgbd)
     assert result.layer is not None
@@ -215,8 +230,54 @@ def test_a_plane_bridging_a_step_is_split_into_its_two_sides() -> None:
     tilted = Plane.make(base.n + 0.07 * flat.u_axis, 0.7)
     found = split_sides(tilted, np.r_[near, far], bars)
     assert found is not None
-    beyond, step = found
+    beyond, step = found.beyond, found.step_m
     truth = np.r_[np.zeros(len(near), bool), np.ones(len(far), bool)]
     assert np.mean(beyond == truth) > 0.97 or np.mean(beyond != truth) > 0.97
     assert abs(abs(step) - 0.05) < 0.005
     assert split_sides(base, near, bars) is None
+
+
+def test_the_sides_of_a_bridged_step_are_gathered_again_off_the_bridging_band() -> None:
+    """A plane tilted across a 60 mm step holds each side only where it passes within a
+    band of it, and cuts each side's bars (front and back, 16 mm apart) at a slant: the
+    sides fitted to those points keep part of its tilt. Gathered again from the whole
+    cloud within their own planes' bands, they lie parallel to the cage (stepped tuning
+    frame 1767/1: 3.4 deg off, the crossings along the crank missed)."""
+    from perception.stepped_layers import parallel_planes, regather_sides, split_sides
+
+    rng, base, flat, near_uv, far_uv = _two_sides(11, 0.9, (0.02, 0.02), (6000, 6000))
+    depth = rng.choice([0.0, -0.016], len(near_uv) + len(far_uv))  # front and back bars
+    near = flat.from_uvh(np.c_[near_uv, depth[: len(near_uv)] + rng.normal(0, 0.001, len(near_uv))])
+    far = flat.from_uvh(
+        np.c_[far_uv, depth[len(near_uv) :] - 0.06 + rng.normal(0, 0.001, len(far_uv))]
+    )
+    cloud = np.r_[near, far]
+    bars = [flat.u_axis, flat.v_axis]
+    tilt = np.deg2rad(2.5)
+    tilted = Plane.make(np.cos(tilt) * base.n + np.sin(tilt) * flat.u_axis, 0.9)
+    tilted = Plane(tilted.n, tilted.d - float(np.median(tilted.distance(cloud))))
+    band = 0.025
+    own_on = np.abs(tilted.distance(cloud)) <= band
+    split = split_sides(tilted, cloud[own_on], bars)
+    assert split is not None
+    beyond = np.zeros(len(cloud), bool)
+    beyond[np.flatnonzero(own_on)[split.beyond]] = True
+    before = own_on & ~beyond
+
+    def off_deg(a: np.ndarray, b: np.ndarray) -> float:
+        fitted = parallel_planes(cloud[a], cloud[b])
+        assert fitted is not None
+        return float(np.degrees(fitted[0].angle_to(base)))
+
+    assert off_deg(before, beyond) > 0.5  # the band's slant, kept
+    assert abs(split.step_m) < 0.045  # and the step read short
+    a, b = regather_sides(split, cloud, before, beyond, band)
+    assert off_deg(a, b) < 0.2
+    fitted = parallel_planes(cloud[a], cloud[b])
+    assert fitted is not None
+    assert abs(abs(fitted[1].d - fitted[0].d) - 0.06) < 0.005
+    truth = np.r_[np.zeros(len(near), bool), np.ones(len(far), bool)]
+    if a[truth].any():  # which side is before the cut depends on the split's direction
+        a, b = b, a
+    assert not a[truth].any() and not b[~truth].any()
+    assert a.sum() > 0.9 * len(near) and b.sum() > 0.9 * len(far)
