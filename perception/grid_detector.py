@@ -1138,8 +1138,8 @@ def _ridge_tilt(grid: _LayerGrid, plane: Plane, cell_m: float) -> npt.NDArray[np
 
 def _profile_bins(off: npt.NDArray[np.float64], lo: float, cell_m: float) -> npt.NDArray[np.intp]:
     """The profile bin of each offset `off` (m) from `lo`, bins `cell_m` wide
-    (`BIN_EDGE_EPS`)."""
-    return np.floor((off - lo) / cell_m + BIN_EDGE_EPS).astype(np.intp)
+    (`BIN_EDGE_EPS`). The offsets lie above `lo`, so truncation is the floor."""
+    return ((off - lo) / cell_m + BIN_EDGE_EPS).astype(np.intp)
 
 
 def _angle_sample(cells: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
