@@ -125,10 +125,8 @@ def _geometric(sh: F64, c: F64, r: float, iterations: int = 5) -> tuple[F64, flo
     algebraic fit shrinks the radius of a short, noisy arc)."""
     x = np.array([c[0], c[1], r], dtype=np.float64)
     for _ in range(iterations):
-        d = sh - x[:2]
-        rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+        rho, J = _radial_jacobian(sh, x[:2])
         res = rho - x[2]
-        J = np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(sh))])
         step, *_ = np.linalg.lstsq(J, -res, rcond=None)
         x += step
         if np.abs(step).max() < 1e-6:
@@ -136,13 +134,20 @@ def _geometric(sh: F64, c: F64, r: float, iterations: int = 5) -> tuple[F64, flo
     return x[:2], float(x[2])
 
 
+def _radial_jacobian(sh: F64, c: F64) -> tuple[F64, F64]:
+    """The 2-D points' distances from the centre `c`, and the Jacobian (n, 3) of the
+    orthogonal residuals |p - c| - r in (cx, cy, r)."""
+    d = sh - c
+    rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+    J = np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(sh))])
+    return rho, J
+
+
 def _radius_se(xy: F64, c: F64, r: float, noise_floor_m: float) -> float:
     """The standard error (m) of a geometric circle fit's radius: the fit's residual scatter
     (at least `noise_floor_m`) through the inverse normal matrix of its Jacobian; inf where
     the points do not fix a circle."""
-    d = xy - c
-    rho = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
-    J = np.column_stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones(len(xy))])
+    rho, J = _radial_jacobian(xy, c)
     dof = len(xy) - 3
     if dof <= 0:
         return float("inf")

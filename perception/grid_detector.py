@@ -672,11 +672,9 @@ class GridDetector:
     ) -> tuple[npt.NDArray[np.float64], float, npt.NDArray[np.float64]]:
         n = np.array([-np.sin(theta), np.cos(theta)])
         off = cells @ n
-        lo = off.min() - 0.01
+        bins, lo = _profile_bins(off, self.params.cell_m)
         nb = int((off.max() - lo) / (self.params.cell_m) + 2)
-        prof = np.bincount(_profile_bins(off, lo, self.params.cell_m), minlength=nb).astype(
-            np.float64
-        )
+        prof = np.bincount(bins, minlength=nb).astype(np.float64)
         return prof, lo, n
 
     def _refine_angle(self, cells: npt.NDArray[np.float64], theta0: float) -> float:
@@ -714,8 +712,7 @@ class GridDetector:
         scores = np.empty(len(thetas), dtype=np.int64)
         for k, theta in enumerate(thetas):
             off = sub @ np.array([-np.sin(theta), np.cos(theta)])
-            lo = off.min() - 0.01
-            prof = np.bincount(_profile_bins(off, lo, cell))
+            prof = np.bincount(_profile_bins(off, cell)[0])
             scores[k] = prof @ prof
         best = int(np.argmax(scores))
         if scores[best] <= 0:
@@ -1136,10 +1133,14 @@ def _ridge_tilt(grid: _LayerGrid, plane: Plane, cell_m: float) -> npt.NDArray[np
     return np.asarray(m, dtype=np.float64)
 
 
-def _profile_bins(off: npt.NDArray[np.float64], lo: float, cell_m: float) -> npt.NDArray[np.intp]:
-    """The profile bin of each offset `off` (m) from `lo`, bins `cell_m` wide
-    (`BIN_EDGE_EPS`). The offsets lie above `lo`, so truncation is the floor."""
-    return ((off - lo) / cell_m + BIN_EDGE_EPS).astype(np.intp)
+def _profile_bins(
+    off: npt.NDArray[np.float64], cell_m: float
+) -> tuple[npt.NDArray[np.intp], float]:
+    """The profile bin of each offset `off` (m), bins `cell_m` wide from `lo`, 10 mm short
+    of the least offset (`BIN_EDGE_EPS`), and `lo`. The offsets lie above `lo`, so
+    truncation is the floor."""
+    lo = float(off.min()) - 0.01
+    return ((off - lo) / cell_m + BIN_EDGE_EPS).astype(np.intp), lo
 
 
 def _angle_sample(cells: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

@@ -667,16 +667,14 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
     def per_view(c: LayerCandidate) -> float:
         return _outer_score(c) / max(c.distance_m, 1e-3) ** 2
 
-    same = np.deg2rad(OUTER_SAME_CAGE_DEG)
+    def turned_grid(c: LayerCandidate) -> bool:
+        """A grid turned from the best grid by more than two layers of a cage are."""
+        return c.evidence.is_grid and c.plane.angle_to(b.plane) > np.deg2rad(OUTER_SAME_CAGE_DEG)
 
     def is_outer(c: LayerCandidate) -> bool:
         if not _in_front_parallel(c, b, params):
             return False
-        if (
-            c.evidence.is_grid
-            and c.plane.angle_to(b.plane) > same
-            and _cuts_across(c, b, params.band_m)
-        ):
+        if turned_grid(c) and _cuts_across(c, b, params.band_m):
             # Nearer by median distance, but turned through the best grid (a plane across
             # a 77 mm step, 9 deg off both sides, was taken over the near side's 31
             # crossings: stepped tuning frame 1772/1).
@@ -703,7 +701,7 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
     if not outer:
         return None
     nearest = outer[0]
-    if not scored[nearest].evidence.is_grid or scored[nearest].plane.angle_to(b.plane) <= same:
+    if not turned_grid(scored[nearest]):
         return nearest
     # The layers of one cage are parallel: a nearest outer grid turned from the best grid
     # is its outer layer cut across, where another outer grid parallel to the best lies in
@@ -717,7 +715,7 @@ def _outer_pick(scored: list[LayerCandidate], params: LayerParams) -> int | None
         c = scored[i]
         if (
             c.evidence.is_grid
-            and c.plane.angle_to(b.plane) <= same
+            and not turned_grid(c)
             and c.plane.d < b.plane.d - 2.0 * params.band_m
             and _outer_score(c) > _outer_score(scored[nearest])
         ):
@@ -1314,7 +1312,6 @@ def _stepped_or_flat(
         STEP_MIN_GAIN,
         STEP_MIN_SIDE_CROSSINGS,
         STEP_RANGE_M,
-        parallel_planes,
         regather_sides,
         split_sides,
         step_between,
@@ -1399,16 +1396,13 @@ def _stepped_or_flat(
             chosen, cloud.sub_points[own_on], directions, SPLIT_READS_SHORT * min_step
         )
         if split is not None:
-            beyond_cut = np.zeros_like(own_on)
-            beyond_cut[np.flatnonzero(own_on)[split.beyond]] = True
-            before_cut, beyond_cut = regather_sides(
-                split, cloud.sub_points, own_on & ~beyond_cut, beyond_cut, params.band_m
+            before_cut, beyond_cut, sides = regather_sides(
+                split, cloud.sub_points, own_on, params.band_m
             )
+            step = 0.0 if sides is None else float(sides[1].d - sides[0].d)
             # The larger side is the chosen one, the step taken from it to the other.
             if int(beyond_cut.sum()) > int(before_cut.sum()):
-                before_cut, beyond_cut = beyond_cut, before_cut
-            sides = parallel_planes(cloud.sub_points[before_cut], cloud.sub_points[beyond_cut])
-            step = 0.0 if sides is None else float(sides[1].d - sides[0].d)
+                before_cut, beyond_cut, step = beyond_cut, before_cut, -step
             if min_step <= abs(step) <= STEP_RANGE_M[1]:
                 steps.append(_StepTry(-1, 0.0, step, before_cut, beyond_cut, "split"))
     rival_on = None if rival is None else on_surface(*rival)

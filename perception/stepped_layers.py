@@ -181,15 +181,14 @@ SPLIT_MAX_POINTS = 4000
 
 @dataclass(frozen=True)
 class StepSplit:
-    """Where `split_sides` cut a flat layer's points: `beyond` of them lie past the line
-    (u, v) . `side_uv` = `cut_m` on `PlaneSurface(base)`, and the plane through them lies
-    `step_m` behind the plane through the rest (negative: in front)."""
+    """Where `split_sides` cut a flat layer's points: along the line (u, v) . `side_uv` =
+    `cut_m` on `PlaneSurface(base)`, the plane through the points past it lying `step_m`
+    behind the plane through the rest (negative: in front)."""
 
     base: Plane
     side_uv: F64
     cut_m: float
     step_m: float
-    beyond: npt.NDArray[np.bool_]
 
     def past_cut_m(self, points: F64) -> F64:
         """How far past the cut each of `points` (N, 3) lies (m, negative before it)."""
@@ -201,7 +200,7 @@ def split_sides(
     base: Plane, points: F64, bar_directions: list[F64], min_step_m: float = STEP_RANGE_M[0]
 ) -> StepSplit | None:
     """The two sides of a step that one plane bridges: of a flat layer's `points` (N, 3),
-    the side beyond the cut along a bar family (3-D directions) whose two parallel planes
+    the cut along a bar family (3-D directions) whose two sides' parallel planes
     (`parallel_planes`) hold the most points within `STEP_FIT_KEEP_M`, and the step from
     the plane before the cut to the plane beyond it (m, positive behind); None where no
     split is a step (at least `min_step_m`, at most `STEP_RANGE_M`) with
@@ -218,7 +217,6 @@ def split_sides(
         return None
     flat = PlaneSurface(base)
     uv = flat.to_uvh(sample)[:, :2]
-    uv_all = flat.to_uvh(pts)[:, :2]
     min_side = max(3, STEP_MIN_BESIDE_POINTS // stride)
     best: tuple[int, F64, float, float] | None = None
     for side_uv in _across_families(flat, bar_directions):
@@ -241,7 +239,7 @@ def split_sides(
     _, side_uv, cut, step = best
     if not min_step_m <= abs(step) <= STEP_RANGE_M[1]:
         return None
-    return StepSplit(base, side_uv, cut, step, np.asarray(uv_all @ side_uv > cut, dtype=bool))
+    return StepSplit(base, side_uv, cut, step)
 
 
 #: The sides of a split are gathered again this many times from the whole cloud, each
@@ -254,24 +252,21 @@ SPLIT_EDGE_MARGIN_M = 0.15
 
 
 def regather_sides(
-    split: StepSplit,
-    points: F64,
-    before: npt.NDArray[np.bool_],
-    beyond: npt.NDArray[np.bool_],
-    band_m: float,
-) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-    """The two sides of `split` among `points` (N, 3: the cloud), from `before` and
-    `beyond` (masks over `points`: the bridging plane's own points either side of the
-    cut): each side's points within `band_m` of its plane, the two refitted with one normal
-    (`parallel_planes`) on the last gathering, `SPLIT_REGATHER_ROUNDS` times. The bridging
+    split: StepSplit, points: F64, own: npt.NDArray[np.bool_], band_m: float
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_], tuple[Plane, Plane] | None]:
+    """The two sides of `split` among `points` (N, 3: the cloud), before and past the cut,
+    and their two parallel planes (`parallel_planes`; None where they fit none). From the
+    bridging plane's own points (`own`, a mask over `points`) either side of the cut, each
+    side is gathered again as the points within `band_m` of its plane, the two refitted
+    with one normal on the last gathering, `SPLIT_REGATHER_ROUNDS` times. The bridging
     plane's band holds a side only where it passes within a band of it, and cuts its bars
     (a bar diameter or two deep) at a slant: sides fitted to those points kept a degree or
     more of the plane's tilt (a 43 mm step, both sides 3.4 deg off and the crossings along
     the crank missed: stepped tuning frame 1767/1)."""
     past = split.past_cut_m(points)
-    a, b = before, beyond
+    a, b = own & (past <= 0.0), own & (past > 0.0)
+    fitted = parallel_planes(points[a], points[b])
     for _ in range(SPLIT_REGATHER_ROUNDS):
-        fitted = parallel_planes(points[a], points[b])
         if fitted is None:
             break
         da, db = (np.abs(p.distance(points)) for p in fitted)
@@ -280,7 +275,8 @@ def regather_sides(
         if int(a2.sum()) < STEP_MIN_BESIDE_POINTS or int(b2.sum()) < 3:
             break
         a, b = a2, b2
-    return a, b
+        fitted = parallel_planes(points[a], points[b])
+    return a, b, fitted
 
 
 def step_between(

@@ -230,7 +230,7 @@ def test_a_plane_bridging_a_step_is_split_into_its_two_sides() -> None:
     tilted = Plane.make(base.n + 0.07 * flat.u_axis, 0.7)
     found = split_sides(tilted, np.r_[near, far], bars)
     assert found is not None
-    beyond, step = found.beyond, found.step_m
+    beyond, step = found.past_cut_m(np.r_[near, far]) > 0.0, found.step_m
     truth = np.r_[np.zeros(len(near), bool), np.ones(len(far), bool)]
     assert np.mean(beyond == truth) > 0.97 or np.mean(beyond != truth) > 0.97
     assert abs(abs(step) - 0.05) < 0.005
@@ -260,8 +260,7 @@ def test_the_sides_of_a_bridged_step_are_gathered_again_off_the_bridging_band() 
     own_on = np.abs(tilted.distance(cloud)) <= band
     split = split_sides(tilted, cloud[own_on], bars)
     assert split is not None
-    beyond = np.zeros(len(cloud), bool)
-    beyond[np.flatnonzero(own_on)[split.beyond]] = True
+    beyond = own_on & (split.past_cut_m(cloud) > 0.0)
     before = own_on & ~beyond
 
     def off_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -271,9 +270,8 @@ def test_the_sides_of_a_bridged_step_are_gathered_again_off_the_bridging_band() 
 
     assert off_deg(before, beyond) > 0.5  # the band's slant, kept
     assert abs(split.step_m) < 0.045  # and the step read short
-    a, b = regather_sides(split, cloud, before, beyond, band)
+    a, b, fitted = regather_sides(split, cloud, own_on, band)
     assert off_deg(a, b) < 0.2
-    fitted = parallel_planes(cloud[a], cloud[b])
     assert fitted is not None
     assert abs(abs(fitted[1].d - fitted[0].d) - 0.06) < 0.005
     truth = np.r_[np.zeros(len(near), bool), np.ones(len(far), bool)]
