@@ -86,6 +86,14 @@ class CylinderParams:
     #: The crossings' measurement noise (m) below which their scatter about the refit is
     #: not taken as its precision.
     refit_noise_floor_m: float = 0.002
+    #: The refit frees the axis's direction too (`_free_axis_fit`) where the crossings
+    #: read it to this (one standard error, deg) and it turns at most
+    #: `refit_max_axis_turn_deg` from the cloud fit's; else the axis is kept. The cloud
+    #: fit takes its axis from the strip's bar direction, which a strip cut through a few
+    #: hoops at a slant tilts (11 deg off behind a plate), and a tilted axis spreads each
+    #: longitudinal bar's crossings across the circle (+-11 mm about a right radius).
+    refit_max_axis_se_deg: float = 1.5
+    refit_max_axis_turn_deg: float = 15.0
 
 
 @dataclass(frozen=True)
@@ -338,12 +346,80 @@ def refit_through_crossings(
     if start is None:
         return None
     c, r_mid = _geometric(xy, *start)
-    if _radius_se(xy, c, r_mid, p.refit_noise_floor_m) > p.refit_max_radius_se * r_mid:
+    centre = surface.axis_point + c[0] * surface.e0 + c[1] * surface.e1
+    axis = surface.axis
+    # A tilted axis spreads the crossings across the circle, and the fixed-axis fit's
+    # radius reads imprecise: the free fit is tried first, and checks its own radius.
+    free = _free_axis_fit(np.asarray(crossings_cam, dtype=np.float64), centre, axis, r_mid, p)
+    if free is not None:
+        centre, axis, r_mid = free
+    elif _radius_se(xy, c, r_mid, p.refit_noise_floor_m) > p.refit_max_radius_se * r_mid:
         return None
     r_vis = r_mid - mid_offset_m
     if not p.min_radius_m <= r_vis <= p.max_radius_m:
         return None
     if abs(r_vis - surface.radius_m) > 0.35 * surface.radius_m:
         return None
-    centre = surface.axis_point + c[0] * surface.e0 + c[1] * surface.e1
-    return CylinderSurface.facing_camera(centre, surface.axis, r_vis)
+    return CylinderSurface.facing_camera(centre, axis, r_vis)
+
+
+def _axis_residuals(points: F64, x: F64, centre: F64, axis: F64, e0: F64, e1: F64) -> F64:
+    """The distances of `points` (N, 3) from the cylinder `x` = (c0, c1, t0, t1, r) less
+    its radius: its axis through `centre` + c0 `e0` + c1 `e1`, along `axis` + t0 `e0` +
+    t1 `e1` (normalised); `e0`, `e1` unit and perpendicular to `axis` and each other."""
+    a = axis + x[2] * e0 + x[3] * e1
+    a = a / np.linalg.norm(a)
+    q = points - (centre + x[0] * e0 + x[1] * e1)
+    radial = q - np.outer(q @ a, a)
+    return np.asarray(np.linalg.norm(radial, axis=1) - x[4], dtype=np.float64)
+
+
+def _free_axis_fit(
+    points: F64, centre: F64, axis: F64, radius_m: float, p: CylinderParams, iterations: int = 8
+) -> tuple[F64, F64, float] | None:
+    """The cylinder through `points` (N, 3: crossings) with its axis's direction free
+    too: Gauss-Newton (a numerical Jacobian in five parameters) from the fixed-axis circle
+    fit (axis through `centre` along `axis`, `radius_m`). Its axis point, unit direction
+    and radius; None where the points do not read the direction to
+    `refit_max_axis_se_deg` (crossings on one hoop, or a few close together along the
+    axis), it turns more than `refit_max_axis_turn_deg`, or it does not fit better."""
+    if len(points) < 6:
+        return None
+    e0 = np.cross(axis, [1.0, 0.0, 0.0])
+    if np.linalg.norm(e0) < 0.1:
+        e0 = np.cross(axis, [0.0, 1.0, 0.0])
+    e0 = e0 / np.linalg.norm(e0)
+    e1 = np.cross(axis, e0)
+    x = np.array([0.0, 0.0, 0.0, 0.0, radius_m])
+    res = _axis_residuals(points, x, centre, axis, e0, e1)
+    start_cost = float(res @ res)
+    h = 1e-6
+    J = np.zeros((len(points), 5))
+    for _ in range(iterations):
+        for k in range(5):
+            dx = np.zeros(5)
+            dx[k] = h
+            J[:, k] = (_axis_residuals(points, x + dx, centre, axis, e0, e1) - res) / h
+        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        x = x + step
+        res = _axis_residuals(points, x, centre, axis, e0, e1)
+        if np.abs(step).max() < 1e-7:
+            break
+    normal = J.T @ J
+    dof = len(points) - 5
+    if dof <= 0 or not np.all(np.isfinite(x)) or np.linalg.cond(normal) > 1e12:
+        return None
+    sigma = max(float(np.sqrt((res @ res) / dof)), p.refit_noise_floor_m)
+    cov = sigma**2 * np.linalg.inv(normal)
+    # t0, t1 are the axis's tangent offsets: their standard errors are its angle's (rad).
+    axis_se_deg = float(np.degrees(np.sqrt(max(cov[2, 2], cov[3, 3]))))
+    turn_deg = float(np.degrees(np.arctan(np.hypot(x[2], x[3]))))
+    if (
+        axis_se_deg > p.refit_max_axis_se_deg
+        or turn_deg > p.refit_max_axis_turn_deg
+        or float(res @ res) >= start_cost
+        or np.sqrt(cov[4, 4]) > p.refit_max_radius_se * x[4]
+    ):
+        return None
+    a = axis + x[2] * e0 + x[3] * e1
+    return centre + x[0] * e0 + x[1] * e1, a / np.linalg.norm(a), float(x[4])

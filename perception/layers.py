@@ -1002,9 +1002,10 @@ def segment_semantic(
             # By identity: a candidate's `==` compares its arrays, which raises.
             search.chosen = next(k for k, c in enumerate(search.scored) if c is sparse[0])
             return strip
+    under_range = outer is not None
     if outer is None:
         outer = _outer_bars_in_front(found[0], search, params, evidence_params)
-    return _refuse_behind_strip(found, outer, search, params, evidence_params)
+    return _refuse_behind_strip(found, outer, search, params, evidence_params, under_range)
 
 
 def _candidates_in_front(
@@ -1354,6 +1355,14 @@ def _stepped_or_flat(
             far_on, beside = own_on, own & ~other
         n_beside = int(beside.sum())
         if n_beside < STEP_MIN_BESIDE_POINTS or n_beside < STEP_MIN_BESIDE_SHARE * far_on.sum():
+            # A chosen plane tilted across the step spans both sides' pixels, and nothing
+            # of the other side lies beside it; it passes through the other side's band
+            # where it bridges the step (a layer behind it, a band or more back, shares
+            # no points with it): the chosen plane's points off the other side's band are
+            # its own side (stepped report frame 1/1: a plane tilted 2.1 deg across a 45 mm
+            # step, 442 of the far side's 5628 points in its band, 6 of 14 crossings tied).
+            if int((own_on & on).sum()) >= STEP_MIN_BESIDE_POINTS:
+                steps.append(_StepTry(2, abs(step), step, own_on & ~on, on, "across"))
             continue
         # A near side in front of the chosen plane's points: the plane ties the layer
         # behind it there (its back layer, as deep as the step), and the step is taken
@@ -1414,6 +1423,8 @@ def _stepped_or_flat(
             break
         if t.step_m > 0 and _behind_another_side(cloud, t, steps, params, chosen.n):
             continue
+        if t.step_m > 0 and _chosen_under_range_over(cloud, chosen, t.other):
+            continue
         if _filled(cloud, t.other):
             continue
         tried += 1
@@ -1458,10 +1469,11 @@ def _stepped_or_flat(
                     f"plane's {flat_on} of {len(dets)}"
                 )
             else:
+                where = ", which cuts across it," if t.kind == "across" else " beside it"
                 search.notes.append(
                     f"stepped layer: a parallel layer {abs(t.step_m):.3f} m "
-                    f"{'behind' if t.step_m > 0 else 'in front of'} the chosen plane beside "
-                    f"it carries its bars; the two hold {len(step_dets)} crossings against "
+                    f"{'behind' if t.step_m > 0 else 'in front of'} the chosen plane{where} "
+                    f"carries its bars; the two hold {len(step_dets)} crossings against "
                     f"the plane's {len(dets)}"
                 )
             return layer, step_dets
@@ -1491,7 +1503,7 @@ def on_surface(layer: TopLayer, dets: list[Detection]) -> int:
     return int((np.abs(h - np.median(h)) <= ON_SURFACE_TOL_M).sum())
 
 
-StepKind = Literal["through", "beside", "split"]
+StepKind = Literal["through", "beside", "split", "across"]
 
 
 class _StepTry(NamedTuple):
@@ -1600,6 +1612,32 @@ def _behind_another_side(
         if int((side.other & behind).sum()) > 0.5 * n_other:
             return True
     return False
+
+
+#: A far side is not tried where the chosen plane, carried over this share of its points'
+#: pixels, lies nearer than the frame measures (`_chosen_under_range_over`).
+STEP_UNDER_RANGE_SHARE = 0.5
+
+
+def _chosen_under_range_over(cloud: Cloud, chosen: Plane, other: npt.NDArray[np.bool_]) -> bool:
+    """Whether the chosen plane, along the rays to the subsample points `other` (a far
+    side's), lies nearer than the depth sensor's minimum range (`RGBDFrame.min_range_m`;
+    False where the frame does not give it) over `STEP_UNDER_RANGE_SHARE` of them: the
+    chosen layer is not measured there, and what shows behind it is its back layer
+    through the unmeasured mesh, not the far side of a step (d435_near tuning frame
+    1932/1: the front layer at 0.28 m, in range over half the view; its back layer 0.21 m
+    behind, beside it, was tied as a step's far side, 3 false crossings). The nearest
+    depth measured is no stand-in for the range: carried over a far side seen obliquely,
+    a step's near side passes nearer than anything in view (stepped tuning frames 1928/1,
+    1931/0-1, 1932/1, 1936/1, 1939/0 lost their far sides with it)."""
+    limit = cloud.frame.min_range_m
+    pts = cloud.sub_points[other]
+    if limit is None or not len(pts):
+        return False
+    rays = pts / np.maximum(pts[:, 2:3], 1e-9)
+    z = chosen.ray_intersection(rays)[:, 2]
+    under = np.isfinite(z) & (z > 0.0) & (z < limit)
+    return bool(np.mean(under) >= STEP_UNDER_RANGE_SHARE)
 
 
 #: Layers beside the chosen one tried as the other side of a step, densest first.
@@ -2146,19 +2184,21 @@ def _refuse_behind_strip(
     search: LayerSearch,
     params: LayerParams,
     evidence_params: EvidenceParams,
+    under_range: bool = False,
 ) -> tuple[TopLayer, list[Detection]] | None:
     """`found`, or None where it is a curved layer behind a strip of the cage's bars
     (`_strip_in_front`) or a flat one behind `outer`, a strip of its cage's outer layer
-    where no crossing was detected (`_sparse_outer_in_front`) or its bars with their
-    crossings hidden (`_outer_bars_in_front`): the outer layer is the tying layer, and the
-    layer behind would be tied through it."""
+    where no crossing was detected (`_sparse_outer_in_front`, `under_range`: the rest of
+    it nearer than the camera measures) or its bars with their crossings hidden
+    (`_outer_bars_in_front`): the outer layer is the tying layer, and the layer behind
+    would be tied through it."""
     in_front = _strip_in_front(found[0], search.scored, params, evidence_params)
     if in_front is not None:
         search.refusal = (
             f"curved layer refused: a strip with two bar families at {in_front.distance_m:.2f} "
             "m lies in front of the curved layer found behind it, which is not tied through it"
         )
-    elif outer is not None and outer.evidence.crossings == 0:
+    elif outer is not None and outer.evidence.crossings == 0 and not under_range:
         search.refusal = (
             f"layer refused: the bars of the cage's outer layer at {outer.distance_m:.2f} m "
             "(both of its bar families across the view, no crossing of them seen: hidden?) "
@@ -2206,9 +2246,11 @@ def _sparse_outer_in_front(
     to `layer` (a cage's layers are tied parallel) through the strip's points.
 
     The strip shows two bar families at a grid's angle running the chosen grid's two
-    ways on `layer`'s plane (within `OUTER_FAMILY_TOL_DEG`), a crossing at least, spans
+    ways on `layer`'s plane (within `OUTER_FAMILY_TOL_DEG`), a crossing at least or,
+    with none, a strip's shape (`_crossless_strip`), spans
     `OUTER_MIN_VIEW_SPAN` of the view one way and lies within `SPARSE_OUTER_MAX_DEG` of
-    the layer; and the rest of it is under the camera's range, or it fills the view
+    the layer, with all of the layer's points behind its plane (`_cuts_across`); and the
+    rest of it is under the camera's range, or it fills the view
     (`SPARSE_OUTER_UNDER_RANGE_SHARE`). Seen from 0.25-0.3 m, the D435 measures a cage's
     front layer only where it lies beyond its 0.28 m range; the layer behind is then the
     best grid, and was tied through the front one (d435_near tuning frame 737/0: 6 false
@@ -2221,21 +2263,49 @@ def _sparse_outer_in_front(
     for _, c in ahead:
         if not (
             two_families(c, evidence_params)
-            and c.evidence.crossings >= 1
+            and (c.evidence.crossings >= 1 or _crossless_strip(c, evidence_params))
             and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
             and _same_families(c, chosen, normal)
         ):
+            continue
+        if _cuts_across(c, chosen, params.band_m):
+            # A strip of an outer layer lies wholly in front of the layer; a plane through
+            # clutter in front and the layer's own near edge cuts across it (occ_pipe
+            # report frame 1908/0: 8.4 deg off, through a pipe 81 mm in front, a quarter
+            # of the layer's points in front of it or within a band behind; the layer's
+            # 41 crossings refused).
             continue
         strip = cloud.layer(c.plane, params.band_m, "semantic")
         if not len(strip.points_cam):
             continue
         plane = _plane_through(strip.points_cam, normal)
-        if (
-            min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN
-            or _share_under_range(layer.frame, plane) >= SPARSE_OUTER_UNDER_RANGE_SHARE
-        ):
+        # Filling the view with no crossing, it is an outer layer whose crossings are
+        # hidden (`_outer_bars_in_front`: a plate in front), not one under the range.
+        fills = min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN and c.evidence.crossings >= 1
+        if fills or _share_under_range(layer.frame, plane) >= SPARSE_OUTER_UNDER_RANGE_SHARE:
             return c, plane
     return None
+
+
+#: A strip of an outer layer with no crossing detected spans at least this share of the
+#: view both ways (`_crossless_strip`).
+CROSSLESS_STRIP_MIN_SPAN = 0.2
+
+
+def _crossless_strip(c: LayerCandidate, evidence_params: EvidenceParams) -> bool:
+    """Whether a candidate with no crossing detected may still be a strip of an outer
+    layer (`_sparse_outer_in_front`): its edges mostly on bars (`min_coverage`), and
+    spanning `CROSSLESS_STRIP_MIN_SPAN` of the view both ways. A strip of 10 mm bars mostly
+    under the D435's range showed no crossing (coverage 0.94-0.97, 0.26-0.27 of the view
+    across), and the layer behind was tied through it (8 false crossings: d435_near
+    tuning frame 1921/0). Taken without these, such a strip refused the layer behind a
+    plate (two families at right angles on its own edges, off any bar: coverage 0.24-0.27
+    on occ_plate 1929/1, 1931/1, 1938/0, 1617/1) and behind a pipe (coverage 0.78 and 0.51
+    over 0.05 and 0.11 of the view across: occ_pipe 1920/0, 1924/0), 3-37 crossings each."""
+    return bool(
+        c.evidence.coverage >= evidence_params.min_coverage
+        and min(c.view_span) >= CROSSLESS_STRIP_MIN_SPAN
+    )
 
 
 def _share_under_range(frame: RGBDFrame, plane: Plane, step_px: int = 8) -> float:
@@ -2286,20 +2356,32 @@ def _refined_cylinder(
 
     assert isinstance(layer.surface, CylinderSurface)
     dets = detector.detect(layer)
-    crossings = getattr(detector, "last_crossings_cam", None)
-    offset = getattr(detector, "last_mid_plane_offset_m", None)
-    if not crossings or offset is None:
-        return layer, dets
-    refit = refit_through_crossings(layer.surface, list(crossings), float(offset))
-    if refit is None:
-        return layer, dets
-    state = _detector_state(detector)
-    layer2 = cylinder_layer(cloud.frame, refit, params.band_m)
-    dets2 = detector.detect(layer2)
-    if len(dets2) >= len(dets):
-        return layer2, dets2
-    _restore_detector(detector, state)
+    for _ in range(CYLINDER_REFITS):
+        crossings = getattr(detector, "last_crossings_cam", None)
+        offset = getattr(detector, "last_mid_plane_offset_m", None)
+        if not crossings or offset is None:
+            break
+        assert isinstance(layer.surface, CylinderSurface)
+        refit = refit_through_crossings(layer.surface, list(crossings), float(offset))
+        if refit is None:
+            break
+        state = _detector_state(detector)
+        layer2 = cylinder_layer(cloud.frame, refit, params.band_m)
+        dets2 = detector.detect(layer2)
+        if len(dets2) < len(dets):
+            _restore_detector(detector, state)
+            break
+        grew = len(dets2) > len(dets)
+        layer, dets = layer2, dets2
+        if not grew:
+            break
     return layer, dets
+
+
+#: A cylinder is refitted through its crossings up to this many times, again while each
+#: refit finds more of them (a refit with its axis freed finds crossings its first
+#: fit's tilted axis missed, and they read the axis better again).
+CYLINDER_REFITS = 2
 
 
 #: The layer's depth profile is read this far (m) either side of its mid-plane, in bins

@@ -442,6 +442,50 @@ def test_a_refit_through_crossings_on_two_bars_is_not_taken() -> None:
     assert ev["layer_ok"] and ev["fp"] == 0, ev
 
 
+def test_the_refit_through_crossings_frees_a_tilted_axis() -> None:
+    """The cloud fit takes its axis from the strip's bar direction, which a strip cut through
+    a few hoops at a slant tilts (11 deg off behind a plate); each longitudinal bar's
+    crossings then spread across the circle. Crossings on four bars and four hoops read the
+    axis: the refit turns it back and reads the radius. On one hoop they do not, and the
+    axis is kept."""
+    from perception.curved_layers import CylinderParams, refit_through_crossings
+    from perception.surfaces import CylinderSurface
+
+    rng = np.random.default_rng(5)
+    axis_true = np.array([0.0, 1.0, 0.0])
+    centre_true = np.array([0.05, 0.0, 1.6])
+    radius = 0.6
+
+    def crossings(heights_m: list[float]) -> list[np.ndarray]:
+        out = []
+        for phi in np.deg2rad([-30.0, -10.0, 10.0, 30.0]):
+            for y in heights_m:
+                p = (
+                    centre_true
+                    + y * axis_true
+                    + radius * np.array([np.sin(phi), 0.0, -np.cos(phi)])
+                )
+                out.append(p + rng.normal(0.0, 0.0015, 3))
+        return out
+
+    tilt = np.deg2rad(8.0)
+    axis_tilted = np.array([np.sin(tilt), np.cos(tilt), 0.0])
+    off_m = np.array([0.01, 0.0, 0.02])
+    start = CylinderSurface.facing_camera(centre_true + off_m, axis_tilted, 0.62)
+    refit = refit_through_crossings(start, crossings([-0.3, -0.1, 0.1, 0.3]), 0.0)
+    assert refit is not None
+    turned = np.degrees(np.arccos(min(1.0, abs(float(refit.axis @ axis_true)))))
+    assert turned < 0.5, turned
+    assert abs(refit.radius_m - radius) < 0.012, refit.radius_m  # over 60 deg of arc
+    one_hoop = refit_through_crossings(start, crossings([0.0, 0.0, 0.0]), 0.0)
+    assert one_hoop is not None
+    assert float(one_hoop.axis @ start.axis) == pytest.approx(1.0, abs=1e-12)
+    # The axis is freed only within its bound; kept, the 8 deg tilt spreads the crossings
+    # across the circle, its radius reads imprecise, and no refit is taken.
+    strict = CylinderParams(refit_max_axis_turn_deg=5.0)
+    assert refit_through_crossings(start, crossings([-0.3, -0.1, 0.1, 0.3]), 0.0, strict) is None
+
+
 def _frames_of(name: str, seed: int, n_frames: int):  # type: ignore[no-untyped-def]
     rng = condition_rng(name, seed)
     return list(render_condition(draw_condition(name, n_frames, rng), rng))

@@ -503,6 +503,38 @@ def test_the_layer_behind_a_strip_of_the_outer_layer_is_not_tied(monkeypatch):
     assert evaluate_frame(tied, sim, scene, cs.noise.min_range_m)["fp"] >= 3
 
 
+def test_a_strip_of_the_outer_layer_without_a_crossing_refuses_the_layer_behind():
+    """d435_near tuning frame 1921/0: the front layer lies 0.27 m away, under the D435's
+    range but for a strip whose bars (both families, on its bars: coverage 0.97) show no
+    crossing. The back layer behind was tied through it: 8 false crossings. The frame is
+    refused, asking for the camera to move back. A plate in front of a cage shows two
+    families at right angles too, on its own edges, not on bars (coverage 0.24-0.27), and
+    does not refuse the layer behind it (occ_plate tuning frame 1929/1: 23 crossings)."""
+    from drivers.sim.conditions import condition_frame
+
+    cs, scene, sim = condition_frame("d435_near", 1921, 0)
+    result = Perception().run(sim.rgbd)
+    assert result.intersections == []
+    assert any("move the camera back" in d for d in result.diagnostics), result.diagnostics
+    cs, scene, sim = condition_frame("occ_plate", 1929, 1)
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0, ev
+
+
+def test_a_plane_cutting_across_the_layer_is_no_strip_of_its_outer_layer():
+    """occ_pipe report frame 1908/0 (found on the report range, not tuned on: no tuning
+    frame showed it): a plane 8.4 deg off the front layer through a pipe 81 mm in front
+    and the layer's own near edge, below the grid floor with 14 crossings, was read as a
+    strip of an outer layer, and the front layer's 41 crossings were refused. An outer
+    layer lies wholly in front of the layer; this plane has a quarter of the layer's
+    points in front of it or within a band behind (`_cuts_across`)."""
+    from drivers.sim.conditions import condition_frame
+
+    cs, scene, sim = condition_frame("occ_pipe", 1908, 0)
+    ev = evaluate_frame(Perception().run(sim.rgbd), sim, scene, cs.noise.min_range_m)
+    assert ev["layer_ok"] and ev["fp"] == 0 and ev["fn"] == 0, ev
+
+
 @pytest.mark.parametrize(("seed", "frame"), [(314, 1), (683, 1)])
 def test_a_strip_of_the_outer_layer_is_tied_parallel_to_the_grid_behind(seed: int, frame: int):
     """d435_near tuning frames at 0.26-0.32 m: the front layer is measured only as a strip

@@ -159,6 +159,49 @@ def test_a_stepped_cage_is_tied_on_both_sides_of_its_step(seed: int, frame: int)
     assert ev["fp"] == 0 and ev["fn"] == 0 and ev["layer_ok"]
 
 
+def test_a_plane_tilted_across_a_step_is_split_on_the_other_sides_band(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A chosen plane tilted across a small step spans both sides' pixels, so nothing of the
+    far side lies beside it, and the far side's candidate plane was never tried: an
+    off-preset combination (steps of 35-70 mm, the camera rolled through +-180 deg; tuning
+    seed 1935, frame 1) tied 33 of 42 crossings on one plane. The plane's points off the
+    far side's band are its own side."""
+    from dataclasses import replace
+
+    import drivers.sim.conditions as C
+
+    def small_step(rng: np.random.Generator) -> C.SceneSpec:
+        spec = C._viewpoint_spec(rng)
+        depth = float(rng.uniform(0.035, 0.07)) * float(rng.choice([-1.0, 1.0]))
+        cage = replace(spec.cage, step_m=depth, step_x_m=float(rng.uniform(-0.15, 0.15)))
+        return replace(spec, cage=cage)
+
+    name = "y_stepped_small_roll"  # the name seeds the frame: that of the tuning scan's
+    cond = C.Condition(name, scene=small_step, view=C._View(roll_deg=(-180.0, 180.0)))
+    monkeypatch.setitem(C.CONDITIONS, name, cond)
+    cs, scene, sim = condition_frame(name, 1935, 1)
+    result = Perception().run(sim.rgbd)
+    assert result.layer is not None
+    assert isinstance(result.layer.surface, SteppedSurface)
+    assert any("which cuts across it" in n for n in result.layer_search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["fp"] == 0 and ev["fn"] == 0 and ev["layer_ok"], ev
+
+
+def test_the_back_layer_beside_a_front_layer_partly_under_range_is_no_step() -> None:
+    """d435_near tuning frame 1932/1: the front layer, 0.28 m away, is measured over half
+    the view; beside that half its back layer shows through the unmeasured front mesh,
+    0.21 m behind, and was tied as a step's far side (3 false crossings). Carried over the
+    back layer's pixels, the front plane lies nearer than the frame measures: the front
+    layer is there, under the range, and no step is taken."""
+    cs, scene, sim = condition_frame("d435_near", 1932, 1)
+    result = Perception().run(sim.rgbd)
+    assert not any(n.startswith("stepped layer:") for n in result.layer_search.notes)
+    ev = evaluate_frame(result, sim, scene, cs.noise.min_range_m)
+    assert ev["fp"] == 0 and ev["layer_ok"], ev
+
+
 def test_a_flat_cage_is_not_stepped() -> None:
     """A flat cage's back layer and the wall behind are parallel to its front layer, but
     they lie behind the front layer's pixels, not beside them."""
