@@ -350,7 +350,7 @@ def refit_through_crossings(
     axis = surface.axis
     # A tilted axis spreads the crossings across the circle, and the fixed-axis fit's
     # radius reads imprecise: the free fit is tried first, and checks its own radius.
-    free = _free_axis_fit(np.asarray(crossings_cam, dtype=np.float64), centre, axis, r_mid, p)
+    free = _free_axis_fit(np.asarray(crossings_cam, dtype=np.float64), surface, centre, r_mid, p)
     if free is not None:
         centre, axis, r_mid = free
     elif _radius_se(xy, c, r_mid, p.refit_noise_floor_m) > p.refit_max_radius_se * r_mid:
@@ -375,21 +375,23 @@ def _axis_residuals(points: F64, x: F64, centre: F64, axis: F64, e0: F64, e1: F6
 
 
 def _free_axis_fit(
-    points: F64, centre: F64, axis: F64, radius_m: float, p: CylinderParams, iterations: int = 8
+    points: F64,
+    surface: CylinderSurface,
+    centre: F64,
+    radius_m: float,
+    p: CylinderParams,
+    iterations: int = 8,
 ) -> tuple[F64, F64, float] | None:
     """The cylinder through `points` (N, 3: crossings) with its axis's direction free
-    too: Gauss-Newton (a numerical Jacobian in five parameters) from the fixed-axis circle
-    fit (axis through `centre` along `axis`, `radius_m`). Its axis point, unit direction
+    too: Gauss-Newton (a numerical Jacobian in five parameters, about `surface`'s axis
+    and across it in its `e0`, `e1`) from the fixed-axis circle fit (axis through
+    `centre` along `surface.axis`, `radius_m`). Its axis point, unit direction
     and radius; None where the points do not read the direction to
     `refit_max_axis_se_deg` (crossings on one hoop, or a few close together along the
     axis), it turns more than `refit_max_axis_turn_deg`, or it does not fit better."""
     if len(points) < 6:
         return None
-    e0 = np.cross(axis, [1.0, 0.0, 0.0])
-    if np.linalg.norm(e0) < 0.1:
-        e0 = np.cross(axis, [0.0, 1.0, 0.0])
-    e0 = e0 / np.linalg.norm(e0)
-    e1 = np.cross(axis, e0)
+    axis, e0, e1 = surface.axis, surface.e0, surface.e1
     x = np.array([0.0, 0.0, 0.0, 0.0, radius_m])
     res = _axis_residuals(points, x, centre, axis, e0, e1)
     start_cost = float(res @ res)

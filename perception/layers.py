@@ -1634,9 +1634,7 @@ def _chosen_under_range_over(cloud: Cloud, chosen: Plane, other: npt.NDArray[np.
     pts = cloud.sub_points[other]
     if limit is None or not len(pts):
         return False
-    rays = pts / np.maximum(pts[:, 2:3], 1e-9)
-    z = chosen.ray_intersection(rays)[:, 2]
-    under = np.isfinite(z) & (z > 0.0) & (z < limit)
+    under = _nearer_than(chosen, pts / np.maximum(pts[:, 2:3], 1e-9), limit)
     return bool(np.mean(under) >= STEP_UNDER_RANGE_SHARE)
 
 
@@ -2261,9 +2259,10 @@ def _sparse_outer_in_front(
     chosen = search.scored[search.chosen]
     normal = layer.plane.n
     for _, c in ahead:
+        crossless = c.evidence.crossings == 0
         if not (
             two_families(c, evidence_params)
-            and (c.evidence.crossings >= 1 or _crossless_strip(c, evidence_params))
+            and (not crossless or _crossless_strip(c, evidence_params))
             and max(c.view_span) >= OUTER_MIN_VIEW_SPAN
             and _same_families(c, chosen, normal)
         ):
@@ -2281,7 +2280,7 @@ def _sparse_outer_in_front(
         plane = _plane_through(strip.points_cam, normal)
         # Filling the view with no crossing, it is an outer layer whose crossings are
         # hidden (`_outer_bars_in_front`: a plate in front), not one under the range.
-        fills = min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN and c.evidence.crossings >= 1
+        fills = min(c.view_span) >= OUTER_GRID_MIN_VIEW_SPAN and not crossless
         if fills or _share_under_range(layer.frame, plane) >= SPARSE_OUTER_UNDER_RANGE_SHARE:
             return c, plane
     return None
@@ -2316,9 +2315,17 @@ def _share_under_range(frame: RGBDFrame, plane: Plane, step_px: int = 8) -> floa
         return 0.0
     h, w = frame.shape
     vs, us = np.mgrid[0:h:step_px, 0:w:step_px]
-    z = plane.ray_intersection(frame.intrinsics.rays(np.column_stack([us.ravel(), vs.ravel()])))
-    z = z[:, 2]
-    return float(np.mean(np.isfinite(z) & (z > 0.0) & (z < nearest - UNDER_RANGE_TOL_M)))
+    rays = frame.intrinsics.rays(np.column_stack([us.ravel(), vs.ravel()]))
+    return float(np.mean(_nearer_than(plane, rays, nearest - UNDER_RANGE_TOL_M)))
+
+
+def _nearer_than(
+    plane: Plane, rays: npt.NDArray[np.float64], depth_m: float
+) -> npt.NDArray[np.bool_]:
+    """Per ray from the camera (N, 3): whether it meets `plane` in front of the camera
+    at a depth (z) under `depth_m`."""
+    z = plane.ray_intersection(rays)[:, 2]
+    return np.asarray(np.isfinite(z) & (z > 0.0) & (z < depth_m), dtype=bool)
 
 
 def _best_cylinder(
