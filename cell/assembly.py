@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from cell.config import CellConfig, DockingConfig, SurveyConfig
+from cell.sim_site import START_OFFSET, site_start_pose
 from drivers import registry
 from drivers.interfaces import ArmDriver, BaseDriver, RGBDCamera, TyingTool
 from motion.ik import IKSolver
@@ -47,8 +48,9 @@ DEFAULT_STANDOFF_M = DockingConfig().standoff_m
 SIM_CAGE_WIDTH_M = 3.0
 #: Height of the cage centre above the floor in the simulated scene.
 CAGE_CENTRE_HEIGHT_M = 0.70
-#: The simulated robot starts this far from the docking pose: (dx toward the cage, dy, yaw).
-START_OFFSET = (-0.035, 0.02, math.radians(2.5))
+#: `START_OFFSET` (from `cell.sim_site`): the simulated robot starts this far from the
+#: docking pose, (dx toward the cage, dy, yaw).
+__all__ = ["START_OFFSET", "Cell", "build_cell", "make_perception", "survey_q"]
 
 
 def survey_q(
@@ -57,15 +59,35 @@ def survey_q(
     standoff_m: float,
     height_m: float,
     tcp_distance_m: float = SurveyConfig().tcp_distance_m,
+    tilt_rad: float = 0.0,
 ) -> F64:
-    """Arm pose to perceive from: tool (and camera) level, pointing +x of the base, the
-    flange (and the camera on it) upright: x = base -y (image right), y = base -z (down);
-    the TCP `tcp_distance_m` in front of a layer `standoff_m` ahead, `height_m` up."""
-    R = np.stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], axis=1)
-    target = make_T(R, (standoff_m - tcp_distance_m, 0.0, height_m))
+    """Arm pose to perceive from: the tool (and camera) pointing into the layer, the
+    flange (and the camera on it) upright: x = base -y (image right), y down the layer;
+    the TCP `tcp_distance_m` off the layer point `standoff_m` ahead, `height_m` up.
+
+    `tilt_rad`: the layer's inclination (top leaning away from the base): its normal
+    faces that far up, and the tool points as far down along it. 0 is a vertical layer,
+    the tool level along base +x."""
+    c, s = math.cos(tilt_rad), math.sin(tilt_rad)
+    n = np.array([-c, 0.0, s])  # the layer's normal, toward the base
+    z = -n
+    x = np.array([0.0, -1.0, 0.0])
+    R = np.stack([x, np.cross(z, x), z], axis=1)
+    target = make_T(R, np.array([standoff_m, 0.0, height_m]) + tcp_distance_m * n)
     seed = np.array([np.pi, -2.0, -1.9, -2.4, -np.pi / 2, 0.0])
     sol = ik.solve_or_raise(target, seed, np.random.default_rng(0), name="survey")
     return np.asarray(sol.q_rad, dtype=np.float64)
+
+
+def camera_intrinsics(config: CellConfig) -> CameraIntrinsics:
+    """The camera's intrinsics: a simulated site's camera model where it names one, else
+    the config's camera."""
+    site = config.sim.site
+    if site is not None and site.camera.model is not None and config.drivers.camera.type == "sim":
+        from perception.camera_presets import camera_preset
+
+        return camera_preset(site.camera.model)
+    return config.camera.camera_intrinsics()
 
 
 def make_perception(config: CellConfig, pose_stage: PoseStage | None = None) -> Perception:
@@ -176,7 +198,7 @@ def build_cell(
     from drivers.sim.clock import SimClock
     from drivers.sim.world import SimWorld
 
-    intr = intrinsics if intrinsics is not None else config.camera.camera_intrinsics()
+    intr = intrinsics if intrinsics is not None else camera_intrinsics(config)
     base_T_arm = np.asarray(config.robot.base_T_arm, dtype=np.float64)
     robot = RobotModel.ur(
         config.robot.model, tcp_offset_m=config.robot.tcp_offset_m, base_T_arm=base_T_arm
@@ -196,25 +218,40 @@ def build_cell(
         from drivers.sim.scene import SceneSpec, build_scene
 
         rng = np.random.default_rng(config.sim.seed)
-        spec = SceneSpec(
-            cage=CageSpec(
-                width_m=cage_width_m or config.sim.cage_width_m or SIM_CAGE_WIDTH_M,
-                height_m=1.2,
-            ),
-            cage_center_height_m=CAGE_CENTRE_HEIGHT_M,
-        )
-        scene = build_scene(spec, rng)
+        site = config.sim.site
         if start_pose is None:
             start_pose = config.sim.start_pose
+        if site is not None:
+            from cell.sim_site import scene_spec
+
+            spec = scene_spec(site)
+            width = cage_width_m or config.sim.cage_width_m
+            if width is not None:
+                spec = replace(spec, cage=replace(spec.cage, width_m=width))
+            if start_pose is None:
+                start_pose = site_start_pose(site, standoff)
+        else:
+            spec = SceneSpec(
+                cage=CageSpec(
+                    width_m=cage_width_m or config.sim.cage_width_m or SIM_CAGE_WIDTH_M,
+                    height_m=1.2,
+                ),
+                cage_center_height_m=CAGE_CENTRE_HEIGHT_M,
+            )
         if start_pose is None:
             dx, dy, yaw = START_OFFSET
             start_pose = (CAGE_DISTANCE_M - standoff + dx, dy, yaw)
+        world_T_base = planar_T(*start_pose)
+        q0 = q_survey if q0_rad is None else np.asarray(q0_rad, dtype=np.float64)
+        # A board is placed for the camera it stands in front of: the start's survey view.
+        world_T_cam0 = world_T_base @ _base_T_cam(robot, config, mount_T_cam, q0)
+        scene = build_scene(spec, rng, world_T_cam_hint=world_T_cam0, intrinsics_hint=intr)
         world = SimWorld(
             clock=SimClock(time_scale=config.sim.time_scale),
             rng=np.random.default_rng(config.sim.seed + 1),
             scene=scene,
-            world_T_base=planar_T(*start_pose),
-            q0_rad=tuple(q_survey if q0_rad is None else q0_rad),
+            world_T_base=world_T_base,
+            q0_rad=tuple(q0),
             base_T_flange_fn=robot.base_T_flange,
         )
 
@@ -224,7 +261,7 @@ def build_cell(
             return {}
         out: dict[str, Any] = {"world": world}
         if role == "camera":
-            out["render_fn"] = _render_fn(world, intr, config.sim.seed)
+            out["render_fn"] = _render_fn(world, intr, config)
             out["flange_pose_fn"] = robot.base_T_flange
             out["intrinsics"] = intr
         return out
@@ -280,12 +317,36 @@ def build_cell(
     )
 
 
-def _render_fn(world: Any, intr: CameraIntrinsics, seed: int) -> Any:
+def _base_T_cam(robot: RobotModel, config: CellConfig, mount_T_cam: F64, q_rad: F64) -> F64:
+    if config.camera.mount == "base":
+        return mount_T_cam
+    return np.asarray(robot.base_T_flange(q_rad) @ mount_T_cam, dtype=np.float64)
+
+
+def _render_fn(world: Any, intr: CameraIntrinsics, config: CellConfig) -> Any:
     from drivers.sim.render import render
 
-    rng = np.random.default_rng(seed + 2)
+    rng = np.random.default_rng(config.sim.seed + 2)
+    site = config.sim.site
+    noise, lighting, colour = None, None, "rgb"
+    if site is not None:
+        from cell.sim_site import depth_noise_and_colour
+        from cell.sim_site import lighting as site_lighting
+
+        noise, colour = depth_noise_and_colour(site)
+        lighting = site_lighting(site)
 
     def fn(world_T_cam: F64, stamp_s: float) -> RGBDFrame:
-        return render(world.scene, world_T_cam, intr, rng, stamp_s=stamp_s, with_gt=False).rgbd
+        return render(
+            world.scene,
+            world_T_cam,
+            intr,
+            rng,
+            noise=noise,
+            lighting=lighting,
+            stamp_s=stamp_s,
+            with_gt=False,
+            colour=colour,
+        ).rgbd
 
     return fn

@@ -15,6 +15,12 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from cell.sim_site import (
+    SiteDescription,
+    front_layer_near_x_m,
+    read_site_toml,
+    site_start_pose,
+)
 from perception.camera_presets import CAMERA_PRESETS
 from perception.frames import CameraIntrinsics
 from rebar_common.errors import ConfigError
@@ -232,8 +238,24 @@ class SimConfig(_Strict):
     #: front of the cage's middle (`cell.assembly.START_OFFSET`). A site bench places each
     #: cell in front of its first zone (the sim world is the site frame there).
     start_pose: tuple[float, float, float] | None = None
-    #: The simulated cage's width (m); None: `cell.assembly.SIM_CAGE_WIDTH_M`.
+    #: The simulated cage's width (m); None: `cell.assembly.SIM_CAGE_WIDTH_M` (a site's
+    #: own width when there is a site).
     cage_width_m: float | None = Field(default=None, gt=0.3, le=100.0)
+    #: The simulated site (`cell.sim_site`, deploy/sites/README.md): the cage, its
+    #: surroundings, the robot's start and the camera model; None: the built-in cage.
+    site: SiteDescription | None = None
+    #: A site description in its own TOML file, read into `site` (relative paths from the
+    #: working directory, or from the config file's directory when loaded from one).
+    site_file: Path | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _read_site_file(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or data.get("site_file") is None:
+            return data
+        if data.get("site") is not None:
+            raise ValueError("give the site as [sim.site] or as sim.site_file, not both")
+        return {**data, "site": read_site_toml(data["site_file"])}
 
 
 class SiteCellConfig(_Strict):
@@ -307,6 +329,24 @@ class CellConfig(_Strict):
                 raise ValueError("camera.intrinsics principal point lies outside the image")
         return self
 
+    @model_validator(mode="after")
+    def _site_outside_robot(self) -> CellConfig:
+        site = self.sim.site
+        if site is None:
+            return self
+        x_m = site_start_pose(site, self.docking.standoff_m)[0]
+        front_x = x_m + self.robot.footprint.front_m
+        near_x = front_layer_near_x_m(site)
+        if front_x >= near_x:
+            key = "sim.site.robot.x_m" if site.robot.x_m is not None else "docking.standoff_m"
+            raise ValueError(
+                f"{key}: the robot starting at x = {x_m:.3f} m, its front "
+                f"({self.robot.footprint.front_m} m ahead of it, x = {front_x:.3f} m) reaches "
+                f"the cage, whose front layer comes to x = {near_x:.3f} m (a cage inside the "
+                "robot)"
+            )
+        return self
+
     @property
     def is_fully_simulated(self) -> bool:
         d = self.drivers
@@ -348,4 +388,10 @@ def load_config(path: str | Path | None = None) -> CellConfig:
         raise ConfigError(f"config file {str(p)!r} is not UTF-8 text: {err}") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"config file {str(p)!r} is not valid TOML: {err}") from None
+    sim = data.get("sim")
+    if isinstance(sim, dict) and isinstance(sim.get("site_file"), str):
+        site_file = Path(sim["site_file"])
+        if not site_file.is_absolute():
+            # Beside the config, as a deployment keeps them.
+            data["sim"] = {**sim, "site_file": str(p.parent / site_file)}
     return config_from_dict(data, source=repr(str(p)))

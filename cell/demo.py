@@ -37,15 +37,20 @@ def register(app: typer.Typer) -> None:
 def run_demo(
     out_root: Path,
     seed: int,
-    zones: int = 2,
+    zones: int | None = None,
     half_resolution: bool = False,
     timeout_s: float = 240.0,
     show_progress: bool = True,
+    site: Path | None = None,
 ) -> tuple[Path, dict[str, Any]]:
+    """`site`: a site description file (`cell.sim_site`); None: the built-in cage.
+    `zones`: None takes the site's `job.zones` (2 without a site)."""
+    from cell.assembly import camera_intrinsics
     from cell.cli.service import follow_with_progress
     from cell.config import config_from_dict
     from cell.report import JobRecorder
     from cell.service import CellClient, CellService, free_tcp_endpoint
+    from cell.sim_site import load_site
 
     t_start = time.perf_counter()
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
@@ -54,17 +59,29 @@ def run_demo(
     while out.exists():
         k += 1
         out = out_root / f"{stamp}-{k}"
+    # The site is read (and its errors raised) before anything is written.
+    site_desc = load_site(site) if site is not None else None
+    if zones is None:
+        zones = site_desc.job.zones if site_desc is not None else 2
+    job_spec: dict[str, Any] = (
+        site_desc.job.spec() if site_desc is not None else {"kind": "cage", "zones": zones}
+    )
+    job_spec["zones"] = zones
     out.mkdir(parents=True)
     endpoint = free_tcp_endpoint()
+    sim: dict[str, Any] = {"seed": seed, "time_scale": 0.0}
+    if site_desc is not None:
+        sim["site"] = site_desc.model_dump()
     cfg = config_from_dict(
         {
             "cell_id": "demo",
             "zenoh": {"listen": [endpoint]},
-            "sim": {"seed": seed, "time_scale": 0.0},
+            "sim": sim,
             "journal_path": str(out / "journal.sqlite"),
-        }
+        },
+        source="of the demo" + (f" with site {str(site)!r}" if site is not None else ""),
     )
-    intr = cfg.camera.camera_intrinsics()
+    intr = camera_intrinsics(cfg)
     if half_resolution:
         intr = intr.scaled(0.5)
     service = CellService(cfg, intrinsics=intr)
@@ -79,7 +96,7 @@ def run_demo(
             if not client.wait_alive(10.0):
                 raise RuntimeError("the demo service did not come up")
             t_job = time.perf_counter()
-            rec = client.submit({"kind": "cage", "zones": zones})
+            rec = client.submit(job_spec)
             if show_progress:
                 rec = follow_with_progress(client, rec, timeout_s)
             else:
@@ -111,6 +128,7 @@ def run_demo(
         )
     summary: dict[str, Any] = {
         "seed": seed,
+        "site": site_desc.name if site_desc is not None else None,
         "cell_id": cfg.cell_id,
         "endpoint": endpoint,
         "camera": {"height": intr.height, "width": intr.width, "mount": cfg.camera.mount},
@@ -129,13 +147,22 @@ def run_demo(
 def demo(
     out_dir: Annotated[Path, typer.Option(help="where runs/<timestamp>/ goes")] = Path("runs"),
     seed: Annotated[int, typer.Option()] = 0,
-    zones: Annotated[int, typer.Option(help="zones of the cage job")] = 2,
+    zones: Annotated[
+        int | None, typer.Option(help="zones of the cage job (default: the site's, else 2)")
+    ] = None,
     half_resolution: Annotated[
-        bool, typer.Option("--half-resolution", help="render at 640x360 (faster)")
+        bool, typer.Option("--half-resolution", help="render at half resolution (faster)")
     ] = False,
+    site: Annotated[
+        Path | None,
+        typer.Option(
+            "--site",
+            help="a site description (TOML, deploy/sites/README.md); default: the built-in cage",
+        ),
+    ] = None,
 ) -> None:
     """Run the dry-run demo (service + client over zenoh, a 2-zone cage job) and report."""
-    out, summary = run_demo(out_dir, seed, zones=zones, half_resolution=half_resolution)
+    out, summary = run_demo(out_dir, seed, zones=zones, half_resolution=half_resolution, site=site)
     job = summary["job"]
     for z in summary["zones"]:
         d = z["docking"] or {}

@@ -85,6 +85,15 @@ class CageJobSpec(_Request):
     max_iterations: int = Field(default=8, ge=1, le=50)
     max_count: int | None = Field(default=None, ge=1, le=1000, description="per zone")
     order_method: Literal["plane", "pixel"] = "plane"
+    #: A crossing of a zone's band the planner cannot tie from the docked base (out of
+    #: reach, at a joint limit or singularity, or colliding): "fail" stops the job before
+    #: the zone's first tie with what is out of reach; "skip" reports it skipped and ties
+    #: the rest.
+    unreachable: Literal["fail", "skip"] = "fail"
+    #: The inclination (deg, top leaning away) of the layer the survey pose faces; None:
+    #: read from the first docking capture (`cell.jobs.dock`), then kept here for a
+    #: resumed job.
+    survey_tilt_deg: float | None = Field(default=None, ge=-60.0, le=60.0)
 
 
 class PriorTie(_Request):

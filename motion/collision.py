@@ -78,8 +78,13 @@ class CollisionChecker:
         self_collision: bool = True,
         cage: CagePlane | None = None,
         cage_margin_m: float = 0.02,
+        cage_exempt: tuple[str, ...] = (),
     ) -> None:
+        """`cage_exempt`: geometry names never checked against the cage (the tool that
+        reaches into the layer, for the check of everything else against its front)."""
         self.robot = robot
+        self._self_collision = self_collision
+        self._exempting: dict[tuple[str, ...], CollisionChecker] = {}
         self._data = robot.model.createData()
         geom = robot.geometry.copy()
         geom.removeAllCollisionPairs()
@@ -109,7 +114,7 @@ class CollisionChecker:
                     geom.addCollisionPair(pin.CollisionPair(a, b))
         for a in robot_ids:
             # Geometry fixed to the base never moves toward the cage.
-            if int(objs[a].parentJoint) != 0:
+            if int(objs[a].parentJoint) != 0 and objs[a].name not in cage_exempt:
                 geom.addCollisionPair(pin.CollisionPair(a, self._cage_id))
         self.geometry = geom
         self._gdata = pin.GeometryData(geom)
@@ -120,6 +125,17 @@ class CollisionChecker:
     @property
     def n_pairs(self) -> int:
         return len(self.geometry.collisionPairs)
+
+    def exempting(self, names: tuple[str, ...]) -> CollisionChecker:
+        """A cage-only checker of the same robot without `names` (built once, kept)."""
+        if names not in self._exempting:
+            self._exempting[names] = CollisionChecker(
+                self.robot,
+                self_collision=False,
+                cage_margin_m=self.cage_margin_m,
+                cage_exempt=names,
+            )
+        return self._exempting[names]
 
     def set_cage(self, cage: CagePlane | None, margin_m: float | None = None) -> None:
         """Place the cage half-space (None removes it); `margin_m` inflates it toward the robot."""

@@ -47,6 +47,8 @@ SegmentKind = Literal["transit", "approach", "tie", "retract"]
 
 #: The tying tool's nominal cycle (s), for plans made without the tool's own figure.
 DEFAULT_TIE_DWELL_S = 1.2
+#: The robot geometry that reaches into the layer to tie: the tool body on the flange.
+REACHING_GEOMETRY = ("flange_0",)
 #: A blended transit enters and leaves the lines at joint speeds and accelerations under
 #: these fractions of the transit's own limits, so Ruckig has room to shape it.
 BLEND_VELOCITY_FRACTION = 0.9
@@ -366,6 +368,14 @@ def plan_tying(
         # them: checking them once covers the approach and the retract.
         n, hit = coll.check_path(approach_rest.q_rad, opt.collision_step_rad)
         n_checks += n
+        if hit is None and transit_cage is not None:
+            # Only the tool reaches into the layer: the rest of the arm keeps clear of the
+            # bars' front on the lines too (on an inclined layer the forearm hangs toward
+            # the layer below the crossing).
+            front = coll.exempting(REACHING_GEOMETRY)
+            front.set_cage(transit_cage, opt.cage_margin_m)
+            n, hit = front.check_path(approach_rest.q_rad, opt.collision_step_rad)
+            n_checks += n
         if hit is not None:
             skipped.append(
                 SkippedIntersection(i, f"collision: approach[{i}]: {hit[0]} with {hit[1]}")

@@ -39,6 +39,7 @@ import typer
 from rich.console import Console
 
 from cell.bench.table import print_checks
+from motion.plan import REACHING_GEOMETRY
 from rebar_common.errors import InputError
 
 F64 = npt.NDArray[np.float64]
@@ -46,7 +47,7 @@ F64 = npt.NDArray[np.float64]
 #: The cage reaches this far beyond the first and the last zone's band (m).
 CAGE_MARGIN_M = 0.35
 #: The robot's geometry that reaches into the layer to tie (the tool on the flange).
-TOOL_GEOMETRY = "flange_0"
+TOOL_GEOMETRY = REACHING_GEOMETRY[0]
 #: The bars' front surface in front of the front layer's mid-plane (its thickest bar).
 FRONT_BAR_M = 0.010
 

@@ -14,7 +14,7 @@ One module per command group, each exposing `register(app)` for its group:
 | `cell.cli.sim`      | `sim generate`, `sim view`                       |
 | `cell.cli.ursim`    | `sim ursim`                                      |
 | `cell.cli.site`     | `site serve`, `site router`, `site submit`, `site status` |
-| `cell.bench.*`      | `bench sim`, `plan`, `cycle`, `detect`, `docking`, `pose` |
+| `cell.bench.*`      | `bench sim`, `plan`, `cycle`, `detect`, `docking`, `pose`, `robustness`, `jobs` |
 | `cell.site.bench`   | `bench site`                                     |
 
 `main` is the console script (`rebar-cell = "cell.cli:main"`); `python -m cell.cli` runs
@@ -62,6 +62,7 @@ BENCH_MODULES: list[str] = [
     "cell.bench.docking",
     "cell.bench.pose",
     "cell.bench.robustness",
+    "cell.bench.jobs",
     "cell.site.bench",
 ]
 TOP_MODULES = [

@@ -61,6 +61,11 @@ class RobotState:
     #: perception has seen it; the base moves keep it in step), for the clearance checks
     #: of arm and base moves. Every job starts without one (the base may have been moved).
     cage_front: CagePlane | None = None
+    #: This job's survey pose where the layer is inclined (`cell.jobs.dock`: the tool
+    #: tilted to face it), with that tilt (rad); None: the cell's level one. Every job
+    #: starts without one.
+    q_survey: F64 | None = None
+    survey_tilt_rad: float = 0.0
     checker: CollisionChecker | None = field(default=None, repr=False)
 
 
@@ -96,6 +101,8 @@ class JobContext:
     tie_gate: Callable[[int, F64], None] | None = None
     #: ... and with (journal order, position, result) after every tie was journalled.
     tie_done: Callable[[int, F64, str], None] | None = None
+    #: The last capture `perceive` made (the docking's last one sizes a cage job's zones).
+    last_seen: Perceived | None = None
 
     @property
     def rec(self) -> JobRecord:
@@ -304,16 +311,23 @@ class JobContext:
 
     # -- perception ----------------------------------------------------------------------
 
+    @property
+    def q_survey(self) -> F64:
+        """The survey pose of this job: tilted to an inclined layer, else the cell's."""
+        q = self.robot.q_survey
+        return q if q is not None else self.cell.q_survey
+
     def perceive(self) -> Perceived:
         """The arm to the survey pose, settle, one frame through this job's perception."""
         cell = self.cell
-        self.move_arm_to(cell.q_survey, "survey")
+        self.move_arm_to(self.q_survey, "survey")
         self.check()
         cell.sleep_s(SETTLE_S)  # let the arm settle before the exposure
         frame = cell.camera.read(max_age_s=FRAME_MAX_AGE_S)
         q = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
         result = cell.perception_for(self.params).run(frame)
-        return Perceived(frame, result, q, cell.base_T_cam(q))
+        self.last_seen = Perceived(frame, result, q, cell.base_T_cam(q))
+        return self.last_seen
 
 
 #: An odometry step is a jump (a reset) beyond this many times what the base's speed

@@ -1,5 +1,8 @@
 """The dock step: the closed docking loop, in the `docking` job state.
 
+The stand-off is measured level at the survey height (`distance_at_height_m`), where the
+arm works, so an inclined cage is docked to as a vertical one is at that height.
+
 Each iteration goes through the docking sub-states (`DockPhase`): perceive from the survey
 pose, estimate the front layer's plane (keypoints + SC-RANSAC) and from it the heading and
 distance errors, and unless they are within tolerance correct the base (turn by the
@@ -13,44 +16,174 @@ import logging
 import math
 
 import numpy as np
+import numpy.typing as npt
 
+from cell.assembly import survey_q
 from cell.jobs.context import CAGE_FRONT_M, JobContext
 from cell.jobs.states import Aborted, DockPhase
 from cell.schemas import CageJobSpec, DockingResult, DockSpec, JobState, ZoneJobSpec
 from motion.base_sweep import BaseLeg
 from motion.collision import CagePlane
 from perception.docking import estimate_docking
-from rebar_common.errors import JobError
+from perception.docking.estimate import DockingEstimate, docking_estimate
+from perception.pipeline import PerceptionResult
+from perception.surfaces import CylinderSurface
+from rebar_common.errors import CellError, JobError
 
 log = logging.getLogger(__name__)
+
+F64 = npt.NDArray[np.float64]
+
+
+#: Docking corrects a base that stands roughly in front of the cage: a heading error
+#: beyond this is a misread layer (or a base placed wrong), never driven to.
+MAX_TURN_RAD = math.radians(20.0)
+#: A perceived cylinder whose axis is within this of vertical is a column cage.
+COLUMN_AXIS_TILT_RAD = math.radians(10.0)
+
+
+def _column_docking(result: PerceptionResult, base_T_cam: F64) -> tuple[float, float] | None:
+    """For a column cage (the layer a vertical cylinder): the heading error toward its
+    axis and the level distance from the base's origin to its front (m); None otherwise."""
+    layer = result.layer
+    if layer is None or not isinstance(layer.surface, CylinderSurface):
+        return None
+    cyl = layer.surface
+    axis_b = base_T_cam[:3, :3] @ cyl.axis
+    if math.acos(min(1.0, abs(float(axis_b[2])))) > COLUMN_AXIS_TILT_RAD:
+        return None
+    p_b = base_T_cam[:3, :3] @ cyl.axis_point + base_T_cam[:3, 3]
+    heading = math.atan2(float(p_b[1]), float(p_b[0]))
+    return heading, float(math.hypot(p_b[0], p_b[1])) - float(cyl.radius_m)
+
+
+#: A layer inclined this far or more gets a survey pose tilted to face it.
+SURVEY_TILT_MIN_RAD = math.radians(5.0)
+
+
+def tilt_survey(ctx: JobContext, tilt_rad: float, standoff_m: float) -> None:
+    """This job's survey pose faces a layer inclined by `tilt_rad`: the tool along its
+    normal onto the layer point at the survey height, the stand-off ahead."""
+    cell, sv = ctx.cell, ctx.cell.config.survey
+    try:
+        q = survey_q(
+            cell.robot, cell.ik, standoff_m, survey_height_m(ctx), sv.tcp_distance_m, tilt_rad
+        )
+    except CellError as e:
+        raise JobError(
+            f"docking: the layer is inclined {math.degrees(tilt_rad):.1f} deg; no survey pose "
+            f"faces it from the {standoff_m:.2f} m stand-off (out of the arm's reach: {e})"
+        ) from None
+    ctx.robot.q_survey, ctx.robot.survey_tilt_rad = q, tilt_rad
+    log.info("survey pose tilted %.1f deg to face the inclined layer", math.degrees(tilt_rad))
+
+
+def _layer_plane_docking(result: PerceptionResult, base_T_cam: F64, why: str) -> DockingEstimate:
+    """Where too few crossings are in view for SC-RANSAC's keypoints (a coarse grid seen
+    close: one or two rows, collinear), the layer perception chose stands in: its plane
+    through the crossings (the detector's mid-plane) or through the bars' surfaces, fitted
+    on every bar pixel of the layer, not on the crossings alone."""
+    layer = result.layer
+    plane = None
+    if layer is not None:
+        plane = layer.mid_plane if layer.mid_plane is not None else layer.plane
+    if plane is None:
+        return DockingEstimate.failed(f"{why}; and no layer plane to dock to")
+    est = docking_estimate(plane, base_T_cam)
+    if not est.ok:
+        return DockingEstimate.failed(f"{why}; the layer's plane: {est.reason}")
+    log.info("docking on the layer's plane (%s)", why)
+    return est
+
+
+def _tilt_of(normal_base: F64) -> float:
+    """A layer's inclination from its normal (base frame, toward the base): how far the
+    normal faces up from level (rad)."""
+    return math.atan2(float(normal_base[2]), float(np.hypot(normal_base[0], normal_base[1])))
+
+
+def _face_layer(ctx: JobContext, tilt_rad: float, standoff_m: float) -> None:
+    """Tilt this job's survey to the layer and keep the tilt in the job's spec."""
+    tilt_survey(ctx, tilt_rad, standoff_m)
+    with ctx.machine.lock:
+        ctx.rec.spec["survey_tilt_deg"] = math.degrees(tilt_rad)
+        ctx.save()
+
+
+def survey_height_m(ctx: JobContext) -> float:
+    """The survey height (m above the base frame): the level survey pose's TCP height,
+    where a tilted survey's tool axis meets the layer too."""
+    return float(ctx.cell.robot.base_T_tcp(ctx.cell.q_survey)[2, 3])
+
+
+def distance_at_height_m(est: DockingEstimate, height_m: float) -> float:
+    """The stand-off the base docks to: from the base, level and into the layer, to the
+    layer at `height_m` (the survey height, where the arm works). For a vertical layer it
+    is the plane's distance; an inclined one (top leaning away) lies farther at that
+    height than its normal distance from the base's origin on the floor."""
+    n = np.asarray(est.normal_base, dtype=np.float64)
+    horiz = float(np.hypot(n[0], n[1]))
+    return float((est.distance_m + height_m * n[2]) / horiz)
 
 
 def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int) -> None:
     ctx.check()
     ctx.machine.transition(JobState.DOCKING)
     standoff = spec.standoff_m if spec.standoff_m is not None else ctx.cell.standoff_m
+    # A cage job faces an inclined layer (the runner restores a resumed job's tilt).
+    cage_job = isinstance(spec, CageJobSpec)
     last: DockingResult | None = None
     for it in range(1, spec.max_iterations + 1):
         ctx.machine.dock_phase(DockPhase.PERCEIVING)
         seen = ctx.perceive()
         result, b_T_c = seen.result, seen.base_T_cam
         ctx.machine.dock_phase(DockPhase.ESTIMATING)
+        if (
+            cage_job
+            and ctx.robot.q_survey is None
+            and not result.intersections
+            and result.plane is not None
+        ):
+            # A layer too oblique to tie from the level survey (a steep incline): face it
+            # and perceive again before anything moves.
+            tilt = _tilt_of(b_T_c[:3, :3] @ np.asarray(result.plane.n, dtype=np.float64))
+            if abs(tilt) >= SURVEY_TILT_MIN_RAD:
+                _face_layer(ctx, tilt, standoff)
+                continue
         if not result.intersections or result.bar_diameter_m is None:
             raise JobError(
                 "docking: no intersections in view ("
                 + "; ".join(result.diagnostics or ["nothing detected"])
                 + ")"
             )
-        est, _res, _kps = estimate_docking(
-            seen.frame,
-            [i.detection for i in result.intersections],
-            float(result.bar_diameter_m),
-            b_T_c,
-            rng=np.random.default_rng(it),
-        )
-        if not est.ok:
-            raise JobError(f"docking: {est.reason}")
-        d_err = est.distance_m - standoff
+        column = _column_docking(result, b_T_c)
+        if column is not None:
+            # A column cage: no plane to dock to; face its axis, the front at the stand-off.
+            est = DockingEstimate(True, None, column[0], column[1], 0.0)
+            d_err = column[1] - standoff
+        else:
+            est, res, _kps = estimate_docking(
+                seen.frame,
+                [i.detection for i in result.intersections],
+                float(result.bar_diameter_m),
+                b_T_c,
+                rng=np.random.default_rng(it),
+            )
+            if not est.ok and res is None:
+                est = _layer_plane_docking(result, b_T_c, str(est.reason))
+            if not est.ok:
+                raise JobError(f"docking: {est.reason}")
+            d_err = distance_at_height_m(est, survey_height_m(ctx)) - standoff
+            if cage_job and ctx.robot.q_survey is None:
+                tilt = _tilt_of(np.asarray(est.normal_base, dtype=np.float64))
+                if abs(tilt) >= SURVEY_TILT_MIN_RAD:
+                    _face_layer(ctx, tilt, standoff)
+        if abs(est.heading_err_rad) > MAX_TURN_RAD:
+            raise JobError(
+                f"docking: the layer reads {math.degrees(est.heading_err_rad):+.1f} deg off the "
+                f"base's heading, beyond what docking corrects ({math.degrees(MAX_TURN_RAD):.0f} "
+                "deg): a curved or broken layer, or the base not in front of the cage"
+            )
         ok = abs(est.heading_err_rad) <= spec.heading_tol_rad and abs(d_err) <= spec.distance_tol_m
         last = DockingResult(
             zone=zone,

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 import traceback
@@ -34,15 +35,17 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from cell.assembly import Cell
 from cell.jobs.context import JobContext, RobotState, save_sim_state
-from cell.jobs.dock import dock
+from cell.jobs.dock import dock, tilt_survey
 from cell.jobs.move import move_along
 from cell.jobs.records import MoveRecord
 from cell.jobs.site_zone import ZoneLink, site_zone
 from cell.jobs.states import Aborted, AbortFlags, IllegalTransition, JobMachine
 from cell.jobs.tie import ZoneOutcome, check_cage_tied, recount, results_from_rows, tie_zone
-from cell.jobs.zones import zone_width_for
+from cell.jobs.zones import Survey, grid_seen, seam_problem, zone_width_for
 from cell.journal import Journal
 from cell.schemas import (
     TERMINAL_STATES,
@@ -503,6 +506,7 @@ class JobRunner:
         spec = parse_job_spec(rec.spec)
         # The base may have been moved since the last job: the cage is perceived anew.
         self._robot.cage_front = None
+        self._robot.q_survey, self._robot.survey_tilt_rad = None, 0.0
         params = self.cell.perception.params
         if isinstance(spec, (TieSpec, CageJobSpec, ZoneJobSpec)):
             params = dataclasses.replace(params, order_method=spec.order_method)
@@ -556,16 +560,22 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
     rec, lock = ctx.rec, ctx.machine.lock
     sign = -1.0 if spec.direction == "right" else 1.0
     width = spec.zone_width_m
-    if width is None:
-        # Sized from the cell (deterministic, so a resumed job gets the same zones).
-        width = zone_width_for(ctx.cell)
-        log.info("job %s: zones %.3f m wide (reach and view)", ctx.job_id, width)
+    if spec.survey_tilt_deg is not None:
+        # A resumed job faces its inclined layer as before, also on a move it finishes.
+        tilt_survey(ctx, math.radians(spec.survey_tilt_deg), spec.standoff_m or ctx.cell.standoff_m)
     for zone in range(rec.zone, spec.zones):
         with lock:
             rec.zone = zone
             ctx.save()
         if rec.results.zones_done <= zone:  # a resumed job may have tied it already
             dock(ctx, spec, zone)
+            if width is None:
+                # Sized from the cell and the grid the docking saw, then kept in the job's
+                # spec so a resumed job gets the same zones.
+                width = _zone_width(ctx)
+                with lock:
+                    rec.spec["zone_width_m"] = width
+                    ctx.save()
             tie_zone(
                 ctx,
                 zone,
@@ -580,6 +590,8 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
                 rec.results.zones_done = zone + 1
                 ctx.save()
         if zone + 1 < spec.zones:
+            if width is None:  # resumed after the last tie of a zone: the width is kept
+                raise JobError("cage job: no zone width in the resumed record")
             ctx.check()
             ctx.machine.transition(JobState.MOVING)
             move_along(ctx, zone, sign * width)
@@ -588,4 +600,33 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
                 ctx.save()
             MoveRecord.clear(ctx.journal, ctx.job_id)
     # Never silently done: every crossing seen in a zone's band is tied or reported.
-    check_cage_tied(ctx, spec)
+    check_cage_tied(ctx, spec.model_copy(update={"zone_width_m": width}))
+
+
+def _zone_width(ctx: JobContext) -> float:
+    """The zone width from reach and view, its seam wide enough for the grid the last
+    docking capture saw (`zones.zone_width_for`)."""
+    seen = ctx.last_seen
+    grid = None
+    n_seen = 0 if seen is None else len(seen.result.intersections)
+    if seen is not None and n_seen >= 2:
+        pts = np.asarray([i.point_cam for i in seen.result.intersections], dtype=np.float64)
+        grid = grid_seen(pts, seen.base_T_cam)
+    survey = Survey(ctx.q_survey, ctx.robot.survey_tilt_rad)
+    spec = parse_job_spec(ctx.rec.spec)
+    if isinstance(spec, CageJobSpec) and spec.zones > 1:
+        why = seam_problem(ctx.cell, grid, n_seen, survey)
+        if why is not None:
+            raise Aborted(
+                JobState.FAILED,
+                f"seam_unworkable: {why}; survey from farther (survey.tcp_distance_m), set "
+                "zone_width_m, or tie the cage one zone per job",
+            )
+    width = zone_width_for(ctx.cell, grid, survey)
+    log.info(
+        "job %s: zones %.3f m wide (reach and view; grid seen: %s)",
+        ctx.job_id,
+        width,
+        "unknown" if grid is None else f"{grid.spacing_m:.3f} m along the cage, {grid.rows} rows",
+    )
+    return width

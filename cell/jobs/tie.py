@@ -145,7 +145,7 @@ def tie_zone(
     _match_journal(ctx, z, max_count)
     plan, order_of, pos_of = _plan(ctx, z)
     _tie_all(ctx, z, plan, order_of, pos_of)
-    ctx.move_arm_to(ctx.cell.q_survey, "survey")
+    ctx.move_arm_to(ctx.q_survey, "survey")
 
 
 # -- perceiving ------------------------------------------------------------------------
@@ -349,6 +349,7 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
     order_of = {j: z.items[k].order for j, k in enumerate(z.todo)}
     z.jord = journal_orders(list(order_of.values()), {row.order for row in z.prior})
     pos_of = {j: z.poses[k][:3, 3] for j, k in enumerate(z.todo)}
+    _fail_if_out_of_reach(ctx, z.zone, plan, pos_of)
     with ctx.machine.lock:
         for s in plan.skipped:
             rec.results.intersections.append(
@@ -381,6 +382,32 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
         plan_s * 1e3,
     )
     return plan, order_of, pos_of
+
+
+def _fail_if_out_of_reach(
+    ctx: JobContext, zone: int, plan: TyingPlan, pos_of: dict[int, F64]
+) -> None:
+    """A cage job (`unreachable = "fail"`) stops before the zone's first tie when the
+    planner cannot tie some crossing of its band: the site cannot be worked from this
+    stand, and the reason says what is out of reach, where and why."""
+    spec = ctx.rec.spec
+    if not plan.skipped or spec.get("kind") != "cage" or spec.get("unreachable", "fail") != "fail":
+        return
+    pts = np.array([pos_of[s.intersection] for s in plan.skipped])
+    total = len(plan.skipped) + len(plan.tied)
+    kinds: dict[str, int] = {}
+    for s in plan.skipped:
+        kind = s.reason.split(":")[0].split("[")[0].strip() or "planner"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    raise Aborted(
+        JobState.FAILED,
+        f"out_of_reach: zone {zone}: {len(plan.skipped)} of {total} crossings in view cannot "
+        f"be tied from the docked base ("
+        + ", ".join(f"{n} {k}" for k, n in sorted(kinds.items()))
+        + f"; base frame x {pts[:, 0].min():.2f}..{pts[:, 0].max():.2f} m, "
+        f"z {pts[:, 2].min():.2f}..{pts[:, 2].max():.2f} m; first: {plan.skipped[0].reason}); "
+        "nothing tied in this zone",
+    )
 
 
 # -- tying -----------------------------------------------------------------------------

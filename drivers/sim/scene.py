@@ -89,6 +89,9 @@ class SceneSpec:
     inclination_rad: float = 0.0  # inclined cages: top leaning away from the robot
     cage_center_height_m: float = 0.95
     wall_gap_m: float = 0.8  # from the back layer to the wall
+    wall: bool = True  # a wall behind the cage (not under a slab)
+    #: World x of the front layer's centre (a slab: its centre); the robot faces +x.
+    cage_distance_m: float = 1.5
     board: BoardSpec | None = None
     n_clutter: int = 0
     bar_material: str = "rusty_steel"
@@ -186,8 +189,11 @@ class SimScene:
         return {"front": (n, t.copy()), "back": (n, t - self.spec.cage.layer_gap_m * n)}
 
 
-def world_T_cage_for(spec: SceneSpec, distance_x_m: float = 1.5) -> Mat4:
-    """Pose of the cage in W: the robot stands at the origin facing +x, the cage ahead."""
+def world_T_cage_for(spec: SceneSpec, distance_x_m: float | None = None) -> Mat4:
+    """Pose of the cage in W: the robot stands at the origin facing +x, the cage ahead
+    (`spec.cage_distance_m` unless `distance_x_m` is given)."""
+    if distance_x_m is None:
+        distance_x_m = spec.cage_distance_m
     if spec.orientation == "horizontal":
         R = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
         return make_T(R, [distance_x_m, 0.0, spec.cage_center_height_m])
@@ -410,7 +416,7 @@ def build_scene(
     v, t = quad_mesh([0.0, 0.0, 0.0], [15.0, 0.0, 0.0], [0.0, 15.0, 0.0])
     meshes.append(SceneMesh("ground", "ground", "ground", v, t))
     n_front = world_T_cage[:3, 2]
-    if spec.orientation != "horizontal":
+    if spec.orientation != "horizontal" and spec.wall:
         gap = 0.0 if spec.cage.single_layer else spec.cage.layer_gap_m
         back_p = world_T_cage[:3, 3] - (gap + spec.wall_gap_m) * n_front
         x_c = world_T_cage[:3, 0]

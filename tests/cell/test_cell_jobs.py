@@ -146,11 +146,12 @@ def test_resumed_job_never_overwrites_a_journalled_tie(tmp_path: Path) -> None:
 
 
 def test_base_move_that_would_sweep_into_the_cage_is_refused(runner_factory: Any) -> None:
-    # A chassis 0.88 m long in front of its turning centre and 0.8 m wide clears the cage
-    # while docked (about 0.10 m) and through the small docking turns, but its front corners
-    # (0.97 m from the centre) would swing into the bars on the quarter turn toward the
-    # next zone: the job must fail there, before the base starts that move.
-    r = runner_factory(robot={"footprint": {"front_m": 0.88, "half_width_m": 0.40}})
+    # A chassis 0.85 m long in front of its turning centre and 2.0 m wide clears the cage
+    # while docked (about 0.13 m) and through the small docking turns, but its front corners
+    # (1.31 m from the centre) would swing into the bars on the quarter turn toward the
+    # next zone, even after the longest back-off (0.30 m): the job must fail there, before
+    # the base starts that move.
+    r = runner_factory(robot={"footprint": {"front_m": 0.85, "half_width_m": 1.0}})
     rec = r.wait(r.submit({"kind": "cage", "zones": 2, "max_count": 2}).job_id, 120)
     assert rec.state == JobState.FAILED
     assert "base_sweep_collision" in (rec.reason or "") and "chassis_corner" in (rec.reason or "")
@@ -163,6 +164,29 @@ def test_base_move_that_would_sweep_into_the_cage_is_refused(runner_factory: Any
     r2 = runner_factory()
     rec2 = r2.wait(r2.submit({"kind": "cage", "zones": 2, "max_count": 1}).job_id, 120)
     assert rec2.state == JobState.DONE, rec2.reason
+
+
+def test_a_chassis_that_cannot_turn_in_place_backs_off_first(runner_factory: Any) -> None:
+    # Corners 0.97 m from the turning centre would swing into the bars on the quarter
+    # turn from the 1.0 m stand-off; backing off 0.15 m first clears them.
+    r = runner_factory(robot={"footprint": {"front_m": 0.88, "half_width_m": 0.40}})
+    x_docked: list[float] = []
+    seen_x: list[float] = []
+
+    def on_phase(_job: str, phase: str) -> None:
+        if phase == "moving":
+            x_docked.append(float(r.cell.world.world_T_base[0, 3]))
+
+    def on_motion(_t: float) -> None:
+        seen_x.append(float(r.cell.world.world_T_base[0, 3]))
+
+    r.on_phase = on_phase
+    r.on_base_motion = on_motion
+    rec = r.wait(r.submit({"kind": "cage", "zones": 2, "max_count": 2}).job_id, 120)
+    assert rec.state == JobState.DONE, rec.reason
+    assert rec.results.zones_done == 2 and rec.progress.done == 4
+    # The base went back from the cage before it turned, by the first back-off that clears.
+    assert x_docked and min(seen_x) == pytest.approx(x_docked[0] - 0.15, abs=0.02)
 
 
 @pytest.mark.parametrize(
