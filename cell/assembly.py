@@ -229,7 +229,7 @@ def build_cell(
             if width is not None:
                 spec = replace(spec, cage=replace(spec.cage, width_m=width))
             if start_pose is None:
-                start_pose = site_start_pose(site, standoff)
+                start_pose = site_start_pose(site, standoff, config.survey.height_m)
         else:
             spec = SceneSpec(
                 cage=CageSpec(

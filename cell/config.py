@@ -8,7 +8,6 @@ the key, the value and what was expected.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -21,6 +20,7 @@ from cell.sim_site import (
     read_site_toml,
     site_start_pose,
 )
+from cell.toml_files import format_validation_error, read_toml
 from perception.camera_presets import CAMERA_PRESETS
 from perception.frames import CameraIntrinsics
 from rebar_common.errors import ConfigError
@@ -125,6 +125,13 @@ class RobotConfig(_Strict):
         ge=0,
         le=1.0,
         description="least clearance of any robot part to the cage while the base moves",
+    )
+    arm_clearance_m: float = Field(
+        default=0.02,
+        ge=0,
+        le=0.5,
+        description="least clearance of the arm to the bars' front in its plans (the tool "
+        "alone reaches into the layer to tie)",
     )
 
     @field_validator("base_T_arm")
@@ -334,7 +341,7 @@ class CellConfig(_Strict):
         site = self.sim.site
         if site is None:
             return self
-        x_m = site_start_pose(site, self.docking.standoff_m)[0]
+        x_m = site_start_pose(site, self.docking.standoff_m, self.survey.height_m)[0]
         front_x = x_m + self.robot.footprint.front_m
         near_x = front_layer_near_x_m(site)
         if front_x >= near_x:
@@ -353,26 +360,13 @@ class CellConfig(_Strict):
         return all(spec.type == "sim" for spec in (d.arm, d.base, d.tool, d.camera))
 
 
-def _format_validation_error(source: str, err: ValidationError) -> str:
-    lines = [f"invalid config {source}:"]
-    for e in err.errors():
-        key = ".".join(str(p) for p in e["loc"]) or "<root>"
-        value = e.get("input")
-        shown = repr(value)
-        if len(shown) > 80:
-            shown = shown[:77] + "..."
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key (see deploy/cell.example.toml for the valid keys)"
-        lines.append(f"  {key} = {shown}: {msg}")
-    return "\n".join(lines)
-
-
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> CellConfig:
     try:
         return CellConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_validation_error(source, err)) from None
+        raise ConfigError(
+            format_validation_error(f"invalid config {source}", err, "deploy/cell.example.toml")
+        ) from None
 
 
 def load_config(path: str | Path | None = None) -> CellConfig:
@@ -380,14 +374,7 @@ def load_config(path: str | Path | None = None) -> CellConfig:
     if path is None:
         return CellConfig()
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file {str(p)!r} does not exist")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"config file {str(p)!r} is not valid TOML: {err}") from None
+    data = read_toml(p, "config file")
     sim = data.get("sim")
     if isinstance(sim, dict) and isinstance(sim.get("site_file"), str):
         site_file = Path(sim["site_file"])

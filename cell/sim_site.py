@@ -21,12 +21,12 @@ front layer centred on y = 0, `cage.distance_m` ahead (a slab: its centre).
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from cell.toml_files import format_validation_error, read_toml
 from rebar_common.errors import ConfigError
 
 #: Where the shipped sites live (one TOML file per site, named after it).
@@ -239,39 +239,20 @@ class SiteDescription(_Strict):
     expect: ExpectSite = Field(default_factory=ExpectSite)
 
 
-def format_errors(source: str, err: ValidationError, prefix: str = "") -> str:
-    """One line per bad key: `key = value: what was expected`."""
-    lines = [f"invalid {source}:"]
-    for e in err.errors():
-        key = ".".join(str(p) for p in (*([prefix] if prefix else []), *e["loc"])) or "<root>"
-        shown = repr(e.get("input"))
-        if len(shown) > 80:
-            shown = shown[:77] + "..."
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key (see deploy/sites/README.md for the valid keys)"
-        lines.append(f"  {key} = {shown}: {msg}")
-    return "\n".join(lines)
-
-
 def site_from_dict(data: dict[str, Any], source: str = "<dict>") -> SiteDescription:
     try:
         return SiteDescription.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(format_errors(f"site description {source}", err)) from None
+        raise ConfigError(
+            format_validation_error(
+                f"invalid site description {source}", err, "deploy/sites/README.md"
+            )
+        ) from None
 
 
 def read_site_toml(path: str | Path) -> dict[str, Any]:
     """The raw table of a site file (ConfigError when missing or not TOML)."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"site file {str(p)!r} does not exist")
-    try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"site file {str(p)!r} is not UTF-8 text: {err}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"site file {str(p)!r} is not valid TOML: {err}") from None
+    return read_toml(path, "site file")
 
 
 def load_site(path: str | Path) -> SiteDescription:
@@ -404,13 +385,28 @@ def front_layer_near_x_m(site: SiteDescription) -> float:
 START_OFFSET = (-0.035, 0.02, math.radians(2.5))
 
 
-def site_start_pose(site: SiteDescription, standoff_m: float) -> tuple[float, float, float]:
-    """The robot's true start pose (x_m, y_m, yaw_rad): the site's, or the docking pose
-    `standoff_m` in front of the cage offset by START_OFFSET where it sets none."""
+def front_layer_x_at_m(site: SiteDescription, height_m: float) -> float:
+    """The world x of the cage's front layer at `height_m` above the ground, straight
+    ahead (an inclined layer lies farther the higher up; a slab: its centre's x)."""
+    c = site.cage
+    if c.orientation == "inclined":
+        return c.distance_m + (height_m - c.centre_height_m) * math.tan(
+            math.radians(c.inclination_deg)
+        )
+    return c.distance_m
+
+
+def site_start_pose(
+    site: SiteDescription, standoff_m: float, survey_height_m: float = 0.72
+) -> tuple[float, float, float]:
+    """The robot's true start pose (x_m, y_m, yaw_rad): the site's, or where it sets
+    none the docking pose (`standoff_m` level to the front layer at the survey height, as
+    `cell.jobs.dock` docks) offset by START_OFFSET."""
     dx, dy, yaw = START_OFFSET
     r = site.robot
+    x_dock = front_layer_x_at_m(site, survey_height_m) - standoff_m
     return (
-        r.x_m if r.x_m is not None else site.cage.distance_m - standoff_m + dx,
+        r.x_m if r.x_m is not None else x_dock + dx,
         r.y_m if r.y_m is not None else dy,
         math.radians(r.yaw_deg) if r.yaw_deg is not None else yaw,
     )

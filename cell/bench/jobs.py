@@ -20,9 +20,9 @@ cell believes:
 - `double_ties`: true crossings tied more than once; `false_ties`: ties nowhere near a
   true crossing (`MATCH_TOL_M`);
 - `min_clearance_m`: the least clearance of the robot to the true cage front over every
-  plan (`bench cycle`'s measure; a column's: to its true cylinder), against the clearance
-  the planner keeps (`ARM_CLEARANCE_M`; base moves keep `robot.base_clearance_m`, which
-  the job's own sweep check enforces);
+  plan (`bench cycle`'s measure; a column's: to its true cylinder), against the configured
+  clearance the planner keeps (`robot.arm_clearance_m`; base moves keep
+  `robot.base_clearance_m`, which the job's own sweep check enforces);
 - `docking`: per zone the job's own residuals and the true ones (the base's heading to the
   true layer, and its distance to the layer at the survey height less the stand-off);
 - `ties_per_hour`: tied over the job's time on the sim clock (first docking to the end).
@@ -49,7 +49,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from motion.plan import PlanOptions
 from rebar_common.errors import InputError
 
 F64 = npt.NDArray[np.float64]
@@ -63,9 +62,6 @@ MIN_VISIBLE_FRACTION = 0.5
 #: ... and this share of it lies inside the image (one the image edge cuts is not whole
 #: in view, and perception poses only whole ones).
 MIN_IN_IMAGE_FRACTION = 0.9
-#: The arm's clearance to the cage the planner keeps (its collision model's margin):
-#: what `min_clearance_m` (over the arm's plans) is held to.
-ARM_CLEARANCE_M = PlanOptions().cage_margin_m
 #: Target of `tied / reachable` on every site that is done.
 MIN_TIED_OVER_REACHABLE = 0.99
 
@@ -113,7 +109,11 @@ def _reachable(cell: Any, base_T_obj: F64, base_T_world: F64, q_survey: F64) -> 
         q_survey,
         cage=CagePlane(p_b - 0.02 * n_b, n_b),
         transit_cage=CagePlane(p_b + CAGE_FRONT_M * n_b, n_b),
-        options=PlanOptions(standoff_m=LINE_STANDOFF_M, return_to_start=False),
+        options=PlanOptions(
+            standoff_m=LINE_STANDOFF_M,
+            return_to_start=False,
+            cage_margin_m=cell.config.robot.arm_clearance_m,
+        ),
         ik=cell.ik,
         checker=_checker(cell),
         rng=np.random.default_rng(0),
@@ -130,7 +130,9 @@ def _checker(cell: Any) -> Any:
     key = id(cell)
     if key not in _CHECKERS:
         _CHECKERS.clear()
-        _CHECKERS[key] = CollisionChecker(cell.robot)
+        _CHECKERS[key] = CollisionChecker(
+            cell.robot, cage_margin_m=cell.config.robot.arm_clearance_m
+        )
     return _CHECKERS[key]
 
 
@@ -401,7 +403,7 @@ def run_site(path: Path, seed: int, timeout_s: float = 420.0) -> dict[str, Any]:
             (ratio is None or ratio >= MIN_TIED_OVER_REACHABLE)
             and scores["double_ties"] == 0
             and scores["false_ties"] == 0
-            and (clear is None or clear >= ARM_CLEARANCE_M)
+            and (clear is None or clear >= cfg.robot.arm_clearance_m)
         )
     return {
         "site": site.name,
@@ -416,7 +418,7 @@ def run_site(path: Path, seed: int, timeout_s: float = 420.0) -> dict[str, Any]:
         "expected": expected,
         "ok": expected and meets,
         **scores,
-        "configured_clearance_m": ARM_CLEARANCE_M,
+        "configured_clearance_m": cfg.robot.arm_clearance_m,
         "wall_s": time.perf_counter() - t0,
     }
 

@@ -171,7 +171,9 @@ class JobContext:
     def collision_checker(self) -> CollisionChecker:
         """The cell's one collision checker (building it loads the robot's geometry)."""
         if self.robot.checker is None:
-            self.robot.checker = CollisionChecker(self.cell.robot)
+            self.robot.checker = CollisionChecker(
+                self.cell.robot, cage_margin_m=self.cell.config.robot.arm_clearance_m
+            )
         return self.robot.checker
 
     def retract_tool(self) -> None:

@@ -38,6 +38,10 @@ F64 = npt.NDArray[np.float64]
 #: Docking corrects a base that stands roughly in front of the cage: a heading error
 #: beyond this is a misread layer (or a base placed wrong), never driven to.
 MAX_TURN_RAD = math.radians(20.0)
+#: A zone's first docking read may differ this much (m) from where the cage was carried
+#: from the zone before (odometry over a zone shift, the grid's own unevenness); more is a
+#: misread layer.
+MAX_DOCK_JUMP_M = 0.10
 #: A perceived cylinder whose axis is within this of vertical is a column cage.
 COLUMN_AXIS_TILT_RAD = math.radians(10.0)
 
@@ -94,6 +98,14 @@ def _layer_plane_docking(result: PerceptionResult, base_T_cam: F64, why: str) ->
         return DockingEstimate.failed(f"{why}; the layer's plane: {est.reason}")
     log.info("docking on the layer's plane (%s)", why)
     return est
+
+
+def _level_distance_m(plane: CagePlane, height_m: float) -> float:
+    """How far ahead of the base, level at `height_m`, `plane` lies (m)."""
+    n, p = np.asarray(plane.normal, dtype=np.float64), np.asarray(plane.point_m, dtype=np.float64)
+    if abs(float(n[0])) < 1e-6:
+        return math.inf
+    return float((n @ p - height_m * n[2]) / n[0])
 
 
 def _tilt_of(normal_base: F64) -> float:
@@ -178,6 +190,17 @@ def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int)
                 tilt = _tilt_of(np.asarray(est.normal_base, dtype=np.float64))
                 if abs(tilt) >= SURVEY_TILT_MIN_RAD:
                     _face_layer(ctx, tilt, standoff)
+        if it == 1 and ctx.robot.cage_front is not None:
+            # The cage carried from the zone before (or the last capture) says where the
+            # layer is; a read far off it is a misread (a back layer, a board), never
+            # driven to.
+            carried = _level_distance_m(ctx.robot.cage_front, survey_height_m(ctx)) - CAGE_FRONT_M
+            if abs(d_err + standoff - carried) > MAX_DOCK_JUMP_M:
+                raise JobError(
+                    f"docking: the layer reads {d_err + standoff:.3f} m ahead, "
+                    f"{d_err + standoff - carried:+.3f} m off where the cage was carried to "
+                    f"({carried:.3f} m): a misread layer (a back layer, a board?), not driven"
+                )
         if abs(est.heading_err_rad) > MAX_TURN_RAD:
             raise JobError(
                 f"docking: the layer reads {math.degrees(est.heading_err_rad):+.1f} deg off the "

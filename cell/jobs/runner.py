@@ -45,7 +45,7 @@ from cell.jobs.records import MoveRecord
 from cell.jobs.site_zone import ZoneLink, site_zone
 from cell.jobs.states import Aborted, AbortFlags, IllegalTransition, JobMachine
 from cell.jobs.tie import ZoneOutcome, check_cage_tied, recount, results_from_rows, tie_zone
-from cell.jobs.zones import Survey, grid_seen, seam_problem, zone_width_for
+from cell.jobs.zones import Survey, grid_seen, seam_problem, view_height_m, zone_width_for
 from cell.journal import Journal
 from cell.schemas import (
     TERMINAL_STATES,
@@ -609,10 +609,10 @@ def _zone_width(ctx: JobContext) -> float:
     seen = ctx.last_seen
     grid = None
     n_seen = 0 if seen is None else len(seen.result.intersections)
+    survey = Survey(ctx.q_survey, ctx.robot.survey_tilt_rad)
     if seen is not None and n_seen >= 2:
         pts = np.asarray([i.point_cam for i in seen.result.intersections], dtype=np.float64)
-        grid = grid_seen(pts, seen.base_T_cam)
-    survey = Survey(ctx.q_survey, ctx.robot.survey_tilt_rad)
+        grid = grid_seen(pts, seen.base_T_cam, view_height_m(ctx.cell, survey))
     spec = parse_job_spec(ctx.rec.spec)
     if isinstance(spec, CageJobSpec) and spec.zones > 1:
         why = seam_problem(ctx.cell, grid, n_seen, survey)

@@ -75,6 +75,7 @@ def plan_options(ctx: JobContext) -> PlanOptions:
         # the arm leaves the zone at speed instead of stopping there first.
         return_to_start=True,
         blend=True,
+        cage_margin_m=ctx.cell.config.robot.arm_clearance_m,
     )
 
 

@@ -38,6 +38,9 @@ SEAM_OVERLAP_M = 0.15
 #: the measurement), the seam is this many spacings.
 SEAM_SPACINGS = 1.25
 SPACING_TOL_M = 0.01
+#: How much of a row spacing a view's height may fall short by and still count as
+#: holding that row (the bars' placement error on the spacing the capture measured).
+ROW_SLACK = 0.15
 #: Crossings within this along the cage are one column (m).
 COLUMN_TOL_M = 0.04
 #: Lateral reach is probed in steps of this (m), up to MAX_HALF_WIDTH_M.
@@ -76,6 +79,13 @@ def survey_depth_m(cell: Cell, survey: Survey | None = None) -> float:
     z_cam = base_T_cam[:3, 2]  # optical axis
     p, n, _up = _layer(cell, sv.tilt_rad)
     return float((p - base_T_cam[:3, 3]) @ n) / min(float(z_cam @ n), -1e-6)
+
+
+def view_height_m(cell: Cell, survey: Survey | None = None) -> float:
+    """The camera's view up the docked layer from the survey pose (m)."""
+    intr = cell.intrinsics
+    half = min(intr.cy, intr.height - intr.cy) / intr.fy
+    return 2.0 * survey_depth_m(cell, survey) * half
 
 
 def view_width_m(cell: Cell, survey: Survey | None = None) -> float:
@@ -126,14 +136,24 @@ def _clusters(values: npt.NDArray[np.float64]) -> list[float]:
     return [float(np.mean(c)) for c in np.split(v, cuts + 1)]
 
 
-def grid_seen(points_cam: npt.NDArray[np.float64], base_T_cam: F64) -> GridSeen | None:
+def grid_seen(
+    points_cam: npt.NDArray[np.float64], base_T_cam: F64, view_height_m: float | None = None
+) -> GridSeen | None:
     """The grid of the crossings seen in one capture (camera frame, (n, 3)), in the base
-    frame (columns along its y, rows along its z); None with fewer than two columns."""
+    frame (columns along its y, rows along its z); None with fewer than two columns.
+    With `view_height_m` (up the layer) the rows are those every view of that height
+    holds whatever its offset: no more than it spans of the widest row spacing."""
     p_b = points_cam @ base_T_cam[:3, :3].T + base_T_cam[:3, 3]
     cols = _clusters(p_b[:, 1])
     if len(cols) < 2:
         return None
-    return GridSeen(float(np.max(np.diff(cols))), len(_clusters(p_b[:, 2])))
+    rows = _clusters(p_b[:, 2])
+    n_rows = len(rows)
+    if view_height_m is not None and n_rows >= 2:
+        # Slack for the bars' placement error on the measured spacing (ROW_SLACK).
+        span = view_height_m / float(np.max(np.diff(rows))) + ROW_SLACK
+        n_rows = min(n_rows, max(1, math.floor(span)))
+    return GridSeen(float(np.max(np.diff(cols))), n_rows)
 
 
 def seam_overlap_m(grid: GridSeen | None) -> float:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from cell.assembly import build_cell, survey_q
-from cell.bench.jobs import ARM_CLEARANCE_M, MIN_TIED_OVER_REACHABLE, run_site, worst_of
+from cell.bench.jobs import MIN_TIED_OVER_REACHABLE, run_site, worst_of
 from cell.config import config_from_dict
 from cell.jobs.dock import distance_at_height_m
 from cell.jobs.zones import SEAM_OVERLAP_M, GridSeen, grid_seen, seam_overlap_m
@@ -33,7 +33,7 @@ def _assert_done_and_scored(row: dict[str, object]) -> None:
     assert isinstance(ratio, float) and ratio >= MIN_TIED_OVER_REACHABLE
     assert row["double_ties"] == 0 and row["false_ties"] == 0
     clear = row["min_clearance_m"]
-    assert isinstance(clear, float) and clear >= ARM_CLEARANCE_M
+    assert isinstance(clear, float) and clear >= row["configured_clearance_m"]  # type: ignore[operator]
 
 
 def test_an_inclined_cage_is_docked_faced_and_tied() -> None:
@@ -122,6 +122,10 @@ def test_the_seam_covers_enough_columns_for_the_grid() -> None:
     g = grid_seen(p_c, b_T_c)
     assert g is not None and g.spacing_m == pytest.approx(0.2) and g.rows == 2
     assert grid_seen(p_c[:2], b_T_c) is None  # one column
+    # A view 0.3 m up the layer holds one row of a 0.2 m grid wherever it is, not two.
+    g1 = grid_seen(p_c, b_T_c, view_height_m=0.3)
+    assert g1 is not None and g1.rows == 1
+    assert seam_overlap_m(g1) == pytest.approx((3 - 1 + 1.25) * 0.2)
 
 
 def test_the_stand_off_is_level_at_the_survey_height() -> None:
@@ -149,3 +153,51 @@ def test_the_tilted_survey_faces_the_layer_and_the_level_one_is_unchanged() -> N
     np.testing.assert_allclose(
         T[:3, 3], np.array([cell.standoff_m, 0.0, sv.height_m]) + sv.tcp_distance_m * n, atol=1e-5
     )
+
+
+COARSE_GRID = """
+name = "coarse"
+[cage]
+height_m = 1.49
+distance_m = 1.37
+centre_height_m = 0.82
+layer_gap_m = 0.19
+[cage.front]
+d_horizontal_m = 0.012
+d_vertical_m = 0.02
+spacing_horizontal_m = [0.245]
+spacing_vertical_m = [0.239]
+[surroundings]
+wall_gap_m = 0.69
+[job]
+zones = {zones}
+"""
+
+
+def test_a_grid_too_coarse_for_the_seams_fails_before_tying(tmp_path: Path) -> None:
+    # 240 mm both ways seen from 0.6 m: one row in view after docking (SC-RANSAC's
+    # keypoints are collinear: the layer's plane docks), too few crossings for a seam.
+    two = tmp_path / "coarse2.toml"
+    two.write_text(COARSE_GRID.format(zones=2))
+    row = run_site(two, seed=4010)
+    assert row["state"] == "failed" and row["tied"] == 0
+    assert str(row["reason"]).startswith("seam_unworkable: ")
+    assert all(d["ok"] for d in row["docking"])  # type: ignore[attr-defined]
+    # One zone has no seam: it is tied.
+    one = tmp_path / "coarse1.toml"
+    one.write_text(COARSE_GRID.format(zones=1))
+    _assert_done_and_scored(run_site(one, seed=4010))
+
+
+def test_the_carried_cage_is_read_level_at_the_survey_height() -> None:
+    from cell.jobs.dock import _level_distance_m
+    from motion.collision import CagePlane
+
+    vertical = CagePlane(np.array([1.02, 0.3, 0.5]), np.array([-1.0, 0.0, 0.0]))
+    assert _level_distance_m(vertical, 0.72) == pytest.approx(1.02)
+    t = math.radians(30.0)
+    n = np.array([-math.cos(t), 0.0, math.sin(t)])
+    inclined = CagePlane(
+        np.array([1.0, 0.0, 0.72]) - 0.1 * np.array([math.sin(t), 0, math.cos(t)]), n
+    )
+    assert _level_distance_m(inclined, 0.72) == pytest.approx(1.0)
