@@ -93,7 +93,7 @@ class CageJobSpec(_Request):
     #: The inclination (deg, top leaning away) of the layer the survey pose faces; None:
     #: read from the first docking capture (`cell.jobs.dock`), then kept here for a
     #: resumed job.
-    survey_tilt_deg: float | None = Field(default=None, ge=-60.0, le=60.0)
+    survey_tilt_deg: float | None = Field(default=None, ge=-85.0, le=85.0)
 
 
 class PriorTie(_Request):

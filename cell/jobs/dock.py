@@ -195,7 +195,7 @@ def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int)
             # layer is; a read far off it is a misread (a back layer, a board), never
             # driven to.
             carried = _level_distance_m(ctx.robot.cage_front, survey_height_m(ctx)) - CAGE_FRONT_M
-            if abs(d_err + standoff - carried) > MAX_DOCK_JUMP_M:
+            if math.isfinite(carried) and abs(d_err + standoff - carried) > MAX_DOCK_JUMP_M:
                 raise JobError(
                     f"docking: the layer reads {d_err + standoff:.3f} m ahead, "
                     f"{d_err + standoff - carried:+.3f} m off where the cage was carried to "
