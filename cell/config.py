@@ -258,10 +258,10 @@ class SimConfig(_Strict):
     @model_validator(mode="before")
     @classmethod
     def _read_site_file(cls, data: Any) -> Any:
-        if not isinstance(data, dict) or data.get("site_file") is None:
+        # A config dumped and validated again (command-line overrides) carries the site
+        # read from the file already: only a site not yet read is read.
+        if not isinstance(data, dict) or data.get("site_file") is None or data.get("site"):
             return data
-        if data.get("site") is not None:
-            raise ValueError("give the site as [sim.site] or as sim.site_file, not both")
         return {**data, "site": read_site_toml(data["site_file"])}
 
 
@@ -376,6 +376,10 @@ def load_config(path: str | Path | None = None) -> CellConfig:
     p = Path(path)
     data = read_toml(p, "config file")
     sim = data.get("sim")
+    if isinstance(sim, dict) and sim.get("site_file") is not None and sim.get("site") is not None:
+        raise ConfigError(
+            f"invalid config {str(p)!r}: sim.site_file and [sim.site]: give the site one way"
+        )
     if isinstance(sim, dict) and isinstance(sim.get("site_file"), str):
         site_file = Path(sim["site_file"])
         if not site_file.is_absolute():

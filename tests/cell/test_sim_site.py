@@ -107,8 +107,13 @@ def test_a_cell_config_reads_its_site_file_beside_it(tmp_path: Path) -> None:
     cfg = load_config(cfg_path)
     assert cfg.sim.site is not None and cfg.sim.site.name == "deck"
     assert cfg.sim.site.cage.inclination_deg == 20.0
+    # `serve`'s config, with its command-line overrides applied (validated again).
+    from cell.cli.service import effective_config
+
+    served = effective_config(cfg_path, "deck_cell", ["tcp/127.0.0.1:7447"], None)
+    assert served.sim.site == cfg.sim.site and served.cell_id == "deck_cell"
     (tmp_path / "both.toml").write_text('[sim]\nsite_file = "deck.toml"\n[sim.site]\nname = "x"\n')
-    with pytest.raises(ConfigError, match="not both"):
+    with pytest.raises(ConfigError, match="give the site one way"):
         load_config(tmp_path / "both.toml")
     (tmp_path / "broken.toml").write_text('[cage]\nkind = "hexagonal"\n')
     (tmp_path / "cell2.toml").write_text('[sim]\nsite_file = "broken.toml"\n')
