@@ -1,6 +1,7 @@
 """The tie step: one zone through `perceiving`, `planning` and `tying`.
 
-- perceiving: perceive from the survey pose; in a cage zone keep the crossings of the
+- perceiving: perceive from the survey pose; leave out crossings the image border cuts
+  (`MIN_IN_IMAGE`); in a cage zone keep the crossings of the
   zone's band (and seam margin) that no other zone of the job tied (`registration`); match
   what the journal says this zone tied or started already (a resumed job) and leave it out.
 - planning: place the cage planes, plan the rest with `motion.plan.plan_tying` (what is
@@ -60,6 +61,23 @@ LINE_STANDOFF_M = 0.06
 #: jerk): the velocity kept under the arm's own limit by a margin, the accelerations and
 #: jerks the model's planning limits, which are conservative already.
 TRANSIT_SCALES = (0.9, 1.0, 1.0)
+
+
+#: A crossing whose detection box lies less than this share inside the image is not
+#: tied (nor journalled as seen): its centre is at or past the image border, where the
+#: detector places it from the part in view, several centimetres inward (at an image
+#: corner, between two rows). Crossings cut less than this keep their whole middle in view.
+MIN_IN_IMAGE = 0.6
+
+
+def in_image_fraction(box_xywh: Sequence[float], width_px: int, height_px: int) -> float:
+    """The share of a detection box (x, y, w, h in pixels) inside a (height, width) image."""
+    x, y, w, h = (float(v) for v in box_xywh)
+    if w <= 0.0 or h <= 0.0:
+        return 0.0
+    iw = max(0.0, min(x + w, float(width_px)) - max(x, 0.0))
+    ih = max(0.0, min(y + h, float(height_px)) - max(y, 0.0))
+    return iw * ih / (w * h)
 
 
 def plan_options(ctx: JobContext) -> PlanOptions:
@@ -158,7 +176,13 @@ def _perceive(
     ctx.check()
     ctx.machine.transition(JobState.PERCEIVING)
     seen = ctx.perceive()
-    items = [i for i in seen.result.intersections if i.cam_T_obj is not None]
+    intr = seen.frame.intrinsics
+    items = [
+        i
+        for i in seen.result.intersections
+        if i.cam_T_obj is not None
+        and in_image_fraction(i.detection.box_xywh, intr.width, intr.height) >= MIN_IN_IMAGE
+    ]
     if not items:
         raise JobError(
             "perception: no intersections with a pose ("

@@ -201,3 +201,50 @@ def test_the_carried_cage_is_read_level_at_the_survey_height() -> None:
         np.array([1.0, 0.0, 0.72]) - 0.1 * np.array([math.sin(t), 0, math.cos(t)]), n
     )
     assert _level_distance_m(inclined, 0.72) == pytest.approx(1.0)
+
+
+def test_a_crossing_the_image_border_cuts_is_not_tied() -> None:
+    from cell.jobs.tie import MIN_IN_IMAGE, in_image_fraction
+
+    assert in_image_fraction((100, 100, 120, 120), 640, 576) == 1.0
+    # At a corner, half the box out on each axis: a quarter in view.
+    assert in_image_fraction((-60, -60, 120, 120), 640, 576) == pytest.approx(0.25)
+    assert in_image_fraction((580, 500, 120, 120), 640, 576) < MIN_IN_IMAGE
+    assert in_image_fraction((560, 200, 120, 120), 640, 576) > MIN_IN_IMAGE
+    assert in_image_fraction((0, 0, 0, 10), 640, 576) == 0.0
+
+
+CORNER_PHANTOMS = """
+name = "corner_phantoms"
+[cage]
+height_m = 1.21
+distance_m = 1.31
+centre_height_m = 0.71
+layer_gap_m = 0.15
+[cage.front]
+d_horizontal_m = 0.02
+d_vertical_m = 0.025
+spacing_horizontal_m = [0.205]
+spacing_vertical_m = [0.1, 0.2]
+[cage.ribs]
+height_frac = 0.07
+[surroundings]
+clutter = 1
+wall_gap_m = 0.68
+[surroundings.lighting]
+key_intensity = 0.82
+ambient = 0.12
+[camera]
+model = "tof_640x576"
+[job]
+zones = 2
+unreachable = "skip"
+"""
+
+
+def test_crossings_cut_at_the_image_corner_do_not_fail_the_seam(tmp_path: Path) -> None:
+    # Zone 1's image corners showed crossings placed 7-9 cm inside the image, in zone 0's
+    # band: nobody tied them and the job's own check failed it (zone_untied).
+    site = tmp_path / "corner.toml"
+    site.write_text(CORNER_PHANTOMS)
+    _assert_done_and_scored(run_site(site, seed=6013))
