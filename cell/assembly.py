@@ -48,8 +48,8 @@ DEFAULT_STANDOFF_M = DockingConfig().standoff_m
 SIM_CAGE_WIDTH_M = 3.0
 #: Height of the cage centre above the floor in the simulated scene.
 CAGE_CENTRE_HEIGHT_M = 0.70
-#: `START_OFFSET` (from `cell.sim_site`): the simulated robot starts this far from the
-#: docking pose, (dx toward the cage, dy, yaw).
+# START_OFFSET (the simulated robot's start from the docking pose) is defined with the
+# site descriptions (`cell.sim_site`) and kept importable from here.
 __all__ = ["START_OFFSET", "Cell", "build_cell", "make_perception", "survey_q"]
 
 
@@ -117,6 +117,14 @@ def make_perception(config: CellConfig, pose_stage: PoseStage | None = None) -> 
     return pipe
 
 
+def mounted_base_T_cam(robot: RobotModel, mount: str, mount_T_cam: F64, q_rad: F64) -> F64:
+    """The camera in the base frame: fixed on the base (`mount` "base"), or on the flange
+    at the arm's joints `q_rad` ("tool")."""
+    if mount == "base":
+        return mount_T_cam.copy()
+    return np.asarray(robot.base_T_flange(q_rad) @ mount_T_cam, dtype=np.float64)
+
+
 @dataclass
 class Cell:
     config: CellConfig
@@ -152,9 +160,7 @@ class Cell:
         return pipe
 
     def base_T_cam(self, q_rad: F64) -> F64:
-        if self.mount == "base":
-            return self.mount_T_cam.copy()
-        return np.asarray(self.robot.base_T_flange(q_rad) @ self.mount_T_cam, dtype=np.float64)
+        return mounted_base_T_cam(self.robot, self.mount, self.mount_T_cam, q_rad)
 
     def connect(self) -> None:
         for dev in (self.arm, self.base, self.tool, self.camera):
@@ -244,7 +250,9 @@ def build_cell(
         world_T_base = planar_T(*start_pose)
         q0 = q_survey if q0_rad is None else np.asarray(q0_rad, dtype=np.float64)
         # A board is placed for the camera it stands in front of: the start's survey view.
-        world_T_cam0 = world_T_base @ _base_T_cam(robot, config, mount_T_cam, q0)
+        world_T_cam0 = world_T_base @ mounted_base_T_cam(
+            robot, config.camera.mount, mount_T_cam, q0
+        )
         scene = build_scene(spec, rng, world_T_cam_hint=world_T_cam0, intrinsics_hint=intr)
         world = SimWorld(
             clock=SimClock(time_scale=config.sim.time_scale),
@@ -315,12 +323,6 @@ def build_cell(
         world=world,
         pose_stage=pose_stage,
     )
-
-
-def _base_T_cam(robot: RobotModel, config: CellConfig, mount_T_cam: F64, q_rad: F64) -> F64:
-    if config.camera.mount == "base":
-        return mount_T_cam
-    return np.asarray(robot.base_T_flange(q_rad) @ mount_T_cam, dtype=np.float64)
 
 
 def _render_fn(world: Any, intr: CameraIntrinsics, config: CellConfig) -> Any:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from cell.sim_site import (
     SiteDescription,
@@ -20,6 +20,7 @@ from cell.sim_site import (
     read_site_toml,
     site_start_pose,
 )
+from cell.toml_files import StrictModel as _Strict
 from cell.toml_files import format_validation_error, read_toml
 from perception.camera_presets import CAMERA_PRESETS
 from perception.frames import CameraIntrinsics
@@ -46,10 +47,6 @@ def _check_rigid(name: str, value: Matrix4) -> Matrix4:
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0]):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1]")
     return value
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class IntrinsicsConfig(_Strict):

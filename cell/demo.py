@@ -63,9 +63,7 @@ def run_demo(
     site_desc = load_site(site) if site is not None else None
     if zones is None:
         zones = site_desc.job.zones if site_desc is not None else 2
-    job_spec: dict[str, Any] = (
-        site_desc.job.spec() if site_desc is not None else {"kind": "cage", "zones": zones}
-    )
+    job_spec = site_desc.job.spec() if site_desc is not None else {"kind": "cage"}
     job_spec["zones"] = zones
     out.mkdir(parents=True)
     endpoint = free_tcp_endpoint()

@@ -24,8 +24,9 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
+from cell.toml_files import StrictModel as _Strict
 from cell.toml_files import format_validation_error, read_toml
 from rebar_common.errors import ConfigError
 
@@ -36,10 +37,6 @@ SHIPPED_SITES_DIR = Path(__file__).resolve().parent.parent / "deploy" / "sites"
 #: the frames carry (depth-only cameras give a grey amplitude image).
 CameraModel = Literal["d435", "kinect_nfov", "tof_512x424", "tof_640x576"]
 TOF_MODELS = ("tof_512x424", "tof_640x576")
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 class LayerSite(_Strict):
@@ -397,7 +394,7 @@ def front_layer_x_at_m(site: SiteDescription, height_m: float) -> float:
 
 
 def site_start_pose(
-    site: SiteDescription, standoff_m: float, survey_height_m: float = 0.72
+    site: SiteDescription, standoff_m: float, survey_height_m: float
 ) -> tuple[float, float, float]:
     """The robot's true start pose (x_m, y_m, yaw_rad): the site's, or where it sets
     none the docking pose (`standoff_m` level to the front layer at the survey height, as

@@ -1,5 +1,6 @@
-"""Reading the cell's TOML files and reporting what is wrong in them: one error line per
-bad key (`key = value: what was expected`), as every `ConfigError` from a file reads."""
+"""Reading the cell's TOML files (the cell config, site descriptions) and reporting what
+is wrong in them: one error line per bad key (`key = value: what was expected`), as every
+`ConfigError` from a file reads; `StrictModel` the base of their tables."""
 
 from __future__ import annotations
 
@@ -7,9 +8,15 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from rebar_common.errors import ConfigError
+
+
+class StrictModel(BaseModel):
+    """A table of a TOML file: unknown keys refused, values immutable once read."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
 
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:

@@ -59,6 +59,12 @@ class CagePlane:
         object.__setattr__(self, "point_m", p)
         object.__setattr__(self, "normal", n / norm)
 
+    @property
+    def origin_distance_m(self) -> float:
+        """The base origin's signed distance from the surface (positive: in front of it),
+        the `d` of n . p + d = 0."""
+        return -float(self.normal @ self.point_m)
+
     def base_T_plane(self, margin_m: float = 0.0) -> Mat4:
         z = self.normal
         helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -83,7 +89,6 @@ class CollisionChecker:
         """`cage_exempt`: geometry names never checked against the cage (the tool that
         reaches into the layer, for the check of everything else against its front)."""
         self.robot = robot
-        self._self_collision = self_collision
         self._exempting: dict[tuple[str, ...], CollisionChecker] = {}
         self._data = robot.model.createData()
         geom = robot.geometry.copy()

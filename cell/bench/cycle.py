@@ -131,42 +131,59 @@ class _Recorder:
         arm.execute = recorded
 
 
-def plane_clearance_m(
-    robot: Any, q_rad: F64, point_m: F64, normal: F64, skip: tuple[str, ...] = ()
+#: A robot part's clearance to a surface: (segment ends a_m, b_m (k, 3), radii (k,)) in
+#: the base frame -> the least clearance over the k capsules (m).
+PartClearance = Callable[[F64, F64, F64], float]
+
+
+def plane_clearance(point_m: F64, normal: F64) -> PartClearance:
+    """Capsules' clearance to a plane (positive: on the normal's side)."""
+
+    def clear(a_m: F64, b_m: F64, radius_m: F64) -> float:
+        d = np.minimum((a_m - point_m) @ normal, (b_m - point_m) @ normal)
+        return float(np.min(d - radius_m))
+
+    return clear
+
+
+def plans_clearance_m(
+    robot: Any,
+    zones: dict[int, tuple[Any, float, F64]],
+    surface: Callable[[F64], PartClearance],
 ) -> float:
-    """Least signed distance of the arm's collision capsules (`base_sweep.robot_parts`,
-    without its added tool body) to the plane (positive: on the normal's side) over the
-    joint states `q_rad` (n, 6)."""
+    """The least clearance of the arm's collision capsules (`base_sweep.robot_parts`,
+    without its added tool body) to a cage surface over the zones' plans (sampled every
+    0.02 rad; the tool left out on the lines, where it reaches into the layer to tie).
+    `surface(world_T_base)` gives the zone's clearance function in its base frame."""
     from motion.base_sweep import robot_parts
+    from motion.collision import sample_indices
 
     best = math.inf
-    for q in q_rad:
-        parts = robot_parts(robot, q)
-        keep = [k for k, name in enumerate(parts.names) if name != "tool" and name not in skip]
-        d = np.minimum((parts.a_m[keep] - point_m) @ normal, (parts.b_m[keep] - point_m) @ normal)
-        best = min(best, float(np.min(d - parts.radius_m[keep])))
+    for plan, _cpu, w_T_b in zones.values():
+        if plan is None:
+            continue
+        clear = surface(w_T_b)
+        for s in plan.segments:
+            if s.kind == "tie":
+                continue
+            skip = () if s.kind == "transit" else (TOOL_GEOMETRY,)
+            for q in s.trajectory.q_rad[sample_indices(s.trajectory.q_rad, 0.02)]:
+                parts = robot_parts(robot, q)
+                keep = [k for k, n in enumerate(parts.names) if n != "tool" and n not in skip]
+                best = min(best, clear(parts.a_m[keep], parts.b_m[keep], parts.radius_m[keep]))
     return best
 
 
 def _clearance(robot: Any, world: Any, zones: dict[int, tuple[Any, float, F64]]) -> float:
     """The least clearance to the true cage front over the zones' plans (see the module)."""
-    from motion.collision import sample_indices
-
     n_w, p_w = world.scene.planes_world()["front"]
-    best = math.inf
-    for plan, _cpu, w_T_b in zones.values():
-        if plan is None:
-            continue
+
+    def front(w_T_b: F64) -> PartClearance:
         b_T_w = np.linalg.inv(w_T_b)
-        n_b = b_T_w[:3, :3] @ n_w
         p_b = b_T_w[:3, :3] @ (p_w + FRONT_BAR_M * n_w) + b_T_w[:3, 3]
-        for s in plan.segments:
-            if s.kind == "tie":
-                continue
-            q = s.trajectory.q_rad[sample_indices(s.trajectory.q_rad, 0.02)]
-            skip = () if s.kind == "transit" else (TOOL_GEOMETRY,)
-            best = min(best, plane_clearance_m(robot, q, p_b, n_b, skip))
-    return best
+        return plane_clearance(p_b, b_T_w[:3, :3] @ n_w)
+
+    return plans_clearance_m(robot, zones, front)
 
 
 def _by_phase(

@@ -34,6 +34,7 @@ the targets (tied / reachable >= 0.99, no double tie, clearance >= the configure
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import statistics
@@ -90,50 +91,29 @@ class _Hooks:
             self.phases.append((phase, float(self.cell.now_s())))
 
 
-def _reachable(cell: Any, base_T_obj: F64, base_T_world: F64, q_survey: F64) -> bool:
+def _reachable(cell: Any, base_T_obj: F64, base_T_world: F64, q_survey: F64, checker: Any) -> bool:
     """The cell's own planner, with the cell's plan options and collision model, plans
-    this one true crossing from the job's survey pose against the true cage front."""
-    from cell.jobs.context import CAGE_FRONT_M
-    from cell.jobs.tie import LINE_STANDOFF_M
-    from motion.collision import CagePlane
-    from motion.plan import PlanOptions, plan_tying
+    this one true crossing from the job's survey pose against the true cage front,
+    placed as the tie step places the perceived one (`tie.cage_planes`)."""
+    from cell.jobs.tie import cage_planes, plan_options
+    from motion.plan import plan_tying
 
     n_w, p_w = cell.world.scene.planes_world()["front"]
     n_b = base_T_world[:3, :3] @ n_w
     p_b = base_T_world[:3, :3] @ p_w + base_T_world[:3, 3]
-    # The tie's line reaches into the layer (behind the crossings); transits keep clear
-    # of the bars' front, as the tie step sets them (`cell.jobs.tie._plan`).
+    cage, transit = cage_planes(p_b, n_b)
     plan = plan_tying(
         cell.robot,
         [base_T_obj],
         q_survey,
-        cage=CagePlane(p_b - 0.02 * n_b, n_b),
-        transit_cage=CagePlane(p_b + CAGE_FRONT_M * n_b, n_b),
-        options=PlanOptions(
-            standoff_m=LINE_STANDOFF_M,
-            return_to_start=False,
-            cage_margin_m=cell.config.robot.arm_clearance_m,
-        ),
+        cage=cage,
+        transit_cage=transit,
+        options=dataclasses.replace(plan_options(cell), return_to_start=False),
         ik=cell.ik,
-        checker=_checker(cell),
+        checker=checker,
         rng=np.random.default_rng(0),
     )
     return len(plan.tied) == 1
-
-
-_CHECKERS: dict[int, Any] = {}
-
-
-def _checker(cell: Any) -> Any:
-    from motion.collision import CollisionChecker
-
-    key = id(cell)
-    if key not in _CHECKERS:
-        _CHECKERS.clear()
-        _CHECKERS[key] = CollisionChecker(
-            cell.robot, cage_margin_m=cell.config.robot.arm_clearance_m
-        )
-    return _CHECKERS[key]
 
 
 def _facing(world_T_obj: F64, world_T_base: F64) -> F64:
@@ -206,6 +186,9 @@ def score_job(cell: Any, hooks: _Hooks, rec: dict[str, Any], zone_width_m: float
             if seen and in_band[k]:
                 visible[k] = True
                 seen_by.setdefault(k, []).append(z)
+    from motion.collision import CollisionChecker
+
+    checker = CollisionChecker(cell.robot, cage_margin_m=cell.config.robot.arm_clearance_m)
     for k, by in seen_by.items():
         # Reachable from the stand of the zone that ties it: its own band's, unless that
         # zone did not see it or it lies near the seam (then any zone that saw it).
@@ -215,7 +198,7 @@ def score_job(cell: Any, hooks: _Hooks, rec: dict[str, Any], zone_width_m: float
             w_T_b = info["world_T_base"]
             b_T_w = np.linalg.inv(w_T_b)
             T = b_T_w @ _facing(targets[k].world_T_obj, w_T_b)
-            if _reachable(cell, T, b_T_w, info["q_capture"]):
+            if _reachable(cell, T, b_T_w, info["q_capture"], checker):
                 reachable[k] = True
                 break
     # Ties in the world: the zone's true base pose at its capture (the base stands still
@@ -247,7 +230,7 @@ def score_job(cell: Any, hooks: _Hooks, rec: dict[str, Any], zone_width_m: float
     }
     if not plans:
         clearance = math.inf
-    elif scene.cage is not None and scene.cage.wrap is not None:
+    elif _column_axis_w(scene) is not None:
         clearance = _column_clearance(cell, plans)
     else:
         clearance = _clearance(cell.robot, world, plans)
@@ -269,45 +252,50 @@ def score_job(cell: Any, hooks: _Hooks, rec: dict[str, Any], zone_width_m: float
     }
 
 
+def _column_axis_w(scene: Any) -> tuple[F64, F64, float] | None:
+    """A column cage's axis in the world (a point, the unit direction) and its radius to
+    the front layer's mid-surface; None for a flat cage."""
+    wrap = scene.cage.wrap if scene.cage is not None else None
+    if wrap is None:
+        return None
+    w_T_cage = scene.world_T_cage
+    centre = w_T_cage[:3, :3] @ np.array([0.0, 0.0, -wrap.radius_m]) + w_T_cage[:3, 3]
+    return centre, w_T_cage[:3, 1], float(wrap.radius_m)
+
+
 def _column_clearance(cell: Any, plans: dict[int, tuple[Any, float, F64]]) -> float:
     """`bench cycle`'s clearance measure against a column cage's true front surface (the
     cylinder through its front bars' fronts), not a plane: the tool reaching round the
     curve comes behind the tangent plane at the front, never into the column."""
-    from cell.bench.cycle import FRONT_BAR_M, TOOL_GEOMETRY
-    from motion.base_sweep import robot_parts
-    from motion.collision import sample_indices
+    from cell.bench.cycle import FRONT_BAR_M, PartClearance, plans_clearance_m
 
-    scene = cell.world.scene
-    radius = float(scene.cage.wrap.radius_m) + FRONT_BAR_M
-    w_T_cage = scene.world_T_cage
-    axis_w = w_T_cage[:3, 1]
-    centre_w = w_T_cage[:3, :3] @ np.array([0.0, 0.0, -scene.cage.wrap.radius_m]) + w_T_cage[:3, 3]
-    t = np.linspace(0.0, 1.0, 7)[:, None]
-    best = math.inf
-    for plan, _cpu, w_T_b in plans.values():
+    column = _column_axis_w(cell.world.scene)
+    assert column is not None
+    centre_w, axis_w, radius = column
+    radius += FRONT_BAR_M
+    t = np.linspace(0.0, 1.0, 7)[None, :, None]  # points along each capsule
+
+    def cylinder(w_T_b: F64) -> PartClearance:
         a_b = w_T_b[:3, :3].T @ axis_w
         c_b = w_T_b[:3, :3].T @ (centre_w - w_T_b[:3, 3])
-        for seg in plan.segments:
-            if seg.kind == "tie":
-                continue
-            skip = () if seg.kind == "transit" else (TOOL_GEOMETRY,)
-            q_all = seg.trajectory.q_rad
-            for q in q_all[sample_indices(q_all, 0.02)]:
-                parts = robot_parts(cell.robot, q)
-                for k, name in enumerate(parts.names):
-                    if name == "tool" or name in skip:
-                        continue
-                    pts = parts.a_m[k] + t * (parts.b_m[k] - parts.a_m[k])
-                    rel = pts - c_b
-                    radial = np.linalg.norm(rel - np.outer(rel @ a_b, a_b), axis=1)
-                    best = min(best, float(np.min(radial)) - radius - float(parts.radius_m[k]))
-    return best
+
+        def clear(a_m: F64, b_m: F64, radius_m: F64) -> float:
+            rel = a_m[:, None, :] + t * (b_m - a_m)[:, None, :] - c_b
+            radial = np.linalg.norm(rel - (rel @ a_b)[..., None] * a_b, axis=2)
+            return float(np.min(radial.min(axis=1) - radius - radius_m))
+
+        return clear
+
+    return plans_clearance_m(cell.robot, plans, cylinder)
 
 
 def _docking(cell: Any, hooks: _Hooks, results: dict[str, Any]) -> list[dict[str, Any]]:
     """Per zone: the job's own residuals and the true ones at the zone's capture."""
+    from cell.jobs.zones import survey_height_m
+
     n_w, p_w = cell.world.scene.planes_world()["front"]
-    tcp_h = float(cell.robot.base_T_tcp(cell.q_survey)[2, 3])
+    tcp_h = survey_height_m(cell)
+    column = _column_axis_w(cell.world.scene)
     out = []
     for d in results.get("docking", []):
         row: dict[str, Any] = {
@@ -320,18 +308,16 @@ def _docking(cell: Any, hooks: _Hooks, results: dict[str, Any]) -> list[dict[str
             "distance_err_m": d.get("distance_err_m"),
         }
         z = hooks.zones.get(d["zone"])
-        wrap = cell.world.scene.cage.wrap if cell.world.scene.cage is not None else None
-        if z is not None and wrap is not None:
+        if z is not None and column is not None:
             # A column: the base faces its axis, its front the stand-off away.
             w_T_b = z["world_T_base"]
-            w_T_cage = cell.world.scene.world_T_cage
-            axis_w = w_T_cage[:3, :3] @ np.array([0.0, 0.0, -wrap.radius_m]) + w_T_cage[:3, 3]
-            to = axis_w - w_T_b[:3, 3]
+            centre_w, _axis, radius = column
+            to = centre_w - w_T_b[:3, 3]
             fwd = w_T_b[:3, 0]
             row["true_heading_err_deg"] = math.degrees(
                 math.atan2(float(fwd[0] * to[1] - fwd[1] * to[0]), float(fwd[:2] @ to[:2]))
             )
-            row["true_distance_m"] = float(np.hypot(to[0], to[1])) - float(wrap.radius_m)
+            row["true_distance_m"] = float(np.hypot(to[0], to[1])) - radius
         elif z is not None:
             w_T_b = z["world_T_base"]
             fwd = w_T_b[:3, 0]
@@ -354,7 +340,6 @@ def run_site(path: Path, seed: int, timeout_s: float = 420.0) -> dict[str, Any]:
     """One site's cage job through the service on loopback, scored (module docstring)."""
     from cell.assembly import camera_intrinsics
     from cell.config import config_from_dict
-    from cell.jobs.zones import zone_width_for
     from cell.service import CellClient, CellService, free_tcp_endpoint
     from cell.sim_site import load_site
 
@@ -376,7 +361,6 @@ def run_site(path: Path, seed: int, timeout_s: float = 420.0) -> dict[str, Any]:
         hooks = _Hooks(cell)
         service.runner.on_zone = hooks.on_zone
         service.runner.on_phase = hooks.on_phase
-        width = zone_width_for(cell)
         service.start()
         try:
             with CellClient(cfg.cell_id, [endpoint], timeout_s=15.0) as client:
@@ -386,9 +370,10 @@ def run_site(path: Path, seed: int, timeout_s: float = 420.0) -> dict[str, Any]:
                 rec = client.follow(rec["job_id"], timeout_s)
         finally:
             service.close()
-        # The job sizes its zones from the grid its first docking saw (`runner._zone_width`).
-        width = float((rec.get("spec") or {}).get("zone_width_m") or width)
-        scores = score_job(cell, hooks, rec, width)
+        # The job sizes its zones from the grid its first docking saw (`runner._zone_width`)
+        # and keeps the width in its spec; a job that failed before has none, and no zone.
+        width = (rec.get("spec") or {}).get("zone_width_m")
+        scores = score_job(cell, hooks, rec, float(width or 0.0))
     state = str(rec["state"])
     reason = rec.get("reason")
     exp = site.expect

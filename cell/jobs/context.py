@@ -49,6 +49,15 @@ SETTLE_S = 0.05
 Emit = Callable[..., None]
 
 
+@dataclass(frozen=True)
+class Survey:
+    """Where a job perceives from: its survey joints and the inclination (rad, top
+    leaning away) of the layer they face (`cell.jobs.dock`)."""
+
+    q_rad: F64
+    tilt_rad: float = 0.0
+
+
 @dataclass
 class RobotState:
     """What the runner knows about the robot across jobs."""
@@ -62,10 +71,8 @@ class RobotState:
     #: of arm and base moves. Every job starts without one (the base may have been moved).
     cage_front: CagePlane | None = None
     #: This job's survey pose where the layer is inclined (`cell.jobs.dock`: the tool
-    #: tilted to face it), with that tilt (rad); None: the cell's level one. Every job
-    #: starts without one.
-    q_survey: F64 | None = None
-    survey_tilt_rad: float = 0.0
+    #: tilted to face it); None: the cell's level one. Every job starts without one.
+    survey: Survey | None = None
     checker: CollisionChecker | None = field(default=None, repr=False)
 
 
@@ -314,10 +321,13 @@ class JobContext:
     # -- perception ----------------------------------------------------------------------
 
     @property
-    def q_survey(self) -> F64:
+    def survey(self) -> Survey:
         """The survey pose of this job: tilted to an inclined layer, else the cell's."""
-        q = self.robot.q_survey
-        return q if q is not None else self.cell.q_survey
+        return self.robot.survey if self.robot.survey is not None else Survey(self.cell.q_survey)
+
+    @property
+    def q_survey(self) -> F64:
+        return self.survey.q_rad
 
     def perceive(self) -> Perceived:
         """The arm to the survey pose, settle, one frame through this job's perception."""

@@ -1,6 +1,6 @@
 """The dock step: the closed docking loop, in the `docking` job state.
 
-The stand-off is measured level at the survey height (`distance_at_height_m`), where the
+The stand-off is measured level at the survey height (`zones.level_distance_m`), where the
 arm works, so an inclined cage is docked to as a vertical one is at that height.
 
 Each iteration goes through the docking sub-states (`DockPhase`): perceive from the survey
@@ -19,8 +19,9 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.assembly import survey_q
-from cell.jobs.context import CAGE_FRONT_M, JobContext
+from cell.jobs.context import CAGE_FRONT_M, JobContext, Survey
 from cell.jobs.states import Aborted, DockPhase
+from cell.jobs.zones import level_distance_m, survey_height_m
 from cell.schemas import CageJobSpec, DockingResult, DockSpec, JobState, ZoneJobSpec
 from motion.base_sweep import BaseLeg
 from motion.collision import CagePlane
@@ -71,14 +72,14 @@ def tilt_survey(ctx: JobContext, tilt_rad: float, standoff_m: float) -> None:
     cell, sv = ctx.cell, ctx.cell.config.survey
     try:
         q = survey_q(
-            cell.robot, cell.ik, standoff_m, survey_height_m(ctx), sv.tcp_distance_m, tilt_rad
+            cell.robot, cell.ik, standoff_m, survey_height_m(cell), sv.tcp_distance_m, tilt_rad
         )
     except CellError as e:
         raise JobError(
             f"docking: the layer is inclined {math.degrees(tilt_rad):.1f} deg; no survey pose "
             f"faces it from the {standoff_m:.2f} m stand-off (out of the arm's reach: {e})"
         ) from None
-    ctx.robot.q_survey, ctx.robot.survey_tilt_rad = q, tilt_rad
+    ctx.robot.survey = Survey(q, tilt_rad)
     log.info("survey pose tilted %.1f deg to face the inclined layer", math.degrees(tilt_rad))
 
 
@@ -100,14 +101,6 @@ def _layer_plane_docking(result: PerceptionResult, base_T_cam: F64, why: str) ->
     return est
 
 
-def _level_distance_m(plane: CagePlane, height_m: float) -> float:
-    """How far ahead of the base, level at `height_m`, `plane` lies (m)."""
-    n, p = np.asarray(plane.normal, dtype=np.float64), np.asarray(plane.point_m, dtype=np.float64)
-    if abs(float(n[0])) < 1e-6:
-        return math.inf
-    return float((n @ p - height_m * n[2]) / n[0])
-
-
 def _tilt_of(normal_base: F64) -> float:
     """A layer's inclination from its normal (base frame, toward the base): how far the
     normal faces up from level (rad)."""
@@ -122,28 +115,13 @@ def _face_layer(ctx: JobContext, tilt_rad: float, standoff_m: float) -> None:
         ctx.save()
 
 
-def survey_height_m(ctx: JobContext) -> float:
-    """The survey height (m above the base frame): the level survey pose's TCP height,
-    where a tilted survey's tool axis meets the layer too."""
-    return float(ctx.cell.robot.base_T_tcp(ctx.cell.q_survey)[2, 3])
-
-
-def distance_at_height_m(est: DockingEstimate, height_m: float) -> float:
-    """The stand-off the base docks to: from the base, level and into the layer, to the
-    layer at `height_m` (the survey height, where the arm works). For a vertical layer it
-    is the plane's distance; an inclined one (top leaning away) lies farther at that
-    height than its normal distance from the base's origin on the floor."""
-    n = np.asarray(est.normal_base, dtype=np.float64)
-    horiz = float(np.hypot(n[0], n[1]))
-    return float((est.distance_m + height_m * n[2]) / horiz)
-
-
 def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int) -> None:
     ctx.check()
     ctx.machine.transition(JobState.DOCKING)
     standoff = spec.standoff_m if spec.standoff_m is not None else ctx.cell.standoff_m
     # A cage job faces an inclined layer (the runner restores a resumed job's tilt).
     cage_job = isinstance(spec, CageJobSpec)
+    height_m = survey_height_m(ctx.cell)
     last: DockingResult | None = None
     for it in range(1, spec.max_iterations + 1):
         ctx.machine.dock_phase(DockPhase.PERCEIVING)
@@ -152,7 +130,7 @@ def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int)
         ctx.machine.dock_phase(DockPhase.ESTIMATING)
         if (
             cage_job
-            and ctx.robot.q_survey is None
+            and ctx.robot.survey is None
             and not result.intersections
             and result.plane is not None
         ):
@@ -185,16 +163,20 @@ def dock(ctx: JobContext, spec: DockSpec | CageJobSpec | ZoneJobSpec, zone: int)
                 est = _layer_plane_docking(result, b_T_c, str(est.reason))
             if not est.ok:
                 raise JobError(f"docking: {est.reason}")
-            d_err = distance_at_height_m(est, survey_height_m(ctx)) - standoff
-            if cage_job and ctx.robot.q_survey is None:
-                tilt = _tilt_of(np.asarray(est.normal_base, dtype=np.float64))
+            n_b = np.asarray(est.normal_base, dtype=np.float64)
+            d_err = level_distance_m(n_b, est.distance_m, height_m) - standoff
+            if cage_job and ctx.robot.survey is None:
+                tilt = _tilt_of(n_b)
                 if abs(tilt) >= SURVEY_TILT_MIN_RAD:
                     _face_layer(ctx, tilt, standoff)
         if it == 1 and ctx.robot.cage_front is not None:
             # The cage carried from the zone before (or the last capture) says where the
             # layer is; a read far off it is a misread (a back layer, a board), never
             # driven to.
-            carried = _level_distance_m(ctx.robot.cage_front, survey_height_m(ctx)) - CAGE_FRONT_M
+            front = ctx.robot.cage_front
+            carried = (
+                level_distance_m(front.normal, front.origin_distance_m, height_m) - CAGE_FRONT_M
+            )
             if math.isfinite(carried) and abs(d_err + standoff - carried) > MAX_DOCK_JUMP_M:
                 raise JobError(
                     f"docking: the layer reads {d_err + standoff:.3f} m ahead, "

@@ -45,7 +45,7 @@ from cell.jobs.records import MoveRecord
 from cell.jobs.site_zone import ZoneLink, site_zone
 from cell.jobs.states import Aborted, AbortFlags, IllegalTransition, JobMachine
 from cell.jobs.tie import ZoneOutcome, check_cage_tied, recount, results_from_rows, tie_zone
-from cell.jobs.zones import Survey, grid_seen, seam_problem, view_height_m, zone_width_for
+from cell.jobs.zones import grid_seen, seam_problem, view_height_m, zone_width_for
 from cell.journal import Journal
 from cell.schemas import (
     TERMINAL_STATES,
@@ -506,7 +506,7 @@ class JobRunner:
         spec = parse_job_spec(rec.spec)
         # The base may have been moved since the last job: the cage is perceived anew.
         self._robot.cage_front = None
-        self._robot.q_survey, self._robot.survey_tilt_rad = None, 0.0
+        self._robot.survey = None
         params = self.cell.perception.params
         if isinstance(spec, (TieSpec, CageJobSpec, ZoneJobSpec)):
             params = dataclasses.replace(params, order_method=spec.order_method)
@@ -572,7 +572,7 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
             if width is None:
                 # Sized from the cell and the grid the docking saw, then kept in the job's
                 # spec so a resumed job gets the same zones.
-                width = _zone_width(ctx)
+                width = _zone_width(ctx, spec)
                 with lock:
                     rec.spec["zone_width_m"] = width
                     ctx.save()
@@ -585,6 +585,7 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
                 seam_side=0.0 if zone == 0 else -sign,
                 # Zone k's band lies k shifts along the cage frame (anchored on zone 0).
                 lateral_m=sign * width,
+                fail_unreachable=spec.unreachable == "fail",
             )
             with lock:
                 rec.results.zones_done = zone + 1
@@ -603,18 +604,17 @@ def _cage(ctx: JobContext, spec: CageJobSpec) -> None:
     check_cage_tied(ctx, spec.model_copy(update={"zone_width_m": width}))
 
 
-def _zone_width(ctx: JobContext) -> float:
+def _zone_width(ctx: JobContext, spec: CageJobSpec) -> float:
     """The zone width from reach and view, its seam wide enough for the grid the last
     docking capture saw (`zones.zone_width_for`)."""
     seen = ctx.last_seen
     grid = None
     n_seen = 0 if seen is None else len(seen.result.intersections)
-    survey = Survey(ctx.q_survey, ctx.robot.survey_tilt_rad)
+    survey = ctx.survey
     if seen is not None and n_seen >= 2:
         pts = np.asarray([i.point_cam for i in seen.result.intersections], dtype=np.float64)
         grid = grid_seen(pts, seen.base_T_cam, view_height_m(ctx.cell, survey))
-    spec = parse_job_spec(ctx.rec.spec)
-    if isinstance(spec, CageJobSpec) and spec.zones > 1:
+    if spec.zones > 1:
         why = seam_problem(ctx.cell, grid, n_seen, survey)
         if why is not None:
             raise Aborted(

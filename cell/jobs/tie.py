@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from cell.assembly import Cell
 from cell.jobs.context import CAGE_FRONT_M, JobContext, Perceived
 from cell.jobs.records import TieOutcome, ZonePose
 from cell.jobs.registration import (
@@ -80,12 +81,27 @@ def in_image_fraction(box_xywh: Sequence[float], width_px: int, height_px: int) 
     return iw * ih / (w * h)
 
 
-def plan_options(ctx: JobContext) -> PlanOptions:
+#: The tying plan's cage starts this far behind the crossings (m): the tool reaches into
+#: the front layer to tie.
+TIE_CAGE_BEHIND_M = 0.02
+
+
+def cage_planes(point_m: F64, normal: F64) -> tuple[CagePlane, CagePlane]:
+    """The planes a zone's tying plan is checked against, from a point on the layer's
+    crossings and its normal (base frame): the lines' (behind the crossings, the tool
+    reaches in) and the transits' (the bars' front, `CAGE_FRONT_M` in front)."""
+    return (
+        CagePlane(point_m - TIE_CAGE_BEHIND_M * normal, normal),
+        CagePlane(point_m + CAGE_FRONT_M * normal, normal),
+    )
+
+
+def plan_options(cell: Cell) -> PlanOptions:
     """The cell's tying plans: the tool's own cycle as the tie, blended transits."""
     v, a, j = TRANSIT_SCALES
     return PlanOptions(
         standoff_m=LINE_STANDOFF_M,
-        tie_dwell_s=ctx.cell.tool.nominal_cycle_s,
+        tie_dwell_s=cell.tool.nominal_cycle_s,
         transit_velocity_scale=v,
         transit_acceleration_scale=a,
         transit_jerk_scale=j,
@@ -93,7 +109,7 @@ def plan_options(ctx: JobContext) -> PlanOptions:
         # the arm leaves the zone at speed instead of stopping there first.
         return_to_start=True,
         blend=True,
-        cage_margin_m=ctx.cell.config.robot.arm_clearance_m,
+        cage_margin_m=cell.config.robot.arm_clearance_m,
     )
 
 
@@ -152,17 +168,19 @@ def tie_zone(
     seam_side: float = 0.0,
     lateral_m: float = 0.0,
     prior_cage_m: Sequence[tuple[F64, str]] = (),
+    fail_unreachable: bool = False,
 ) -> None:
     """Tie one zone (`band_m` None: everything in view, a `tie` job); `lateral_m` is the
     shift along the cage from one zone to the next (zone k's band is centred k times it
     along the cage frame's y). `prior_cage_m`: crossings another cell of the site tied or
     started here (position in this job's cage frame as predicted, status), never tied
-    again (`adopt_prior`)."""
+    again (`adopt_prior`). `fail_unreachable`: a crossing the planner cannot tie fails
+    the job before the zone's first tie (a cage job's `unreachable = "fail"`)."""
     z = _perceive(ctx, zone, band_m, seam_side, lateral_m)
     if prior_cage_m:
         adopt_prior(ctx, z, prior_cage_m)
     _match_journal(ctx, z, max_count)
-    plan, order_of, pos_of = _plan(ctx, z)
+    plan, order_of, pos_of = _plan(ctx, z, fail_unreachable)
     _tie_all(ctx, z, plan, order_of, pos_of)
     ctx.move_arm_to(ctx.q_survey, "survey")
 
@@ -325,7 +343,9 @@ def adopt_prior(ctx: JobContext, z: _Zone, prior_cage_m: Sequence[tuple[F64, str
 # -- planning --------------------------------------------------------------------------
 
 
-def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[int, F64]]:
+def _plan(
+    ctx: JobContext, z: _Zone, fail_unreachable: bool = False
+) -> tuple[TyingPlan, dict[int, int], dict[int, F64]]:
     cell, rec, result, b_T_c = ctx.cell, ctx.rec, z.seen.result, z.seen.base_T_cam
     ctx.check()
     ctx.machine.transition(JobState.PLANNING)
@@ -333,14 +353,12 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
     cage_plane = None
     if n_b is not None and z.poses:
         p0 = np.mean([T[:3, 3] for T in z.poses], axis=0)
-        # The tool reaches into the front layer to tie, so the tying plan's cage starts
-        # behind the crossings; the moves around it keep clear of the bars' front.
-        cage_plane = CagePlane(p0 - 0.02 * n_b, n_b)
-        ctx.robot.cage_front = CagePlane(p0 + CAGE_FRONT_M * n_b, n_b)
+        # The moves around the tying plan keep clear of the bars' front.
+        cage_plane, ctx.robot.cage_front = cage_planes(p0, n_b)
     q_start = np.asarray(cell.arm.joint_state().q_rad, dtype=np.float64)
     t0 = time.perf_counter()
     c0 = time.thread_time()
-    opts = plan_options(ctx)
+    opts = plan_options(cell)
     # The S variant (row- or column-wise, from which corner) the arm ties quickest.
     variant = choose_s_variant(
         cell.robot,
@@ -374,7 +392,8 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
     order_of = {j: z.items[k].order for j, k in enumerate(z.todo)}
     z.jord = journal_orders(list(order_of.values()), {row.order for row in z.prior})
     pos_of = {j: z.poses[k][:3, 3] for j, k in enumerate(z.todo)}
-    _fail_if_out_of_reach(ctx, z.zone, plan, pos_of)
+    if fail_unreachable:
+        _fail_if_out_of_reach(z.zone, plan, pos_of)
     with ctx.machine.lock:
         for s in plan.skipped:
             rec.results.intersections.append(
@@ -409,14 +428,11 @@ def _plan(ctx: JobContext, z: _Zone) -> tuple[TyingPlan, dict[int, int], dict[in
     return plan, order_of, pos_of
 
 
-def _fail_if_out_of_reach(
-    ctx: JobContext, zone: int, plan: TyingPlan, pos_of: dict[int, F64]
-) -> None:
-    """A cage job (`unreachable = "fail"`) stops before the zone's first tie when the
-    planner cannot tie some crossing of its band: the site cannot be worked from this
-    stand, and the reason says what is out of reach, where and why."""
-    spec = ctx.rec.spec
-    if not plan.skipped or spec.get("kind") != "cage" or spec.get("unreachable", "fail") != "fail":
+def _fail_if_out_of_reach(zone: int, plan: TyingPlan, pos_of: dict[int, F64]) -> None:
+    """Stop before the zone's first tie when the planner cannot tie some crossing of its
+    band: the site cannot be worked from this stand, and the reason says what is out of
+    reach, where and why."""
+    if not plan.skipped:
         return
     pts = np.array([pos_of[s.intersection] for s in plan.skipped])
     total = len(plan.skipped) + len(plan.tied)

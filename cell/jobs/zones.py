@@ -23,6 +23,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cell.assembly import Cell
+from cell.jobs.context import Survey
 from cell.jobs.registration import MIN_SHARED_CROSSINGS
 from motion.targets import tool_targets
 from rebar_common.se3 import make_T
@@ -50,25 +51,35 @@ MAX_HALF_WIDTH_M = 1.0
 MIN_WIDTH_M = 0.15
 
 
-@dataclass(frozen=True)
-class Survey:
-    """Where a job perceives from: its survey joints and the inclination (rad, top
-    leaning away) of the layer they face (`cell.jobs.dock`)."""
-
-    q_rad: F64
-    tilt_rad: float = 0.0
-
-
 def _survey(cell: Cell, survey: Survey | None) -> Survey:
     return survey if survey is not None else Survey(cell.q_survey)
+
+
+def survey_height_m(cell: Cell) -> float:
+    """The survey height (m above the base frame): the level survey pose's TCP height,
+    where a tilted survey's tool axis meets the layer too."""
+    return float(cell.robot.base_T_tcp(cell.q_survey)[2, 3])
+
+
+def level_distance_m(normal_base: F64, d_m: float, height_m: float) -> float:
+    """How far the plane n . p + d = 0 (base frame, `normal_base` toward the base, `d_m`
+    the base origin's distance from it) lies from the base, level along its horizontal
+    normal and `height_m` up (m): the plane's distance for a vertical layer; an inclined
+    one (top leaning away) lies farther up there than from the base's origin on the
+    floor. Infinite for a level plane."""
+    n = np.asarray(normal_base, dtype=np.float64)
+    horiz = float(np.hypot(n[0], n[1]))
+    if horiz < 1e-6:
+        return math.inf
+    return float((d_m + height_m * n[2]) / horiz)
 
 
 def _layer(cell: Cell, tilt_rad: float) -> tuple[F64, F64, F64]:
     """The docked layer at the survey height: its point straight ahead, its normal
     (toward the base) and its up direction, in the base frame."""
-    h = float(cell.robot.base_T_tcp(cell.q_survey)[2, 3])  # the level survey's height
     c, s = math.cos(tilt_rad), math.sin(tilt_rad)
-    return np.array([cell.standoff_m, 0.0, h]), np.array([-c, 0.0, s]), np.array([s, 0.0, c])
+    p = np.array([cell.standoff_m, 0.0, survey_height_m(cell)])
+    return p, np.array([-c, 0.0, s]), np.array([s, 0.0, c])
 
 
 def survey_depth_m(cell: Cell, survey: Survey | None = None) -> float:
@@ -173,8 +184,7 @@ def zone_width_for(cell: Cell, grid: GridSeen | None = None, survey: Survey | No
     `grid`: the grid the first docking saw, where known; `survey`: the job's survey pose
     (None: the cell's level one)."""
     view = VIEW_FRACTION * view_width_m(cell, survey)
-    intr = cell.intrinsics
-    half_v = survey_depth_m(cell, survey) * min(intr.cy, intr.height - intr.cy) / intr.fy
+    half_v = view_height_m(cell, survey) / 2.0
     offsets = (-half_v / 1.5, half_v / 1.5)
     reach = 2.0 * reach_half_width_m(cell, offsets, survey)
     return float(max(MIN_WIDTH_M, min(view - seam_overlap_m(grid), reach)))

@@ -149,7 +149,7 @@ def test_a_site_builds_the_world_it_describes() -> None:
     kinds = [m.kind for m in world.scene.meshes]
     assert "wall" not in kinds and kinds.count("box") == 2
     np.testing.assert_allclose(world.world_T_base[:3, 3], [0.5, 0.1, 0.0])
-    assert site_start_pose(site, 1.0) == pytest.approx((0.5, 0.1, math.radians(3.0)))
+    assert site_start_pose(site, 1.0, 0.72) == pytest.approx((0.5, 0.1, math.radians(3.0)))
 
 
 def test_without_a_site_the_cell_keeps_its_built_in_cage() -> None:

@@ -16,8 +16,13 @@ import pytest
 from cell.assembly import build_cell, survey_q
 from cell.bench.jobs import MIN_TIED_OVER_REACHABLE, run_site, worst_of
 from cell.config import config_from_dict
-from cell.jobs.dock import distance_at_height_m
-from cell.jobs.zones import SEAM_OVERLAP_M, GridSeen, grid_seen, seam_overlap_m
+from cell.jobs.zones import (
+    SEAM_OVERLAP_M,
+    GridSeen,
+    grid_seen,
+    level_distance_m,
+    seam_overlap_m,
+)
 from cell.sim_site import shipped_sites
 from perception.docking.estimate import DockingEstimate
 
@@ -130,12 +135,12 @@ def test_the_seam_covers_enough_columns_for_the_grid() -> None:
 
 def test_the_stand_off_is_level_at_the_survey_height() -> None:
     vertical = DockingEstimate(True, None, 0.0, 1.0, 0.0, normal_base=np.array([-1.0, 0, 0]))
-    assert distance_at_height_m(vertical, 0.72) == pytest.approx(1.0)
+    assert level_distance_m(vertical.normal_base, vertical.distance_m, 0.72) == pytest.approx(1.0)
     t = math.radians(30.0)
     n = np.array([-math.cos(t), 0.0, math.sin(t)])
     # A plane 1.0 m from the base origin along its normal, seen 0.72 m up.
     est = DockingEstimate(True, None, 0.0, 1.0, 0.0, normal_base=n)
-    s = distance_at_height_m(est, 0.72)
+    s = level_distance_m(est.normal_base, est.distance_m, 0.72)
     p = np.array([s, 0.0, 0.72])
     assert float(n @ p) + 1.0 == pytest.approx(0.0, abs=1e-12)  # on the plane
 
@@ -190,17 +195,20 @@ def test_a_grid_too_coarse_for_the_seams_fails_before_tying(tmp_path: Path) -> N
 
 
 def test_the_carried_cage_is_read_level_at_the_survey_height() -> None:
-    from cell.jobs.dock import _level_distance_m
     from motion.collision import CagePlane
 
+    def carried(plane: CagePlane, height_m: float) -> float:
+        # As the docking reads the cage carried from the zone before.
+        return level_distance_m(plane.normal, plane.origin_distance_m, height_m)
+
     vertical = CagePlane(np.array([1.02, 0.3, 0.5]), np.array([-1.0, 0.0, 0.0]))
-    assert _level_distance_m(vertical, 0.72) == pytest.approx(1.02)
+    assert carried(vertical, 0.72) == pytest.approx(1.02)
     t = math.radians(30.0)
     n = np.array([-math.cos(t), 0.0, math.sin(t)])
     inclined = CagePlane(
         np.array([1.0, 0.0, 0.72]) - 0.1 * np.array([math.sin(t), 0, math.cos(t)]), n
     )
-    assert _level_distance_m(inclined, 0.72) == pytest.approx(1.0)
+    assert carried(inclined, 0.72) == pytest.approx(1.0)
 
 
 def test_a_crossing_the_image_border_cuts_is_not_tied() -> None:
